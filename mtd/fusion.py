@@ -1,0 +1,204 @@
+"""Minimum-variance unbiased (MVUB) fusion of the local estimates, and quarantine bookkeeping.
+
+"Robust Estimation and Identification": each sensor s provides zeta_hat_s = T_s^T x - e_s with
+cov(e) = P (the cross-covariance ledger). Two equivalent estimators:
+
+* the paper's form: y_hat = W bold_x + eta, bold_x = [zeta^uo_1; ...; zeta^uo_m; x],
+  x_hat = last n entries of (W^T Q^-1 W)^-1 W^T Q^-1 y_hat with Q_ij = T_i^o P^{ij} T_j^oT + d_ij eps I;
+* generalized least squares on the reduced estimates (what production code uses: smaller and better
+  conditioned): x_hat = (T P~^-1 T^T)^-1 T P~^-1 zeta_hat with T = [T_1^o ... T_m^o], P~ = P + eps I.
+
+Projecting the nuisance zeta^uo_i out of the paper's form leaves exactly the GLS form; a test checks
+the two agree on random models.
+
+When the fused sensors do not observe the whole state (T_active has rank < n), the estimate is
+*degraded*: it is computed on the observed subspace only, the lost subspace is reported, and along it
+the caller supplies a prediction (fusion never returns a number along a direction no sensor sees as
+if it were measured).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+#: Default eps of P~ = P + eps I, relative to the mean diagonal of the fused block of P.
+EPS_REL = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class FusedEstimate:
+    x: np.ndarray                  # (n,) fused estimate (observed subspace; prediction along lost)
+    P: np.ndarray                  # (n, n) covariance (J^-1 on the observed subspace)
+    used: tuple[int, ...]          # sensors fused
+    degraded: bool                 # True when the used sensors do not observe the whole state
+    lost: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (n, d) basis of lost subspace
+
+
+def _eps(P: np.ndarray, eps: float | None, eps_rel: float = EPS_REL) -> float:
+    if eps is not None:
+        return eps
+    return eps_rel * max(float(np.mean(np.diag(P))), 1e-300)
+
+
+def fuse_gls(T_blocks: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray, *,
+             eps: float | None = None, eps_rel: float = EPS_REL, prediction: np.ndarray | None = None,
+             used: tuple[int, ...] = (), lost: np.ndarray | None = None,
+             rank_rtol: float = 1e-9) -> FusedEstimate:
+    """GLS fusion of the given sensors' reduced estimates.
+
+    Parameters
+    ----------
+    T_blocks : list of (n, r_s) arrays
+        Orthonormal T_s^o of the fused sensors, in the order of ``zetas`` and of P's blocks.
+    zetas : list of (r_s,) arrays
+    P : (sum r_s, sum r_s) array
+        Their joint error covariance (the ledger restricted to these sensors).
+    eps : float, optional
+        The paper's eps; default ``eps_rel`` times the mean diagonal of P.
+    lost : (n, d) array, optional
+        Precomputed basis of the unobserved subspace of these sensors (see :func:`lost_subspace`).
+    prediction : (n,) array, optional
+        Used along the lost subspace when the sensors do not observe the state (default 0).
+    """
+    n = T_blocks[0].shape[0] if T_blocks else (0 if prediction is None else prediction.shape[0])
+    if not T_blocks:
+        x = np.zeros(n) if prediction is None else prediction.copy()
+        return FusedEstimate(x, np.full((n, n), np.nan), used, True, np.eye(n))
+    T = np.hstack(T_blocks)
+    zeta = np.concatenate(zetas)
+    Pt = P + _eps(P, eps, eps_rel) * np.eye(P.shape[0])
+    cho = sla.cho_factor(Pt, lower=True)
+    # J = T P~^-1 T^T ; b = T P~^-1 zeta_hat
+    Pinv_Tt = sla.cho_solve(cho, T.T)
+    J = T @ Pinv_Tt
+    b = Pinv_Tt.T @ zeta
+    Lost = lost_subspace(T_blocks, n, rank_rtol) if lost is None else lost
+    if Lost.shape[1] == 0:
+        J = 0.5 * (J + J.T)
+        cJ = sla.cho_factor(J, lower=True)
+        x = sla.cho_solve(cJ, b)
+        Pf = sla.cho_solve(cJ, np.eye(n))
+        return FusedEstimate(x, 0.5 * (Pf + Pf.T), used, False, np.zeros((n, 0)))
+    V = sla.null_space(Lost.T)
+    rank = V.shape[1]
+    Jv = V.T @ J @ V
+    Jv = 0.5 * (Jv + Jv.T)
+    cJ = sla.cho_factor(Jv, lower=True)
+    xv = sla.cho_solve(cJ, V.T @ b)
+    pred = np.zeros(n) if prediction is None else prediction
+    x = V @ xv + Lost @ (Lost.T @ pred)
+    Pf = V @ sla.cho_solve(cJ, np.eye(rank)) @ V.T
+    return FusedEstimate(x, 0.5 * (Pf + Pf.T), used, True, Lost)
+
+
+def fuse_paper(T_o: list[np.ndarray], T_uo: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray,
+               slices: list[slice], *, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's MVUB formula, literally (for tests; O((m n)^3)).
+
+    x_hat = last n entries of (W^T Q^-1 W)^-1 W^T Q^-1 y_hat, cov = last block of (W^T Q^-1 W)^-1,
+    y_hat_i = T_i^o zeta_hat_i, Q_ij = T_i^o P^{ij} T_j^oT + delta_ij eps I.
+    """
+    m = len(T_o)
+    n = T_o[0].shape[0]
+    uo_dims = [t.shape[1] for t in T_uo]
+    W = np.zeros((m * n, sum(uo_dims) + n))
+    col = 0
+    for i in range(m):
+        W[i * n:(i + 1) * n, col:col + uo_dims[i]] = -T_uo[i]
+        W[i * n:(i + 1) * n, -n:] = np.eye(n)
+        col += uo_dims[i]
+    Qs = np.zeros((m * n, m * n))
+    for i in range(m):
+        for j in range(m):
+            Qs[i * n:(i + 1) * n, j * n:(j + 1) * n] = T_o[i] @ P[slices[i], slices[j]] @ T_o[j].T
+    Qs += eps * np.eye(m * n)
+    yhat = np.concatenate([T_o[i] @ zetas[i] for i in range(m)])
+    QinvW = np.linalg.solve(Qs, W)
+    M = W.T @ QinvW
+    cov = np.linalg.inv(M)
+    xb = cov @ (QinvW.T @ yhat)
+    return xb[-n:], cov[-n:, -n:]
+
+
+def lost_subspace(T_blocks: list[np.ndarray], n: int, rank_rtol: float = 1e-9) -> np.ndarray:
+    """Orthonormal basis of the state directions that none of the given sensors observes."""
+    if not T_blocks:
+        return np.eye(n)
+    U, s, _ = np.linalg.svd(np.hstack(T_blocks), full_matrices=True)
+    rank = int(np.sum(s > rank_rtol * max(s[0], 1.0)))
+    return U[:, rank:]
+
+
+@dataclass
+class QuarantineEvent:
+    step: int
+    sensor: int
+    action: str            # "quarantine" or "readmit"
+    reason: str            # "chi2", "exclusion", "operator", "policy"
+    statistic: float
+    threshold: float
+
+
+class Quarantine:
+    """Which sensors are left out of fusion and of the centralized baseline.
+
+    A sensor is quarantined after ``strikes`` alarms in a row of its per-sensor detector (default 1:
+    at the paper's alpha = 6.9e-8 one alarm is already conclusive). Readmission is an explicit operator
+    action (``readmit``); an automatic policy with hysteresis is off unless ``readmit_after`` is set
+    (an on-off attacker exploits easy readmission): a quarantined sensor is readmitted after
+    ``readmit_after`` consecutive steps without alarm.
+    """
+
+    def __init__(self, m: int, *, strikes: int = 1, readmit_after: int | None = None):
+        if strikes < 1:
+            raise ValueError("strikes must be >= 1")
+        if readmit_after is not None and readmit_after < 1:
+            raise ValueError("readmit_after must be >= 1 or None")
+        self.m = m
+        self.strikes = strikes
+        self.readmit_after = readmit_after
+        self.quarantined = np.zeros(m, dtype=bool)
+        self._run = np.zeros(m, dtype=int)
+        self._clean = np.zeros(m, dtype=int)
+
+    @property
+    def active(self) -> np.ndarray:
+        return np.flatnonzero(~self.quarantined)
+
+    def update(self, step: int, alarms: np.ndarray, stats: np.ndarray, thresholds: np.ndarray,
+               valid: np.ndarray | None = None) -> list[QuarantineEvent]:
+        valid = np.ones(self.m, dtype=bool) if valid is None else valid
+        events: list[QuarantineEvent] = []
+        hit = alarms & valid
+        self._run = np.where(hit, self._run + 1, np.where(valid, 0, self._run))
+        self._clean = np.where(hit, 0, np.where(valid, self._clean + 1, self._clean))
+        for s in np.flatnonzero((self._run >= self.strikes) & ~self.quarantined):
+            self.quarantined[s] = True
+            events.append(QuarantineEvent(step, int(s), "quarantine", "chi2", float(stats[s]),
+                                          float(thresholds[s])))
+        if self.readmit_after is not None:
+            for s in np.flatnonzero(self.quarantined & (self._clean >= self.readmit_after)):
+                self.quarantined[s] = False
+                self._run[s] = 0
+                events.append(QuarantineEvent(step, int(s), "readmit", "policy", float(stats[s]),
+                                              float(thresholds[s])))
+        return events
+
+    def quarantine(self, step: int, sensor: int, reason: str, statistic: float = np.nan,
+                   threshold: float = np.nan) -> list[QuarantineEvent]:
+        if self.quarantined[sensor]:
+            return []
+        self.quarantined[sensor] = True
+        return [QuarantineEvent(step, sensor, "quarantine", reason, statistic, threshold)]
+
+    def readmit(self, step: int, sensor: int) -> list[QuarantineEvent]:
+        """Operator readmission (authenticated by the caller)."""
+        if not self.quarantined[sensor]:
+            return []
+        self.quarantined[sensor] = False
+        self._run[sensor] = 0
+        self._clean[sensor] = 0
+        return [QuarantineEvent(step, sensor, "readmit", "operator", np.nan, np.nan)]

@@ -1,0 +1,140 @@
+"""In-process simulation: plant, attacker, sensors' reduced filters and the defender, one step at a time.
+
+It calls exactly the code the services call (Plant, Attacker, ReducedFilter, Defender), in the order of
+DESIGN section 3, so a lockstep distributed run with the same seeds reproduces it.
+
+Accuracy: the paper's open-loop plant grows like 1.1^k (about 1e10 over 240 steps), and subtracting
+such states in the nearly singular fusion (the ledger's condition number is ~1e12 on the paper model)
+loses every digit. The estimation errors of linear filters do not depend on the known input, so the
+simulation runs the literal plant with the stabilizing feedback on by default (``feedback=True``): the
+errors, residues and detector statistics are exactly those of the paper's u = 0 experiment, while the
+numbers stay of the size of the noise. ``feedback=False`` is the literal open loop, for short runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .attacks import Attacker, make_policy
+from .defender import Defender, DefenderConfig
+from .filters import ReducedFilter, reduce_all
+from .model import Model
+from .plant import Plant
+
+
+@dataclass(frozen=True)
+class AttackSpec:
+    policy: str = "guess"
+    sensors: tuple[int, ...] = (5, 6, 7, 8, 9)
+    kappa: float = 2.0
+    start: int = 0
+
+
+@dataclass
+class Recording:
+    """Per-step history of one run (arrays indexed by step)."""
+
+    modes: np.ndarray
+    x: np.ndarray               # (T, n) true state
+    x_fused: np.ndarray
+    x_kf: np.ndarray
+    tr_fused: np.ndarray        # trace of the fused covariance
+    tr_kf: np.ndarray
+    z: np.ndarray               # (T, m) local normalized residues
+    stats: np.ndarray           # (T, m) per-sensor chi-square statistics
+    thresholds: np.ndarray      # (T, m)
+    alarms: np.ndarray          # (T, m)
+    central_stat: np.ndarray
+    central_threshold: np.ndarray
+    central_alarm: np.ndarray
+    quarantined: np.ndarray     # (T, m) after the step's decisions
+    degraded: np.ndarray
+    events: list = field(default_factory=list)
+    attacked: tuple[int, ...] = ()
+
+    @property
+    def err_fused(self) -> np.ndarray:
+        return self.x - self.x_fused
+
+    @property
+    def err_kf(self) -> np.ndarray:
+        return self.x - self.x_kf
+
+    def first_alarm(self) -> int | None:
+        any_alarm = self.alarms.any(axis=1) | self.central_alarm
+        hit = np.flatnonzero(any_alarm)
+        return int(hit[0]) if hit.size else None
+
+    def identify_step(self) -> int | None:
+        """First step by which every attacked sensor is quarantined (None if not within the run)."""
+        if not self.attacked:
+            return None
+        q = self.quarantined[:, list(self.attacked)].all(axis=1)
+        hit = np.flatnonzero(q)
+        return int(hit[0]) if hit.size else None
+
+    def honest_quarantined(self) -> list[int]:
+        honest = [s for s in range(self.quarantined.shape[1]) if s not in self.attacked]
+        return [s for s in honest if self.quarantined[:, s].any()]
+
+
+def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
+             config: DefenderConfig | None = None, feedback: bool = True, reduced=None) -> Recording:
+    """One run of ``len(modes)`` steps.
+
+    Random streams (all from ``seed``): the plant's noise, and the attacker's own generator (its
+    direction and guesses), independent so that the same plant noise can be replayed with different
+    attacks.
+    """
+    T = len(modes)
+    cfg = config or DefenderConfig()
+    if feedback != cfg.feedback:
+        cfg = DefenderConfig(**{**cfg.__dict__, "feedback": feedback})
+    seq = np.random.SeedSequence(seed)
+    plant_ss, attack_ss = seq.spawn(2)
+    plant = Plant(model, np.random.default_rng(plant_ss))
+    reduced = reduced if reduced is not None else reduce_all(model)
+    sensors = [ReducedFilter(rm) for rm in reduced]
+    defender = Defender(model, cfg, reduced)
+    attacker = None
+    attacked: tuple[int, ...] = ()
+    if attack is not None:
+        attacked = tuple(attack.sensors)
+        policy = make_policy(attack.policy, model, attacked, kappa=attack.kappa, start=attack.start,
+                             rng=np.random.default_rng(attack_ss),
+                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]))
+        attacker = Attacker(policy)
+    n, m = model.n, model.m
+    rec = Recording(modes=np.asarray(modes), x=np.zeros((T, n)), x_fused=np.zeros((T, n)), x_kf=np.zeros((T, n)),
+                    tr_fused=np.zeros(T), tr_kf=np.zeros(T), z=np.zeros((T, m)), stats=np.zeros((T, m)),
+                    thresholds=np.zeros((T, m)), alarms=np.zeros((T, m), bool), central_stat=np.zeros(T),
+                    central_threshold=np.zeros(T), central_alarm=np.zeros(T, bool),
+                    quarantined=np.zeros((T, m), bool), degraded=np.zeros(T, bool), attacked=attacked)
+    u_prev = None
+    for k in range(T):
+        mode = int(modes[k])
+        prev = int(modes[k - 1]) if k else None
+        y = plant.read(mode)
+        rec.x[k] = plant.x
+        if attacker is not None:
+            y = y.copy()
+            y[list(attacked)] = attacker.tamper(k, y[list(attacked)])
+        estimates = {}
+        for s, f in enumerate(sensors):
+            est = f.step(y[s], mode, prev, u_prev)
+            estimates[s] = (est.zeta, est.z)
+        res = defender.step(k, mode, prev, u_prev, estimates, y)
+        rec.x_fused[k], rec.x_kf[k] = res.x_fused, res.x_kf
+        rec.tr_fused[k], rec.tr_kf[k] = np.trace(res.P_fused), np.trace(res.P_kf)
+        rec.z[k], rec.stats[k], rec.thresholds[k], rec.alarms[k] = res.z, res.stats, res.thresholds, res.alarms
+        rec.central_stat[k], rec.central_threshold[k], rec.central_alarm[k] = (res.central_stat,
+                                                                              res.central_threshold,
+                                                                              res.central_alarm)
+        rec.quarantined[k, list(res.quarantined)] = True
+        rec.degraded[k] = res.degraded
+        rec.events.extend(res.events)
+        plant.advance(mode, res.u)
+        u_prev = res.u
+    return rec
