@@ -1,0 +1,204 @@
+"""The paper's Monte Carlo experiment ("Numerical Example"): normal operation, oracle and guessing attacks.
+
+Every run r draws its own secret schedule (IID uniform, N = 2n), plant noise and attacker randomness
+from ``SeedSequence(seed).spawn``; all three scenarios of run r share the schedule and the plant noise,
+so differences between scenarios are due to the attack alone. Runs are spread over worker processes
+(spawn start method, BLAS pinned to one thread per worker).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from .defender import DefenderConfig
+from .design import design_report
+from .model import Model
+from .schedule import Schedule
+from .sim import AttackSpec, simulate
+
+
+@dataclass(frozen=True)
+class PaperSettings:
+    runs: int = 200
+    horizon: int = 240
+    kappas: tuple[float, ...] = (2.0,)
+    seed: int = 0
+    attacked: tuple[int, ...] = (5, 6, 7, 8, 9)
+    start: int = 0
+    workers: int = 2
+
+
+def run_secret(seed: int, run: int) -> bytes:
+    """The schedule secret of run ``run`` (stands in for the deployment's root of trust)."""
+    ss = np.random.SeedSequence([seed, run, 0x5EC7E7])
+    return ss.generate_state(8, dtype=np.uint32).tobytes()
+
+
+def _one_run(args: tuple) -> dict[str, Any]:
+    model, scenario, run, seed, horizon, kappa, attacked, start, config, keep = args
+    sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
+    modes = sched.modes(horizon)
+    plant_seed = int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
+    attack = None
+    if scenario != "normal":
+        attack = AttackSpec(scenario, attacked, kappa, start)
+    rec = simulate(model, modes, seed=plant_seed, attack=attack, config=config)
+    ef = np.linalg.norm(rec.err_fused, axis=1)
+    ek = np.linalg.norm(rec.err_kf, axis=1)
+    out: dict[str, Any] = {"scenario": scenario, "run": run, "kappa": kappa, "err_fused": ef, "err_kf": ek,
+                           "tr_fused": rec.tr_fused, "tr_kf": rec.tr_kf,
+                           "honest_quarantined": rec.honest_quarantined(),
+                           "quarantines": int(sum(1 for e in rec.events if e.action == "quarantine")),
+                           "detect": rec.first_alarm(), "identify": rec.identify_step()}
+    honest = [s for s in range(model.m) if s not in attacked]
+    out["alarm_rate_attacked"] = float(rec.alarms[:, list(attacked)].mean())
+    out["alarm_rate_honest"] = float(rec.alarms[:, honest].mean())
+    out["central_alarm_rate"] = float(rec.central_alarm.mean())
+    if keep:
+        out["z"] = rec.z
+        out["stats"] = rec.stats
+        out["thresholds"] = rec.thresholds
+        out["quarantined"] = rec.quarantined
+        out["central_alarm"] = rec.central_alarm
+        out["modes"] = modes
+    return out
+
+
+def _worker_init() -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+def _pctl(values: list[float | None], horizon: int) -> dict[str, Any]:
+    """median / p90 over runs; runs without the event count as 'never' (reported separately)."""
+    got = np.array([v for v in values if v is not None], dtype=float)
+    res: dict[str, Any] = {"runs": len(values), "happened": int(got.size),
+                           "never": int(len(values) - got.size)}
+    if len(values):
+        # A run where it never happened ranks above every run where it did (np.inf), so the median and
+        # p90 over *all* runs stay honest.
+        allv = np.array([np.inf if v is None else v for v in values], dtype=float)
+        med, p90 = np.percentile(allv, [50, 90], method="inverted_cdf")
+        res["median"] = None if not np.isfinite(med) else float(med)
+        res["p90"] = None if not np.isfinite(p90) else float(p90)
+        res["max"] = None if got.size < len(values) else float(got.max())
+        res["within_10"] = float(np.mean(allv <= 10))
+    return res
+
+
+def run_paper(model: Model, settings: PaperSettings, *, config: DefenderConfig | None = None,
+              progress: Callable[[int, int, float], None] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment. Returns (summary for summary.json, arrays for the figures)."""
+    cfg = config or DefenderConfig()
+    jobs = []
+    for r in range(settings.runs):
+        jobs.append((model, "normal", r, settings.seed, settings.horizon, 0.0, settings.attacked,
+                     settings.start, cfg, r == 0))
+        jobs.append((model, "oracle", r, settings.seed, settings.horizon, settings.kappas[0], settings.attacked,
+                     settings.start, cfg, r == 0))
+        for kappa in settings.kappas:
+            jobs.append((model, "guess", r, settings.seed, settings.horizon, kappa, settings.attacked,
+                         settings.start, cfg, r == 0))
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    if settings.workers > 1:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(settings.workers, initializer=_worker_init) as pool:
+            for res in pool.imap_unordered(_one_run, jobs, chunksize=4):
+                results.append(res)
+                if progress:
+                    progress(len(results), len(jobs), time.perf_counter() - t0)
+    else:
+        for job in jobs:
+            results.append(_one_run(job))
+            if progress:
+                progress(len(results), len(jobs), time.perf_counter() - t0)
+    elapsed = time.perf_counter() - t0
+    return _summarize(model, settings, cfg, results, elapsed)
+
+
+def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results, elapsed):
+    by = lambda sc, kappa=None: sorted((r for r in results if r["scenario"] == sc and
+                                        (kappa is None or r["kappa"] == kappa)), key=lambda r: r["run"])
+    normal = by("normal")
+    ef2 = np.array([r["err_fused"] ** 2 for r in normal])
+    ek2 = np.array([r["err_kf"] ** 2 for r in normal])
+    trf = np.array([r["tr_fused"] for r in normal])
+    trk = np.array([r["tr_kf"] for r in normal])
+
+    def consistency(err2, tr):
+        # Per run: time-averaged squared error minus time-averaged covariance trace; mean within 2 SE?
+        d = err2.mean(axis=1) - tr.mean(axis=1)
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        return {"mse": float(err2.mean()), "mean_trace": float(tr.mean()), "difference": float(d.mean()),
+                "standard_error": se, "within_2se": bool(abs(d.mean()) <= 2 * se) if len(d) > 1 else None}
+
+    oracle = by("oracle")
+    of = np.array([r["err_fused"] for r in oracle])
+    ok_ = np.array([r["err_kf"] for r in oracle])
+    summary: dict[str, Any] = {
+        "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,
+                     "attacked": list(st.attacked), "start": st.start, "epoch_length": model.epoch_length,
+                     "detector": {"window": cfg.window, "alpha": cfg.alpha, "central_window": cfg.central_window,
+                                  "central_alpha": cfg.central_alpha},
+                     "feedback": True},
+        "seeds": {"experiment": st.seed, "runs": "SeedSequence([seed, run]) for the plant, "
+                  "SeedSequence([seed, run, 0x5EC7E7]) for the schedule secret"},
+        "normal": {
+            "mse_kf": float(ek2.mean()), "mse_fusion": float(ef2.mean()),
+            "ratio_fusion_over_kf": float(ef2.mean() / ek2.mean()),
+            "kf": consistency(ek2, trk), "fusion": consistency(ef2, trf),
+            "false_quarantines": int(sum(r["quarantines"] for r in normal)),
+            "runs_with_false_quarantine": int(sum(1 for r in normal if r["quarantines"])),
+            "central_alarm_rate": float(np.mean([r["central_alarm_rate"] for r in normal])),
+        },
+        "oracle": {
+            "kappa": st.kappas[0],
+            "error_growth": float(of[:, -1].mean() / of[:, 0].mean()),
+            "error_growth_median_per_run": float(np.median(of[:, -1] / of[:, 0])),
+            "error_growth_kf": float(ok_[:, -1].mean() / ok_[:, 0].mean()),
+            "alarm_rate_attacked": float(np.mean([r["alarm_rate_attacked"] for r in oracle])),
+            "alarm_rate_honest": float(np.mean([r["alarm_rate_honest"] for r in oracle])),
+            "central_alarm_rate": float(np.mean([r["central_alarm_rate"] for r in oracle])),
+            "false_quarantines": int(sum(len(r["honest_quarantined"]) for r in oracle)),
+            "identified_runs": int(sum(1 for r in oracle if r["identify"] is not None)),
+        },
+        "guess_by_kappa": {},
+        "elapsed_s": elapsed,
+    }
+    for kappa in st.kappas:
+        g = by("guess", kappa)
+        summary["guess_by_kappa"][str(kappa)] = {
+            "detect_steps": _pctl([r["detect"] for r in g], st.horizon),
+            "identify_steps": _pctl([r["identify"] for r in g], st.horizon),
+            "false_quarantines": int(sum(len(r["honest_quarantined"]) for r in g)),
+            "identified_all_runs": bool(all(r["identify"] is not None for r in g)),
+        }
+    summary["guess"] = summary["guess_by_kappa"][str(st.kappas[0])] | {"kappa": st.kappas[0]}
+    checks = design_report(model)
+    summary["design_check"] = {"ok": all(c.ok for c in checks),
+                               "failed": [c.name for c in checks if not c.ok]}
+    figs = {"normal": {"mse_kf": ek2.mean(axis=0), "mse_fusion": ef2.mean(axis=0), "tr_kf": trk.mean(axis=0),
+                       "tr_fusion": trf.mean(axis=0)},
+            "oracle": {"err_fused": of, "err_kf": ok_, "run0": oracle[0]},
+            "guess": {str(k): by("guess", k) for k in st.kappas},
+            "attacked": st.attacked}
+    return summary, figs
+
+
+def print_progress(done: int, total: int, elapsed: float) -> None:
+    eta = elapsed / done * (total - done) if done else 0.0
+    width = 30
+    filled = int(width * done / total)
+    sys.stderr.write(f"\r  [{'#' * filled}{'.' * (width - filled)}] {done}/{total} runs  "
+                     f"{elapsed:5.1f}s elapsed, ~{eta:4.0f}s left")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()

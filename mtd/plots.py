@@ -1,0 +1,123 @@
+"""Figures of the paper's experiment (matplotlib, written to PNG files; no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
+    plt = _plt()
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    attacked = list(figs["attacked"])
+
+    # Fig. "MSE": expected mean squared error in normal operation.
+    nm = figs["normal"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    k = np.arange(len(nm["mse_kf"]))
+    ax.plot(k, nm["mse_kf"], label=f"centralized KF (mean {nm['mse_kf'].mean():.2f})")
+    ax.plot(k, nm["mse_fusion"], label=f"MVUB fusion (mean {nm['mse_fusion'].mean():.2f})")
+    ax.plot(k, nm["tr_kf"], "--", lw=0.8, color="C0", label="tr P (KF, theory)")
+    ax.plot(k, nm["tr_fusion"], "--", lw=0.8, color="C1", label="tr P (fusion, theory)")
+    ax.set_xlabel("step k")
+    ax.set_ylabel("mean squared error")
+    ax.set_title("Normal operation: Monte Carlo MSE vs time")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig1_normal_mse.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. "unstableerror": estimation error under the oracle attack.
+    orc = figs["oracle"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    k = np.arange(orc["err_fused"].shape[1])
+    for name, arr, c in (("MVUB fusion", orc["err_fused"], "C1"), ("centralized KF", orc["err_kf"], "C0")):
+        med = np.median(arr, axis=0)
+        lo, hi = np.percentile(arr, [10, 90], axis=0)
+        ax.semilogy(k, med, color=c, label=f"{name} (median, 10-90%)")
+        ax.fill_between(k, lo, hi, color=c, alpha=0.2)
+    ax.set_xlabel("step k")
+    ax.set_ylabel("||x - x_hat||")
+    ax.set_title("Oracle attack (leaked schedule): estimation error")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig2_oracle_error.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. "residues": per-sensor residues under the oracle attack (run 0).
+    run0 = orc["run0"]
+    z = run0["z"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    k = np.arange(z.shape[0])
+    for s in range(z.shape[1]):
+        ax.plot(k, z[:, s], lw=0.6, color="C3" if s in attacked else "C7",
+                label=("attacked sensors" if s == attacked[0] else None) if s in attacked else
+                ("honest sensors" if s == 0 else None))
+    ax.axhline(3, ls=":", color="k", lw=0.8)
+    ax.axhline(-3, ls=":", color="k", lw=0.8)
+    ax.set_xlabel("step k")
+    ax.set_ylabel("normalized residue z")
+    ax.set_title("Oracle attack: local residues look normal (run 0)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig3_oracle_residues.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Fig. "identfig": error of both estimators under the guessing attack, identification marked.
+    kappa0 = next(iter(figs["guess"]))
+    g0 = figs["guess"][kappa0][0]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    k = np.arange(len(g0["err_fused"]))
+    ax.semilogy(k, g0["err_fused"], color="C1", label="MVUB fusion")
+    ax.semilogy(k, g0["err_kf"], color="C0", label="centralized KF")
+    q = g0["quarantined"]
+    for s in attacked:
+        hit = np.flatnonzero(q[:, s])
+        if hit.size:
+            ax.axvline(hit[0], color="C3", lw=0.7, ls="--")
+    if g0["detect"] is not None:
+        ax.axvline(g0["detect"], color="k", lw=0.8, ls=":", label=f"first alarm (k={g0['detect']})")
+    if g0["identify"] is not None:
+        ax.axvline(g0["identify"], color="C3", lw=1.5, label=f"all attacked removed (k={g0['identify']})")
+    for b in range(0, len(k), 30):
+        ax.axvspan(b, b + 0.3, color="0.8")
+    ax.set_xlabel("step k (grey ticks: mode switches; dashed red: a sensor quarantined)")
+    ax.set_ylabel("||x - x_hat||")
+    ax.set_title(f"Guessing attacker (kappa={kappa0}), run 0")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig4_guess_identification.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    # Extra: distribution of identification steps per kappa.
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, (kappa, runs) in enumerate(figs["guess"].items()):
+        vals = np.array([r["identify"] if r["identify"] is not None else np.nan for r in runs], float)
+        v = np.sort(vals[np.isfinite(vals)])
+        if v.size:
+            ax.step(v, np.arange(1, v.size + 1) / len(vals), where="post", label=f"kappa={kappa}")
+    ax.set_xlabel("step by which every attacked sensor is quarantined")
+    ax.set_ylabel("fraction of runs")
+    ax.set_title("Guessing attacker: identification time (empirical CDF)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig5_identify_cdf.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
