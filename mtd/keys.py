@@ -114,11 +114,7 @@ def role(node_id: str) -> str:
     ValueError
         If ``node_id`` is not lowercase letters, digits and single dashes, or its role is unknown.
     """
-    if (
-        not isinstance(node_id, str)
-        or len(node_id) > _MAX_NODE_LEN
-        or _NODE_ID.fullmatch(node_id) is None
-    ):
+    if not isinstance(node_id, str) or len(node_id) > _MAX_NODE_LEN or _NODE_ID.fullmatch(node_id) is None:
         raise ValueError(f"node id {node_id!r} must look like 'fusion' or 'sensor-3'")
     name = node_id.split("-", 1)[0]
     if name not in ROLES:
@@ -221,7 +217,9 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str]) -> NodeKeys:
     if node not in nodes:
         raise ValueError(f"node {node!r} is not in {nodes}")
     mine = role(node)
-    verify = {other: mac_key(root, other) for other in nodes if other != node and role(other) in VERIFIES[mine]}
+    verify = {
+        other: mac_key(root, other) for other in nodes if other != node and role(other) in VERIFIES[mine]
+    }
     return NodeKeys(
         node=node,
         mac=mac_key(root, node),
@@ -235,7 +233,9 @@ def default_nodes(n_sensors: int) -> list[str]:
     """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, sensor-0..."""
     if isinstance(n_sensors, bool) or not isinstance(n_sensors, int) or n_sensors < 1:
         raise ValueError(f"n_sensors must be an int >= 1, got {n_sensors!r}")
-    return ["plant", "fusion", "scheduler", "operator", "observer"] + [f"sensor-{i}" for i in range(n_sensors)]
+    return ["plant", "fusion", "scheduler", "operator", "observer"] + [
+        f"sensor-{i}" for i in range(n_sensors)
+    ]
 
 
 # --------------------------------------------------------------------------- files
@@ -333,7 +333,7 @@ def init_keys(directory: Path, nodes: Sequence[str], *, overwrite: bool = False)
     root = new_root()
     doc = {"format": ROOT_FORMAT, "version": FILE_VERSION, "root": root.hex()}
     _write_private(paths[0], (json.dumps(doc, indent=2) + "\n").encode(), overwrite=overwrite)
-    for node, path in zip(nodes, paths[1:]):
+    for node, path in zip(nodes, paths[1:], strict=True):
         save_node_keys(path, node_keys(root, node, nodes), overwrite=overwrite)
     return paths
 

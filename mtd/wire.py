@@ -330,7 +330,9 @@ def _array_from_wire(obj: dict[str, Any], where: str) -> np.ndarray:
         raise WireError("shape", f"{where}: array map must have exactly the keys {ND_KEYS} and __nd__ 1")
     dtype_str, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dtype_str, str) or dtype_str not in DTYPES:
-        raise WireError("shape", f"{where}: dtype {dtype_str!r} not allowed, expected one of {sorted(DTYPES)}")
+        raise WireError(
+            "shape", f"{where}: dtype {dtype_str!r} not allowed, expected one of {sorted(DTYPES)}"
+        )
     if (
         not isinstance(shape, list)
         or len(shape) > MAX_NDIM
@@ -340,10 +342,10 @@ def _array_from_wire(obj: dict[str, Any], where: str) -> np.ndarray:
     if not isinstance(data, bytes):
         raise WireError("shape", f"{where}: data must be bytes")
     dtype = DTYPES[dtype_str]
-    count = math.prod(shape)
-    if len(data) != count * dtype.itemsize:
+    need = math.prod(shape) * dtype.itemsize
+    if len(data) != need:
         raise WireError(
-            "shape", f"{where}: shape {tuple(shape)} of {dtype_str} needs {count * dtype.itemsize} bytes, got {len(data)}"
+            "shape", f"{where}: shape {tuple(shape)} of {dtype_str} needs {need} bytes, got {len(data)}"
         )
     if dtype.kind == "b" and data.translate(None, b"\x00\x01"):
         raise WireError("shape", f"{where}: bool array bytes must be 0 or 1")
