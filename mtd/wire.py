@@ -413,6 +413,8 @@ def decode(
     ------
     WireError
         For every defect of the payload, and for nothing else; ``reason`` says which check failed.
+    TypeError
+        If the keyring gives a key that is not bytes of at least 16 bytes (a caller's bug).
     """
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError("malformed", f"payload must be bytes, got {type(payload).__name__}")
