@@ -1,0 +1,34 @@
+# Set-up and go. A fresh machine needs only Python 3.11 and make: every target creates the virtual
+# environment if it is missing and installs the pinned dependencies from pyproject.toml.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: setup demo paper test faults bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+# The main job: the distributed demo when it is available, else the in-process paper experiment.
+demo: $(STAMP)
+	@if [ -f deploy/demo.py ]; then $(BIN)/python -m deploy.demo; \
+	else $(BIN)/mtd experiment paper --out runs/paper; fi
+
+paper: $(STAMP)
+	$(BIN)/mtd experiment paper --kappa 2 0.5 1 5 --out runs/paper
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m bench.core
+
+clean:
+	rm -rf runs .pytest_cache .hypothesis
