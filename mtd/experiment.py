@@ -61,6 +61,8 @@ def _one_run(args: tuple) -> dict[str, Any]:
     out["alarm_rate_attacked"] = float(rec.alarms[:, list(attacked)].mean())
     out["alarm_rate_honest"] = float(rec.alarms[:, honest].mean())
     out["central_alarm_rate"] = float(rec.central_alarm.mean())
+    hits = np.flatnonzero(rec.alarms[:, list(attacked)].any(axis=1))
+    out["attacked_alarm_steps"] = [int(h) for h in hits]
     if keep:
         out["z"] = rec.z
         out["stats"] = rec.stats
@@ -169,6 +171,9 @@ def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results, el
             "central_alarm_rate": float(np.mean([r["central_alarm_rate"] for r in oracle])),
             "false_quarantines": int(sum(len(r["honest_quarantined"]) for r in oracle)),
             "identified_runs": int(sum(1 for r in oracle if r["identify"] is not None)),
+            "runs_with_attacked_alarm": int(sum(1 for r in oracle if r["attacked_alarm_steps"])),
+            "last_attacked_alarm_step": max((r["attacked_alarm_steps"][-1] for r in oracle
+                                             if r["attacked_alarm_steps"]), default=None),
         },
         "guess_by_kappa": {},
         "elapsed_s": elapsed,
