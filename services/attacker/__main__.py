@@ -1,0 +1,168 @@
+"""Attacker: sits on the transducer wires of the compromised sensors and tampers with their readings.
+
+    python -m services.attacker --model model.npz --policy guess --sensors 5,6,7,8,9 --kappa 2 \\
+        --start 0 --seed 0 [--leaked-keys keys/scheduler.key]
+
+It holds no key of the deployment. Threat model (DESIGN section 6): the attacker owns the transducer
+stream of each compromised sensor. Here that stream is modelled as: the plant's reading message on
+``plant/reading/<s>`` (the attacker reads its step and value without verifying it, it has no key),
+and the attacker's output on ``tampered/<s>``, which the compromised sensor reads instead. The output
+is an ordinary envelope (type ``tampered``, source ``transducer-<s>``) tagged with the public
+all-zero key: the wire format stays uniform (strict decoding, replay window), but the tag proves
+nothing, because the physical wire is the attacker's.
+
+Per step k it waits until it has the readings of *all* compromised sensors, calls
+``Attacker(policy).tamper(k, readings)`` once for them together, and publishes them. Its generator is
+``default_rng(SeedSequence(seed).spawn(2)[1])``, as in ``mtd.sim.simulate``. ``--policy oracle``
+needs ``--leaked-keys`` (the scheduler's key file): it then computes the true schedule from the
+leaked schedule secret, the leaked-secret case.
+"""
+
+from __future__ import annotations
+
+from services.common import pin_blas
+
+pin_blas()
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+
+from mtd import wire  # noqa: E402
+from mtd.attacks import POLICIES, Attacker, make_policy  # noqa: E402
+from mtd.keys import load_node_keys  # noqa: E402
+from mtd.model import load_model  # noqa: E402
+from mtd.schedule import Schedule  # noqa: E402
+from services.common import (  # noqa: E402
+    Shutdown,
+    add_common_args,
+    announce_ready,
+    config_from_args,
+    liveliness_key,
+    log_event,
+    run_service,
+    setup_logging,
+)
+from services.protocol import ZERO_KEY, Inbox, SeqSource, Topics, parse_ids, raw_header, transducer_id  # noqa: E402
+
+
+@dataclass(frozen=True)
+class AttackerConfig:
+    model: Path
+    policy: str
+    sensors: tuple[int, ...]
+    kappa: float
+    start: int
+    seed: int
+    leaked_keys: Path | None
+    node_id: str
+    deployment: str
+    log_level: str
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> AttackerConfig:
+        sensors = parse_ids(a.sensors)
+        if not sensors:
+            raise SystemExit("--sensors: at least one sensor index")
+        if a.policy == "oracle" and not a.leaked_keys:
+            raise SystemExit("--policy oracle needs --leaked-keys (the scheduler's key file)")
+        return cls(Path(a.model), a.policy, sensors, a.kappa, a.start, a.seed,
+                   Path(a.leaked_keys) if a.leaked_keys else None, a.id, a.deployment, a.log_level)
+
+
+def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("attacker", cfg.node_id, cfg.log_level)
+    model = load_model(cfg.model)
+    names = model.sensor_names
+    for s in cfg.sensors:
+        if not 0 <= s < model.m:
+            raise SystemExit(f"sensor index {s} out of range 0..{model.m - 1}")
+    _, attack_ss = np.random.SeedSequence(cfg.seed).spawn(2)
+    leaked = None
+    if cfg.leaked_keys is not None:
+        secret = load_node_keys(cfg.leaked_keys).schedule_secret
+        if secret is None:
+            raise SystemExit(f"{cfg.leaked_keys} holds no schedule secret (give the scheduler's key file)")
+        schedule = Schedule(secret, model.n_modes, model.epoch_length, model.n)
+        leaked = schedule.mode_of_epoch
+    policy = make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
+                         rng=np.random.default_rng(attack_ss), leaked_schedule=leaked)
+    attacker = Attacker(policy)
+    topics = Topics(cfg.deployment)
+    inbox = Inbox()
+    seq = SeqSource()
+    pending: dict[int, dict[int, float]] = {}
+    next_k = 0
+    N = model.epoch_length
+    with zenoh.open(zconf) as session:
+        subs = [inbox.subscribe(session, topics.reading(names[s]), f"reading:{s}") for s in cfg.sensors]
+        # BLOCK: the tampered stream replaces the sensor's transducer; losing it would be a fault of
+        # the simulation, not an attack.
+        pubs = {s: session.declare_publisher(topics.tampered(names[s]), congestion_control=zenoh.CongestionControl.BLOCK)
+                for s in cfg.sensors}
+        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "attacker", cfg.node_id))
+        log_event(logger, "attacker.up", policy=cfg.policy, sensors=",".join(map(str, cfg.sensors)),
+                  kappa=cfg.kappa, start=cfg.start, leaked=cfg.leaked_keys is not None)
+        announce_ready()
+        while not shutdown.is_set():
+            item = inbox.get(0.05)
+            while item is not None:
+                tag, _, payload = item
+                s = int(tag.split(":", 1)[1])
+                header = raw_header(payload)
+                y = header[1].get("y") if header else None
+                if header is not None and isinstance(y, float) and header[0] >= next_k:
+                    pending.setdefault(header[0], {})[s] = y
+                item = inbox.get_nowait()
+            while next_k in pending and len(pending[next_k]) == len(cfg.sensors):
+                k = next_k
+                got = pending.pop(k)
+                y = np.array([got[s] for s in cfg.sensors])
+                tampered = attacker.tamper(k, y)
+                for s, value in zip(cfg.sensors, tampered):
+                    src = transducer_id(names[s])
+                    env = wire.Envelope("tampered", src, seq.next(), k, k // N, {"y": float(value)})
+                    pubs[s].put(wire.encode(env, ZERO_KEY))
+                log_event(logger, "attacker.step", level=logging.DEBUG, step=k)
+                next_k = k + 1
+        log_event(logger, "attacker.stopping", next_step=next_k)
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.attacker",
+        description="Tamper with the transducer streams of compromised sensors: reads plant/reading/<s>, "
+                    "publishes tampered/<s>. Holds no key; --leaked-keys models a leaked scheduler key.",
+    )
+    p.add_argument("--model", required=True, help="model file (.npz): public knowledge Gamma")
+    p.add_argument("--policy", choices=POLICIES, default="guess", help="attack policy (default guess)")
+    p.add_argument("--sensors", required=True, help="compromised sensor indices, e.g. 5,6,7,8,9 or 5-9")
+    p.add_argument("--kappa", type=float, default=2.0, help="attack size in innovation std devs (default 2)")
+    p.add_argument("--start", type=int, default=0, help="first attacked step (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="run seed, as mtd.sim.simulate(seed=...) (default 0)")
+    p.add_argument("--leaked-keys", help="the scheduler's key file, for --policy oracle (leaked secret)")
+    p.add_argument("--id", default="attacker", help="liveliness id (default attacker)")
+    add_common_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = AttackerConfig.from_args(args)
+    shutdown = Shutdown()
+    try:
+        return run(cfg, config_from_args(args), shutdown)
+    finally:
+        shutdown.restore()
+
+
+if __name__ == "__main__":
+    run_service(main)

@@ -1,0 +1,219 @@
+"""Plant: the simulated physical world, and the clock of the deployment.
+
+    python -m services.plant --model model.npz --keys keys/ --seed 0 --steps 300 \\
+        --mode lockstep|realtime [--rate 20] [--record truth.jsonl]
+
+Node id ``plant``. Per step k:
+
+1. obtains mode_k from the scheduler's switching commands (``ModeBook``, query fallback);
+2. publishes ``plant/input`` for step k: the input u_{k-1} it applied to reach x_k (``has_u`` False
+   when none was applied: step 0, or no feedback), then one ``plant/reading/<sensor>`` per sensor
+   (body ``{"y": float}``; the readings draw v_k);
+3. lockstep: waits for ``fusion/estimate`` of step k and advances with its ``u`` (``None`` if fusion
+   sends none); realtime: at the next tick advances with the latest fused input it has received
+   (for step k if it arrived, else the newest older one, else none) and says so in the next
+   ``plant/input``;
+4. records ground truth (k, mode, x_k, u_k applied) to ``--record``: truth never goes on the network.
+
+Random draws: ``Plant(model, default_rng(SeedSequence(seed).spawn(2)[0]))``, exactly as
+``mtd.sim.simulate``, so a lockstep run reproduces it. Exit 0 after ``--steps`` (0 = until signalled).
+"""
+
+from __future__ import annotations
+
+from services.common import pin_blas
+
+pin_blas()
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+
+from mtd import wire  # noqa: E402
+from mtd.keys import load_node_keys  # noqa: E402
+from mtd.model import load_model  # noqa: E402
+from mtd.plant import Plant  # noqa: E402
+from services.common import (  # noqa: E402
+    Shutdown,
+    add_common_args,
+    announce_ready,
+    config_from_args,
+    liveliness_key,
+    log_event,
+    run_service,
+    setup_logging,
+)
+from services.protocol import Inbox, ModeBook, Receiver, SeqSource, Topics, input_body, parse_input  # noqa: E402
+from services.recording import JsonlRecorder  # noqa: E402
+
+NODE = "plant"
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    model: Path
+    keys: Path
+    seed: int
+    steps: int
+    mode: str
+    rate: float
+    record: Path | None
+    lead: int
+    wait_fusion_s: float
+    node_id: str
+    deployment: str
+    log_level: str
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> PlantConfig:
+        if a.steps < 0 or a.rate <= 0:
+            raise SystemExit("--steps must be >= 0 and --rate > 0")
+        return cls(Path(a.model), Path(a.keys), a.seed, a.steps, a.mode, a.rate,
+                   Path(a.record) if a.record else None, a.lead, a.wait_fusion_s, a.id, a.deployment, a.log_level)
+
+
+def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("plant", cfg.node_id, cfg.log_level)
+    model = load_model(cfg.model)
+    keys = load_node_keys(cfg.keys / f"{NODE}.key")
+    plant_ss, _ = np.random.SeedSequence(cfg.seed).spawn(2)
+    plant = Plant(model, np.random.default_rng(plant_ss))
+    topics = Topics(cfg.deployment)
+    receiver = Receiver(logger)
+    book = ModeBook(keys, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
+                    logger=logger)
+    fusion_keys = {k: v for k, v in keys.keyring().items() if k == "fusion"}
+    fused_u: dict[int, np.ndarray | None] = {}
+    inbox = Inbox()
+    seq = SeqSource()
+    N, p = model.epoch_length, model.p
+    lockstep = cfg.mode == "lockstep"
+    # Lockstep: BLOCK, nothing may be lost (the run must equal the in-process one). Realtime: DROP,
+    # a stalled consumer must not stall the physical clock; a lost reading is handled at fusion's
+    # deadline.
+    cc = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
+
+    def handle(item: tuple[str, str, bytes]) -> None:
+        tag, _, payload = item
+        if tag == "switch":
+            book.offer(payload)
+        elif tag == "fused":
+            env = receiver.accept(payload, fusion_keys, expect_type="fused", stream="fusion/estimate",
+                                  shapes={"u": (p,)}, source="fusion")
+            if env is not None:
+                try:
+                    fused_u[env.step] = parse_input(env.body)
+                except (wire.WireError, KeyError) as err:
+                    receiver.reject("field", "fusion/estimate", str(err))
+
+    def pump(timeout: float) -> None:
+        item = inbox.get(timeout)
+        while item is not None:
+            handle(item)
+            item = inbox.get_nowait()
+
+    recorder = JsonlRecorder(cfg.record)
+    with zenoh.open(zconf) as session:
+        subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.fused, "fused")]
+        pub_input = session.declare_publisher(topics.input, congestion_control=cc)
+        pub_reading = [session.declare_publisher(topics.reading(name), congestion_control=cc)
+                       for name in model.sensor_names]
+        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "plant", cfg.node_id))
+        log_event(logger, "plant.up", mode=cfg.mode, steps=cfg.steps, seed=cfg.seed, n=model.n, m=model.m)
+        announce_ready()
+        u_prev: np.ndarray | None = None
+        k = 0
+        period = 1.0 / cfg.rate
+        next_tick = time.monotonic()
+        code = 0
+        while not shutdown.is_set() and (cfg.steps == 0 or k < cfg.steps):
+            mode = book.wait_mode(k, session, topics, pump, shutdown.is_set)
+            if mode is None:
+                break
+            y = plant.read(mode)
+            x_k = plant.x.copy()
+            e = k // N
+            pub_input.put(wire.encode(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)),
+                                      keys.mac))
+            for s, pub in enumerate(pub_reading):
+                pub.put(wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac))
+            if lockstep:
+                waited = time.monotonic()
+                while k not in fused_u and not shutdown.is_set():
+                    pump(0.05)
+                    if cfg.wait_fusion_s and time.monotonic() - waited > cfg.wait_fusion_s:
+                        log_event(logger, "plant.fusion_timeout", level=logging.ERROR, step=k)
+                        code = 3
+                        break
+                if k not in fused_u:
+                    break
+                u = fused_u.pop(k)
+            else:
+                next_tick += period
+                while not shutdown.is_set():
+                    remaining = next_tick - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    pump(min(remaining, 0.05))
+                ready = [j for j in fused_u if j <= k]
+                if ready:
+                    newest = max(ready)
+                    u = fused_u[newest]
+                    if newest != k:
+                        log_event(logger, "plant.late_input", level=logging.DEBUG, step=k, applied_from=newest)
+                    for j in ready:
+                        del fused_u[j]
+                else:
+                    u = u_prev  # nothing new from fusion: hold the previous input
+                    log_event(logger, "plant.late_input", level=logging.DEBUG, step=k, applied_from="held")
+            plant.advance(mode, u)
+            recorder.write({"k": k, "mode": mode, "x": x_k, "u": u})
+            u_prev = u
+            k += 1
+        log_event(logger, "plant.stopping", steps_done=k, rejected=receiver.rejects.as_dict())
+        recorder.close()
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    return code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.plant",
+        description="Simulated plant: applies the scheduled mode and the fused input, publishes readings "
+                    "(plant/reading/<sensor>) and the applied input (plant/input); records ground truth.",
+    )
+    p.add_argument("--model", required=True, help="model file (.npz)")
+    p.add_argument("--keys", required=True, help="key directory; only plant.key is read")
+    p.add_argument("--seed", type=int, default=0, help="run seed, as mtd.sim.simulate(seed=...) (default 0)")
+    p.add_argument("--steps", type=int, default=0, help="steps to run, 0 = until signalled (default 0)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: wait for fusion's estimate of each step; realtime: fixed rate (default lockstep)")
+    p.add_argument("--rate", type=float, default=20.0, help="steps per second in realtime mode (default 20)")
+    p.add_argument("--record", help="ground-truth JSONL file (k, mode, x, u)")
+    p.add_argument("--lead", type=int, default=2, help="scheduler lead in epochs, for the replay window (default 2)")
+    p.add_argument("--wait-fusion-s", type=float, default=0.0,
+                   help="lockstep: give up (exit 3) if fusion is silent this long; 0 = wait forever (default)")
+    p.add_argument("--id", default="plant", help="liveliness id (default plant)")
+    add_common_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = PlantConfig.from_args(args)
+    shutdown = Shutdown()
+    try:
+        return run(cfg, config_from_args(args), shutdown)
+    finally:
+        shutdown.restore()
+
+
+if __name__ == "__main__":
+    run_service(main)

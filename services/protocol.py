@@ -1,0 +1,419 @@
+"""What the services say to each other: key expressions, message bodies, and the shared I/O logic.
+
+No mathematics lives here. This module holds what more than one service needs:
+
+- :class:`Topics`: every key expression of one deployment (DESIGN section 4), under ``mtd/<deployment>/``.
+- :class:`SeqSource`: per-source sequence numbers that keep increasing across restarts
+  (``max(last + 1, time.time_ns())``).
+- :class:`Inbox`: the only thing a Zenoh callback touches. The callback appends ``(tag, key, bytes)``
+  to an unbounded ``queue.Queue`` and returns; the service's main thread does all the work.
+- :class:`Receiver`: strict decoding (``mtd.wire.decode``), replay protection (``ReplayGuard``) and
+  rejection counting by reason (``RejectCounter``) in one call; rejected messages return ``None`` and
+  never reach a filter.
+- :class:`ModeBook`: the epoch -> mode table that plant, sensors and fusion build from the scheduler's
+  sealed switching commands, with a query fallback (``sched/epoch/<e>``) for missed epochs.
+- body helpers for the input message (``u`` plus an explicit ``has_u`` flag, since at step 0 there is
+  no input yet) and for arrays that may hold non-finite numbers (the wire refuses them).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from mtd import wire
+from mtd.keys import NodeKeys
+from services.common import key_prefix, log_event
+
+__all__ = [
+    "ZERO_KEY",
+    "Topics",
+    "SeqSource",
+    "Inbox",
+    "Receiver",
+    "ModeBook",
+    "input_body",
+    "parse_input",
+    "finite_or_zero",
+    "raw_header",
+    "transducer_id",
+    "parse_ids",
+]
+
+#: The all-zero 32-byte key that tags the ``tampered/<sensor>`` stream. That stream models the
+#: physical transducer wire, which the threat model hands to the attacker: the tag only gives the
+#: stream the common envelope format (strict decoding, replay window), it authenticates nothing.
+ZERO_KEY = bytes(32)
+
+
+def transducer_id(sensor_name: str) -> str:
+    """Source id of a transducer stream: ``transducer-<sensor name>``."""
+    return f"transducer-{sensor_name}"
+
+
+def parse_ids(text: str) -> tuple[int, ...]:
+    """``"0,1,2"`` -> ``(0, 1, 2)``; also ranges ``"5-9"``. Empty text gives ``()``."""
+    out: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out.extend(range(int(lo), int(hi) + 1))
+        else:
+            out.append(int(part))
+    if len(set(out)) != len(out):
+        raise ValueError(f"sensor ids must be unique, got {text!r}")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Topics:
+    """Key expressions of one deployment (DESIGN section 4)."""
+
+    deployment: str
+
+    @property
+    def prefix(self) -> str:
+        return key_prefix(self.deployment)
+
+    def reading(self, sensor: str) -> str:
+        return f"{self.prefix}/plant/reading/{sensor}"
+
+    def tampered(self, sensor: str) -> str:
+        return f"{self.prefix}/tampered/{sensor}"
+
+    @property
+    def input(self) -> str:
+        return f"{self.prefix}/plant/input"
+
+    def estimate(self, sensor: str) -> str:
+        return f"{self.prefix}/sensor/{sensor}/estimate"
+
+    @property
+    def estimates(self) -> str:
+        return f"{self.prefix}/sensor/*/estimate"
+
+    @property
+    def fused(self) -> str:
+        return f"{self.prefix}/fusion/estimate"
+
+    @property
+    def event(self) -> str:
+        return f"{self.prefix}/fusion/event"
+
+    @property
+    def switch(self) -> str:
+        return f"{self.prefix}/sched/switch"
+
+    def epoch(self, e: int) -> str:
+        return f"{self.prefix}/sched/epoch/{e}"
+
+    @property
+    def epochs(self) -> str:
+        return f"{self.prefix}/sched/epoch/*"
+
+    @property
+    def admin(self) -> str:
+        return f"{self.prefix}/admin/**"
+
+    @property
+    def readmit(self) -> str:
+        return f"{self.prefix}/admin/readmit"
+
+
+class SeqSource:
+    """Strictly increasing sequence numbers for one sender, also across restarts of the sender.
+
+    ``next()`` returns ``max(last + 1, time.time_ns())``: a restarted sender starts above everything
+    it sent before (as long as the clock does not step back by more than the run's message count).
+    """
+
+    def __init__(self) -> None:
+        self._last = 0
+        self._lock = threading.Lock()
+
+    def next(self) -> int:
+        with self._lock:
+            self._last = max(self._last + 1, time.time_ns())
+            return self._last
+
+
+class Inbox:
+    """Unbounded queue of ``(tag, key, payload)`` fed by Zenoh callbacks, drained by the main thread.
+
+    The callback does one ``put_nowait`` on an unbounded queue: it never blocks the network thread,
+    never calls Zenoh, and loses nothing (a slow service grows its queue instead of stalling others).
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+
+    def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
+        q = self._q
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            q.put_nowait((tag, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return on_sample
+
+    def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
+        """Declare a subscriber on ``key`` whose samples land here tagged ``tag``."""
+        return session.declare_subscriber(key, self.callback(tag))
+
+    def get(self, timeout: float) -> tuple[str, str, bytes] | None:
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> tuple[str, str, bytes] | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class Receiver:
+    """Strict decoding, replay window and rejection counting for one receiving node.
+
+    The replay window is kept per stream (one ``ReplayGuard`` per key expression): Zenoh keeps the
+    order of one key, but each subscriber has its own callback thread, so messages of one source on
+    two keys may reach the inbox in either order. A sender's ``seq`` grows across all its streams,
+    so it grows on each one. ``guard`` is the window of switching commands (``ModeBook``).
+    """
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        self.guard = wire.ReplayGuard()
+        self._guards: dict[str, wire.ReplayGuard] = {}
+        self.rejects = wire.RejectCounter()
+
+    def reject(self, reason: str, stream: str, detail: str = "") -> None:
+        """Count one rejection and log it (warning level: someone may be attacking)."""
+        self.rejects.add(reason)
+        log_event(self.logger, "message.rejected", level=logging.WARNING, reason=reason, stream=stream,
+                  detail=detail[:200], total=self.rejects.total)
+
+    def accept(
+        self,
+        payload: bytes,
+        keys: Mapping[str, bytes],
+        *,
+        expect_type: str,
+        stream: str,
+        shapes: Mapping[str, tuple[int, ...]] | None = None,
+        source: str | None = None,
+    ) -> wire.Envelope | None:
+        """Decode, authenticate and replay-check ``payload``; ``None`` if rejected or a duplicate.
+
+        ``source`` (optional) is the only source id allowed on this stream (e.g. ``sensor-3`` on
+        ``sensor/s3/estimate``): a validly tagged message from another source is rejected as
+        ``"unknown_source"``, so one node cannot speak for another on its key.
+        """
+        try:
+            env = wire.decode(payload, keys, expect_type=expect_type, shapes=shapes)
+            if source is not None and env.source != source:
+                raise wire.WireError("unknown_source", f"{env.source!r} may not publish on {stream}")
+            self._guards.setdefault(stream, wire.ReplayGuard()).check(env, payload)
+        except wire.WireError as err:
+            if err.reason != "duplicate":
+                self.reject(err.reason, stream, str(err))
+            return None
+        return env
+
+
+# --------------------------------------------------------------------------- bodies
+
+
+def input_body(u: np.ndarray | None, p: int) -> dict[str, Any]:
+    """Body of ``plant/input``: the input applied before this step, with an explicit flag.
+
+    ``has_u`` is False when no input was applied (step 0, or feedback off): receivers must then pass
+    ``u_prev=None`` to the filters, exactly as the in-process simulation does. ``u`` is always a
+    (p,) array so the receiver can check its shape; it is zeros when ``has_u`` is False.
+    """
+    if u is None:
+        return {"has_u": False, "u": np.zeros(p)}
+    return {"has_u": True, "u": np.asarray(u, dtype=float)}
+
+
+def parse_input(body: Mapping[str, Any]) -> np.ndarray | None:
+    """``u_prev`` from an input (or fused-estimate) body: the array, or ``None`` if ``has_u`` is False."""
+    has_u = body.get("has_u")
+    if not isinstance(has_u, bool):
+        raise wire.WireError("field", "has_u must be a bool")
+    return np.array(body["u"], dtype=float) if has_u else None
+
+
+def finite_or_zero(a: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``(a with non-finite entries set to 0, whether a was all finite)``: the wire refuses NaN/Inf."""
+    a = np.asarray(a, dtype=float)
+    ok = bool(np.all(np.isfinite(a)))
+    return (a if ok else np.where(np.isfinite(a), a, 0.0)), ok
+
+
+def raw_header(payload: bytes) -> tuple[int, Mapping[str, Any]] | None:
+    """Step and body of an envelope *without* verifying its tag, or ``None`` if it does not parse.
+
+    Only for nodes that by design hold no key for the stream: the attacker reading the transducer
+    stream, and the scheduler following the plant's step counter (it verifies nobody but the
+    operator). Never use this where the content drives a filter.
+    """
+    try:
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception:  # noqa: BLE001 - any garbage: not a message
+        return None
+    if not isinstance(doc, dict):
+        return None
+    k, body = doc.get("k"), doc.get("b")
+    if not isinstance(k, int) or isinstance(k, bool) or k < 0 or not isinstance(body, dict):
+        return None
+    return k, body
+
+
+# --------------------------------------------------------------------------- modes
+
+
+class ModeBook:
+    """Epoch -> mode table built from the scheduler's sealed switching commands.
+
+    ``offer(payload)`` takes a ``sched/switch`` sample: strict decode with the scheduler's MAC key,
+    replay/epoch window (``ReplayGuard.check_epoch``), decryption with the schedule AEAD key. Rules:
+
+    - a byte-identical copy of an accepted command for an epoch >= current - 1 is a benign duplicate
+      (standby scheduler, periodic republish) and is dropped silently;
+    - a copy of a command for an older epoch is counted as ``epoch_old`` (a replay: no honest sender
+      repeats it);
+    - a valid command for an epoch that is not yet in the book but older than the last accepted one
+      (a late joiner catching up from the periodic republish) fills the gap; below the current epoch
+      it is ``epoch_old``;
+    - beyond ``current + lead + 2`` it is ``epoch_future``; bad tags are ``tag``, bad ciphertexts
+      ``decrypt``; an epoch length other than the model's is ``field``.
+
+    ``mode(k)`` looks the mode up; ``query(e)`` asks the ``sched/epoch/<e>`` queryable (main thread
+    only, with a timeout). A query reply is checked with the same decode and decryption and must be
+    for the epoch asked; it bypasses the monotonic epoch window, because it answers our own question
+    for a specific epoch and the mode of an epoch is a fixed function of the secret.
+    """
+
+    def __init__(self, keys: NodeKeys, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
+                 logger: logging.Logger) -> None:
+        if keys.schedule_aead is None:
+            raise ValueError(f"node {keys.node!r} holds no schedule AEAD key")
+        self._keyring = {k: v for k, v in keys.keyring().items() if k == "scheduler"}
+        if not self._keyring:
+            raise ValueError(f"node {keys.node!r} cannot verify the scheduler")
+        self._aead = keys.schedule_aead
+        self.receiver = receiver
+        self.N = epoch_length
+        self.lead = lead
+        self.n_modes = n_modes
+        self.logger = logger
+        self.modes: dict[int, int] = {}
+        self._bytes: dict[int, bytes] = {}
+        self.current = 0
+
+    @property
+    def max_ahead(self) -> int:
+        return self.lead + 2
+
+    def advance(self, k: int) -> None:
+        """Tell the book the node has reached step ``k`` (moves the current epoch forward only)."""
+        self.current = max(self.current, k // self.N)
+
+    def _open(self, payload: bytes, stream: str) -> tuple[wire.Envelope, int] | None:
+        try:
+            env = wire.decode(payload, self._keyring, expect_type="switch")
+            mode = wire.open_switch(env, self._aead)
+            if env.body["n"] != self.N or env.step != env.epoch * self.N or not 0 <= mode < self.n_modes:
+                raise wire.WireError("field", f"switch for epoch {env.epoch} does not fit the model")
+        except wire.WireError as err:
+            self.receiver.reject(err.reason, stream, str(err))
+            return None
+        return env, mode
+
+    def _store(self, env: wire.Envelope, mode: int, payload: bytes, how: str) -> None:
+        self.modes[env.epoch] = mode
+        self._bytes[env.epoch] = payload
+        log_event(self.logger, "schedule.epoch", level=logging.DEBUG, epoch=env.epoch, via=how)
+
+    def offer(self, payload: bytes) -> None:
+        """Process one ``sched/switch`` sample."""
+        stream = "sched/switch"
+        opened = self._open(payload, stream)
+        if opened is None:
+            return
+        env, mode = opened
+        e = env.epoch
+        if self._bytes.get(e) == payload:
+            if e >= self.current - 1:
+                return  # benign duplicate
+            self.receiver.reject("epoch_old", stream, f"replayed command for past epoch {e}")
+            return
+        try:
+            self.receiver.guard.check_epoch(env.source, e, self.current, self.max_ahead, payload=payload)
+        except wire.WireError as err:
+            if err.reason == "duplicate":
+                return
+            if err.reason == "epoch_old" and e not in self.modes and e >= self.current:
+                self._store(env, mode, payload, "late_fill")
+                return
+            self.receiver.reject(err.reason, stream, str(err))
+            return
+        self._store(env, mode, payload, "switch")
+
+    def mode(self, k: int) -> int | None:
+        """Mode of step ``k`` if its epoch is known."""
+        return self.modes.get(k // self.N)
+
+    def query(self, session: zenoh.Session, topics: Topics, epoch: int, *, timeout: float = 0.5) -> bool:
+        """Ask the scheduler's queryable for ``epoch`` once; True if the book now has it."""
+        if epoch in self.modes:
+            return True
+        if epoch > self.current + self.max_ahead:
+            return False
+        stream = "sched/epoch"
+        for reply in session.get(topics.epoch(epoch), timeout=timeout):
+            sample = reply.ok
+            if sample is None:
+                continue
+            payload = sample.payload.to_bytes()
+            opened = self._open(payload, stream)
+            if opened is None:
+                continue
+            env, mode = opened
+            if env.epoch != epoch:
+                self.receiver.reject("epoch_old", stream, f"asked for epoch {epoch}, got {env.epoch}")
+                continue
+            self._store(env, mode, payload, "query")
+        return epoch in self.modes
+
+    def wait_mode(self, k: int, session: zenoh.Session, topics: Topics, pump: Callable[[float], None],
+                  should_stop: Callable[[], bool], *, timeout: float = 0.5) -> int | None:
+        """Mode of step ``k``, pumping the inbox and querying until known; ``None`` on shutdown."""
+        self.advance(k)
+        e = k // self.N
+        attempt = 0
+        while not should_stop():
+            mode = self.mode(k)
+            if mode is not None:
+                return mode
+            pump(0.05)
+            if self.mode(k) is not None:
+                continue
+            attempt += 1
+            if self.query(session, topics, e, timeout=timeout):
+                continue
+            if attempt % 10 == 1:
+                log_event(self.logger, "schedule.missing", level=logging.WARNING, epoch=e, attempts=attempt)
+        return None

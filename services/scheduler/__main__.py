@@ -1,0 +1,169 @@
+"""Scheduler: publishes each epoch's sealed switching command ahead of time and answers queries.
+
+    python -m services.scheduler --model model.npz --keys keys/ --lead 2 [--id scheduler-b]
+
+Node id ``scheduler`` (a standby uses the same key file; ``--id`` only changes its liveliness id). The
+mode of epoch e is ``Schedule(schedule_secret, ...).mode_of_epoch(e)`` and the command is
+``wire.seal_switch(...)``: deterministic bytes, so receivers drop a standby's copies as duplicates.
+
+- publishes ``sched/switch`` for epochs 0..lead at start, then up to ``current + lead`` where
+  ``current`` is the epoch of the highest step seen on ``plant/input`` headers, and republishes
+  epochs ``current .. current + lead`` every ``--republish-s`` seconds for late joiners;
+- a queryable ``sched/epoch/*`` answers the command of any epoch ``0 <= e <= current + lead``.
+
+The scheduler verifies only the operator (docs/wire.md), so it reads the plant's step counter from
+the unverified header. A forged header can at worst make it announce epochs early: the modes stay
+encrypted, receivers reject commands beyond their own ``current + lead + 2`` and query later.
+"""
+
+from __future__ import annotations
+
+from services.common import pin_blas
+
+pin_blas()
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import zenoh  # noqa: E402
+
+from mtd import wire  # noqa: E402
+from mtd.keys import load_node_keys  # noqa: E402
+from mtd.model import load_model  # noqa: E402
+from mtd.schedule import Schedule  # noqa: E402
+from services.common import (  # noqa: E402
+    Shutdown,
+    add_common_args,
+    announce_ready,
+    config_from_args,
+    liveliness_key,
+    log_event,
+    run_service,
+    setup_logging,
+)
+from services.protocol import Inbox, Topics, raw_header  # noqa: E402
+
+NODE = "scheduler"
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    model: Path
+    keys: Path
+    lead: int
+    republish_s: float
+    node_id: str
+    deployment: str
+    log_level: str
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SchedulerConfig:
+        if args.lead < 1:
+            raise SystemExit("--lead must be >= 1")
+        return cls(Path(args.model), Path(args.keys), args.lead, args.republish_s, args.id, args.deployment,
+                   args.log_level)
+
+
+def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("scheduler", cfg.node_id, cfg.log_level)
+    model = load_model(cfg.model)
+    keys = load_node_keys(cfg.keys / f"{NODE}.key")
+    if keys.schedule_secret is None or keys.schedule_aead is None:
+        raise SystemExit(f"{cfg.keys / (NODE + '.key')} holds no schedule secret")
+    schedule = Schedule(keys.schedule_secret, model.n_modes, model.epoch_length, model.n)
+    N = model.epoch_length
+    cache: dict[int, bytes] = {}
+
+    def command(e: int) -> bytes:
+        if e not in cache:
+            cache[e] = wire.seal_switch(epoch=e, mode=schedule.mode_of_epoch(e), start_step=e * N,
+                                        epoch_length=N, mac_key=keys.mac, aead_key=keys.schedule_aead)
+        return cache[e]
+
+    topics = Topics(cfg.deployment)
+    inbox = Inbox()
+    current = 0
+    published = -1
+    with zenoh.open(zconf) as session:
+        # Commands must arrive: BLOCK (they are few and small, so blocking costs nothing).
+        pub = session.declare_publisher(topics.switch, congestion_control=zenoh.CongestionControl.BLOCK)
+        sub = inbox.subscribe(session, topics.input, "input")
+        queryable = session.declare_queryable(topics.epochs, zenoh.handlers.FifoChannel(256))
+        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "scheduler", cfg.node_id))
+        log_event(logger, "scheduler.up", epoch_length=N, modes=model.n_modes, lead=cfg.lead)
+
+        def publish_up_to(last: int) -> int:
+            nonlocal published
+            for e in range(published + 1, last + 1):
+                pub.put(command(e))
+            published = max(published, last)
+            return published
+
+        publish_up_to(cfg.lead)
+        announce_ready()
+        next_republish = time.monotonic() + cfg.republish_s
+        while not shutdown.is_set():
+            item = inbox.get(0.02)
+            while item is not None:
+                header = raw_header(item[2])
+                if header is not None:
+                    current = max(current, header[0] // N)
+                item = inbox.get_nowait()
+            if current + cfg.lead > published:
+                publish_up_to(current + cfg.lead)
+                log_event(logger, "scheduler.published", level=logging.DEBUG, up_to=published)
+            while (query := queryable.try_recv()) is not None:
+                try:
+                    e = int(str(query.key_expr).rsplit("/", 1)[-1])
+                except ValueError:
+                    e = -1
+                if 0 <= e <= current + cfg.lead:
+                    query.reply(query.key_expr, command(e))
+                else:
+                    log_event(logger, "scheduler.query_refused", level=logging.WARNING, key=str(query.key_expr),
+                              current=current)
+                query.drop()
+            now = time.monotonic()
+            if now >= next_republish:
+                for e in range(current, published + 1):
+                    pub.put(command(e))
+                next_republish = now + cfg.republish_s
+        log_event(logger, "scheduler.stopping", published=published, current=current)
+        token.undeclare()
+        queryable.undeclare()
+        sub.undeclare()
+        pub.undeclare()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.scheduler",
+        description="Publish sealed switching commands (sched/switch) 'lead' epochs ahead and answer "
+                    "sched/epoch/<e> queries. Node id 'scheduler'; a standby with the same key file is safe.",
+    )
+    p.add_argument("--model", required=True, help="model file (.npz)")
+    p.add_argument("--keys", required=True, help="key directory; only scheduler.key is read")
+    p.add_argument("--lead", type=int, default=2, help="epochs announced ahead of the current one (default 2)")
+    p.add_argument("--republish-s", type=float, default=0.5,
+                   help="period of republishing epochs current..current+lead for late joiners (default 0.5)")
+    p.add_argument("--id", default="scheduler", help="liveliness id (default scheduler; e.g. scheduler-b)")
+    add_common_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = SchedulerConfig.from_args(args)
+    shutdown = Shutdown()
+    try:
+        return run(cfg, config_from_args(args), shutdown)
+    finally:
+        shutdown.restore()
+
+
+if __name__ == "__main__":
+    run_service(main)

@@ -1,0 +1,213 @@
+"""Sensor: one process hosting one or more sensors, each running its reduced-order Kalman filter.
+
+    python -m services.sensor --model model.npz --keys keys/ --ids 0,1,2 [--tampered 5,6]
+
+For each hosted sensor i (node id ``sensor-<i>``, key file ``keys/sensor-<i>.key``):
+
+- subscribes ``plant/reading/<name_i>`` (plant-signed), or ``tampered/<name_i>`` when i is listed
+  in ``--tampered`` (source ``transducer-<name_i>``, all-zero key: the transducer wire the attacker
+  owns), plus ``plant/input`` and ``sched/switch``;
+- buffers by step (any arrival order) and, when reading k and input k are both present and steps
+  0..k-1 are done, runs ``ReducedFilter.step(y, mode_k, mode_{k-1}, u_{k-1})``;
+- publishes ``sensor/<name_i>/estimate`` (body ``zeta``, ``gain``, ``z``, ``y``; header step k,
+  epoch k // N) with congestion control BLOCK: estimates are small and fusion needs all of them.
+
+A reading or input that never arrives stalls that sensor at that step (its filter cannot skip a step
+without the data); fusion, in realtime mode, treats it as absent at its deadline.
+"""
+
+from __future__ import annotations
+
+from services.common import pin_blas
+
+pin_blas()
+
+import argparse  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+
+from mtd import wire  # noqa: E402
+from mtd.filters import ReducedFilter, reduce_all  # noqa: E402
+from mtd.keys import NodeKeys, load_node_keys  # noqa: E402
+from mtd.model import load_model  # noqa: E402
+from services.common import (  # noqa: E402
+    Shutdown,
+    add_common_args,
+    announce_ready,
+    config_from_args,
+    liveliness_key,
+    log_event,
+    run_service,
+    setup_logging,
+)
+from services.protocol import (  # noqa: E402
+    ZERO_KEY,
+    Inbox,
+    ModeBook,
+    Receiver,
+    SeqSource,
+    Topics,
+    parse_ids,
+    parse_input,
+    transducer_id,
+)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    model: Path
+    keys: Path
+    ids: tuple[int, ...]
+    tampered: tuple[int, ...]
+    lead: int
+    node_id: str
+    deployment: str
+    log_level: str
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> SensorConfig:
+        ids = parse_ids(a.ids)
+        tampered = parse_ids(a.tampered or "")
+        if not ids:
+            raise SystemExit("--ids: at least one sensor index")
+        if not set(tampered) <= set(ids):
+            raise SystemExit(f"--tampered {tampered} must be a subset of --ids {ids}")
+        node_id = a.id or "sensors-" + "-".join(str(i) for i in ids)
+        return cls(Path(a.model), Path(a.keys), ids, tampered, a.lead, node_id, a.deployment, a.log_level)
+
+
+def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("sensor", cfg.node_id, cfg.log_level)
+    model = load_model(cfg.model)
+    for i in cfg.ids:
+        if not 0 <= i < model.m:
+            raise SystemExit(f"sensor index {i} out of range 0..{model.m - 1}")
+    reduced = reduce_all(model)
+    keys: dict[int, NodeKeys] = {i: load_node_keys(cfg.keys / f"sensor-{i}.key") for i in cfg.ids}
+    first = keys[cfg.ids[0]]
+    names = model.sensor_names
+    topics = Topics(cfg.deployment)
+    receiver = Receiver(logger)
+    book = ModeBook(first, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
+                    logger=logger)
+    plant_keys = {"plant": first.keyring()["plant"]}
+    filters = {i: ReducedFilter(reduced[i]) for i in cfg.ids}
+    next_k = {i: 0 for i in cfg.ids}
+    readings: dict[int, dict[int, float]] = {i: {} for i in cfg.ids}
+    inputs: dict[int, np.ndarray | None] = {}
+    seq = {i: SeqSource() for i in cfg.ids}
+    inbox = Inbox()
+    N, p = model.epoch_length, model.p
+
+    def handle(item: tuple[str, str, bytes]) -> None:
+        tag, _, payload = item
+        if tag == "switch":
+            book.offer(payload)
+        elif tag == "input":
+            env = receiver.accept(payload, plant_keys, expect_type="input", stream="plant/input",
+                                  shapes={"u": (p,)}, source="plant")
+            if env is not None:
+                try:
+                    inputs[env.step] = parse_input(env.body)
+                except (wire.WireError, KeyError) as err:
+                    receiver.reject("field", "plant/input", str(err))
+                    return
+                book.advance(env.step)
+        else:
+            i = int(tag.split(":", 1)[1])
+            if i in cfg.tampered:
+                src = transducer_id(names[i])
+                env = receiver.accept(payload, {src: ZERO_KEY}, expect_type="tampered",
+                                      stream=f"tampered/{names[i]}", source=src)
+            else:
+                env = receiver.accept(payload, plant_keys, expect_type="reading",
+                                      stream=f"plant/reading/{names[i]}", source="plant")
+            if env is None:
+                return
+            y = env.body.get("y")
+            if not isinstance(y, float):
+                receiver.reject("field", f"reading/{names[i]}", "y must be a float")
+                return
+            if env.step >= next_k[i]:
+                readings[i][env.step] = y
+
+    def pump(timeout: float) -> None:
+        item = inbox.get(timeout)
+        while item is not None:
+            handle(item)
+            item = inbox.get_nowait()
+
+    with zenoh.open(zconf) as session:
+        subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.input, "input")]
+        for i in cfg.ids:
+            key = topics.tampered(names[i]) if i in cfg.tampered else topics.reading(names[i])
+            subs.append(inbox.subscribe(session, key, f"reading:{i}"))
+        pubs = {i: session.declare_publisher(topics.estimate(names[i]), congestion_control=zenoh.CongestionControl.BLOCK)
+                for i in cfg.ids}
+        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "sensor", cfg.node_id))
+        log_event(logger, "sensor.up", ids=",".join(map(str, cfg.ids)),
+                  tampered=",".join(map(str, cfg.tampered)) or "-",
+                  dims=",".join(str(reduced[i].dim) for i in cfg.ids))
+        announce_ready()
+        while not shutdown.is_set():
+            pump(0.05)
+            progress = True
+            while progress and not shutdown.is_set():
+                progress = False
+                for i in cfg.ids:
+                    k = next_k[i]
+                    if k not in inputs or k not in readings[i]:
+                        continue
+                    mode = book.wait_mode(k, session, topics, pump, shutdown.is_set)
+                    prev = book.wait_mode(k - 1, session, topics, pump, shutdown.is_set) if k else None
+                    if mode is None or (k and prev is None):
+                        break
+                    est = filters[i].step(readings[i].pop(k), mode, prev, inputs[k])
+                    body = {"zeta": est.zeta, "gain": est.gain, "z": float(est.z), "y": float(est.y)}
+                    env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
+                    pubs[i].put(wire.encode(env, keys[i].mac))
+                    next_k[i] = k + 1
+                    progress = True
+                done = min(next_k.values())
+                for j in [j for j in inputs if j < done]:
+                    del inputs[j]
+        log_event(logger, "sensor.stopping", next_step=",".join(str(next_k[i]) for i in cfg.ids),
+                  rejected=receiver.rejects.as_dict())
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.sensor",
+        description="Host one or more sensors: per sensor, a reduced-order Kalman filter fed by its transducer "
+                    "reading, publishing sensor/<name>/estimate for each step.",
+    )
+    p.add_argument("--model", required=True, help="model file (.npz)")
+    p.add_argument("--keys", required=True, help="key directory; reads sensor-<i>.key for each hosted id")
+    p.add_argument("--ids", required=True, help="sensor indices hosted here, e.g. 0,1,2 or 0-4")
+    p.add_argument("--tampered", default="",
+                   help="hosted indices whose transducer stream passes through the attacker (tampered/<name>)")
+    p.add_argument("--lead", type=int, default=2, help="scheduler lead in epochs, for the replay window (default 2)")
+    p.add_argument("--id", default=None, help="liveliness id (default sensors-<ids>)")
+    add_common_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = SensorConfig.from_args(args)
+    shutdown = Shutdown()
+    try:
+        return run(cfg, config_from_args(args), shutdown)
+    finally:
+        shutdown.restore()
+
+
+if __name__ == "__main__":
+    run_service(main)

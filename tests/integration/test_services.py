@@ -1,0 +1,205 @@
+"""Integration tests of the services: real processes and a real Zenoh router on 127.0.0.1.
+
+Each test spawns a model and keys into ``tmp_path`` with the ``mtd`` CLI, starts router, scheduler,
+fusion, sensors (10 sensors in 2 processes), attacker and plant with ``start_new_session=True``, and
+judges the run afterwards from the fusion's JSONL recording against ``mtd.sim.simulate``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mtd import wire
+from mtd.defender import DefenderConfig
+from mtd.keys import load_node_keys, load_root, schedule_secret
+from mtd.model import load_model
+from mtd.schedule import Schedule
+from mtd.sim import AttackSpec, simulate
+from services.common import READY_MARKER, zenoh_config
+from services.protocol import Topics
+from services.recording import read_jsonl
+from tests.integration.conftest import PYTHON, REPO_ROOT, wait_for
+
+SEED = 3
+ATTACKED = (5, 6, 7, 8, 9)
+
+
+def _mtd(*args: str) -> None:
+    subprocess.run([PYTHON, "-m", "mtd.cli", *args], check=True, cwd=REPO_ROOT, capture_output=True, timeout=60)
+
+
+@pytest.fixture
+def world(tmp_path: Path) -> dict:
+    """Model (paper generator, seed 0) and keys for 10 sensors in tmp_path."""
+    model_path = tmp_path / "model.npz"
+    _mtd("model", "generate", "--paper", "--seed", "0", "--out", str(model_path))
+    keys = tmp_path / "keys"
+    _mtd("keys", "init", str(keys), "--sensors", "10")
+    return {"model": model_path, "keys": keys, "dir": tmp_path}
+
+
+class Deployment:
+    """Starts services in dependency order, waits for READY_MARKER, stops them with SIGINT."""
+
+    def __init__(self, reaper, world: dict, endpoint: str, deployment: str = "t") -> None:
+        self.reaper, self.world, self.endpoint, self.deployment = reaper, world, endpoint, deployment
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+
+    def start(self, name: str, module: str, *args: str, ready: bool = True) -> subprocess.Popen:
+        log = self.world["dir"] / f"{name}.log"
+        out = self.world["dir"] / f"{name}.out"
+        common = ["--deployment", self.deployment]
+        common += ["--listen", self.endpoint] if module == "router" else ["--connect", self.endpoint]
+        env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+        with open(out, "wb") as fo, open(log, "wb") as fe:
+            proc = self.reaper.spawn([PYTHON, "-m", f"services.{module}", *args, *common], stdout=fo, stderr=fe,
+                                     cwd=REPO_ROOT, env=env)
+        self.procs[name], self.logs[name] = proc, log
+        if ready:
+            wait_for(lambda: READY_MARKER in out.read_text() or proc.poll() is not None, 30, what=f"{name} ready")
+            assert proc.poll() is None, f"{name} exited early:\n{log.read_text()[-3000:]}"
+        return proc
+
+    def stop(self, name: str, timeout: float = 10.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5)
+                pytest.fail(f"{name} did not exit on SIGINT within {timeout} s")
+        return proc.returncode
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: self.stop(name) for name in reversed(list(self.procs))}
+
+    def log(self, name: str) -> str:
+        return self.logs[name].read_text()
+
+
+def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True) -> Path:
+    w = dep.world
+    m, k = str(w["model"]), str(w["keys"])
+    record = w["dir"] / "fused.jsonl"
+    dep.start("router", "router")
+    dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
+    dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
+              "--record", str(record), "--audit", str(w["dir"] / "audit.sqlite"))
+    tampered = ",".join(map(str, ATTACKED)) if attacker else ""
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0,1,2,3,4")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5,6,7,8,9", "--tampered", tampered)
+    if attacker:
+        dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5,6,7,8,9",
+                  "--kappa", "2", "--start", "0", "--seed", str(SEED))
+    dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
+              "--mode", "lockstep", "--record", str(w["dir"] / "truth.jsonl"))
+    return record
+
+
+def reference(world: dict, steps: int):
+    model = load_model(world["model"])
+    secret = schedule_secret(load_root(world["keys"] / "root.key"))
+    modes = Schedule(secret, model.n_modes, model.epoch_length, model.n).modes(steps)
+    rec = simulate(model, modes, seed=SEED, attack=AttackSpec("guess", ATTACKED, 2.0, 0),
+                   config=DefenderConfig(feedback=True), feedback=True)
+    return model, modes, rec
+
+
+def compare(records: list[dict], rec, modes: np.ndarray, steps: int) -> None:
+    assert [r["k"] for r in records] == list(range(steps))
+    assert [r["mode"] for r in records] == [int(x) for x in modes]
+    x_fused = np.array([r["x_fused"] for r in records])
+    x_kf = np.array([r["x_kf"] for r in records])
+    np.testing.assert_allclose(x_fused, rec.x_fused, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(x_kf, rec.x_kf, rtol=0, atol=1e-9)
+    quarantined = np.zeros((steps, rec.quarantined.shape[1]), bool)
+    for r in records:
+        quarantined[r["k"], r["quarantined"]] = True
+    np.testing.assert_array_equal(quarantined, rec.quarantined)
+    events = [tuple(e) for r in records for e in r["events"]]
+    assert events == [(e.step, e.sensor, e.action, e.reason) for e in rec.events]
+
+
+@pytest.mark.time_limit(150)
+def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoint):
+    """A lockstep distributed run under a guessing attack gives the simulation's estimates and quarantines."""
+    steps = 300
+    dep = Deployment(reaper, world, router_endpoint)
+    record = start_lockstep(dep, steps)
+    plant = dep.procs["plant"]
+    wait_for(lambda: plant.poll() is not None, 110, interval=0.2, what="plant finishing 300 steps")
+    assert plant.returncode == 0, dep.log("plant")[-3000:]
+    wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
+    codes = dep.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    records = read_jsonl(record)
+    _, modes, rec = reference(world, steps)
+    compare(records, rec, modes, steps)
+    # The guessing attacker is identified, and no honest sensor is flagged.
+    assert set(ATTACKED) <= set(records[-1]["quarantined"])
+    assert rec.honest_quarantined() == []
+    assert records[-1]["rejected"] == {}
+
+
+@pytest.mark.time_limit(150)
+def test_forged_and_replayed_switch_commands_are_rejected(reaper, world, router_endpoint):
+    """A forged (wrong key) and a replayed old switching command are rejected, counted, and harmless."""
+    import zenoh
+
+    steps = 150
+    model = load_model(world["model"])
+    N = model.epoch_length
+    dep = Deployment(reaper, world, router_endpoint)
+    topics = Topics(dep.deployment)
+    captured: list[bytes] = []
+    conf = zenoh_config(connect=[router_endpoint])
+    dep.start("router", "router")
+    with zenoh.open(conf) as session:
+        sub = session.declare_subscriber(topics.switch, lambda s: captured.append(s.payload.to_bytes()))
+        record = world["dir"] / "fused.jsonl"
+        m, k = str(world["model"]), str(world["keys"])
+        dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
+        dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--record", str(record))
+        dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
+        dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
+        dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
+        wait_for(lambda: any(wire.decode(c, load_node_keys(world["keys"] / "fusion.key").keyring()).epoch == 0
+                             for c in list(captured)), 10, what="epoch 0 command captured")
+        epoch0 = next(c for c in list(captured)
+                      if wire.decode(c, load_node_keys(world["keys"] / "fusion.key").keyring()).epoch == 0)
+        dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
+                  "--mode", "lockstep")
+        # Wait until the run is in epoch 3, then inject: the replayed epoch-0 command and a command for
+        # the next epoch sealed with a key that is not the scheduler's.
+        wait_for(lambda: record.exists() and len(read_jsonl(record)) > 3 * N + 2, 60, what="epoch 3")
+        pub = session.declare_publisher(topics.switch)
+        pub.put(epoch0)
+        forged = wire.seal_switch(epoch=4, mode=0, start_step=4 * N, epoch_length=N, mac_key=bytes(range(32)),
+                                  aead_key=bytes(32))
+        pub.put(forged)
+        wait_for(lambda: dep.procs["plant"].poll() is not None, 90, interval=0.2, what="plant finishing")
+        pub.undeclare()
+        sub.undeclare()
+    assert dep.procs["plant"].returncode == 0
+    wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
+    dep.stop_all()
+    records = read_jsonl(record)
+    rejected = records[-1]["rejected"]
+    assert rejected.get("tag", 0) >= 1, rejected
+    assert rejected.get("epoch_old", 0) >= 1, rejected
+    for name in ("fusion", "plant", "sensors-a", "sensors-b"):
+        text = dep.log(name)
+        assert "reason=tag" in text and "reason=epoch_old" in text, (name, text[-2000:])
+    _, modes, rec = reference(world, steps)
+    compare(records, rec, modes, steps)
