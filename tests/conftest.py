@@ -42,5 +42,11 @@ def random_structured_model(rng: np.random.Generator, n_modes: int = 2) -> Model
 
 
 @pytest.fixture
+def make_structured_model():
+    """The generator of sys432-style random models, for tests that need several."""
+    return random_structured_model
+
+
+@pytest.fixture
 def small_model():
     return random_structured_model(np.random.default_rng(42))

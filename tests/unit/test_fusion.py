@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from conftest import random_structured_model
 from mtd.filters import CrossCovarianceLedger, ReducedFilter, reduce_all
 from mtd.fusion import Quarantine, fuse_gls, fuse_paper, lost_subspace
 from mtd.observability import subspaces
@@ -9,10 +8,10 @@ from mtd.plant import Plant
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_gls_form_equals_paper_form(seed):
+def test_gls_form_equals_paper_form(seed, make_structured_model):
     """The GLS fusion equals the paper's (W^T Q^-1 W)^-1 W^T Q^-1 y_hat on random models."""
     rng = np.random.default_rng(seed)
-    model = random_structured_model(rng)
+    model = make_structured_model(rng)
     subs = subspaces(model.A, model.C)
     reduced = reduce_all(model, subs)
     ledger = CrossCovarianceLedger(model, reduced)
