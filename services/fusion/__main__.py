@@ -16,7 +16,8 @@ the same delivered data). Then ``Defender.step`` and:
   stall the loop; the plant holds its previous input);
 - ``fusion/event`` (type ``event``) per quarantine/readmission event and per centralized alarm, with
   statistic and threshold, BLOCK (rare and must arrive); the same rows go to the SQLite audit log;
-- one JSONL record per step (``--record``).
+- one JSONL record per step (``--record``), and at exit one record ``{"final": true, ...}`` with the
+  totals (deadline misses, late messages, rejections by reason).
 
 ``admin/readmit`` with an envelope of type ``admin`` signed by ``operator`` (body ``{"sensor": i}``)
 readmits sensor i before the next step (``Defender.readmit``) and is audited; anything else on
@@ -285,6 +286,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 next_k = k + 1
         log_event(logger, "fusion.stopping", steps_done=next_k, deadline_misses=deadline_misses, late=late,
                   rejected=receiver.rejects.as_dict())
+        recorder.write({"final": True, "steps_done": next_k, "deadline_misses": deadline_misses, "late": late,
+                        "rejected": receiver.rejects.as_dict()})
         recorder.close()
         audit.close()
         token.undeclare()

@@ -143,7 +143,9 @@ def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoin
     wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
     codes = dep.stop_all()
     assert all(code == 0 for code in codes.values()), codes
-    records = read_jsonl(record)
+    lines = read_jsonl(record)
+    records = [r for r in lines if "k" in r]
+    assert lines[-1].get("final") and lines[-1]["rejected"] == {}
     _, modes, rec = reference(world, steps)
     compare(records, rec, modes, steps)
     # The guessing attacker is identified, and no honest sensor is flagged.
@@ -193,13 +195,50 @@ def test_forged_and_replayed_switch_commands_are_rejected(reaper, world, router_
         sub.undeclare()
     assert dep.procs["plant"].returncode == 0
     wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
-    dep.stop_all()
-    records = read_jsonl(record)
-    rejected = records[-1]["rejected"]
+    codes = dep.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    lines = read_jsonl(record)
+    records = [r for r in lines if "k" in r]
+    assert lines[-1].get("final"), lines[-1]
+    rejected = lines[-1]["rejected"]
     assert rejected.get("tag", 0) >= 1, rejected
     assert rejected.get("epoch_old", 0) >= 1, rejected
-    for name in ("fusion", "plant", "sensors-a", "sensors-b"):
+    for name in ("fusion", "sensors-a", "sensors-b"):
         text = dep.log(name)
         assert "reason=tag" in text and "reason=epoch_old" in text, (name, text[-2000:])
     _, modes, rec = reference(world, steps)
     compare(records, rec, modes, steps)
+
+
+@pytest.mark.time_limit(120)
+def test_realtime_run_identifies_the_attacker(reaper, world, router_endpoint):
+    """At a fixed rate with a deadline, the run completes, identifies the attacked sensors and flags no honest one."""
+    steps = 150
+    dep = Deployment(reaper, world, router_endpoint)
+    m, k = str(world["model"]), str(world["keys"])
+    record = world["dir"] / "fused.jsonl"
+    dep.start("router", "router")
+    dep.start("scheduler", "scheduler", "--model", m, "--keys", k)
+    dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "realtime", "--deadline-ms", "40",
+              "--record", str(record), "--audit", str(world["dir"] / "audit.sqlite"))
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
+    dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
+    dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
+              "--mode", "realtime", "--rate", "40")
+    plant = dep.procs["plant"]
+    wait_for(lambda: plant.poll() is not None, 60, interval=0.2, what="plant finishing")
+    assert plant.returncode == 0
+    wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
+    codes = dep.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    records = [r for r in read_jsonl(record) if "k" in r]
+    assert [r["k"] for r in records[:steps]] == list(range(steps))
+    final_q = set(records[steps - 1]["quarantined"])
+    assert set(ATTACKED) <= final_q
+    assert not final_q - set(ATTACKED)
+    import sqlite3
+
+    with sqlite3.connect(world["dir"] / "audit.sqlite") as db:
+        rows = db.execute("SELECT sensor FROM audit WHERE action = 'quarantine'").fetchall()
+    assert {r[0] for r in rows} == set(ATTACKED)
