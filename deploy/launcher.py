@@ -933,7 +933,14 @@ class Deployment:
             self._load_state()
             self._records.update(owned)
 
-    def _write_state(self) -> None:
+    def _owns_state(self) -> bool:
+        """This object writes ``state.json`` only while it is the supervisor or the parent of some
+        instance: a read-only ``ps`` from another shell must not overwrite the owner's newer state."""
+        return self._is_supervisor or any(rec.popen is not None for rec in self._records.values())
+
+    def _write_state(self, *, force: bool = False) -> None:
+        if not force and not self._owns_state():
+            return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         sup = None
         if self._supervisor is not None:
@@ -1223,7 +1230,7 @@ class Deployment:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self._phase in ("down", "failed", "exited"):
             self._phase = "starting"
-        self._write_state()
+        self._write_state(force=True)
         try:
             with self._probing():
                 for level in self.spec.levels:
@@ -1403,7 +1410,7 @@ class Deployment:
         if self._is_supervisor or self._supervisor is None or not _is_running(*self._supervisor):
             self._supervisor = None
         self._phase = "down"
-        self._write_state()
+        self._write_state(force=True)  # whoever took it down now holds the truth
         if self._probe is not None and self._probe_depth == 0:
             self._probe.close()
             self._probe = None
@@ -1673,8 +1680,8 @@ def _parse_signal(text: str) -> int:
 
 def _parse_set(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (e.g. services.sensor.replicas=3), got {text!r}")
+    if not sep or not key.strip():
+        raise DeployError(f"--set expects KEY=VALUE (e.g. services.sensor.replicas=3), got {text!r}")
     try:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
@@ -1683,7 +1690,7 @@ def _parse_set(text: str) -> tuple[str, Any]:
 
 
 def _load(args: argparse.Namespace) -> Deployment:
-    overrides = dict(args.set or [])
+    overrides = dict(_parse_set(text) for text in args.set or [])
     if args.router:
         overrides["deployment.router"] = args.router
     return Deployment.from_file(args.file, run_dir=args.run_dir, overrides=overrides or None, local_host=args.host)
@@ -1693,8 +1700,8 @@ def _passthrough(args: argparse.Namespace, dep: Deployment) -> list[str]:
     out = ["--run-dir", str(dep.run_dir), "--host", args.host]
     if args.router:
         out += ["--router", args.router]
-    for key, value in args.set or []:
-        out += ["--set", f"{key}={json.dumps(value)}"]
+    for text in args.set or []:
+        out += ["--set", text]
     return out
 
 
@@ -1866,14 +1873,14 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def _build_parser() -> argparse.ArgumentParser:
+def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("file", metavar="FILE", help="deploy file (TOML)")
     common.add_argument("--run-dir", help="override deployment.run_dir (logs, pids, state.json)")
     common.add_argument("--host", default=LOCAL_HOST, help="placement label of this host: only services with "
                         "this `host` are launched here (default: local)")
     common.add_argument("--router", help="override deployment.router (endpoint used for liveliness readiness)")
-    common.add_argument("--set", action="append", type=_parse_set, metavar="KEY=VALUE",
+    common.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a field, TOML value: --set services.sensor.replicas=3 (repeatable)")
 
     parser = argparse.ArgumentParser(
@@ -1941,12 +1948,20 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", parents=[common], help="validate the deploy file and print the launch plan")
     p.set_defaults(func=_cmd_check)
-    return parser
+    return parser, dict(sub.choices)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m deploy`` (and ``mtd deploy``); returns the exit code."""
-    args = _build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, commands = _build_parser()
+    if argv and argv[0] in commands:
+        # Intermixed: `logs FILE -f SERVICE` and `up FILE -d SERVICE...` put positionals after
+        # options, which plain parse_args rejects once it has matched FILE.
+        args = commands[argv[0]].parse_intermixed_args(argv[1:])
+        args.command = argv[0]
+    else:
+        args = parser.parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="deploy: %(message)s")
     try:
