@@ -31,8 +31,9 @@ def load_run(run_dir: Path) -> dict[str, Any]:
     for name in ("plant.jsonl", "fusion.jsonl"):
         if not (run_dir / name).exists():
             raise FileNotFoundError(f"{run_dir / name} is missing: not a recorded run folder")
-    truth = {r["k"]: r for r in _read_jsonl(run_dir / "plant.jsonl")}
-    fused = {r["k"]: r for r in _read_jsonl(run_dir / "fusion.jsonl")}
+    # Records without a step (headers, shutdown notes) carry no estimate.
+    truth = {r["k"]: r for r in _read_jsonl(run_dir / "plant.jsonl") if "k" in r}
+    fused = {r["k"]: r for r in _read_jsonl(run_dir / "fusion.jsonl") if "k" in r}
     meta = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     return {"truth": truth, "fused": fused, "meta": meta}
 

@@ -1,0 +1,141 @@
+"""The distributed demo (``make demo``): the paper scenario as real processes over Zenoh, in real time.
+
+1. prepares the run folder: the paper model (``mtd model generate --paper``) and the key files
+   (``mtd keys init``; each service reads only its own);
+2. starts ``deploy/paper.toml`` through the launcher (router, scheduler, fusion, ten sensors in two
+   processes, a guessing attacker on the five C2 sensors, the plant at 25 Hz with feedback on);
+3. shows a live one-line status from the recordings (step, quarantined sensors, fused error,
+   deadline misses) until the plant has run its steps;
+4. takes everything down (no process left behind) and writes ``summary.json`` and the figures with
+   ``mtd report``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deploy.launcher import Deployment, DeployError
+from mtd.keys import default_nodes, init_keys
+from mtd.model import paper_model, save_model
+from mtd.report import report_run
+
+SCENARIOS = {"paper": (5, 6, 7, 8, 9), "oracle": (5, 6, 7, 8, 9), "clean": ()}
+
+
+def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    save_model(paper_model(model_seed), run_dir / "model.npz")
+    init_keys(run_dir / "keys", default_nodes(10))
+    (run_dir / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": model_seed}))
+
+
+def _last_line(path: Path) -> dict | None:
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, 2)
+            size = fh.tell()
+            fh.seek(max(0, size - 65536))
+            lines = fh.read().splitlines()
+    except FileNotFoundError:
+        return None
+    for line in reversed(lines):
+        try:
+            return json.loads(line)
+        except json.JSONDecodeError:
+            continue
+    return None
+
+
+def _truth_at(path: Path, k: int, cache: dict) -> list | None:
+    # Read the plant's recording incrementally (it only grows).
+    fh = cache.get("fh")
+    if fh is None:
+        try:
+            fh = cache["fh"] = open(path, encoding="utf-8")
+        except FileNotFoundError:
+            return None
+    for line in fh:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        cache[rec["k"]] = rec["x"]
+    return cache.get(k)
+
+
+def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
+    deploy_file = Path(__file__).with_name(f"{scenario}.toml")
+    attacked = SCENARIOS[scenario]
+    prepare(run_dir, attacked, model_seed)
+    dep = Deployment.from_file(deploy_file, run_dir=run_dir)
+    print(f"starting {deploy_file} (run folder {run_dir}) ...", flush=True)
+    cache: dict = {}
+    try:
+        dep.up()
+        print("all services ready; plant running in real time (Ctrl-C stops early)", flush=True)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            rows = {r.instance: r for r in dep.ps()}
+            rec = _last_line(run_dir / "fusion.jsonl")
+            if rec is not None and "k" in rec:
+                x = _truth_at(run_dir / "plant.jsonl", rec["k"], cache)
+                if x is not None:
+                    cache["err"] = np.linalg.norm(np.subtract(x, rec["x_fused"]))
+                err = cache.get("err", float("nan"))
+                misses = rec.get("deadline_misses", None)
+                sys.stdout.write(f"\r  step {rec['k']:5d}  quarantined {str(rec['quarantined']):18s} "
+                                 f"fused error {err:8.3f}  degraded {str(rec['degraded']):5s} "
+                                 f"missing {len(rec.get('missing', [])):2d}  "
+                                 + (f"deadline misses {misses}" if misses is not None else "") + "   ")
+                sys.stdout.flush()
+            plant = rows.get("plant")
+            if plant is not None and plant.status.startswith("exited"):
+                break
+            dead = [r.instance for r in rows.values() if r.status.startswith("exited") and r.instance != "plant"]
+            if dead:
+                print(f"\nservice(s) exited unexpectedly: {dead}", file=sys.stderr)
+                for name in dead:
+                    print(dep.logs(name, tail=20), file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+        print()
+    except DeployError as exc:
+        print(f"deploy failed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\ninterrupted; taking the deployment down", file=sys.stderr)
+    finally:
+        time.sleep(0.5)  # let fusion record the last step
+        dep.down()
+    paths = report_run(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    print(f"attacked {summary['attacked']}  identified {summary['identified']}  honest quarantined "
+          f"{summary['honest_quarantined']}")
+    print(f"first alarm at step {summary['detect_step']}, all attacked quarantined by step {summary['identify_step']}")
+    print(f"MSE fusion {summary['mse_fusion']:.3f}  MSE KF {summary['mse_kf']:.3f}  steps {summary['steps']}  "
+          f"deadline misses {summary['deadline_misses']}  rejected {summary['rejected_messages']}")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--run-dir", default="runs/demo")
+    p.add_argument("--timeout", type=float, default=90.0, help="seconds before giving up (default 90)")
+    p.add_argument("--model-seed", type=int, default=0)
+    args = p.parse_args(argv)
+    return run(args.scenario, Path(args.run_dir), args.timeout, args.model_seed)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
