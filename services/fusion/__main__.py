@@ -69,6 +69,12 @@ from services.recording import AuditLog, JsonlRecorder  # noqa: E402
 NODE = "fusion"
 
 
+def _num(x: float) -> float | None:
+    """A finite float, or None (the wire refuses NaN/Inf; an operator readmission has no statistic)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     model: Path
@@ -235,7 +241,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 for ev in defender.readmit(next_k, s):
                     publish_event(next_k, {"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
                                            "action": ev.action, "reason": ev.reason,
-                                           "statistic": float(ev.statistic), "threshold": float(ev.threshold),
+                                           "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
                                            "requested_at": k_req})
             readmit_requests.clear()
             while not shutdown.is_set() and ready(next_k):
@@ -265,8 +271,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 pub_fused.put(wire.encode(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), keys.mac))
                 for ev in res.events:
                     publish_event(k, {"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
-                                      "action": ev.action, "reason": ev.reason, "statistic": float(ev.statistic),
-                                      "threshold": float(ev.threshold)})
+                                      "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
+                                      "threshold": _num(ev.threshold)})
                 if res.central_alarm:
                     publish_event(k, {"step": k, "sensor": None, "action": "alarm", "reason": "central",
                                       "statistic": float(res.central_stat),

@@ -94,6 +94,8 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True) -> Pat
     record = w["dir"] / "fused.jsonl"
     dep.start("router", "router")
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
+    # A standby with the same key publishes byte-identical commands: receivers drop them as duplicates.
+    dep.start("scheduler-b", "scheduler", "--model", m, "--keys", k, "--lead", "2", "--id", "scheduler-b")
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
               "--record", str(record), "--audit", str(w["dir"] / "audit.sqlite"))
     tampered = ",".join(map(str, ATTACKED)) if attacker else ""
@@ -242,3 +244,36 @@ def test_realtime_run_identifies_the_attacker(reaper, world, router_endpoint):
     with sqlite3.connect(world["dir"] / "audit.sqlite") as db:
         rows = db.execute("SELECT sensor FROM audit WHERE action = 'quarantine'").fetchall()
     assert {r[0] for r in rows} == set(ATTACKED)
+
+
+@pytest.mark.time_limit(120)
+def test_operator_readmission_is_authenticated_and_audited(reaper, world, router_endpoint):
+    """A readmit signed by the operator readmits and is audited; unsigned or unknown admin commands are counted."""
+    import sqlite3
+
+    import zenoh
+
+    steps = 60
+    dep = Deployment(reaper, world, router_endpoint)
+    start_lockstep(dep, steps)
+    wait_for(lambda: dep.procs["plant"].poll() is not None, 60, interval=0.2, what="plant finishing")
+    operator = load_node_keys(world["keys"] / "operator.key")
+    topics = Topics(dep.deployment)
+    with zenoh.open(zenoh_config(connect=[router_endpoint])) as session:
+        good = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 5}), operator.mac)
+        forged = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 6}), bytes(32))
+        other = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {}), operator.mac)
+        session.put(topics.readmit, forged)
+        session.put(topics.readmit, good)
+        session.put(f"{topics.prefix}/admin/shutdown", other)
+        db_path = world["dir"] / "audit.sqlite"
+
+        def readmitted() -> list:
+            with sqlite3.connect(db_path) as db:
+                return db.execute("SELECT sensor, reason FROM audit WHERE action = 'readmit'").fetchall()
+
+        rows = wait_for(readmitted, 10, what="readmission in the audit log")
+    assert rows == [(5, "operator")]
+    dep.stop_all()
+    final = read_jsonl(world["dir"] / "fused.jsonl")[-1]
+    assert final["final"] and final["rejected"] == {"admin_key": 1, "tag": 1}, final
