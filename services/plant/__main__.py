@@ -93,10 +93,11 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     seq = SeqSource()
     N, p = model.epoch_length, model.p
     lockstep = cfg.mode == "lockstep"
-    # Lockstep: BLOCK, nothing may be lost (the run must equal the in-process one). Realtime: DROP,
-    # a stalled consumer must not stall the physical clock; a lost reading is handled at fusion's
-    # deadline.
-    cc = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
+    # BLOCK in both modes. Lockstep: nothing may be lost (the run must equal the in-process one).
+    # Realtime: DROP would keep a stalled consumer from delaying the clock, but a sensor's filter cannot
+    # skip a step yet (docs/services.md, known gaps), so one dropped reading would stall that sensor for
+    # good; a short delay of the clock is the lesser harm. The messages are small and few per step.
+    cc = zenoh.CongestionControl.BLOCK
 
     def handle(item: tuple[str, str, bytes]) -> None:
         tag, _, payload = item

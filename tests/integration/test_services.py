@@ -88,7 +88,7 @@ class Deployment:
         return self.logs[name].read_text()
 
 
-def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True) -> Path:
+def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy: str = "guess") -> Path:
     w = dep.world
     m, k = str(w["model"]), str(w["keys"])
     record = w["dir"] / "fused.jsonl"
@@ -102,18 +102,19 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True) -> Pat
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0,1,2,3,4")
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5,6,7,8,9", "--tampered", tampered)
     if attacker:
-        dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5,6,7,8,9",
-                  "--kappa", "2", "--start", "0", "--seed", str(SEED))
+        leaked = ["--leaked-keys", str(w["keys"] / "scheduler.key")] if policy == "oracle" else []
+        dep.start("attacker", "attacker", "--model", m, "--policy", policy, "--sensors", "5,6,7,8,9",
+                  "--kappa", "2", "--start", "0", "--seed", str(SEED), *leaked)
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
               "--mode", "lockstep", "--record", str(w["dir"] / "truth.jsonl"))
     return record
 
 
-def reference(world: dict, steps: int):
+def reference(world: dict, steps: int, policy: str = "guess"):
     model = load_model(world["model"])
     secret = schedule_secret(load_root(world["keys"] / "root.key"))
     modes = Schedule(secret, model.n_modes, model.epoch_length, model.n).modes(steps)
-    rec = simulate(model, modes, seed=SEED, attack=AttackSpec("guess", ATTACKED, 2.0, 0),
+    rec = simulate(model, modes, seed=SEED, attack=AttackSpec(policy, ATTACKED, 2.0, 0),
                    config=DefenderConfig(feedback=True), feedback=True)
     return model, modes, rec
 
@@ -134,11 +135,12 @@ def compare(records: list[dict], rec, modes: np.ndarray, steps: int) -> None:
 
 
 @pytest.mark.time_limit(150)
-def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoint):
-    """A lockstep distributed run under a guessing attack gives the simulation's estimates and quarantines."""
+@pytest.mark.parametrize("policy", ["guess", "oracle"])
+def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoint, policy):
+    """A lockstep distributed run under attack gives the simulation's estimates and quarantine decisions."""
     steps = 300
     dep = Deployment(reaper, world, router_endpoint)
-    record = start_lockstep(dep, steps)
+    record = start_lockstep(dep, steps, policy=policy)
     plant = dep.procs["plant"]
     wait_for(lambda: plant.poll() is not None, 110, interval=0.2, what="plant finishing 300 steps")
     assert plant.returncode == 0, dep.log("plant")[-3000:]
@@ -148,11 +150,12 @@ def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoin
     lines = read_jsonl(record)
     records = [r for r in lines if "k" in r]
     assert lines[-1].get("final") and lines[-1]["rejected"] == {}
-    _, modes, rec = reference(world, steps)
+    _, modes, rec = reference(world, steps, policy)
     compare(records, rec, modes, steps)
-    # The guessing attacker is identified, and no honest sensor is flagged.
-    assert set(ATTACKED) <= set(records[-1]["quarantined"])
-    assert rec.honest_quarantined() == []
+    if policy == "guess":
+        # The guessing attacker is identified, and no honest sensor is flagged.
+        assert set(ATTACKED) <= set(records[-1]["quarantined"])
+        assert rec.honest_quarantined() == []
     assert records[-1]["rejected"] == {}
 
 
