@@ -31,7 +31,6 @@ from services.common import pin_blas
 pin_blas()
 
 import argparse  # noqa: E402
-import logging  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402

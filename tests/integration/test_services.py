@@ -7,7 +7,6 @@ judges the run afterwards from the fusion's JSONL recording against ``mtd.sim.si
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
