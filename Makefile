@@ -16,10 +16,9 @@ $(STAMP): pyproject.toml
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
-# The main job: the distributed demo when it is available, else the in-process paper experiment.
+# The main job: the distributed demo (deploy/paper.toml in real time, then runs/demo/summary.json).
 demo: $(STAMP)
-	@if [ -f deploy/demo.py ]; then $(BIN)/python -m deploy.demo; \
-	else $(BIN)/mtd experiment paper --out runs/paper; fi
+	$(BIN)/python -m deploy.demo
 
 paper: $(STAMP)
 	$(BIN)/mtd experiment paper --kappa 2 0.5 1 5 --out runs/paper
