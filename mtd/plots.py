@@ -17,6 +17,19 @@ def _plt():
     return plt
 
 
+def finish(fig, ax, path: Path, *, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
+    """Label, lay out, save (PNG, 120 dpi) and close one figure; returns its path."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _plt().close(fig)
+    return path
+
+
 def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
@@ -31,14 +44,10 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
     ax.plot(k, nm["mse_fusion"], label=f"MVUB fusion (mean {nm['mse_fusion'].mean():.2f})")
     ax.plot(k, nm["tr_kf"], "--", lw=0.8, color="C0", label="tr P (KF, theory)")
     ax.plot(k, nm["tr_fusion"], "--", lw=0.8, color="C1", label="tr P (fusion, theory)")
-    ax.set_xlabel("step k")
-    ax.set_ylabel("mean squared error")
-    ax.set_title("Normal operation: Monte Carlo MSE vs time")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "fig1_normal_mse.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, out / "fig1_normal_mse.png",
+                        xlabel="step k",
+                        ylabel="mean squared error",
+                        title="Normal operation: Monte Carlo MSE vs time"))
 
     # Fig. "unstableerror": estimation error under the oracle attack.
     orc = figs["oracle"]
@@ -49,14 +58,10 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
         lo, hi = np.percentile(arr, [10, 90], axis=0)
         ax.semilogy(k, med, color=c, label=f"{name} (median, 10-90%)")
         ax.fill_between(k, lo, hi, color=c, alpha=0.2)
-    ax.set_xlabel("step k")
-    ax.set_ylabel("||x - x_hat||")
-    ax.set_title("Oracle attack (leaked schedule): estimation error")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "fig2_oracle_error.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, out / "fig2_oracle_error.png",
+                        xlabel="step k",
+                        ylabel="||x - x_hat||",
+                        title="Oracle attack (leaked schedule): estimation error"))
 
     # Fig. "residues": per-sensor residues under the oracle attack (run 0).
     run0 = orc["run0"]
@@ -69,14 +74,10 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
                 ("honest sensors" if s == 0 else None))
     ax.axhline(3, ls=":", color="k", lw=0.8)
     ax.axhline(-3, ls=":", color="k", lw=0.8)
-    ax.set_xlabel("step k")
-    ax.set_ylabel("normalized residue z")
-    ax.set_title("Oracle attack: local residues look normal (run 0)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "fig3_oracle_residues.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, out / "fig3_oracle_residues.png",
+                        xlabel="step k",
+                        ylabel="normalized residue z",
+                        title="Oracle attack: local residues look normal (run 0)"))
 
     # Fig. "identfig": error of both estimators under the guessing attack, identification marked.
     kappa0 = next(iter(figs["guess"]))
@@ -96,14 +97,10 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
         ax.axvline(g0["identify"], color="C3", lw=1.5, label=f"all attacked removed (k={g0['identify']})")
     for b in range(0, len(k), 30):
         ax.axvspan(b, b + 0.3, color="0.8")
-    ax.set_xlabel("step k (grey ticks: mode switches; dashed red: a sensor quarantined)")
-    ax.set_ylabel("||x - x_hat||")
-    ax.set_title(f"Guessing attacker (kappa={kappa0}), run 0")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "fig4_guess_identification.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, out / "fig4_guess_identification.png",
+                        xlabel="step k (grey ticks: mode switches; dashed red: a sensor quarantined)",
+                        ylabel="||x - x_hat||",
+                        title=f"Guessing attacker (kappa={kappa0}), run 0"))
 
     # Extra: distribution of identification steps per kappa.
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -112,12 +109,8 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
         v = np.sort(vals[np.isfinite(vals)])
         if v.size:
             ax.step(v, np.arange(1, v.size + 1) / len(vals), where="post", label=f"kappa={kappa}")
-    ax.set_xlabel("step by which every attacked sensor is quarantined")
-    ax.set_ylabel("fraction of runs")
-    ax.set_title("Guessing attacker: identification time (empirical CDF)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "fig5_identify_cdf.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, out / "fig5_identify_cdf.png",
+                        xlabel="step by which every attacked sensor is quarantined",
+                        ylabel="fraction of runs",
+                        title="Guessing attacker: identification time (empirical CDF)"))
     return paths

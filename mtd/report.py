@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from .plots import finish
+
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     out = []
@@ -104,14 +106,10 @@ def report_run(run_dir: Path) -> list[Path]:
     for s, q in summary["quarantine_steps"].items():
         ax.axvline(q, color="C3" if int(s) in attacked else "k", ls="--", lw=0.8)
         ax.text(q, max(ef) if ef else 1, f" s{s}", fontsize=7, rotation=90, va="top")
-    ax.set_xlabel("step k (dashed: quarantine; red = attacked sensor)")
-    ax.set_ylabel("||x - x_hat||")
-    ax.set_title("Fused and centralized estimation error")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(run_dir / "error.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, run_dir / "error.png",
+                        xlabel="step k (dashed: quarantine; red = attacked sensor)",
+                        ylabel="||x - x_hat||",
+                        title="Fused and centralized estimation error"))
 
     stats = np.array([[np.nan if v is None else v for v in fused[s]["stats"]] for s in steps], float)
     thr = np.array([[np.nan if v is None else v for v in fused[s]["thresholds"]] for s in steps], float)
@@ -123,23 +121,16 @@ def report_run(run_dir: Path) -> list[Path]:
                             else None)))
     if thr.size:
         ax.semilogy(k, np.nanmax(thr, axis=1), "k--", lw=1, label="threshold gamma")
-    ax.set_xlabel("step k")
-    ax.set_ylabel("windowed chi-square statistic")
-    ax.set_title("Per-sensor chi-square statistics against the threshold")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(run_dir / "chi2.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, run_dir / "chi2.png",
+                        xlabel="step k",
+                        ylabel="windowed chi-square statistic",
+                        title="Per-sensor chi-square statistics against the threshold"))
 
     fig, ax = plt.subplots(figsize=(8, 3))
     kk = sorted(truth)
     ax.plot(kk, [np.linalg.norm(truth[s]["x"]) for s in kk], color="C2")
-    ax.set_xlabel("step k")
-    ax.set_ylabel("||x||")
-    ax.set_title("Plant state norm (feedback on the fused estimate)")
-    fig.tight_layout()
-    paths.append(run_dir / "state.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(finish(fig, ax, run_dir / "state.png",
+                        xlabel="step k",
+                        ylabel="||x||",
+                        title="Plant state norm (feedback on the fused estimate)", legend=False))
     return paths
