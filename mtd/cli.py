@@ -108,7 +108,7 @@ def cmd_experiment_paper(args) -> int:
     summary["model"] = args.model or f"paper_model(seed={args.model_seed})"
     _write_json(out / "summary.json", summary)
     paths = paper_figures(figs, out)
-    n, o, g = summary["normal"], summary["oracle"], summary["guess"]
+    n, o = summary["normal"], summary["oracle"]
     print(f"normal:  MSE KF {n['mse_kf']:.3f}, MSE fusion {n['mse_fusion']:.3f} (ratio {n['ratio_fusion_over_kf']:.3f}),"
           f" false quarantines {n['false_quarantines']}")
     print(f"oracle:  fused error growth x{o['error_growth']:.3g}; alarm rate attacked {o['alarm_rate_attacked']:.2e},"

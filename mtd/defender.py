@@ -77,13 +77,17 @@ class Defender:
         self.central_detector = CentralDetector(config.central_window, config.central_alpha)
         self.quarantine = Quarantine(model.m, strikes=config.strikes, readmit_after=config.readmit_after)
         self.L = lqr_gains(model) if config.feedback else None
-        self._lost_cache: dict[tuple[int, ...], np.ndarray] = {}
+        self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
 
-    def _lost(self, used: tuple[int, ...]) -> np.ndarray:
-        if used not in self._lost_cache:
-            self._lost_cache[used] = lost_subspace([self.reduced[s].T_o for s in used], self.model.n)
-        return self._lost_cache[used]
+    def _layout(self, used: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """Ledger rows, T_o blocks and lost subspace of a fused sensor set (cached: sets change rarely)."""
+        if used not in self._layout_cache:
+            sl = self.ledger.slices
+            idx = np.concatenate([np.arange(sl[s].start, sl[s].stop) for s in used]) if used else np.zeros(0, int)
+            T_blocks = [self.reduced[s].T_o for s in used]
+            self._layout_cache[used] = (idx, T_blocks, lost_subspace(T_blocks, self.model.n))
+        return self._layout_cache[used]
 
     def step(self, k: int, mode: int, prev_mode: int | None, u_prev: np.ndarray | None,
              estimates: Mapping[int, tuple[np.ndarray, float]], readings: np.ndarray,
@@ -110,8 +114,7 @@ class Defender:
         P = self.ledger.step(mode, prev_mode, updated)
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
-        sl = self.ledger.slices
-        idx = np.concatenate([np.arange(sl[s].start, sl[s].stop) for s in used]) if used else np.zeros(0, int)
+        idx, T_blocks, lost = self._layout(used)
         prediction = None
         if self.last is not None:
             prev = prev_mode if prev_mode is not None else mode
@@ -119,9 +122,8 @@ class Defender:
             if u_prev is not None and m.B is not None:
                 prediction = prediction + m.B[prev] @ u_prev
         if used:
-            fused = fuse_gls([self.reduced[s].T_o for s in used], [estimates[s][0] for s in used],
-                             P[np.ix_(idx, idx)], eps_rel=self.config.eps_rel, prediction=prediction,
-                             used=used, lost=self._lost(used))
+            fused = fuse_gls(T_blocks, [estimates[s][0] for s in used], P[np.ix_(idx, idx)],
+                             eps_rel=self.config.eps_rel, prediction=prediction, used=used, lost=lost)
         else:
             n = m.n
             x = np.zeros(n) if prediction is None else prediction
