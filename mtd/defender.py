@@ -140,5 +140,34 @@ class Defender:
         self.last = res
         return res
 
+    def checkpoint(self) -> dict:
+        """Everything a restarted fusion needs to resume after the last completed step.
+
+        Plain numbers and arrays (the caller chooses the file format): ledger covariance, detector
+        windows, quarantine set, centralized filter, and the last fused estimate (for the prediction
+        along a lost subspace).
+        """
+        last = None
+        if self.last is not None:
+            last = {"k": self.last.k, "x_fused": self.last.x_fused.copy()}
+        return {"ledger": self.ledger.state(), "detectors": self.detectors.state(),
+                "central": self.central.state(), "central_detector": self.central_detector.state(),
+                "quarantine": self.quarantine.state(), "last": last}
+
+    def restore(self, state: dict) -> None:
+        self.ledger.restore(state["ledger"])
+        self.detectors.restore(state["detectors"])
+        self.central.restore(state["central"])
+        self.central_detector.restore(state["central_detector"])
+        self.quarantine.restore(state["quarantine"])
+        last = state.get("last")
+        self.last = None
+        if last is not None:
+            n = self.model.n
+            nan = np.full(self.model.m, np.nan)
+            self.last = StepResult(int(last["k"]), np.array(last["x_fused"], dtype=float), np.full((n, n), np.nan),
+                                   np.full(n, np.nan), np.full((n, n), np.nan), nan, nan, nan,
+                                   np.zeros(self.model.m, bool), np.nan, np.nan, False, (), (), False)
+
     def readmit(self, k: int, sensor: int) -> list[QuarantineEvent]:
         return self.quarantine.readmit(k, sensor)

@@ -90,6 +90,12 @@ class CentralDetector:
         gamma = chi2_threshold(self.alpha, dof)
         return stat > gamma, stat, gamma
 
+    def state(self) -> dict:
+        return {"hist": [list(h) for h in self._hist]}
+
+    def restore(self, state: dict) -> None:
+        self._hist = deque(((float(a), int(b)) for a, b in state["hist"]), maxlen=self.window)
+
     def describe(self, m: int) -> str:
         return (f"centralized chi-square: statistic = sum of ||z||^2 (whitened innovations) over the last "
                 f"{self.window} steps; alpha = {self.alpha:.3g} -> gamma = chi2.isf(alpha, {self.window}*m_used)"

@@ -76,6 +76,13 @@ class CentralKF:
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
 
+    def state(self) -> dict:
+        return {"x": None if self.x is None else self.x.copy(), "P": None if self.P is None else self.P.copy()}
+
+    def restore(self, state: dict) -> None:
+        self.x = None if state["x"] is None else np.array(state["x"], dtype=float)
+        self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
+
     def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         m = self.model
         if self.x is None:
@@ -180,6 +187,23 @@ class ReducedFilter:
         self.zeta, self.P = zeta, 0.5 * (P + P.T)
         return LocalEstimate(rm.sensor, zeta, K, r / np.sqrt(S), float(y))
 
+    def skip(self, mode: int, prev_mode: int | None = None, u_prev: np.ndarray | None = None) -> np.ndarray:
+        """Step k without a reading (it never arrived): predict only, K_{k,s} = 0. Returns zeta^-_k.
+
+        The ledger must then be told that this sensor did not update at k (``updated`` mask).
+        """
+        self.zeta, self.P = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
+        return self.zeta
+
+    def state(self) -> dict:
+        """Checkpoint of the filter (posterior of the last step), for a restart that resumes."""
+        return {"zeta": None if self.zeta is None else self.zeta.copy(),
+                "P": None if self.P is None else self.P.copy()}
+
+    def restore(self, state: dict) -> None:
+        self.zeta = None if state["zeta"] is None else np.array(state["zeta"], dtype=float)
+        self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
+
 
 class CrossCovarianceLedger:
     """Joint covariance of all local filters' errors, stacked: one Joseph recursion on sum(r_s).
@@ -235,6 +259,13 @@ class CrossCovarianceLedger:
         self.P = joseph(P_pred, Kbar, C, self.model.R)
         self.gains = Kbar.sum(axis=1)
         return self.P
+
+    def state(self) -> dict:
+        return {"P": None if self.P is None else self.P.copy()}
+
+    def restore(self, state: dict) -> None:
+        self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
+        self.gains = None
 
     def block(self, s1: int, s2: int) -> np.ndarray:
         assert self.P is not None

@@ -187,6 +187,14 @@ class Quarantine:
                                               float(thresholds[s])))
         return events
 
+    def state(self) -> dict:
+        return {"quarantined": self.quarantined.copy(), "run": self._run.copy(), "clean": self._clean.copy()}
+
+    def restore(self, state: dict) -> None:
+        self.quarantined = np.array(state["quarantined"], dtype=bool)
+        self._run = np.array(state["run"], dtype=int)
+        self._clean = np.array(state["clean"], dtype=int)
+
     def quarantine(self, step: int, sensor: int, reason: str, statistic: float = np.nan,
                    threshold: float = np.nan) -> list[QuarantineEvent]:
         if self.quarantined[sensor]:

@@ -158,3 +158,33 @@ def test_kf_update_whitened_innovation_norm():
     y = np.array([1.0, -2.0])
     _, _, _, z, S = kf_update(np.zeros(3), P, y, C, R)
     np.testing.assert_allclose(z @ z, y @ np.linalg.solve(S, y))
+
+
+def test_skip_is_a_prediction_and_the_ledger_follows_it(paper):
+    """A sensor that misses a reading predicts only, and the ledger with updated=False matches it."""
+    reduced = reduce_all(paper)
+    ledger = CrossCovarianceLedger(paper, reduced)
+    filters = [ReducedFilter(rm) for rm in reduced]
+    modes = np.random.default_rng(2).integers(0, 7, 12)
+    for k, mode in enumerate(modes):
+        prev = modes[k - 1] if k else None
+        updated = np.ones(paper.m, bool)
+        if k in (4, 5):
+            updated[3] = False
+        ledger.step(mode, prev, updated)
+        for s, f in enumerate(filters):
+            if updated[s]:
+                f.step(0.5, mode, prev)
+            else:
+                f.skip(mode, prev)
+            np.testing.assert_allclose(ledger.block(s, s), f.P, rtol=1e-9, atol=1e-12)
+
+
+def test_filter_state_round_trip_resumes_identically(small_model):
+    """A filter restored from its checkpoint continues exactly like the original."""
+    rm = reduce_all(small_model)[0]
+    a, b = ReducedFilter(rm), ReducedFilter(rm)
+    a.step(1.0, 0)
+    a.step(-0.5, 1, 0)
+    b.restore(a.state())
+    np.testing.assert_allclose(a.step(0.3, 1, 1).zeta, b.step(0.3, 1, 1).zeta, rtol=0, atol=0)

@@ -78,3 +78,36 @@ def test_cli_generate_check_analyze(tmp_path):
     modes.write_text("0\n9\n")
     r = run("analyze", "covariance", str(model), "--modes", str(modes), "--json", str(out))
     assert r.returncode == 2 and "mode index 9 at step 1" in r.stderr
+
+
+def test_defender_checkpoint_resumes_identically(paper):
+    """A defender restored from a checkpoint gives the same estimates and decisions as the original."""
+    from mtd.attacks import Attacker, make_policy
+    from mtd.defender import Defender, DefenderConfig
+    from mtd.filters import ReducedFilter, reduce_all
+    from mtd.plant import Plant
+
+    modes = _modes(paper, 80)
+    reduced = reduce_all(paper)
+    plant = Plant(paper, np.random.default_rng(0))
+    att = Attacker(make_policy("guess", paper, (5, 6, 7, 8, 9), rng=np.random.default_rng(1)))
+    filters = [ReducedFilter(rm) for rm in reduced]
+    a = Defender(paper, DefenderConfig(feedback=True), reduced)
+    b = None
+    u = None
+    for k, mode in enumerate(modes):
+        prev = modes[k - 1] if k else None
+        y = plant.read(mode)
+        y[5:] = att.tamper(k, y[5:])
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(y[s], mode, prev, u)]}
+        ra = a.step(k, mode, prev, u, est, y)
+        if k == 40:
+            b = Defender(paper, DefenderConfig(feedback=True), reduced)
+            b.restore(json.loads(json.dumps(a.checkpoint(), default=lambda o: o.tolist())))
+        elif b is not None:
+            rb = b.step(k, mode, prev, u, est, y)
+            np.testing.assert_allclose(rb.x_fused, ra.x_fused, rtol=1e-12, atol=1e-12)
+            assert rb.quarantined == ra.quarantined and rb.central_alarm == ra.central_alarm
+        plant.advance(mode, ra.u)
+        u = ra.u
+    assert a.quarantine.quarantined[5:].any()
