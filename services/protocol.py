@@ -47,6 +47,8 @@ __all__ = [
     "raw_header",
     "transducer_id",
     "parse_ids",
+    "query_inputs",
+    "parse_skipped",
 ]
 
 #: The all-zero 32-byte key that tags the ``tampered/<sensor>`` stream. That stream models the
@@ -121,6 +123,14 @@ class Topics:
     @property
     def epochs(self) -> str:
         return f"{self.prefix}/sched/epoch/*"
+
+    def input_history(self, first: int, last: int) -> str:
+        """Query key for the plant's recorded inputs of steps ``first..last``."""
+        return f"{self.prefix}/plant/history/input/{first}/{last}"
+
+    @property
+    def input_histories(self) -> str:
+        return f"{self.prefix}/plant/history/input/*/*"
 
     @property
     def admin(self) -> str:
@@ -417,3 +427,47 @@ class ModeBook:
             if attempt % 10 == 1:
                 log_event(self.logger, "schedule.missing", level=logging.WARNING, epoch=e, attempts=attempt)
         return None
+
+
+# --------------------------------------------------------------------------- lost inputs
+
+
+def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, plant_key: Mapping[str, bytes],
+                 p: int, receiver: Receiver, *, timeout: float = 0.3) -> dict[int, np.ndarray | None]:
+    """Ask the plant's input history for steps ``first..last``; ``{step: u_prev}`` for those answered.
+
+    Each reply is the byte-identical ``plant/input`` message the plant published for that step,
+    verified with the plant's key; it must be for a step inside the range asked. It bypasses the
+    stream's replay window, as a ``sched/epoch`` reply does: it answers our own question, and an old
+    message is what was asked for. Main thread only (``get`` blocks up to ``timeout``).
+    """
+    out: dict[int, np.ndarray | None] = {}
+    if last < first:
+        return out
+    stream = "plant/history/input"
+    for reply in session.get(topics.input_history(first, last), timeout=timeout):
+        sample = reply.ok
+        if sample is None:
+            continue
+        try:
+            env = wire.decode(sample.payload.to_bytes(), plant_key, expect_type="input", shapes={"u": (p,)})
+            if env.source != "plant" or not first <= env.step <= last:
+                raise wire.WireError("field", f"asked for steps {first}..{last}, got {env.step}")
+            out[env.step] = parse_input(env.body)
+        except (wire.WireError, KeyError) as err:
+            reason = err.reason if isinstance(err, wire.WireError) else "field"
+            receiver.reject(reason, stream, str(err))
+    return out
+
+
+def parse_skipped(value: Any) -> list[tuple[int, int]]:
+    """The ``skipped`` field of an estimate: a list of ``[first, last]`` step ranges (ints, first <= last)."""
+    if not isinstance(value, list) or len(value) > 1024:
+        raise wire.WireError("field", "skipped must be a list of at most 1024 ranges")
+    out = []
+    for r in value:
+        if (not isinstance(r, list) or len(r) != 2 or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                             for x in r) or not 0 <= r[0] <= r[1]):
+            raise wire.WireError("field", f"bad skipped range {r!r}")
+        out.append((r[0], r[1]))
+    return out

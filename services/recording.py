@@ -88,6 +88,7 @@ CREATE TABLE IF NOT EXISTS audit (
     threshold REAL,
     detail TEXT
 );
+CREATE UNIQUE INDEX IF NOT EXISTS audit_once ON audit (step, COALESCE(sensor, -1), action, reason);
 CREATE TRIGGER IF NOT EXISTS audit_no_update BEFORE UPDATE ON audit
 BEGIN SELECT RAISE(ABORT, 'audit log is append-only'); END;
 CREATE TRIGGER IF NOT EXISTS audit_no_delete BEFORE DELETE ON audit
@@ -99,6 +100,9 @@ class AuditLog:
     """Append-only SQLite audit log (WAL mode); triggers refuse UPDATE and DELETE.
 
     ``path=None`` keeps nothing. Each ``append`` commits, so an event survives a crash right after.
+    An event is identified by (step, sensor, action, reason) (a unique index): appending it again is a
+    no-op that returns False, which is how a fusion resumed from its checkpoint re-appends the events of
+    its last checkpointed step without ever writing one twice.
     """
 
     def __init__(self, path: str | Path | None) -> None:
@@ -111,15 +115,17 @@ class AuditLog:
             self._db.commit()
 
     def append(self, *, step: int, sensor: int | None, action: str, reason: str,
-               statistic: float | None = None, threshold: float | None = None, detail: str = "") -> None:
+               statistic: float | None = None, threshold: float | None = None, detail: str = "") -> bool:
+        """Append one event; False if that event (step, sensor, action, reason) is already there."""
         if self._db is None:
-            return
-        self._db.execute(
-            "INSERT INTO audit (step, time, sensor, action, reason, statistic, threshold, detail) "
+            return True
+        cur = self._db.execute(
+            "INSERT OR IGNORE INTO audit (step, time, sensor, action, reason, statistic, threshold, detail) "
             "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             (step, time.time(), sensor, action, reason, statistic, threshold, detail),
         )
         self._db.commit()
+        return cur.rowcount == 1
 
     def close(self) -> None:
         if self._db is not None:

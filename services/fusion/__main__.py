@@ -31,6 +31,7 @@ from services.common import pin_blas
 pin_blas()
 
 import argparse  # noqa: E402
+import logging  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -43,6 +44,7 @@ from mtd.defender import Defender, DefenderConfig  # noqa: E402
 from mtd.filters import reduce_all  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
+from services import checkpoint  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -62,7 +64,10 @@ from services.protocol import (  # noqa: E402
     finite_or_zero,
     input_body,
     parse_input,
+    parse_skipped,
+    query_inputs,
 )
+from services.fusion.journal import LedgerJournal  # noqa: E402
 from services.recording import AuditLog, JsonlRecorder  # noqa: E402
 
 NODE = "fusion"
@@ -85,6 +90,8 @@ class FusionConfig:
     audit: Path | None
     steps: int
     lead: int
+    checkpoint: Path | None
+    journal_horizon: int
     node_id: str
     deployment: str
     log_level: str
@@ -101,7 +108,8 @@ class FusionConfig:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
                    Path(a.record) if a.record else None, Path(a.audit) if a.audit else None, a.steps, a.lead,
-                   a.id, a.deployment, a.log_level)
+                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.id, a.deployment,
+                   a.log_level)
 
 
 def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
@@ -130,7 +138,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     lockstep = cfg.mode == "lockstep"
     deadline = cfg.deadline_ms / 1000.0
 
-    estimates: dict[int, dict[int, tuple[np.ndarray, float, float]]] = {}
+    estimates: dict[int, dict[int, tuple[np.ndarray, float, float, bool]]] = {}
     inputs: dict[int, np.ndarray | None] = {}
     first_seen: dict[int, float] = {}
     readmit_requests: list[tuple[int, int]] = []
@@ -138,10 +146,46 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     deadline_misses = 0
     next_k = 0
     last_u: np.ndarray | None = None
+    newest_input = -1
+    next_input_query = 0.0
+    journal = LedgerJournal(defender.ledger, m, horizon=cfg.journal_horizon)
+    applied_through = [-1] * m            # skip ranges of sensor s applied up to this step
+    future_skips: list[set[int]] = [set() for _ in range(m)]   # steps >= next_k that s reported skipped
+    unsynced: set[int] = set()            # sensors whose skip report reaches beyond the journal
+    late_from: list[list[int]] = []       # (step, sensor) of estimates that came after their step was done
+    corrections: list[list[int]] = []     # (step, sensor) whose mask was corrected to "skipped"
+    pending_events: list[dict] = []       # events of the step being checkpointed (re-audited on resume)
+    resumed = False
     inbox = Inbox()
     seq = SeqSource()
     audit = AuditLog(cfg.audit)
     recorder = JsonlRecorder(cfg.record)
+
+    if cfg.checkpoint is not None:
+        state = checkpoint.load(cfg.checkpoint)
+        if state is not None:
+            defender.restore(state["defender"])
+            journal.restore(state["journal"], state["defender"]["ledger"])
+            next_k = int(state["next_k"])
+            last_u = state["last_u"]
+            applied_through = [int(x) for x in state["applied_through"]]
+            future_skips = [set(int(j) for j in js) for js in state["future_skips"]]
+            unsynced = set(int(x) for x in state["unsynced"])
+            late, deadline_misses = int(state["late"]), int(state["deadline_misses"])
+            again = sum(audit.append(**ev) for ev in state["pending_events"])
+            resumed = True
+            log_event(logger, "fusion.resumed", next_step=next_k, quarantined=list(defender.quarantine.state()[
+                "quarantined"].nonzero()[0].tolist()), reaudited=again, journal_from=journal.oldest)
+
+    def save_checkpoint() -> None:
+        if cfg.checkpoint is None:
+            return
+        checkpoint.save(cfg.checkpoint, {
+            "version": 1, "next_k": next_k, "last_u": last_u, "defender": defender.checkpoint(),
+            "journal": journal.state(), "applied_through": applied_through,
+            "future_skips": [sorted(j for j in js if j >= next_k) for js in future_skips],
+            "unsynced": sorted(unsynced), "late": late, "deadline_misses": deadline_misses,
+            "pending_events": pending_events})
 
     def seen(k: int) -> bool:
         nonlocal late
@@ -151,7 +195,29 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         first_seen.setdefault(k, time.monotonic())
         return True
 
+    def learn_skips(s: int, k: int, updated: bool, ranges: list[tuple[int, int]]) -> None:
+        """What sensor s says it did: at step k (``updated``) and in the ``skipped`` ranges."""
+        steps = [(k, updated)] if k < next_k else []
+        for a, b in ranges:
+            if b <= applied_through[s]:
+                continue
+            for j in range(max(a, applied_through[s] + 1), b + 1):
+                steps.append((j, False))
+            applied_through[s] = b
+        for j, upd in steps:
+            if j >= next_k:
+                if not upd:
+                    future_skips[s].add(j)
+                continue
+            result = journal.correct(j, s, upd)
+            if result == "changed" and not upd:
+                corrections.append([j, s])
+            elif result == "too_old" and s not in unsynced:
+                unsynced.add(s)
+                log_event(logger, "fusion.unsynced", level=logging.ERROR, sensor=s, step=j, journal_from=journal.oldest)
+
     def handle(item: tuple[str, str, bytes]) -> None:
+        nonlocal newest_input
         tag, key, payload = item
         if tag == "switch":
             book.offer(payload)
@@ -166,6 +232,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 receiver.reject("field", "plant/input", str(err))
                 return
             book.advance(env.step)
+            newest_input = max(newest_input, env.step)
             if seen(env.step):
                 inputs[env.step] = u
         elif tag == "estimate":
@@ -179,11 +246,19 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if env is None:
                 return
             z, y = env.body.get("z"), env.body.get("y")
-            if not isinstance(z, float) or not isinstance(y, float):
-                receiver.reject("field", f"sensor/{names[s]}", "z and y must be floats")
+            updated = env.body.get("updated", True)
+            try:
+                if not isinstance(z, float) or not isinstance(y, float) or not isinstance(updated, bool):
+                    raise wire.WireError("field", "z and y must be floats, updated a bool")
+                ranges = parse_skipped(env.body.get("skipped", []))
+            except wire.WireError as err:
+                receiver.reject("field", f"sensor/{names[s]}", str(err))
                 return
+            learn_skips(s, env.step, updated, ranges)
             if seen(env.step):
-                estimates.setdefault(env.step, {})[s] = (np.array(env.body["zeta"]), z, y)
+                estimates.setdefault(env.step, {})[s] = (np.array(env.body["zeta"]), z, y, updated)
+            else:
+                late_from.append([env.step, s])
         elif tag == "admin":
             if key != topics.readmit:
                 receiver.reject("admin_key", key, "unknown admin command")
@@ -224,27 +299,46 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         pub_event = session.declare_publisher(topics.event, congestion_control=zenoh.CongestionControl.BLOCK)
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "fusion", cfg.node_id))
         log_event(logger, "fusion.up", mode=cfg.mode, deadline_ms=cfg.deadline_ms, feedback=cfg.defender.feedback,
-                  sensors=m)
+                  sensors=m, resumed_at=next_k if resumed else "-")
         announce_ready()
 
         def publish_event(k: int, body: dict) -> None:
             env = wire.Envelope("event", NODE, seq.next(), k, k // N, body)
             pub_event.put(wire.encode(env, keys.mac))
-            audit.append(step=k, sensor=body.get("sensor"), action=body["action"], reason=body["reason"],
-                         statistic=body.get("statistic"), threshold=body.get("threshold"))
             log_event(logger, "fusion.event", **body)
+
+        def audit_row(k: int, body: dict) -> dict:
+            return {"step": k, "sensor": body.get("sensor"), "action": body["action"], "reason": body["reason"],
+                    "statistic": body.get("statistic"), "threshold": body.get("threshold")}
+
+        def fetch_inputs(k: int) -> None:
+            nonlocal next_input_query
+            now = time.monotonic()
+            if lockstep or now < next_input_query or newest_input <= k:
+                return
+            next_input_query = now + 0.2
+            got = query_inputs(session, topics, k, newest_input - 1, plant_keys, p, receiver, timeout=0.2)
+            for j, u in got.items():
+                if j >= next_k:
+                    inputs.setdefault(j, u)
 
         while not shutdown.is_set() and (cfg.steps == 0 or next_k < cfg.steps):
             pump(0.01)
-            for k_req, s in readmit_requests:
-                for ev in defender.readmit(next_k, s):
-                    publish_event(next_k, {"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
-                                           "action": ev.action, "reason": ev.reason,
-                                           "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
-                                           "requested_at": k_req})
+            readmitted = [{"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
+                           "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
+                           "threshold": _num(ev.threshold), "requested_at": k_req}
+                          for k_req, s in readmit_requests for ev in defender.readmit(next_k, s)]
             readmit_requests.clear()
+            if readmitted:
+                pending_events[:] = [audit_row(next_k, body) for body in readmitted]
+                save_checkpoint()
+                for body in readmitted:
+                    audit.append(**audit_row(next_k, body))
+                    publish_event(next_k, body)
             while not shutdown.is_set() and ready(next_k):
                 k = next_k
+                if k not in inputs:
+                    fetch_inputs(k)
                 got = estimates.pop(k, {})
                 complete = k in inputs and len(got) == m
                 if not complete:
@@ -255,11 +349,23 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 prev = book.wait_mode(k - 1, session, topics, pump, shutdown.is_set) if k else None
                 if mode is None or (k and prev is None):
                     break
-                est = {s: (got[s][0], got[s][1]) for s in sorted(got)}
+                # Which sensors updated at k: a message says so; for a missing one, what it reported in
+                # its skipped ranges so far, else "updated" (a lost or late message); corrected later.
+                mask = np.ones(m, dtype=bool)
+                for s in range(m):
+                    if s in got:
+                        mask[s] = got[s][3]
+                    else:
+                        mask[s] = k not in future_skips[s]
+                    future_skips[s].discard(k)
+                replayed = journal.replay()
+                journal.record(k, mode, prev, mask)
+                use = {s: v for s, v in got.items() if v[3] and s not in unsynced}
+                est = {s: (use[s][0], use[s][1]) for s in sorted(use)}
                 y = np.full(m, np.nan)
-                for s in got:
-                    y[s] = got[s][2]
-                res = defender.step(k, mode, prev, u_prev, est, y)
+                for s in use:
+                    y[s] = use[s][2]
+                res = defender.step(k, mode, prev, u_prev, est, y, updated=mask)
                 P, P_ok = finite_or_zero(res.P_fused)
                 stats, _ = finite_or_zero(res.stats)
                 thr, _ = finite_or_zero(res.thresholds)
@@ -267,32 +373,44 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                         "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
                         "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
                         **input_body(res.u, p)}
-                pub_fused.put(wire.encode(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), keys.mac))
-                for ev in res.events:
-                    publish_event(k, {"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
-                                      "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
-                                      "threshold": _num(ev.threshold)})
+                events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
+                           "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold)}
+                          for ev in res.events]
                 if res.central_alarm:
-                    publish_event(k, {"step": k, "sensor": None, "action": "alarm", "reason": "central",
-                                      "statistic": float(res.central_stat),
-                                      "threshold": float(res.central_threshold)})
-                missing = sorted(set(range(m)) - set(got))
-                recorder.write({
-                    "k": k, "mode": mode, "x_fused": res.x_fused, "x_kf": res.x_kf, "used": list(res.used),
-                    "quarantined": list(res.quarantined), "degraded": bool(res.degraded), "stats": res.stats,
-                    "thresholds": res.thresholds, "central_stat": float(res.central_stat),
-                    "central_alarm": bool(res.central_alarm), "u": res.u, "deadline_miss": not complete,
-                    "missing": missing, "input_missing": input_missing,
-                    "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
-                    "rejected": receiver.rejects.as_dict(), "late": late,
-                })
+                    events.append({"step": k, "sensor": None, "action": "alarm", "reason": "central",
+                                   "statistic": float(res.central_stat), "threshold": float(res.central_threshold)})
                 last_u = res.u
                 first_seen.pop(k, None)
                 next_k = k + 1
+                # Checkpoint (with this step's events) before auditing: a crash in between re-audits them
+                # on resume, and the audit log's unique index keeps each event exactly once.
+                pending_events[:] = [audit_row(k, ev) for ev in events]
+                save_checkpoint()
+                for ev in events:
+                    audit.append(**audit_row(k, ev))
+                pub_fused.put(wire.encode(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), keys.mac))
+                for ev in events:
+                    publish_event(k, ev)
+                missing = sorted(set(range(m)) - set(got))
+                recorder.write({
+                    "k": k, "t": time.time(), "mode": mode, "x_fused": res.x_fused, "x_kf": res.x_kf,
+                    "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
+                    "stats": res.stats, "thresholds": res.thresholds, "central_stat": float(res.central_stat),
+                    "central_alarm": bool(res.central_alarm), "u": res.u, "deadline_miss": not complete,
+                    "missing": missing, "input_missing": input_missing,
+                    "skipped": [int(s) for s in np.flatnonzero(~mask)], "unsynced": sorted(unsynced),
+                    "late_from": list(late_from), "corrections": list(corrections), "replayed": replayed,
+                    "resumed": resumed,
+                    "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
+                    "rejected": receiver.rejects.as_dict(), "late": late,
+                })
+                late_from.clear()
+                corrections.clear()
+                resumed = False
         log_event(logger, "fusion.stopping", steps_done=next_k, deadline_misses=deadline_misses, late=late,
-                  rejected=receiver.rejects.as_dict())
+                  rejected=receiver.rejects.as_dict(), ledger_replays=journal.replays)
         recorder.write({"final": True, "steps_done": next_k, "deadline_misses": deadline_misses, "late": late,
-                        "rejected": receiver.rejects.as_dict()})
+                        "rejected": receiver.rejects.as_dict(), "ledger_replays": journal.replays})
         recorder.close()
         audit.close()
         token.undeclare()
@@ -328,6 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--audit", help="SQLite audit log (WAL, append-only)")
     p.add_argument("--steps", type=int, default=0, help="stop after this many steps, 0 = until signalled (default 0)")
     p.add_argument("--lead", type=int, default=2, help="scheduler lead in epochs, for the replay window (default 2)")
+    p.add_argument("--checkpoint", help="checkpoint file: written atomically after every step, resumed from at start")
+    p.add_argument("--journal-horizon", type=int, default=1024,
+                   help="steps of update masks kept to replay the ledger when a sensor reports a skip (default 1024)")
     p.add_argument("--id", default="fusion", help="liveliness id (default fusion)")
     add_common_args(p)
     return p

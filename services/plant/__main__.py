@@ -28,6 +28,7 @@ pin_blas()
 import argparse  # noqa: E402
 import logging  # noqa: E402
 import time  # noqa: E402
+from typing import Any  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -52,6 +53,8 @@ from services.protocol import Inbox, ModeBook, Receiver, SeqSource, Topics, inpu
 from services.recording import JsonlRecorder  # noqa: E402
 
 NODE = "plant"
+HISTORY = 4096      # steps of published inputs kept for plant/history/input queries
+STALL_S = 0.5       # waiting this long for a switching command is reported as schedule_exhausted
 
 
 @dataclass(frozen=True)
@@ -93,11 +96,11 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     seq = SeqSource()
     N, p = model.epoch_length, model.p
     lockstep = cfg.mode == "lockstep"
-    # BLOCK in both modes. Lockstep: nothing may be lost (the run must equal the in-process one).
-    # Realtime: DROP would keep a stalled consumer from delaying the clock, but a sensor's filter cannot
-    # skip a step yet (docs/services.md, known gaps), so one dropped reading would stall that sensor for
-    # good; a short delay of the clock is the lesser harm. The messages are small and few per step.
-    cc = zenoh.CongestionControl.BLOCK
+    # Lockstep: BLOCK, nothing may be lost (the run must equal the in-process one). Realtime: DROP, so
+    # a stalled consumer (a frozen fusion or sensor) never delays the physical clock; a sensor whose
+    # reading is lost skips that step (predict only) and a lost input is fetched from the history below.
+    cc = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
+    history: dict[int, bytes] = {}      # step -> the plant/input payload published for it
 
     def handle(item: tuple[str, str, bytes]) -> None:
         tag, _, payload = item
@@ -119,8 +122,41 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             item = inbox.get_nowait()
 
     recorder = JsonlRecorder(cfg.record)
+
+    def answer_queries(queryable: Any) -> None:
+        # plant/history/input/<first>/<last>: the input messages as published (signed, byte-identical).
+        while (query := queryable.try_recv()) is not None:
+            try:
+                first, last = (int(x) for x in str(query.key_expr).rsplit("/", 2)[-2:])
+            except ValueError:
+                first, last = 0, -1
+            for j in range(max(first, 0), min(last, first + HISTORY) + 1):
+                if j in history:
+                    query.reply(query.key_expr, history[j])
+            query.drop()
+
     with zenoh.open(zconf) as session:
         subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.fused, "fused")]
+        queryable = session.declare_queryable(topics.input_histories, zenoh.handlers.FifoChannel(256))
+        inner_pump = pump
+
+        def pump(timeout: float) -> None:  # noqa: F811 - the same pump, also answering history queries
+            inner_pump(timeout)
+            answer_queries(queryable)
+
+        stall: dict[str, float] = {}
+
+        def stop_or_note_stall() -> bool:
+            # Called while wait_mode waits for a switching command: after STALL_S the commands have run
+            # out (scheduler down longer than its lead); say so once, as a log event and in the record.
+            now = time.monotonic()
+            start = stall.setdefault("since", now)
+            if now - start >= STALL_S and "noted" not in stall:
+                stall["noted"] = 1.0
+                log_event(logger, "plant.schedule_exhausted", level=logging.ERROR, step=k, epoch=k // N,
+                          waited_s=round(now - start, 3))
+                recorder.write({"event": "schedule_exhausted", "k": k, "epoch": k // N, "t": time.time()})
+            return shutdown.is_set()
         pub_input = session.declare_publisher(topics.input, congestion_control=cc)
         pub_reading = [session.declare_publisher(topics.reading(name), congestion_control=cc)
                        for name in model.sensor_names]
@@ -133,14 +169,23 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         next_tick = time.monotonic()
         code = 0
         while not shutdown.is_set() and (cfg.steps == 0 or k < cfg.steps):
-            mode = book.wait_mode(k, session, topics, pump, shutdown.is_set)
+            stall.clear()
+            mode = book.wait_mode(k, session, topics, pump, stop_or_note_stall)
             if mode is None:
                 break
+            if "noted" in stall:
+                waited = time.monotonic() - stall["since"]
+                log_event(logger, "plant.schedule_restored", level=logging.WARNING, step=k, waited_s=round(waited, 3))
+                recorder.write({"event": "schedule_restored", "k": k, "epoch": k // N, "waited_s": waited,
+                                "t": time.time()})
+                next_tick = time.monotonic()  # the clock halted: do not rush through the missed ticks
             y = plant.read(mode)
             x_k = plant.x.copy()
             e = k // N
-            pub_input.put(wire.encode(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)),
-                                      keys.mac))
+            payload = wire.encode(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)), keys.mac)
+            history[k] = payload
+            history.pop(k - HISTORY, None)
+            pub_input.put(payload)
             for s, pub in enumerate(pub_reading):
                 pub.put(wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac))
             if lockstep:
@@ -156,6 +201,8 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 u = fused_u.pop(k)
             else:
                 next_tick += period
+                if time.monotonic() - next_tick > 5 * period:
+                    next_tick = time.monotonic()  # the process was frozen or starved: slip, do not burst
                 while not shutdown.is_set():
                     remaining = next_tick - time.monotonic()
                     if remaining <= 0:
@@ -173,12 +220,13 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     u = u_prev  # nothing new from fusion: hold the previous input
                     log_event(logger, "plant.late_input", level=logging.DEBUG, step=k, applied_from="held")
             plant.advance(mode, u)
-            recorder.write({"k": k, "mode": mode, "x": x_k, "u": u})
+            recorder.write({"k": k, "mode": mode, "x": x_k, "u": u, "t": time.time()})
             u_prev = u
             k += 1
         log_event(logger, "plant.stopping", steps_done=k, rejected=receiver.rejects.as_dict())
         recorder.close()
         token.undeclare()
+        queryable.undeclare()
         for sub in subs:
             sub.undeclare()
     return code

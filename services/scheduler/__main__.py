@@ -47,6 +47,7 @@ from services.common import (  # noqa: E402
 from services.protocol import Inbox, Topics, raw_header  # noqa: E402
 
 NODE = "scheduler"
+MAX_EPOCH = 2**40   # sanity bound on epochs learned from unverified headers and queries
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class SchedulerConfig:
     keys: Path
     lead: int
     republish_s: float
+    startup_listen_s: float
     node_id: str
     deployment: str
     log_level: str
@@ -63,8 +65,8 @@ class SchedulerConfig:
     def from_args(cls, args: argparse.Namespace) -> SchedulerConfig:
         if args.lead < 1:
             raise SystemExit("--lead must be >= 1")
-        return cls(Path(args.model), Path(args.keys), args.lead, args.republish_s, args.id, args.deployment,
-                   args.log_level)
+        return cls(Path(args.model), Path(args.keys), args.lead, args.republish_s, args.startup_listen_s, args.id,
+                   args.deployment, args.log_level)
 
 
 def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
@@ -97,12 +99,22 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
 
         def publish_up_to(last: int) -> int:
             nonlocal published
-            for e in range(published + 1, last + 1):
+            for e in range(max(published + 1, last - cfg.lead), last + 1):
                 pub.put(command(e))
             published = max(published, last)
             return published
 
-        publish_up_to(cfg.lead)
+        # A restarted or standby scheduler first listens briefly for the plant's step counter, so it
+        # resumes at the current epoch instead of republishing epochs 0..lead (which every receiver
+        # would count as replays of old commands).
+        listen_until = time.monotonic() + cfg.startup_listen_s
+        while time.monotonic() < listen_until and not shutdown.is_set():
+            item = inbox.get(0.02)
+            if item is not None and (header := raw_header(item[2])) is not None:
+                current = max(current, header[0] // N)
+        published = current - 1
+        publish_up_to(current + cfg.lead)
+        log_event(logger, "scheduler.resumed", current=current, published=published)
         announce_ready()
         next_republish = time.monotonic() + cfg.republish_s
         while not shutdown.is_set():
@@ -120,6 +132,13 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     e = int(str(query.key_expr).rsplit("/", 1)[-1])
                 except ValueError:
                     e = -1
+                # A query for epoch e says a node is at epoch e, just like a plant/input header, and is
+                # trusted as little: it may move `current` forward (a restarted scheduler, or one that
+                # missed the plant's inputs during a router outage, learns where the run is; a stalled
+                # plant sends no inputs, only queries). Forged queries can only make it announce
+                # epochs early, which leaks nothing; at most lead + 1 commands are published at once.
+                if 0 <= e <= MAX_EPOCH:
+                    current = max(current, e)
                 if 0 <= e <= current + cfg.lead:
                     query.reply(query.key_expr, command(e))
                 else:
@@ -150,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead", type=int, default=2, help="epochs announced ahead of the current one (default 2)")
     p.add_argument("--republish-s", type=float, default=0.5,
                    help="period of republishing epochs current..current+lead for late joiners (default 0.5)")
+    p.add_argument("--startup-listen-s", type=float, default=0.3,
+                   help="at start, listen this long for plant/input to resume at the current epoch (default 0.3)")
     p.add_argument("--id", default="scheduler", help="liveliness id (default scheduler; e.g. scheduler-b)")
     add_common_args(p)
     return p

@@ -23,6 +23,8 @@ from services.common import pin_blas
 pin_blas()
 
 import argparse  # noqa: E402
+import logging  # noqa: E402
+import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -33,6 +35,8 @@ from mtd import wire  # noqa: E402
 from mtd.filters import ReducedFilter, reduce_all  # noqa: E402
 from mtd.keys import NodeKeys, load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
+from services import checkpoint  # noqa: E402
+from services.checkpoint import SkipRanges  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -52,8 +56,13 @@ from services.protocol import (  # noqa: E402
     Topics,
     parse_ids,
     parse_input,
+    query_inputs,
     transducer_id,
 )
+
+#: Skipped steps reported in each estimate: ranges that end within this many steps before it. Fusion
+#: keeps at least this much ledger history (services/fusion/journal.py) to replay from.
+SKIP_REPORT_HORIZON = 512
 
 
 @dataclass(frozen=True)
@@ -63,6 +72,9 @@ class SensorConfig:
     ids: tuple[int, ...]
     tampered: tuple[int, ...]
     lead: int
+    realtime: bool
+    skip_grace_ms: float
+    checkpoint: Path | None
     node_id: str
     deployment: str
     log_level: str
@@ -76,7 +88,8 @@ class SensorConfig:
         if not set(tampered) <= set(ids):
             raise SystemExit(f"--tampered {tampered} must be a subset of --ids {ids}")
         node_id = a.id or "sensors-" + "-".join(str(i) for i in ids)
-        return cls(Path(a.model), Path(a.keys), ids, tampered, a.lead, node_id, a.deployment, a.log_level)
+        return cls(Path(a.model), Path(a.keys), ids, tampered, a.lead, a.realtime, a.skip_grace_ms,
+                   Path(a.checkpoint) if a.checkpoint else None, node_id, a.deployment, a.log_level)
 
 
 def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
@@ -96,13 +109,34 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     plant_keys = {"plant": first.keyring()["plant"]}
     filters = {i: ReducedFilter(reduced[i]) for i in cfg.ids}
     next_k = {i: 0 for i in cfg.ids}
+    skips = {i: SkipRanges() for i in cfg.ids}
+    skipped_total = {i: 0 for i in cfg.ids}
+    resumed_from: dict[int, int] = {}
+    if cfg.checkpoint is not None:
+        state = checkpoint.load(cfg.checkpoint)
+        if state is not None:
+            for i in cfg.ids:
+                st = state.get("sensors", {}).get(str(i))
+                if st is None:
+                    continue
+                filters[i].restore(st["filter"])
+                next_k[i] = int(st["next_k"])
+                skips[i] = SkipRanges(st["skipped"])
+                skipped_total[i] = int(st.get("skipped_total", 0))
+                resumed_from[i] = next_k[i]
     readings: dict[int, dict[int, float]] = {i: {} for i in cfg.ids}
+    newest_reading = {i: -1 for i in cfg.ids}        # highest step of a reading seen, per sensor
     inputs: dict[int, np.ndarray | None] = {}
+    input_seen: dict[int, float] = {}                # step -> monotonic time its input arrived
+    newest_input = -1
+    next_query = 0.0
     seq = {i: SeqSource() for i in cfg.ids}
     inbox = Inbox()
     N, p = model.epoch_length, model.p
+    grace = cfg.skip_grace_ms / 1000.0
 
     def handle(item: tuple[str, str, bytes]) -> None:
+        nonlocal newest_input
         tag, _, payload = item
         if tag == "switch":
             book.offer(payload)
@@ -115,6 +149,8 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 except (wire.WireError, KeyError) as err:
                     receiver.reject("field", "plant/input", str(err))
                     return
+                input_seen.setdefault(env.step, time.monotonic())
+                newest_input = max(newest_input, env.step)
                 book.advance(env.step)
         else:
             i = int(tag.split(":", 1)[1])
@@ -131,6 +167,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if not isinstance(y, float):
                 receiver.reject("field", f"reading/{names[i]}", "y must be a float")
                 return
+            newest_reading[i] = max(newest_reading[i], env.step)
             if env.step >= next_k[i]:
                 readings[i][env.step] = y
 
@@ -140,42 +177,104 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             handle(item)
             item = inbox.get_nowait()
 
+    def reading_lost(i: int, k: int) -> bool:
+        """Reading k of sensor i will never come: one key keeps its order, so a reading of a later step
+        means k was lost (or published before this process subscribed); or the input of a later step
+        has been here for the grace period (the reading stream is silent, e.g. the attacker is down).
+        Neither can happen in lockstep, where step k+1 starts only after every estimate of k."""
+        if newest_reading[i] > k:
+            return True
+        later = [t for j, t in input_seen.items() if j > k]
+        return bool(later) and time.monotonic() - min(later) >= grace
+
+    def fetch_inputs(session: zenoh.Session, k: int) -> None:
+        """Input k is missing but a later one arrived: it was lost; ask the plant's history (rate-limited)."""
+        nonlocal next_query
+        now = time.monotonic()
+        if now < next_query:
+            return
+        next_query = now + 0.2
+        wanted = [j for j in range(k, newest_input) if j not in inputs]
+        if not wanted:
+            return
+        got = query_inputs(session, topics, wanted[0], wanted[-1], plant_keys, p, receiver)
+        for j, u in got.items():
+            inputs.setdefault(j, u)
+        log_event(logger, "sensor.inputs_fetched", level=logging.INFO if got else logging.WARNING,
+                  first=wanted[0], last=wanted[-1], got=len(got))
+
+    def save_checkpoint() -> None:
+        if cfg.checkpoint is None:
+            return
+        checkpoint.save(cfg.checkpoint, {"version": 1, "sensors": {
+            str(i): {"next_k": next_k[i], "filter": filters[i].state(), "skipped": skips[i].ranges,
+                     "skipped_total": skipped_total[i]} for i in cfg.ids}})
+
     with zenoh.open(zconf) as session:
         subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.input, "input")]
         for i in cfg.ids:
             key = topics.tampered(names[i]) if i in cfg.tampered else topics.reading(names[i])
             subs.append(inbox.subscribe(session, key, f"reading:{i}"))
-        pubs = {i: session.declare_publisher(topics.estimate(names[i]), congestion_control=zenoh.CongestionControl.BLOCK)
-                for i in cfg.ids}
+        cc = zenoh.CongestionControl.DROP if cfg.realtime else zenoh.CongestionControl.BLOCK
+        pubs = {i: session.declare_publisher(topics.estimate(names[i]), congestion_control=cc) for i in cfg.ids}
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "sensor", cfg.node_id))
         log_event(logger, "sensor.up", ids=",".join(map(str, cfg.ids)),
                   tampered=",".join(map(str, cfg.tampered)) or "-",
-                  dims=",".join(str(reduced[i].dim) for i in cfg.ids))
+                  dims=",".join(str(reduced[i].dim) for i in cfg.ids),
+                  resumed=",".join(f"{i}@{k}" for i, k in resumed_from.items()) or "-")
         announce_ready()
         while not shutdown.is_set():
-            pump(0.05)
+            pump(0.02)
             progress = True
             while progress and not shutdown.is_set():
                 progress = False
+                out: list[tuple[int, wire.Envelope]] = []
                 for i in cfg.ids:
                     k = next_k[i]
-                    if k not in inputs or k not in readings[i]:
+                    have_reading = k in readings[i]
+                    lost = not have_reading and reading_lost(i, k)
+                    if not have_reading and not lost:
                         continue
+                    if k not in inputs:
+                        if newest_input > k:
+                            fetch_inputs(session, k)
+                        if k not in inputs:
+                            continue
                     mode = book.wait_mode(k, session, topics, pump, shutdown.is_set)
                     prev = book.wait_mode(k - 1, session, topics, pump, shutdown.is_set) if k else None
                     if mode is None or (k and prev is None):
                         break
-                    est = filters[i].step(readings[i].pop(k), mode, prev, inputs[k])
-                    body = {"zeta": est.zeta, "gain": est.gain, "z": float(est.z), "y": float(est.y)}
-                    env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
-                    pubs[i].put(wire.encode(env, keys[i].mac))
+                    if have_reading:
+                        est = filters[i].step(readings[i].pop(k), mode, prev, inputs[k])
+                        body = {"zeta": est.zeta, "gain": est.gain, "z": float(est.z), "y": float(est.y),
+                                "updated": True}
+                    else:
+                        # Predict only (K = 0): fusion's ledger is told through updated/skipped below.
+                        zeta = filters[i].skip(mode, prev, inputs[k])
+                        skips[i].add(k)
+                        skipped_total[i] += 1
+                        body = {"zeta": zeta, "gain": np.zeros(reduced[i].dim), "z": 0.0, "y": 0.0,
+                                "updated": False}
+                        log_event(logger, "sensor.skip", level=logging.DEBUG, sensor=i, step=k)
+                    body["skipped"] = skips[i].report(k, SKIP_REPORT_HORIZON)
+                    out.append((i, wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)))
                     next_k[i] = k + 1
                     progress = True
+                if out:
+                    # Checkpoint first, then publish: a crash in between loses a message fusion never
+                    # saw (it assumes "updated", which the checkpoint says too), never a state it used.
+                    save_checkpoint()
+                    for i, env in out:
+                        pubs[i].put(wire.encode(env, keys[i].mac))
                 done = min(next_k.values())
-                for j in [j for j in inputs if j < done]:
+                for j in [j for j in inputs if j < done - 1]:
                     del inputs[j]
+                    input_seen.pop(j, None)
+                for i in cfg.ids:
+                    for j in [j for j in readings[i] if j < next_k[i]]:
+                        del readings[i][j]
         log_event(logger, "sensor.stopping", next_step=",".join(str(next_k[i]) for i in cfg.ids),
-                  rejected=receiver.rejects.as_dict())
+                  skipped=",".join(f"{i}:{skipped_total[i]}" for i in cfg.ids), rejected=receiver.rejects.as_dict())
         token.undeclare()
         for sub in subs:
             sub.undeclare()
@@ -194,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tampered", default="",
                    help="hosted indices whose transducer stream passes through the attacker (tampered/<name>)")
     p.add_argument("--lead", type=int, default=2, help="scheduler lead in epochs, for the replay window (default 2)")
+    p.add_argument("--realtime", action="store_true",
+                   help="publish estimates with congestion control DROP, so a frozen fusion never stalls the "
+                        "sensor (default BLOCK, as lockstep needs)")
+    p.add_argument("--skip-grace-ms", type=float, default=50.0,
+                   help="skip step k (predict only) when its reading is missing this long after the input of a "
+                        "later step arrived (default 50)")
+    p.add_argument("--checkpoint", help="checkpoint file: written (atomically) every step, resumed from at start")
     p.add_argument("--id", default=None, help="liveliness id (default sensors-<ids>)")
     add_common_args(p)
     return p
