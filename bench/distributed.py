@@ -126,9 +126,15 @@ class Cluster:
     """Processes of this benchmark: spawned in their own session, stopped by pid, SIGINT then SIGKILL."""
 
     work: Path
+    switch_interval_s: float | None = None  # diagnostic: sys.setswitchinterval in every service
     procs: list[Proc] = field(default_factory=list)
 
     def spawn(self, name: str, argv: Sequence[str]) -> Proc:
+        if self.switch_interval_s is not None and argv[0] == "-m" and argv[1].startswith("services."):
+            # Same service, same arguments, only the interpreter's GIL switch interval changed.
+            code = (f"import runpy, sys; sys.setswitchinterval({self.switch_interval_s!r}); "
+                    f"sys.argv = {[argv[1], *argv[2:]]!r}; runpy.run_module({argv[1]!r}, run_name='__main__')")
+            argv = ["-c", code]
         out, err = self.work / f"{name}.out", self.work / f"{name}.log"
         env = {**os.environ, **_BLAS_ENV, "PYTHONPATH": str(REPO_ROOT)}
         with open(out, "wb") as fo, open(err, "wb") as fe:
@@ -410,12 +416,14 @@ def lockstep_figures(res: RunResult, m: int, skip: int) -> dict[str, Any]:
     readings = obs.get("reading", {})
     ests = obs.get("estimate", {})
     ks = sorted(k for k in fused if k >= skip and k + 1 in readings and k in ests and k in readings)
-    split = {"publish_readings": [], "reading_to_last_estimate": [], "last_estimate_to_fused": [],
-             "fused_to_next_reading": [], "step": []}
+    split = {"publish_readings": [], "reading_to_first_estimate": [], "estimate_spread": [],
+             "reading_to_last_estimate": [], "last_estimate_to_fused": [], "fused_to_next_reading": [], "step": []}
     for k in ks:
         r0, r_last = min(readings[k]), max(readings[k])
         e_last, f = max(ests[k]), min(fused[k])
         split["publish_readings"].append(r_last - r0)
+        split["reading_to_first_estimate"].append(min(ests[k]) - r0)
+        split["estimate_spread"].append(e_last - min(ests[k]))
         split["reading_to_last_estimate"].append(e_last - r0)
         split["last_estimate_to_fused"].append(f - e_last)
         split["fused_to_next_reading"].append(min(readings[k + 1]) - f)
@@ -465,7 +473,8 @@ class Plan:
     floor_rounds: int
     lock_steps: int
     rt_steps: int | None          # 10 sensors at 100 Hz; None: skip real time
-    sweep_rates: tuple[float, ...]
+    sweep_rates: tuple[float, ...]       # tried upward if 100 Hz holds
+    sweep_down_rates: tuple[float, ...]  # tried downward if it does not
     sweep_s: float
     lock100_steps: int | None     # None: skip 100 sensors
     rt100_rates: tuple[float, ...]
@@ -475,11 +484,11 @@ class Plan:
 
 def plan_from(args: argparse.Namespace) -> Plan:
     if args.smoke:
-        return Plan(100, 50, None, (), 0, None, (), 0, args.deadline_frac)
+        return Plan(100, 50, None, (), (), 0, None, (), 0, args.deadline_frac)
     if args.quick:
-        return Plan(2000, 300, args.rt_steps or 1000, (200, 400, 800), 3.0, 40, (20, 10, 5, 2), 4.0,
+        return Plan(2000, 300, args.rt_steps or 1000, (200, 400, 800), (50, 25, 10), 3.0, 40, (20, 10, 5, 2), 4.0,
                     args.deadline_frac)
-    return Plan(2000, 1000, args.rt_steps or 10_000, (200, 400, 800), 5.0, 100, (20, 10, 5, 2), 8.0,
+    return Plan(2000, 1000, args.rt_steps or 10_000, (200, 400, 800), (50, 25, 10), 5.0, 100, (20, 10, 5, 2), 8.0,
                 args.deadline_frac)
 
 
@@ -502,12 +511,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    cluster = Cluster(work)
+    interval = args.switch_interval_ms / 1e3 if args.switch_interval_ms else None
+    cluster = Cluster(work, interval)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     result: dict[str, Any] = {"machine": {"cores": os.cpu_count(), "blas_threads": 1, "python": sys.version.split()[0],
                                           "zenoh": getattr(zenoh, "__version__", "?")},
                               "mode": "smoke" if args.smoke else "quick" if args.quick else "full",
-                              "deadline_frac": plan.deadline_frac}
+                              "deadline_frac": plan.deadline_frac, "router": endpoint,
+                              "switch_interval_ms": args.switch_interval_ms or None}
     try:
         router = cluster.spawn("router", ["-m", "services.router", "--listen", endpoint, "--deployment", "bench"])
         cluster.wait_ready([router])
@@ -535,13 +546,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 result["realtime10"] = realtime_run(cluster, session, endpoint, w10, "rt10-100", 100.0,
                                                     plan.rt_steps, 5, plan.deadline_frac)
                 sweep = []
-                for rate in plan.sweep_rates:
+                rates = plan.sweep_rates if result["realtime10"]["holds"] else plan.sweep_down_rates
+                for rate in rates:
                     steps = max(50, int(rate * plan.sweep_s))
                     fig = realtime_run(cluster, session, endpoint, w10, f"rt10-{rate:g}", rate, steps, 5,
                                        plan.deadline_frac)
                     sweep.append(fig)
-                    if not fig["holds"]:
-                        break
+                    if fig["holds"] != result["realtime10"]["holds"]:
+                        break  # upward: the first that fails; downward: the first that holds
                 result["sweep10"] = sweep
                 held = [f["rate_hz"] for f in [result["realtime10"], *sweep] if f["holds"]]
                 result["max_rate10_hz"] = max(held) if held else None
@@ -592,6 +604,8 @@ def print_table(r: dict[str, Any]) -> None:
     rows += [
         ("lockstep 10 sensors: steps/s", _f(lock["steps_per_s"], ".0f")),
         ("  step p50 [ms]", _f(sp["step"]["p50"], ".3f")),
+        ("  first -> last reading published p50 [ms]", _f(sp["publish_readings"]["p50"], ".3f")),
+        ("  reading -> first sensor estimate p50 [ms]", _f(sp["reading_to_first_estimate"]["p50"], ".3f")),
         ("  reading -> last sensor estimate p50 [ms]", _f(sp["reading_to_last_estimate"]["p50"], ".3f")),
         ("  last estimate -> fused p50 [ms]", _f(sp["last_estimate_to_fused"]["p50"], ".3f")),
         ("  fused -> next reading p50 [ms]", _f(sp["fused_to_next_reading"]["p50"], ".3f")),
@@ -642,6 +656,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--smoke", action="store_true", help="floor (100 round trips) and 50 lockstep steps only")
     p.add_argument("--rt-steps", type=int, default=0, help="steps of the 100 Hz run (default 10,000; quick 1,000)")
     p.add_argument("--deadline-frac", type=float, default=0.5, help="fusion deadline as a fraction of the period")
+    p.add_argument("--switch-interval-ms", type=float, default=0.0,
+                   help="diagnostic: run every service with sys.setswitchinterval(this) (Python's default: 5 ms)")
     p.add_argument("--out", default=str(REPO_ROOT / "runs" / "bench" / "distributed.json"))
     p.add_argument("--work", default=str(REPO_ROOT / "runs" / "bench" / "work"),
                    help="run folder for models, keys, logs and recordings (emptied first)")
