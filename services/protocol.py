@@ -445,7 +445,9 @@ def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, 
     if last < first:
         return out
     stream = "plant/history/input"
-    for reply in session.get(topics.input_history(first, last), timeout=timeout):
+    # Every reply has the query's key: without consolidation NONE, Zenoh would keep only the latest.
+    for reply in session.get(topics.input_history(first, last), timeout=timeout,
+                             consolidation=zenoh.ConsolidationMode.NONE):
         sample = reply.ok
         if sample is None:
             continue
