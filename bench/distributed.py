@@ -69,7 +69,7 @@ import zenoh  # noqa: E402
 from bench import zenoh_floor  # noqa: E402
 from mtd.defender import DefenderConfig  # noqa: E402
 from mtd.keys import load_root, schedule_secret  # noqa: E402
-from mtd.model import Model, load_model, paper_model, save_model  # noqa: E402
+from mtd.model import Model, paper_model, save_model  # noqa: E402
 from mtd.schedule import Schedule  # noqa: E402
 from mtd.sim import simulate  # noqa: E402
 from services.common import READY_MARKER, zenoh_config  # noqa: E402
