@@ -38,7 +38,8 @@ from typing import Any
 __all__ = [
     "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector",
     "run_timeline", "load_history", "check_no_honest_quarantine", "check_audit_exactly_once",
-    "check_modes_agree", "check_estimates_continue", "check_recovery", "figures", "FAULT_KINDS",
+    "check_modes_agree", "check_estimates_continue", "check_recovery", "check_quarantine_intact",
+    "check_clock_not_stalled", "check_schedule_events", "figures", "FAULT_KINDS",
 ]
 
 FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns")
@@ -374,6 +375,47 @@ def check_recovery(history: History, t_back: float, *, within_steps: int | None 
     return Check("full strength within one epoch", steps <= within,
                  f"all honest sensors used again {secs:.2f} s / {steps} steps after the fault ended "
                  f"(limit {within} steps)", {"recovery_s": round(secs, 3), "recovery_steps": steps})
+
+
+def check_quarantine_intact(history: History, t_back: float) -> Check:
+    """The first fused record after ``t_back`` (a restarted fusion) has the quarantine set of the last
+    record before the fault, and says it resumed."""
+    before = [r for r in history.fusion if r["t"] < t_back]
+    after = [r for r in history.fusion if r["t"] >= t_back]
+    if not before or not after:
+        return Check("quarantine set intact", False, "no records on both sides of the restart")
+    q0, q1 = set(before[-1]["quarantined"]), set(after[0]["quarantined"])
+    resumed = bool(after[0].get("resumed"))
+    gap = after[0]["k"] - before[-1]["k"] - 1
+    return Check("quarantine set intact", q0 <= q1 and resumed,
+                 f"before {sorted(q0)}, after resume {sorted(q1)}, resumed flag {resumed}, resumed at step "
+                 f"{after[0]['k']} ({gap} steps after the last one recorded before)", {"resume_gap_steps": gap})
+
+
+def check_clock_not_stalled(history: History, t_from: float, t_to: float, *, max_gap_s: float = 0.25) -> Check:
+    """The plant (the physical clock) kept stepping during [t_from, t_to]: no gap over ``max_gap_s``."""
+    times = sorted(r["t"] for r in history.plant if t_from <= r["t"] <= t_to)
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    worst = max(gaps) if gaps else t_to - t_from
+    return Check("plant not stalled", worst <= max_gap_s and len(times) > 1,
+                 f"longest gap between plant steps {worst * 1000:.0f} ms during the fault ({len(times)} steps)",
+                 {"plant_longest_gap_s": round(worst, 3)})
+
+
+def check_schedule_events(history: History, *, expect_exhausted: bool) -> Check:
+    """Commands ran out (the plant raised ``schedule_exhausted`` and later ``schedule_restored``) exactly
+    when expected."""
+    ex = [e for e in history.plant_events if e["event"] == "schedule_exhausted"]
+    re_ = [e for e in history.plant_events if e["event"] == "schedule_restored"]
+    stall = sum(e.get("waited_s", 0.0) for e in re_)
+    if expect_exhausted:
+        ok = bool(ex) and len(re_) >= len(ex)
+        detail = f"{len(ex)} schedule_exhausted, {len(re_)} schedule_restored events; clock halted {stall:.2f} s"
+    else:
+        ok = not ex
+        detail = f"no switching command ran out ({len(ex)} schedule_exhausted events)"
+    return Check("schedule exhaustion " + ("raised" if expect_exhausted else "never happens"), ok, detail,
+                 {"schedule_stall_s": round(stall, 3)})
 
 
 def figures(history: History, t_from: float | None = None) -> dict[str, Any]:

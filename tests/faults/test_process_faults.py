@@ -36,3 +36,104 @@ def test_sensor_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_re
     checks = _common(h) + [F.check_estimates_continue(h, f["injected"], back),
                            F.check_recovery(h, back)]
     report(fault_results, fault.label, checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+@pytest.mark.parametrize("seconds", [0.5, 3.0], ids=["shorter_than_lease", "longer_than_lease"])
+def test_sensor_frozen(seconds, tmp_path, router_endpoint, reaper, fault_results):
+    """SIGSTOP the victim sensor for less and for more than the 1 s lease, then SIGCONT: no honest
+    quarantine, the estimate goes on, the victim is fused again within one epoch."""
+    sc = Scenario(f"sensor_stop_{seconds:g}s", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("stop", "victim", at_s=0.5, duration_s=seconds)
+    sc.run([fault], {"stop": sc.injector()}, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    checks = _common(h) + [F.check_estimates_continue(h, f["injected"], f["healed_done"]),
+                           F.check_recovery(h, f["healed_done"])]
+    report(fault_results, fault.label, checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+def test_fusion_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
+    """SIGKILL fusion for 2 s and start it again: it resumes from its checkpoint with the quarantine set
+    intact, every alarm and quarantine is in the audit log exactly once, full strength within an epoch."""
+    sc = Scenario("fusion_kill", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("kill", "fusion", at_s=0.5, duration_s=2.0)
+    sc.run([fault], {"kill": sc.injector()}, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    back = ready_time(h, "fusion", f["healed"]) or f["healed_done"]
+    checks = _common(h) + [F.check_quarantine_intact(h, f["healed"]), F.check_recovery(h, back)]
+    report(fault_results, fault.label, checks, F.figures(h))
+    assert "fusion.resumed" in sc.logs("fusion")
+
+
+@pytest.mark.time_limit(150)
+def test_scheduler_killed_longer_than_its_lead(tmp_path, router_endpoint, reaper, fault_results):
+    """With no standby, the scheduler down for 7 s (its lead is 2 epochs = 3 s): the commands run out,
+    the plant halts and raises schedule_exhausted, then schedule_restored once the scheduler is back;
+    no node ever uses another mode than the plant, and the run goes on at full strength."""
+    sc = Scenario("scheduler_kill_no_standby", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("kill", "scheduler", at_s=0.5, duration_s=7.0)
+    sc.run([fault], {"kill": sc.injector()}, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    back = ready_time(h, "scheduler", f["healed"]) or f["healed_done"]
+    checks = _common(h) + [F.check_schedule_events(h, expect_exhausted=True), F.check_recovery(h, back)]
+    report(fault_results, fault.label + " no standby", checks, F.figures(h))
+
+
+@pytest.mark.time_limit(150)
+def test_scheduler_killed_with_a_standby(tmp_path, router_endpoint, reaper, fault_results):
+    """With a standby scheduler, killing the primary for 7 s changes nothing: commands never run out,
+    the clock never halts, modes agree everywhere."""
+    sc = Scenario("scheduler_kill_standby", tmp_path / "run", router_endpoint, reaper)
+    sc.up([*("router", "scheduler", "scheduler_b", "fusion", "victim", "honest", "attacked", "attacker", "plant")])
+    sc.wait_identified()
+    fault = F.Fault("kill", "scheduler", at_s=0.5, duration_s=7.0)
+    sc.run([fault], {"kill": sc.injector()}, settle_s=2.0)
+    h = sc.finish()
+    f = h.faults[0]
+    checks = _common(h) + [F.check_schedule_events(h, expect_exhausted=False),
+                           F.check_clock_not_stalled(h, f["injected"], f["healed_done"]),
+                           F.check_estimates_continue(h, f["injected"], f["healed_done"])]
+    report(fault_results, fault.label + " with standby", checks, F.figures(h))
+
+
+@pytest.mark.time_limit(150)
+def test_router_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
+    """SIGKILL the router for 2 s and start it again: every service reconnects by itself, the run goes on
+    (sensors skip what they missed, fusion fetches the inputs it missed), full strength within an epoch."""
+    sc = Scenario("router_kill", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("kill", "router", at_s=0.5, duration_s=2.0)
+    sc.run([fault], {"kill": sc.injector()}, settle_s=5.0)
+    h = sc.finish()
+    f = h.faults[0]
+    back = ready_time(h, "router", f["healed"]) or f["healed_done"]
+    checks = _common(h) + [F.check_recovery(h, back)]
+    report(fault_results, fault.label, checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+def test_slow_fusion_consumer(tmp_path, router_endpoint, reaper, fault_results):
+    """SIGSTOP fusion for 3 s (a consumer that stops reading): the plant's clock and the sensors are not
+    stalled (everything to fusion is DROP in real time); after SIGCONT fusion is at full strength within
+    an epoch and nothing is misjudged."""
+    sc = Scenario("fusion_stop", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("stop", "fusion", at_s=0.5, duration_s=3.0)
+    sc.run([fault], {"stop": sc.injector()}, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    checks = _common(h) + [F.check_clock_not_stalled(h, f["injected"], f["healed_done"]),
+                           F.check_recovery(h, f["healed_done"])]
+    report(fault_results, fault.label + " (slow consumer)", checks, F.figures(h))
