@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo paper test faults bench clean
+.PHONY: setup demo paper test faults toxiproxy bench clean
 
 setup: $(STAMP)
 
@@ -25,6 +25,15 @@ paper: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Fault-injection suite only (tests/faults): prints the results table, writes runs/faults/results.json.
+# Toxiproxy is built first when Go can build it; otherwise the link-fault tests skip and say why.
+faults: $(STAMP)
+	-@sh tools/install_toxiproxy.sh
+	$(BIN)/python -m pytest -q tests/faults
+
+toxiproxy:
+	sh tools/install_toxiproxy.sh
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
