@@ -53,6 +53,9 @@ class Recording:
     degraded: np.ndarray
     events: list = field(default_factory=list)
     attacked: tuple[int, ...] = ()
+    y: np.ndarray | None = None         # (T, m) readings the sensors saw (after the attack)
+    d: np.ndarray | None = None         # (T, m) what the attacker changed (tampered - true reading)
+    u: np.ndarray | None = None         # (T, p) input applied at each step (zeros without feedback)
 
     @property
     def err_fused(self) -> np.ndarray:
@@ -111,7 +114,8 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
                     tr_fused=np.zeros(T), tr_kf=np.zeros(T), z=np.zeros((T, m)), stats=np.zeros((T, m)),
                     thresholds=np.zeros((T, m)), alarms=np.zeros((T, m), bool), central_stat=np.zeros(T),
                     central_threshold=np.zeros(T), central_alarm=np.zeros(T, bool),
-                    quarantined=np.zeros((T, m), bool), degraded=np.zeros(T, bool), attacked=attacked)
+                    quarantined=np.zeros((T, m), bool), degraded=np.zeros(T, bool), attacked=attacked,
+                    y=np.zeros((T, m)), d=np.zeros((T, m)), u=np.zeros((T, max(model.p, 0))))
     u_prev = None
     for k in range(T):
         mode = int(modes[k])
@@ -119,8 +123,11 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
         y = plant.read(mode)
         rec.x[k] = plant.x
         if attacker is not None:
+            true_y = y
             y = y.copy()
             y[list(attacked)] = attacker.tamper(k, y[list(attacked)])
+            rec.d[k] = y - true_y
+        rec.y[k] = y
         estimates = {}
         for s, f in enumerate(sensors):
             est = f.step(y[s], mode, prev, u_prev)
@@ -136,5 +143,7 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
         rec.degraded[k] = res.degraded
         rec.events.extend(res.events)
         plant.advance(mode, res.u)
+        if res.u is not None:
+            rec.u[k] = res.u
         u_prev = res.u
     return rec

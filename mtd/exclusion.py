@@ -1,0 +1,227 @@
+"""Identification by exclusion: cross-sensor consistency tests over candidate attacked sets.
+
+(Beyond the paper; DESIGN section 2, issue 5.) For every candidate attacked set K' with |K'| <= q, a
+time-varying Kalman filter runs on the retained sensors S \\ K'. K' is *accepted* at step k when the
+retained filter's whitened innovations pass windowed chi-square tests over several windows (default
+1, 3, 10 and 30 steps, the false-alarm budget alpha split evenly among them). Rule: sensor s is
+identified when every accepted K' that contains the already identified sensors also contains s; if
+nothing is accepted, nothing is identified.
+
+**False-flag bound.** If the true attacked set K (|K| <= q) is accepted, every accepted explanation
+used by the rule may or may not contain an honest sensor, but K itself does not, so the intersection
+contains no honest sensor. Hence an honest sensor can be flagged at step k only if K's own test
+rejects, whose probability (union bound over the windows) is at most alpha under any attack: the
+retained sensors of K are honest, so their innovations are white with the covariance the filter
+computes, whatever the attacker does. The bound is per step and system-wide (all honest sensors
+together); over T steps it is at most T * alpha.
+
+**Why the moving target matters.** The complement explanation (the honest sensors are the attacked
+ones) is consistent with the data as long as the attacked sensors' readings are consistent with the
+true dynamics on their own; a guessing attacker is not (its bias follows the wrong mode), so the
+retained filter of the complement sees a bias and rejects. Against the oracle the complement stays
+consistent and nothing is identified by exclusion (the honest and attacked groups each explain the
+data).
+
+**What it cannot see.** A retained set need not observe the whole state: its filter runs on the
+projection onto the subspace it observes (V V^T A V V^T is exact there because the unobservable
+subspace is A-invariant), so the unobserved part neither enters the innovations nor grows in the
+numbers.
+
+**Cost.** All candidate filters are stacked and advanced with batched numpy. Their covariances and
+gains depend only on the modes (never on data): one covariance recursion serves every scenario fed in
+the same batch, and a service that knows the schedule ``lead`` epochs ahead can run it off the
+critical path (:meth:`ExclusionBank.advance_covariance` then :meth:`ExclusionBank.update_means`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+from math import comb
+
+import numpy as np
+
+from .detect import chi2_threshold
+from .model import Model
+from .observability import subspaces
+
+
+@dataclass(frozen=True)
+class ExclusionConfig:
+    q: int = 5                                  # bound on the number of compromised sensors
+    windows: tuple[int, ...] = (1, 3, 10, 30)
+    alpha: float = 1e-6                         # per-step false-rejection budget of one candidate's test
+
+    def __post_init__(self) -> None:
+        if self.q < 0:
+            raise ValueError(f"q must be >= 0, found {self.q}")
+        if not self.windows or min(self.windows) < 1:
+            raise ValueError("windows must be positive integers")
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha must be a probability in (0, 1), found {self.alpha}")
+
+
+def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
+    """All K' subset of {0..m-1} with |K'| <= q, smallest first (the empty set is index 0)."""
+    return [c for size in range(min(q, m) + 1) for c in combinations(range(m), size)]
+
+
+def count_candidates(m: int, q: int) -> int:
+    return sum(comb(m, k) for k in range(min(q, m) + 1))
+
+
+class ExclusionBank:
+    """All candidate retained-set filters, stacked; a batch dimension B runs several data streams
+    (scenarios sharing the mode sequence) through one covariance recursion.
+
+    Parameters
+    ----------
+    model : Model
+    config : ExclusionConfig
+    candidates : list of tuples, optional
+        The candidate attacked sets (default: all with |K'| <= q). The false-flag bound needs the true
+        attacked set among them.
+    batch : int
+        Number of data streams B.
+    """
+
+    def __init__(self, model: Model, config: ExclusionConfig = ExclusionConfig(),
+                 candidates: list[tuple[int, ...]] | None = None, batch: int = 1):
+        self.model, self.config, self.batch = model, config, batch
+        m, n, l = model.m, model.n, model.n_modes
+        self.candidates = candidates if candidates is not None else candidate_sets(m, config.q)
+        N = len(self.candidates)
+        self.member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
+        for c, K in enumerate(self.candidates):
+            self.member[c, list(K)] = True
+        retained = ~self.member
+        self._retained = retained.astype(float)
+        subs = subspaces(model.A, model.C)
+        Pi = np.zeros((N, n, n))
+        for c in range(N):
+            blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
+            if blocks:
+                U, sv, _ = np.linalg.svd(np.hstack(blocks), full_matrices=False)
+                V = U[:, sv > 1e-9 * sv[0]]
+                Pi[c] = V @ V.T
+        # Projected model of each candidate: A_c = Pi A Pi, Q_c = Pi Q Pi, P0_c = Pi P0 Pi, B_c = Pi B.
+        self.A = np.ascontiguousarray(np.einsum("cij,ljk,ckm->lcim", Pi, model.A, Pi))
+        self.At = np.ascontiguousarray(self.A.transpose(0, 1, 3, 2))
+        self.Q = Pi @ model.Q @ Pi
+        self.P0 = Pi @ model.P0 @ Pi
+        self.x0 = Pi @ model.x0
+        self.B = None if model.B is None else np.einsum("cij,ljp->lcip", Pi, model.B)
+        # Retained rows of C; excluded rows are zero with unit, uncorrelated noise, so their
+        # innovation is exactly 0 and adds nothing to the statistic (dof counts retained rows only).
+        self.C = np.where(retained[None, :, :, None], model.C[:, None, :, :], 0.0)
+        self.Ct = np.ascontiguousarray(self.C.transpose(0, 1, 3, 2))
+        keep = retained[:, :, None] & retained[:, None, :]
+        self.R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
+        self.dof = retained.sum(axis=1)                          # (N,)
+        self.eye = np.eye(n)
+        W = max(config.windows)
+        self._sq = np.zeros((W, batch, N))
+        self._count = 0
+        self._pos = 0
+        a_w = config.alpha / len(config.windows)
+        self._gamma = {w: np.array([[chi2_threshold(a_w, int(d) * j) if d > 0 else np.inf for d in self.dof]
+                                    for j in range(1, w + 1)]) for w in config.windows}
+        self.P: np.ndarray | None = None
+        self.x: np.ndarray | None = None
+        self._K: np.ndarray | None = None
+        self._Sinv: np.ndarray | None = None
+        self._Cm: np.ndarray | None = None
+        self.identified = np.zeros((batch, m), dtype=bool)
+
+    @property
+    def n_candidates(self) -> int:
+        return len(self.candidates)
+
+    # --- covariance part: data independent ---------------------------------------------------
+    def advance_covariance(self, mode: int, prev_mode: int | None) -> None:
+        """P^- = A_c P A_c^T + Q_c, gain and whitening for step k (the same for every stream)."""
+        if self.P is None:
+            P_pred = self.P0
+        else:
+            A = self.A[prev_mode]
+            P_pred = A @ self.P @ self.At[prev_mode] + self.Q
+        C = self.C[mode]
+        # S = C P^- C^T + R ; K = P^- C^T S^-1 ; statistic r^T S^-1 r
+        PCt = P_pred @ self.Ct[mode]
+        S = C @ PCt + self.R
+        S = 0.5 * (S + S.transpose(0, 2, 1))
+        # Only r^T S^-1 r enters the tests, so S^-1 replaces a square root (one batched inverse).
+        Sinv = np.linalg.inv(S)
+        Sinv = 0.5 * (Sinv + Sinv.transpose(0, 2, 1))
+        K = PCt @ Sinv
+        # P = P^- - K S K^T = P^- - K (P^- C^T)^T (optimal gain; symmetrized; a test checks it against
+        # the Joseph-form centralized filter on the same retained sensors)
+        P = P_pred - K @ PCt.transpose(0, 2, 1)
+        self.P = 0.5 * (P + P.transpose(0, 2, 1))
+        self._K, self._Sinv, self._Cm = K, Sinv, C
+        self._mode, self._prev = mode, prev_mode
+
+    # --- mean part: per stream ---------------------------------------------------------------
+    def update_means(self, y: np.ndarray, u_prev: np.ndarray | None = None,
+                     prior_weight: np.ndarray | None = None) -> np.ndarray:
+        """Advance every stream's estimates with the readings y (B, m); returns accepted (B, N).
+
+        ``u_prev`` (B, p) is the input applied at k-1 (None: none). ``prior_weight`` (B,) scales the
+        prior mean x0 (0 runs a stream from a zero prior, e.g. the attack signal alone).
+        Estimates are kept as (N, n, B) so every operation is one batched matrix product.
+        """
+        B = self.batch
+        if self.x is None:
+            w = np.ones(B) if prior_weight is None else np.asarray(prior_weight, float)
+            x_pred = self.x0[:, :, None] * w[None, None, :]
+        else:
+            x_pred = self.A[self._prev] @ self.x
+            if u_prev is not None and self.B is not None:
+                x_pred = x_pred + self.B[self._prev] @ np.asarray(u_prev, float).T[None]
+        # Excluded sensors' readings are not used: their innovation is set to 0 (C row 0, unit noise).
+        r = (np.asarray(y, float).T[None] - self._Cm @ x_pred) * self._retained[:, :, None]
+        # ||z||^2 = r^T S^-1 r, chi-square with |retained| degrees of freedom under H0
+        sq = (r * (self._Sinv @ r)).sum(axis=1).T                       # (B, N)
+        self.x = x_pred + self._K @ r
+        self.last_sq = sq
+        return self._windows(sq)
+
+    def _windows(self, sq: np.ndarray) -> np.ndarray:
+        W = self._sq.shape[0]
+        self._sq[self._pos] = sq
+        self._pos = (self._pos + 1) % W
+        self._count = min(self._count + 1, W)
+        accepted = np.ones(sq.shape, dtype=bool)
+        self.last_stats = {}
+        for w in self.config.windows:
+            j = min(w, self._count)
+            idx = [(self._pos - 1 - i) % W for i in range(j)]
+            stat = self._sq[idx].sum(axis=0)
+            self.last_stats[w] = stat
+            accepted &= stat <= self._gamma[w][j - 1][None, :]
+        return accepted
+
+    def identify(self, accepted: np.ndarray) -> np.ndarray:
+        """Apply the rule; returns the newly identified sensors (B, m) and updates ``identified``."""
+        I = self.identified
+        # K' contains the identified sensors: member | ~I over all sensors
+        sup = np.all(self.member[None, :, :] | ~I[:, None, :], axis=2)          # (B, N)
+        A = accepted & sup
+        inter = np.all(np.where(A[:, :, None], self.member[None], True), axis=1)  # (B, m)
+        new = inter & ~I & A.any(axis=1)[:, None]
+        self.identified = I | new
+        return new
+
+    def step(self, mode: int, prev_mode: int | None, y: np.ndarray, u_prev: np.ndarray | None = None,
+             prior_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One step: returns (accepted (B, N), newly identified (B, m))."""
+        self.advance_covariance(mode, prev_mode)
+        accepted = self.update_means(y, u_prev, prior_weight)
+        return accepted, self.identify(accepted)
+
+    def describe(self) -> str:
+        c = self.config
+        return (f"identification by exclusion: {self.n_candidates} candidate sets |K'| <= {c.q}; each accepted "
+                f"while its retained filter's sum of ||z||^2 over windows {list(c.windows)} stays below "
+                f"chi2.isf(alpha/{len(c.windows)}, dof) with alpha = {c.alpha:.3g}; per-step system-wide "
+                f"false-flag probability <= {c.alpha:.3g}")

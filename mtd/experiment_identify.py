@@ -1,0 +1,206 @@
+"""Identification-time experiment: the paper's per-sensor chi-square vs identification by exclusion.
+
+Every method sees the same runs: run r has its own secret schedule, plant noise and attacker
+randomness (``SeedSequence`` as in :mod:`mtd.experiment`), shared by all scenarios of the run. The
+scenarios are: normal operation (honest flags), the guessing attacker on the C2 sensors from k = 0
+at each kappa, the guessing attacker starting mid-epoch (k = 10, kappa 2) and the oracle (kappa 2).
+
+Methods:
+
+* ``paper``: per-sensor windowed chi-square (window 5, alpha 6.9e-8) with quarantine, as in
+  :func:`mtd.sim.simulate`;
+* ``exclusion``: :class:`mtd.exclusion.ExclusionBank` on the same readings;
+* ``combined``: a sensor counts as identified at the first of the two.
+
+Yardstick: for each run, the first step by which a test that knew the attack signal exactly could
+reject every competing explanation (every candidate K' not containing all attacked sensors) at the
+same false-alarm probability: the accumulated bias energy sum_k ||Delta z_k||^2 of each competitor's
+retained filter (computed by running the bank on the attack signal alone, from a zero prior) must
+reach (Phi^-1(1 - alpha))^2 = chi2.isf(2 alpha, 1), the level at which a one-dimensional matched test
+detects with probability 1/2.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from scipy.stats import chi2
+
+from .exclusion import ExclusionBank, ExclusionConfig
+from .experiment import _pctl, _worker_init, run_secret
+from .model import Model
+from .schedule import Schedule
+from .sim import AttackSpec, simulate
+
+
+@dataclass(frozen=True)
+class IdentifySettings:
+    runs: int = 100
+    horizon: int = 240
+    kappas: tuple[float, ...] = (1.0, 2.0, 5.0)
+    seed: int = 0
+    attacked: tuple[int, ...] = (5, 6, 7, 8, 9)
+    q: int = 5
+    alpha: float = 1e-6
+    windows: tuple[int, ...] = (1, 3, 10, 30)
+    workers: int = 2
+
+
+def scenarios(st: IdentifySettings) -> list[tuple[str, str, float, int]]:
+    """(name, policy, kappa, start) of every scenario."""
+    out = [("normal", "none", 0.0, 0)]
+    out += [(f"guess_k{k:g}", "guess", k, 0) for k in st.kappas]
+    out += [("guess_mid_k2", "guess", 2.0, 10), ("oracle_k2", "oracle", 2.0, 0)]
+    return out
+
+
+def _first(mask: np.ndarray) -> int | None:
+    hit = np.flatnonzero(mask)
+    return int(hit[0]) if hit.size else None
+
+
+def _one_run(args) -> dict[str, Any]:
+    model, st, run = args
+    sched = Schedule(run_secret(st.seed, run), model.n_modes, model.epoch_length, model.n)
+    modes = sched.modes(st.horizon)
+    plant_seed = int(np.random.SeedSequence([st.seed, run]).generate_state(1)[0])
+    scen = scenarios(st)
+    recs = []
+    for name, policy, kappa, start in scen:
+        attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start)
+        recs.append(simulate(model, modes, seed=plant_seed, attack=attack))
+    S = len(scen)
+    attacked_idx = [i for i, s in enumerate(scen) if s[1] != "none"]
+    # Streams: the data of every scenario, then the attack signal alone for each attacked scenario.
+    B = S + len(attacked_idx)
+    cfg = ExclusionConfig(q=st.q, windows=st.windows, alpha=st.alpha)
+    bank = ExclusionBank(model, cfg, batch=B)
+    prior = np.concatenate([np.ones(S), np.zeros(len(attacked_idx))])
+    competitor = ~np.all(bank.member[:, list(st.attacked)], axis=1)          # K' not containing all of K
+    energy = np.zeros((len(attacked_idx), bank.n_candidates))
+    reached = np.full((len(attacked_idx), bank.n_candidates), -1)
+    gamma_star = float(chi2.isf(2 * st.alpha, 1))
+    T, m = st.horizon, model.m
+    ident_time = np.full((B, m), -1)
+    empty_rejected = np.full(B, -1)
+    t_cov = t_mean = 0.0
+    p = model.p
+    for k in range(T):
+        y = np.concatenate([np.stack([r.y[k] for r in recs]), np.stack([recs[i].d[k] for i in attacked_idx])])
+        u = None
+        if k:
+            u = np.concatenate([np.stack([r.u[k - 1] for r in recs]), np.zeros((len(attacked_idx), p))])
+        t0 = time.perf_counter()
+        bank.advance_covariance(int(modes[k]), int(modes[k - 1]) if k else None)
+        t1 = time.perf_counter()
+        acc = bank.update_means(y, u, prior)
+        new = bank.identify(acc)
+        t2 = time.perf_counter()
+        t_cov += t1 - t0
+        t_mean += t2 - t1
+        ident_time[new] = k
+        empty_rejected[(empty_rejected < 0) & ~acc[:, 0]] = k
+        e = bank.last_sq[S:]
+        energy += e
+        reached[(reached < 0) & (energy >= gamma_star)] = k
+    out: dict[str, Any] = {"run": run, "cost_cov_s": t_cov / T, "cost_mean_s_per_stream": t_mean / T / B,
+                           "n_candidates": bank.n_candidates, "scenarios": {}}
+    honest = [s for s in range(m) if s not in st.attacked]
+    for i, (name, policy, kappa, start) in enumerate(scen):
+        rec = recs[i]
+        q_time = np.array([_first(rec.quarantined[:, s]) if rec.quarantined[:, s].any() else -1 for s in range(m)])
+        ex_time = ident_time[i]
+        both = np.where((q_time >= 0) & (ex_time >= 0), np.minimum(q_time, ex_time), np.maximum(q_time, ex_time))
+        res: dict[str, Any] = {}
+        for meth, times, det in (("paper", q_time, rec.first_alarm()),
+                                 ("exclusion", ex_time, None if empty_rejected[i] < 0 else int(empty_rejected[i])),
+                                 ("combined", both, None)):
+            att = times[list(st.attacked)]
+            ident = int(att.max() - start) if policy != "none" and np.all(att >= 0) else None
+            if meth == "combined":
+                d1, d2 = rec.first_alarm(), empty_rejected[i]
+                cands = [v for v in (d1, None if d2 < 0 else int(d2)) if v is not None]
+                det = min(cands) if cands else None
+            res[meth] = {"identify": ident, "detect": None if det is None else int(det) - start,
+                         "honest_flags": [int(s) for s in honest if times[s] >= 0]}
+        if policy != "none":
+            j = attacked_idx.index(i)
+            comp = reached[j][competitor]
+            res["yardstick"] = int(comp.max() - start) if np.all(comp >= 0) else None
+        out["scenarios"][name] = res
+    return out
+
+
+def run_identify(model: Model, st: IdentifySettings,
+                 progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
+    jobs = [(model, st, r) for r in range(st.runs)]
+    t0 = time.perf_counter()
+    results = []
+    if st.workers > 1:
+        with mp.get_context("spawn").Pool(st.workers, initializer=_worker_init) as pool:
+            for res in pool.imap_unordered(_one_run, jobs):
+                results.append(res)
+                if progress:
+                    progress(len(results), len(jobs), time.perf_counter() - t0)
+    else:
+        for job in jobs:
+            results.append(_one_run(job))
+            if progress:
+                progress(len(results), len(jobs), time.perf_counter() - t0)
+    results.sort(key=lambda r: r["run"])
+    summary: dict[str, Any] = {
+        "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,
+                     "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
+                     "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
+        "cost": {"covariance_ms_per_step": 1e3 * float(np.median([r["cost_cov_s"] for r in results])),
+                 "means_and_rule_ms_per_step_per_stream":
+                     1e3 * float(np.median([r["cost_mean_s_per_stream"] for r in results]))},
+        "scenarios": {},
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    for name, policy, kappa, start in scenarios(st):
+        per = {}
+        for meth in ("paper", "exclusion", "combined"):
+            rs = [r["scenarios"][name][meth] for r in results]
+            entry = {"honest_flags": int(sum(len(x["honest_flags"]) for x in rs)),
+                     "runs_with_honest_flag": int(sum(1 for x in rs if x["honest_flags"]))}
+            if policy != "none":
+                entry["identify_steps"] = _pctl([x["identify"] for x in rs], st.horizon)
+                entry["detect_steps"] = _pctl([x["detect"] for x in rs], st.horizon)
+            per[meth] = entry
+        if policy != "none":
+            per["yardstick"] = _pctl([r["scenarios"][name]["yardstick"] for r in results], st.horizon)
+        summary["scenarios"][name] = {"policy": policy, "kappa": kappa, "start": start, **per}
+    summary["_distributions"] = {name: {meth: [r["scenarios"][name][meth]["identify"] for r in results]
+                                        for meth in ("paper", "exclusion", "combined")}
+                                 | {"yardstick": [r["scenarios"][name].get("yardstick") for r in results]}
+                                 for name, policy, _, _ in scenarios(st) if policy != "none"}
+    return summary
+
+
+def identify_figure(summary: dict[str, Any], path) -> None:
+    from .plots import _plt, finish
+
+    plt = _plt()
+    dists = summary["_distributions"]
+    names = [n for n in dists if n.startswith("guess")]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6), sharey=True, squeeze=False)
+    for ax, name in zip(axes[0], names):
+        for meth, color in (("paper", "C0"), ("exclusion", "C1"), ("combined", "C2"), ("yardstick", "k")):
+            vals = [v for v in dists[name][meth] if v is not None]
+            total = len(dists[name][meth])
+            if vals:
+                v = np.sort(vals)
+                ax.step(v, np.arange(1, v.size + 1) / total, where="post", color=color,
+                        ls="--" if meth == "yardstick" else "-", label=meth)
+        ax.set_title(name, fontsize=9)
+        ax.set_xscale("symlog", linthresh=10)
+        ax.set_xlabel("steps after attack start")
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("fraction of runs identified")
+    finish(fig, axes[0][-1], path, xlabel="steps after attack start", ylabel="",
+           title=axes[0][-1].get_title(), legend=True)
