@@ -121,6 +121,45 @@ def cmd_experiment_paper(args) -> int:
     return 0
 
 
+def cmd_experiment_identify(args) -> int:
+    from .experiment import print_progress
+    from .experiment_identify import IdentifySettings, identify_figure, run_identify
+    from .model import load_model, paper_model
+
+    model = load_model(args.model) if args.model else paper_model(args.model_seed)
+    st = IdentifySettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
+                          q=args.q, alpha=args.alpha, workers=args.workers)
+    out = Path(args.out)
+    print(f"identification experiment: {st.runs} runs, kappa {list(st.kappas)} + mid-epoch + oracle + normal; "
+          f"exclusion with q={st.q}, alpha={st.alpha:g} (per-step false-flag bound), windows {list(st.windows)}",
+          file=sys.stderr)
+    summary = run_identify(model, st, progress=print_progress)
+    out.mkdir(parents=True, exist_ok=True)
+    identify_figure(summary, out / "identify_times.png")
+    _write_json(out / "summary.json", summary)
+    fmt = lambda d: "-" if d is None else f"{d:g}"
+    print(f"{'scenario':14s} {'method':10s} {'detect med/p90':>15s} {'identify med/p90':>17s} {'<=10':>6s} "
+          f"{'never':>6s} {'honest':>7s}")
+    for name, sc in summary["scenarios"].items():
+        for meth in ("paper", "exclusion", "combined"):
+            e = sc[meth]
+            if "identify_steps" in e:
+                i, d = e["identify_steps"], e["detect_steps"]
+                print(f"{name:14s} {meth:10s} {fmt(d.get('median')):>7s}/{fmt(d.get('p90')):<7s} "
+                      f"{fmt(i.get('median')):>8s}/{fmt(i.get('p90')):<8s} {i.get('within_10', 0):6.2f} "
+                      f"{i['never']:6d} {e['honest_flags']:7d}")
+            else:
+                print(f"{name:14s} {meth:10s} {'':15s} {'':17s} {'':6s} {'':6s} {e['honest_flags']:7d}")
+        if "yardstick" in sc:
+            y = sc["yardstick"]
+            print(f"{name:14s} {'yardstick':10s} {'':15s} {fmt(y.get('median')):>8s}/{fmt(y.get('p90')):<8s}")
+    c = summary["cost"]
+    print(f"cost per step: candidate covariances {c['covariance_ms_per_step']:.2f} ms (data independent, shared by "
+          f"all streams), means + tests + rule {c['means_and_rule_ms_per_step_per_stream']:.3f} ms per stream; "
+          f"{summary['elapsed_s']:.0f}s; wrote {out / 'summary.json'}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from bench.core import main as bench_main
 
@@ -189,6 +228,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     e.add_argument("--out", required=True, help="output folder for summary.json and figures")
     e.set_defaults(func=cmd_experiment_paper)
+
+    e = ex.add_parser("identify", help="identification time: per-sensor chi-square vs exclusion, with a yardstick")
+    e.add_argument("--runs", type=int, default=100, help="Monte Carlo runs (default 100)")
+    e.add_argument("--horizon", type=int, default=240)
+    e.add_argument("--kappa", type=float, nargs="+", default=[1.0, 2.0, 5.0], help="attack scales (default 1 2 5)")
+    e.add_argument("--q", type=int, default=5, help="bound on the number of compromised sensors (default 5)")
+    e.add_argument("--alpha", type=float, default=1e-6,
+                   help="per-step false-rejection budget of a candidate's test = system-wide false-flag bound")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--model")
+    e.add_argument("--model-seed", type=int, default=0)
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--out", required=True)
+    e.set_defaults(func=cmd_experiment_identify)
 
     b = sub.add_parser("bench", help="per-step cost of the centralized filter and the defender pipeline")
     b.add_argument("--steps", type=int, default=300)
