@@ -15,6 +15,7 @@ import numpy as np
 
 from .control import lqr_gains
 from .detect import CentralDetector, SensorDetectors
+from .exclusion import ExclusionBank, ExclusionConfig
 from .filters import CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
 from .fusion import EPS_REL, FusedEstimate, Quarantine, QuarantineEvent, fuse_gls, lost_subspace
 from .model import Model
@@ -32,6 +33,8 @@ class DefenderConfig:
     readmit_after: int | None = None
     eps_rel: float = EPS_REL
     feedback: bool = False
+    #: identification by exclusion beside the per-sensor detectors (None: off)
+    exclusion: ExclusionConfig | None = None
 
     def __post_init__(self) -> None:
         for name in ("alpha", "central_alpha"):
@@ -77,6 +80,7 @@ class Defender:
         self.central_detector = CentralDetector(config.central_window, config.central_alpha)
         self.quarantine = Quarantine(model.m, strikes=config.strikes, readmit_after=config.readmit_after)
         self.L = lqr_gains(model) if config.feedback else None
+        self.exclusion = ExclusionBank(model, config.exclusion) if config.exclusion is not None else None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
 
@@ -111,6 +115,8 @@ class Defender:
             z[s] = zs
         alarms, stats, thr = self.detectors.update(np.nan_to_num(z), received)
         events = self.quarantine.update(k, alarms, stats, thr, received)
+        if self.exclusion is not None:
+            events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received)
         P = self.ledger.step(mode, prev_mode, updated)
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
@@ -139,6 +145,21 @@ class Defender:
                          fused.degraded, events, u)
         self.last = res
         return res
+
+    def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received) -> list[QuarantineEvent]:
+        bank = self.exclusion
+        u = None if u_prev is None else np.asarray(u_prev, float)[None]
+        if not received.all():
+            bank.skip_step(mode, prev_mode, u)
+            return []
+        accepted, new = bank.step(mode, prev_mode, np.asarray(readings, float)[None], u)
+        events: list[QuarantineEvent] = []
+        if new.any():
+            ev = bank.evidence(accepted)
+            for s in np.flatnonzero(new[0]):
+                events += self.quarantine.quarantine(k, int(s), "exclusion", float(ev["n_rejected"]),
+                                                     float(bank.n_candidates), ev)
+        return events
 
     def checkpoint(self) -> dict:
         """Everything a restarted fusion needs to resume after the last completed step.

@@ -161,6 +161,26 @@ class ExclusionBank:
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
 
+    def skip_step(self, mode: int, prev_mode: int | None, u_prev: np.ndarray | None = None) -> None:
+        """A step without a complete set of readings: every candidate filter predicts only (an exact
+        Kalman filter with no measurement at that step) and the windows are left unchanged."""
+        if self.P is None:
+            self.P = self.P0.copy()
+            self.x = self.x0[:, :, None] * np.ones(self.batch)[None, None, :]
+        else:
+            self.P = self.A[prev_mode] @ self.P @ self.At[prev_mode] + self.Q
+            x = self.A[prev_mode] @ self.x
+            if u_prev is not None and self.B is not None:
+                x = x + self.B[prev_mode] @ np.asarray(u_prev, float).T[None]
+            self.x = x
+        self._prev = mode
+
+    def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict:
+        """The accepted explanations (up to ``limit``) and how many were rejected, for the audit log."""
+        acc = np.flatnonzero(accepted[stream])
+        return {"accepted": [list(self.candidates[c]) for c in acc[:limit]], "n_accepted": int(acc.size),
+                "n_rejected": int(self.n_candidates - acc.size), "alpha": self.config.alpha}
+
     # --- mean part: per stream ---------------------------------------------------------------
     def update_means(self, y: np.ndarray, u_prev: np.ndarray | None = None,
                      prior_weight: np.ndarray | None = None) -> np.ndarray:

@@ -140,6 +140,7 @@ class QuarantineEvent:
     reason: str            # "chi2", "exclusion", "operator", "policy"
     statistic: float
     threshold: float
+    evidence: dict | None = None   # e.g. accepted and rejected explanations for "exclusion"
 
 
 class Quarantine:
@@ -196,11 +197,11 @@ class Quarantine:
         self._clean = np.array(state["clean"], dtype=int)
 
     def quarantine(self, step: int, sensor: int, reason: str, statistic: float = np.nan,
-                   threshold: float = np.nan) -> list[QuarantineEvent]:
+                   threshold: float = np.nan, evidence: dict | None = None) -> list[QuarantineEvent]:
         if self.quarantined[sensor]:
             return []
         self.quarantined[sensor] = True
-        return [QuarantineEvent(step, sensor, "quarantine", reason, statistic, threshold)]
+        return [QuarantineEvent(step, sensor, "quarantine", reason, statistic, threshold, evidence)]
 
     def readmit(self, step: int, sensor: int) -> list[QuarantineEvent]:
         """Operator readmission (authenticated by the caller)."""

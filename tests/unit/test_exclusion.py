@@ -89,3 +89,19 @@ def test_config_validation():
         ExclusionConfig(alpha=0.0)
     with pytest.raises(ValueError, match="windows"):
         ExclusionConfig(windows=())
+
+
+def test_defender_option_quarantines_by_exclusion_with_evidence(paper):
+    """With the exclusion option on, the defender quarantines the attacked sensors with reason
+    'exclusion' and the accepted explanations as evidence, and never an honest one."""
+    from mtd.defender import DefenderConfig
+
+    modes = _modes(paper, 120, 2)
+    rec = simulate(paper, modes, seed=1, attack=AttackSpec("guess"),
+                   config=DefenderConfig(exclusion=ExclusionConfig()))
+    ex = [e for e in rec.events if e.reason == "exclusion"]
+    assert ex and all(e.sensor in (5, 6, 7, 8, 9) for e in ex)
+    # The rule identifies only when something is accepted; the evidence says what and how much was rejected.
+    assert all(e.evidence["n_accepted"] >= 1 and e.evidence["n_rejected"] >= 1 for e in ex)
+    assert rec.honest_quarantined() == []
+    assert set(rec.quarantined[-1].nonzero()[0]) == {5, 6, 7, 8, 9}
