@@ -87,6 +87,26 @@ def bench_model(m: int, steps: int) -> dict:
             "pipeline_us": t_p * 1e6, "fusion_side_us": t_f * 1e6, "ratio": t_p / t_c}
 
 
+def bench_exclusion(m: int, q: int, steps: int = 60) -> dict:
+    """Per-step cost of identification by exclusion: candidate covariances and per-stream means."""
+    from mtd.exclusion import ExclusionBank, ExclusionConfig
+
+    model = paper_model(0, sensor_groups=m // 5)
+    modes = Schedule(b"bench-secret-0123", model.n_modes, model.epoch_length, model.n).modes(steps)
+    bank = ExclusionBank(model, ExclusionConfig(q=q), batch=1)
+    y = np.zeros((1, m))
+    t_cov = t_mean = 0.0
+    for k in range(steps):
+        t0 = time.perf_counter()
+        bank.advance_covariance(int(modes[k]), int(modes[k - 1]) if k else None)
+        t1 = time.perf_counter()
+        bank.identify(bank.update_means(y, None))
+        t_cov += t1 - t0
+        t_mean += time.perf_counter() - t1
+    return {"m": m, "q": q, "candidates": bank.n_candidates, "cov_ms": 1e3 * t_cov / steps,
+            "mean_ms": 1e3 * t_mean / steps}
+
+
 def main(args=None) -> int:
     if args is None or not hasattr(args, "steps"):
         p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -99,6 +119,13 @@ def main(args=None) -> int:
         r = bench_model(m, args.steps)
         print(f"{r['m']:>4} {r['sum_r']:>8} {r['central_us']:>10.1f}us {r['pipeline_us']:>10.1f}us "
               f"{r['fusion_side_us']:>10.1f}us {r['ratio']:>12.1f}")
+    print("identification by exclusion (candidate sets |K'| <= q), per step; covariances are data independent")
+    print(f"{'m':>4} {'q':>3} {'candidates':>11} {'covariances':>12} {'means+rule':>11} {'KF (same run)':>14}")
+    for m, q in getattr(args, "exclusion", None) or [(10, 5), (10, 3), (20, 2), (20, 3), (40, 2)]:
+        kf_us = bench_model(m, 60)["central_us"]
+        r = bench_exclusion(m, q)
+        print(f"{m:>4} {q:>3} {r['candidates']:>11} {r['cov_ms']:>10.2f}ms {r['mean_ms']:>9.3f}ms "
+              f"{kf_us / 1e3:>12.3f}ms")
     from mtd.experiment import PaperSettings, run_paper
 
     model = paper_model(0)
