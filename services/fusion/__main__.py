@@ -22,6 +22,12 @@ the same delivered data). Then ``Defender.step`` and:
 ``admin/readmit`` with an envelope of type ``admin`` signed by ``operator`` (body ``{"sensor": i}``)
 readmits sensor i before the next step (``Defender.readmit``) and is audited; anything else on
 ``admin/**`` is rejected and counted.
+
+Faults (docs/services.md): ``Defender.step`` gets the ``updated`` mask (from each estimate's
+``updated`` flag and ``skipped`` ranges; a missing sensor is assumed updated), and a rolling ledger
+journal (``journal.py``) replays the ledger when a sensor later reports a skip fusion did not assume.
+With ``--checkpoint`` the whole defender state is checkpointed after every step, before its events
+are audited; a restarted fusion resumes from it, and the audit log keeps each event exactly once.
 """
 
 from __future__ import annotations

@@ -13,7 +13,13 @@ Node id ``plant``. Per step k:
    sends none); realtime: at the next tick advances with the latest fused input it has received
    (for step k if it arrived, else the newest older one, else none) and says so in the next
    ``plant/input``;
-4. records ground truth (k, mode, x_k, u_k applied) to ``--record``: truth never goes on the network.
+4. records ground truth (k, mode, x_k, u_k applied, wall time t) to ``--record``: truth never goes on
+   the network.
+
+Real time uses congestion control DROP (a frozen consumer never delays the clock); the published
+inputs stay available on the queryable ``plant/history/input/<first>/<last>`` for whoever lost one.
+When no switching command is known for the next step (the scheduler is down longer than its lead),
+the plant halts, records ``schedule_exhausted`` and, once a command arrives, ``schedule_restored``.
 
 Random draws: ``Plant(model, default_rng(SeedSequence(seed).spawn(2)[0]))``, exactly as
 ``mtd.sim.simulate``, so a lockstep run reproduces it. Exit 0 after ``--steps`` (0 = until signalled).

@@ -9,11 +9,16 @@ For each hosted sensor i (node id ``sensor-<i>``, key file ``keys/sensor-<i>.key
   owns), plus ``plant/input`` and ``sched/switch``;
 - buffers by step (any arrival order) and, when reading k and input k are both present and steps
   0..k-1 are done, runs ``ReducedFilter.step(y, mode_k, mode_{k-1}, u_{k-1})``;
-- publishes ``sensor/<name_i>/estimate`` (body ``zeta``, ``gain``, ``z``, ``y``; header step k,
-  epoch k // N) with congestion control BLOCK: estimates are small and fusion needs all of them.
+- publishes ``sensor/<name_i>/estimate`` (body ``zeta``, ``gain``, ``z``, ``y``, ``updated``,
+  ``skipped``; header step k, epoch k // N) with congestion control BLOCK (lockstep needs every
+  estimate) or DROP with ``--realtime`` (a frozen fusion must not stall the sensor).
 
-A reading or input that never arrives stalls that sensor at that step (its filter cannot skip a step
-without the data); fusion, in realtime mode, treats it as absent at its deadline.
+A reading that will never come (a later one arrived on the same key, or a later input has been here
+for ``--skip-grace-ms``) is skipped: ``ReducedFilter.skip`` (predict only) and an estimate with
+``updated: false``; every estimate carries the ranges of steps skipped recently (``skipped``), so
+fusion's ledger learns them even when a message is lost. A lost input is fetched from the plant's
+input history. With ``--checkpoint`` the filters are checkpointed before each publication and a
+restarted process resumes from there, skipping the steps it missed (docs/services.md).
 """
 
 from __future__ import annotations
