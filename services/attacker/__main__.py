@@ -118,7 +118,18 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 if header is not None and isinstance(y, float) and header[0] >= next_k:
                     pending.setdefault(header[0], {})[s] = y
                 item = inbox.get_nowait()
-            while next_k in pending and len(pending[next_k]) == len(cfg.sensors):
+            while True:
+                if not (next_k in pending and len(pending[next_k]) == len(cfg.sensors)):
+                    # Readings of one key arrive in order: a later step complete for every sensor means
+                    # next_k will never be (lost, or published before a restart). Jump to it. Cannot
+                    # happen in lockstep, where step k+1 waits for the tampered readings of k.
+                    later = [j for j, got in pending.items() if j > next_k and len(got) == len(cfg.sensors)]
+                    if not later:
+                        break
+                    for j in [j for j in pending if j < min(later)]:
+                        del pending[j]
+                    log_event(logger, "attacker.jump", level=logging.INFO, from_step=next_k, to_step=min(later))
+                    next_k = min(later)
                 k = next_k
                 got = pending.pop(k)
                 y = np.array([got[s] for s in cfg.sensors])

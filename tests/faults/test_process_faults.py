@@ -137,3 +137,30 @@ def test_slow_fusion_consumer(tmp_path, router_endpoint, reaper, fault_results):
     checks = _common(h) + [F.check_clock_not_stalled(h, f["injected"], f["healed_done"]),
                            F.check_recovery(h, f["healed_done"])]
     report(fault_results, fault.label + " (slow consumer)", checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+def test_attacker_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
+    """SIGKILL the attacker for 3 s: the compromised sensors' transducer streams go silent, so they skip
+    those steps after the grace period (the input of a later step is there, the reading never comes);
+    the run goes on, no honest sensor is quarantined and the identified ones stay quarantined."""
+    sc = Scenario("attacker_kill", tmp_path / "run", router_endpoint, reaper)
+    sc.up()
+    sc.wait_identified()
+    fault = F.Fault("kill", "attacker", at_s=0.5, duration_s=3.0)
+    sc.run([fault], {"kill": sc.injector()}, settle_s=3.0)
+    h = sc.finish()
+    f = h.faults[0]
+    figs = F.figures(h)
+    after = [r for r in h.fusion if r["t"] >= f["injected"]]
+    kept = all({5, 6, 7, 8, 9} <= set(r["quarantined"]) for r in after)
+    # Skips are learnt at the step (mask) or, when the skip estimate came after the deadline, as corrections.
+    skipped_attacked = sum(1 for r in after for s in r["skipped"] if s in (5, 6, 7, 8, 9))
+    skipped_attacked += sum(1 for r in after for _, s in r["corrections"] if s in (5, 6, 7, 8, 9))
+    checks = _common(h) + [
+        F.check_estimates_continue(h, f["injected"], f["healed_done"]),
+        F.Check("identified stay quarantined", kept and skipped_attacked > 0,
+                f"5-9 quarantined in all {len(after)} records after the kill; {skipped_attacked} sensor-steps "
+                "of 5-9 skipped for want of a transducer reading", {}),
+    ]
+    report(fault_results, fault.label, checks, figs)
