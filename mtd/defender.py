@@ -189,6 +189,11 @@ class Defender:
             self.last = StepResult(int(last["k"]), np.array(last["x_fused"], dtype=float), np.full((n, n), np.nan),
                                    np.full(n, np.nan), np.full((n, n), np.nan), nan, nan, nan,
                                    np.zeros(self.model.m, bool), np.nan, np.nan, False, (), (), False)
+        if self.exclusion is not None:
+            # The candidate filters are not checkpointed (~1 MB per step): they restart from the last
+            # fused estimate with an inflated prior and decide nothing for two epochs.
+            x = self.last.x_fused if self.last is not None else self.model.x0
+            self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
 
     def readmit(self, k: int, sensor: int) -> list[QuarantineEvent]:
         return self.quarantine.readmit(k, sensor)

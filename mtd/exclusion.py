@@ -98,6 +98,7 @@ class ExclusionBank:
         self._retained = retained.astype(float)
         subs = subspaces(model.A, model.C)
         Pi = np.zeros((N, n, n))
+        self._Pi = Pi
         for c in range(N):
             blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
             if blocks:
@@ -132,6 +133,7 @@ class ExclusionBank:
         self._Sinv: np.ndarray | None = None
         self._Cm: np.ndarray | None = None
         self.identified = np.zeros((batch, m), dtype=bool)
+        self.holdoff = 0
 
     @property
     def n_candidates(self) -> int:
@@ -174,6 +176,18 @@ class ExclusionBank:
                 x = x + self.B[prev_mode] @ np.asarray(u_prev, float).T[None]
             self.x = x
         self._prev = mode
+
+    def restart(self, x_prior: np.ndarray, P_prior: np.ndarray, holdoff: int) -> None:
+        """Start every candidate filter afresh from the prior N(x_prior, P_prior) at the next step
+        (after a fusion restart), and identify nothing for ``holdoff`` steps while the filters forget
+        that prior and the windows fill: the decisions need filters whose innovations are white."""
+        self.x0 = self._Pi @ np.asarray(x_prior, float)
+        self.P0 = self._Pi @ np.asarray(P_prior, float) @ self._Pi
+        self.P = self.x = None
+        self._sq[:] = 0.0
+        self._count = self._pos = 0
+        self.identified[:] = False
+        self.holdoff = holdoff
 
     def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict:
         """The accepted explanations (up to ``limit``) and how many were rejected, for the audit log."""
@@ -223,6 +237,9 @@ class ExclusionBank:
 
     def identify(self, accepted: np.ndarray) -> np.ndarray:
         """Apply the rule; returns the newly identified sensors (B, m) and updates ``identified``."""
+        if self.holdoff > 0:
+            self.holdoff -= 1
+            return np.zeros_like(self.identified)
         I = self.identified
         # K' contains the identified sensors: member | ~I over all sensors
         sup = np.all(self.member[None, :, :] | ~I[:, None, :], axis=2)          # (B, N)

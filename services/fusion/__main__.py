@@ -37,6 +37,7 @@ from services.common import pin_blas
 pin_blas()
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import logging  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -47,6 +48,7 @@ import zenoh  # noqa: E402
 
 from mtd import wire  # noqa: E402
 from mtd.defender import Defender, DefenderConfig  # noqa: E402
+from mtd.exclusion import ExclusionConfig  # noqa: E402
 from mtd.filters import reduce_all  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
@@ -107,9 +109,10 @@ class FusionConfig:
         if a.deadline_ms <= 0:
             raise SystemExit("--deadline-ms must be > 0")
         try:
+            excl = (ExclusionConfig(q=a.exclusion_q, alpha=a.exclusion_alpha) if a.exclusion else None)
             dcfg = DefenderConfig(window=a.window, alpha=a.alpha, central_window=a.central_window,
                                   central_alpha=a.central_alpha, strikes=a.strikes,
-                                  readmit_after=a.readmit_after, feedback=a.feedback)
+                                  readmit_after=a.readmit_after, feedback=a.feedback, exclusion=excl)
         except ValueError as exc:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
@@ -314,8 +317,11 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             log_event(logger, "fusion.event", **body)
 
         def audit_row(k: int, body: dict) -> dict:
-            return {"step": k, "sensor": body.get("sensor"), "action": body["action"], "reason": body["reason"],
-                    "statistic": body.get("statistic"), "threshold": body.get("threshold")}
+            row = {"step": k, "sensor": body.get("sensor"), "action": body["action"], "reason": body["reason"],
+                   "statistic": body.get("statistic"), "threshold": body.get("threshold")}
+            if body.get("evidence"):
+                row["detail"] = json.dumps(body["evidence"], separators=(",", ":"))
+            return row
 
         def fetch_inputs(k: int) -> None:
             nonlocal next_input_query
@@ -380,7 +386,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                         "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
                         **input_body(res.u, p)}
                 events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
-                           "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold)}
+                           "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
+                           **({"evidence": ev.evidence} if ev.evidence else {})}
                           for ev in res.events]
                 if res.central_alarm:
                     events.append({"step": k, "sensor": None, "action": "alarm", "reason": "central",
@@ -448,6 +455,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--strikes", type=int, default=1, help="alarms in a row before quarantine (default 1)")
     g.add_argument("--readmit-after", type=int, default=None,
                    help="automatic readmission after this many clean steps (default off: operator only)")
+    g = p.add_argument_group("identification by exclusion (docs/identification.md)")
+    g.add_argument("--exclusion", action="store_true",
+                   help="also identify by exclusion: candidate attacked sets |K'| <= q tested on their retained sensors")
+    g.add_argument("--exclusion-q", type=int, default=5, help="bound on the number of compromised sensors (default 5)")
+    g.add_argument("--exclusion-alpha", type=float, default=1e-6,
+                   help="per-step false-rejection budget = system-wide false-flag bound per step (default 1e-6)")
     p.add_argument("--record", help="per-step JSONL record")
     p.add_argument("--audit", help="SQLite audit log (WAL, append-only)")
     p.add_argument("--steps", type=int, default=0, help="stop after this many steps, 0 = until signalled (default 0)")

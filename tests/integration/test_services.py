@@ -87,7 +87,8 @@ class Deployment:
         return self.logs[name].read_text()
 
 
-def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy: str = "guess") -> Path:
+def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy: str = "guess",
+                   fusion_args: tuple[str, ...] = ()) -> Path:
     w = dep.world
     m, k = str(w["model"]), str(w["keys"])
     record = w["dir"] / "fused.jsonl"
@@ -96,7 +97,7 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy
     # A standby with the same key publishes byte-identical commands: receivers drop them as duplicates.
     dep.start("scheduler-b", "scheduler", "--model", m, "--keys", k, "--lead", "2", "--id", "scheduler-b")
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
-              "--record", str(record), "--audit", str(w["dir"] / "audit.sqlite"))
+              "--record", str(record), "--audit", str(w["dir"] / "audit.sqlite"), *fusion_args)
     tampered = ",".join(map(str, ATTACKED)) if attacker else ""
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0,1,2,3,4")
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5,6,7,8,9", "--tampered", tampered)
@@ -109,12 +110,12 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy
     return record
 
 
-def reference(world: dict, steps: int, policy: str = "guess"):
+def reference(world: dict, steps: int, policy: str = "guess", config: DefenderConfig | None = None):
     model = load_model(world["model"])
     secret = schedule_secret(load_root(world["keys"] / "root.key"))
     modes = Schedule(secret, model.n_modes, model.epoch_length, model.n).modes(steps)
     rec = simulate(model, modes, seed=SEED, attack=AttackSpec(policy, ATTACKED, 2.0, 0),
-                   config=DefenderConfig(feedback=True), feedback=True)
+                   config=config or DefenderConfig(feedback=True), feedback=True)
     return model, modes, rec
 
 

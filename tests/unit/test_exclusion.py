@@ -105,3 +105,18 @@ def test_defender_option_quarantines_by_exclusion_with_evidence(paper):
     assert all(e.evidence["n_accepted"] >= 1 and e.evidence["n_rejected"] >= 1 for e in ex)
     assert rec.honest_quarantined() == []
     assert set(rec.quarantined[-1].nonzero()[0]) == {5, 6, 7, 8, 9}
+
+
+def test_restarted_bank_identifies_nothing_during_holdoff_and_stays_sound(paper):
+    """After a restart mid-run the bank decides nothing for the hold-off, then flags only attacked sensors."""
+    modes = _modes(paper, 200, 4)
+    rec = simulate(paper, modes, seed=6, attack=AttackSpec("guess"))
+    bank = ExclusionBank(paper, batch=1)
+    for k in range(200):
+        if k == 20:
+            bank.restart(rec.x_fused[19], 100.0 * paper.P0, 60)
+        _, new = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, rec.y[k][None],
+                           rec.u[k - 1][None] if k else None)
+        if 20 <= k < 80:
+            assert not new.any()
+    assert set(np.flatnonzero(bank.identified[0])) <= {5, 6, 7, 8, 9}
