@@ -175,6 +175,16 @@ def cmd_keys(args) -> int:
     return 0
 
 
+def cmd_keys_certs(args) -> int:
+    from .certs import default_cert_names, make_bundle, save_certs
+
+    names = args.names.split(",") if args.names else default_cert_names()
+    paths = save_certs(Path(args.dir), make_bundle(names, days=args.days), overwrite=args.force)
+    print(f"wrote {len(paths)} files to {args.dir}: ca.pem and <name>.pem/<name>-key.pem for {', '.join(names)} "
+          "(keys mode 0600); keep ca-key.pem off the running machines")
+    return 0
+
+
 def cmd_deploy(argv: list[str]) -> int:
     from deploy.launcher import main as deploy_main
 
@@ -255,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--nodes", help="comma-separated node ids instead of the default set")
     k.add_argument("--force", action="store_true", help="overwrite existing key files")
     k.set_defaults(func=cmd_keys)
+    k = keys.add_parser("certs", help="create a CA and one mTLS certificate per node (common name = node name)")
+    k.add_argument("dir")
+    k.add_argument("--names", help="comma-separated node names instead of the default set")
+    k.add_argument("--days", type=int, default=30, help="validity in days (default 30)")
+    k.add_argument("--force", action="store_true", help="overwrite existing files")
+    k.set_defaults(func=cmd_keys_certs)
 
     sub.add_parser("deploy", help="compose-like launcher: up, down, ps, logs, stop|start|restart|kill "
                                   "(see mtd deploy --help)", add_help=False)

@@ -64,6 +64,7 @@ __all__ = [
     "pin_blas",
     "run_service",
     "setup_logging",
+    "tls_entries",
     "zenoh_config",
 ]
 
@@ -177,9 +178,45 @@ def zenoh_config(
     return config
 
 
+def tls_entries(tls_dir: str | os.PathLike[str], name: str, *, mtls: bool = True,
+                listening: bool = False) -> dict[str, Any]:
+    """``transport/link/tls`` entries for node ``name`` with the files of ``mtd keys certs DIR``.
+
+    ``DIR/ca.pem`` is the root of trust; ``DIR/<name>.pem`` and ``DIR/<name>-key.pem`` are the
+    node's certificate and key, presented on connect (clients, with ``mtls``) and on listen
+    (``listening``: routers). With ``mtls`` both ends must present a certificate signed by the CA,
+    and the router's access-control list can match the session by the certificate's common name.
+    Missing files raise ``FileNotFoundError`` naming the file (Zenoh would only fail to connect).
+    """
+    directory = os.fspath(tls_dir)
+    ca = os.path.join(directory, "ca.pem")
+    cert = os.path.join(directory, f"{name}.pem")
+    key = os.path.join(directory, f"{name}-key.pem")
+    for path in (ca, cert, key) if (mtls or listening) else (ca,):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"TLS file {path} is missing (make them with: mtd keys certs {directory})")
+    tls: dict[str, Any] = {"root_ca_certificate": ca, "enable_mtls": bool(mtls)}
+    if mtls:
+        tls.update({"connect_certificate": cert, "connect_private_key": key})
+    if listening:
+        tls.update({"listen_certificate": cert, "listen_private_key": key})
+    return {f"transport/link/tls/{field}": value for field, value in tls.items()}
+
+
 def config_from_args(args: argparse.Namespace, *, mode: str = "client", shm: bool = False) -> zenoh.Config:
-    """``zenoh_config`` from the options that ``add_common_args`` declared."""
-    return zenoh_config(mode=mode, connect=args.connect, listen=args.listen, lease_ms=args.lease_ms, shm=shm)
+    """``zenoh_config`` from the options that ``add_common_args`` declared.
+
+    Without ``--tls-dir`` (the default) this is the plain TCP configuration. With ``--tls-dir DIR``
+    the node presents ``DIR/<--tls-name>.pem`` (mTLS) and trusts ``DIR/ca.pem``; its endpoints
+    should then be ``tls/127.0.0.1:PORT``.
+    """
+    extra = None
+    if getattr(args, "tls_dir", None):
+        if not getattr(args, "tls_name", None):
+            raise SystemExit("--tls-dir needs --tls-name NAME (the certificate DIR/NAME.pem of this node)")
+        extra = tls_entries(args.tls_dir, args.tls_name, mtls=True, listening=mode == "router")
+    return zenoh_config(mode=mode, connect=args.connect, listen=args.listen, lease_ms=args.lease_ms, shm=shm,
+                        extra=extra)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -434,6 +471,17 @@ def add_common_args(
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
         type=str.upper,
         help="log level (default: INFO)",
+    )
+    group.add_argument(
+        "--tls-dir",
+        metavar="DIR",
+        help="mutual TLS with the certificates of `mtd keys certs DIR` (use tls/HOST:PORT endpoints)",
+    )
+    group.add_argument(
+        "--tls-name",
+        metavar="NAME",
+        help="with --tls-dir: this node's certificate DIR/NAME.pem and key DIR/NAME-key.pem; its common "
+             "name is what the router's access-control list sees",
     )
     return parser
 

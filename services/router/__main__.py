@@ -7,13 +7,27 @@ TLS and access control all work; see ``ZENOH.md``), and ``zenohd`` is not on PyP
 default router of every deployment. It declares the liveliness token ``mtd/<deployment>/alive/router/<id>``,
 prints ``MTD-READY`` on stdout, runs until SIGTERM or SIGINT, then closes its session and exits 0.
 Exit code 2: the session could not be opened (for example the listen port is taken).
+
+Transport security (docs/security.md): ``--tls-dir DIR`` (the files of ``mtd keys certs DIR``) makes
+the router listen with its certificate ``DIR/router.pem`` and require a client certificate signed
+by ``DIR/ca.pem`` from every session (mTLS; listen on ``tls/127.0.0.1:PORT``). ``--acl-sensors
+NAME=s0,s1,...`` (repeatable, one per sensor process certificate) turns on the access-control list
+of :func:`deployment_acl`: default deny, every session may subscribe, query and declare liveliness
+under ``mtd/<deployment>/**``, and each certificate common name may publish only its own keys (plant
+``plant/**``, scheduler ``sched/switch``, fusion ``fusion/**``, a sensor process only
+``sensor/<its sensors>/estimate``, the attacker only ``tampered/**``, the operator only
+``admin/**``). Zenoh drops a denied put silently at the router. ``--acl FILE`` takes a hand-written
+``access_control`` object (JSON) instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import zenoh
 
@@ -24,9 +38,103 @@ from services.common import (
     announce_ready,
     liveliness_key,
     log_event,
+    key_prefix,
     setup_logging,
+    tls_entries,
     zenoh_config,
 )
+
+#: Every Zenoh message kind an ACL rule can name (zenoh 1.x).
+_NON_PUBLISHING = ["declare_subscriber", "query", "liveliness_token", "declare_liveliness_subscriber",
+                   "liveliness_query"]
+
+
+def deployment_acl(
+    deployment: str,
+    sensor_processes: Mapping[str, Sequence[str]],
+    *,
+    plants: Sequence[str] = ("plant",),
+    schedulers: Sequence[str] = ("scheduler", "scheduler-b"),
+    fusions: Sequence[str] = ("fusion",),
+    attackers: Sequence[str] = ("attacker",),
+    operators: Sequence[str] = ("operator",),
+    observers: Sequence[str] = ("noise", "eavesdropper"),
+) -> dict[str, Any]:
+    """The router's ``access_control`` object for one deployment, subjects by certificate common name.
+
+    Default deny; Zenoh then only evaluates allow rules. What each common name may send into the
+    router (ingress); everything may be delivered to every authenticated session (egress):
+
+    ==============  ===========================================================================
+    subject         may publish (put) / answer queries (reply)
+    ==============  ===========================================================================
+    plant           ``plant/input``, ``plant/reading/*``; replies under ``plant/history/**``
+    scheduler(s)    ``sched/switch``; replies under ``sched/epoch/*``
+    fusion          ``fusion/estimate``, ``fusion/event``
+    sensor process  ``sensor/<name>/estimate`` of its own sensors only
+    attacker        ``tampered/**`` (its role: the compromised transducer wires)
+    operator        ``admin/**``
+    observers       nothing (subscribe and query only)
+    ==============  ===========================================================================
+
+    Every listed subject may subscribe, query and declare liveliness tokens under the deployment.
+    A session whose common name is not listed matches no subject and gets the default: deny.
+    """
+    prefix = key_prefix(deployment)
+    everything = [f"{prefix}/**"]
+    rules: list[dict[str, Any]] = [
+        {"id": "listen", "permission": "allow", "flows": ["ingress", "egress"], "messages": _NON_PUBLISHING,
+         "key_exprs": everything},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "reply", "declare_queryable"], "key_exprs": everything},
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    every_subject: list[str] = []
+
+    def grant(subject_id: str, names: Sequence[str], puts: Sequence[str], queryables: Sequence[str] = ()) -> None:
+        if not names:
+            return
+        subjects.append({"id": subject_id, "cert_common_names": list(names)})
+        every_subject.append(subject_id)
+        own: list[str] = []
+        if puts:
+            rules.append({"id": f"{subject_id}/put", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["put"], "key_exprs": [f"{prefix}/{k}" for k in puts]})
+            own.append(f"{subject_id}/put")
+        if queryables:
+            rules.append({"id": f"{subject_id}/answer", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["declare_queryable", "reply"],
+                          "key_exprs": [f"{prefix}/{k}" for k in queryables]})
+            own.append(f"{subject_id}/answer")
+        if own:
+            policies.append({"id": f"{subject_id}/own", "rules": own, "subjects": [subject_id]})
+
+    grant("plant", plants, ["plant/input", "plant/reading/*"], ["plant/history/**"])
+    grant("scheduler", schedulers, ["sched/switch"], ["sched/epoch/*"])
+    grant("fusion", fusions, ["fusion/estimate", "fusion/event"])
+    for process, names in sensor_processes.items():
+        if not names:
+            raise ValueError(f"sensor process {process!r} lists no sensor names")
+        grant(f"sensors:{process}", [process], [f"sensor/{name}/estimate" for name in names])
+    grant("attacker", attackers, ["tampered/**"])
+    grant("operator", operators, ["admin/**"])
+    grant("observer", observers, [])
+    policies.insert(0, {"id": "everyone", "rules": ["listen", "deliver"], "subjects": every_subject})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def parse_acl_sensors(items: Sequence[str]) -> dict[str, list[str]]:
+    """``["sensors-a=s0,s1", ...]`` -> ``{"sensors-a": ["s0", "s1"], ...}``."""
+    out: dict[str, list[str]] = {}
+    for item in items:
+        process, sep, names = item.partition("=")
+        listed = [n.strip() for n in names.split(",") if n.strip()]
+        if not sep or not process or not listed:
+            raise ValueError(f"--acl-sensors wants NAME=s0,s1,..., got {item!r}")
+        out[process] = listed
+    return out
 
 
 def run(
@@ -38,14 +146,26 @@ def run(
     lease_ms: int | None,
     shutdown: Shutdown,
     log_level: str = "INFO",
+    tls_dir: str | None = None,
+    tls_name: str = "router",
+    acl: Mapping[str, Any] | None = None,
 ) -> int:
-    """Open the router session, announce readiness, and serve until ``shutdown`` is set."""
+    """Open the router session, announce readiness, and serve until ``shutdown`` is set.
+
+    ``tls_dir``: listen (and connect) with mTLS as ``tls_name``; ``acl``: the ``access_control``
+    object (see :func:`deployment_acl`). Both default to off: plain TCP, everything allowed.
+    """
     logger = setup_logging("router", node_id, log_level)
     token_key = liveliness_key(deployment, "router", node_id)
     try:
-        config = zenoh_config(mode="router", listen=listen, connect=connect, lease_ms=lease_ms)
+        extra: dict[str, Any] = {}
+        if tls_dir:
+            extra.update(tls_entries(tls_dir, tls_name, mtls=True, listening=True))
+        if acl is not None:
+            extra["access_control"] = dict(acl)
+        config = zenoh_config(mode="router", listen=listen, connect=connect, lease_ms=lease_ms, extra=extra)
         session = zenoh.open(config)
-    except (ValueError, zenoh.ZError) as exc:
+    except (ValueError, OSError, zenoh.ZError) as exc:
         log_event(logger, "router.open_failed", level=40, listen=",".join(listen), error=str(exc))
         return 2
     with session:
@@ -58,6 +178,8 @@ def run(
             connect=",".join(connect) or "-",
             token=token_key,
             lease_ms=lease_ms if lease_ms is not None else "default",
+            mtls=bool(tls_dir),
+            acl=(f"{len(acl.get('subjects', []))}_subjects" if acl is not None else "off"),
         )
         announce_ready()
         while not shutdown.wait(1.0):
@@ -81,11 +203,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--id", default="router", help="router id in its liveliness key (default: router)")
     add_common_args(parser, connect_default=(), listen_default=(DEFAULT_ROUTER_ENDPOINT,))
+    sec = parser.add_argument_group("access control")
+    sec.add_argument("--acl-sensors", action="append", default=[], metavar="NAME=s0,s1,...",
+                     help="enable the deployment ACL (services.router.deployment_acl); one per sensor process: "
+                          "its certificate name and the sensor names it may publish estimates for")
+    sec.add_argument("--acl", metavar="FILE", help="an access_control object (JSON) instead of the generated one")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    acl: dict[str, Any] | None = None
+    if args.acl:
+        with open(args.acl, encoding="utf-8") as handle:
+            acl = json.load(handle)
+    elif args.acl_sensors:
+        try:
+            acl = deployment_acl(args.deployment, parse_acl_sensors(args.acl_sensors))
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from exc
     shutdown = Shutdown()
     try:
         return run(
@@ -96,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
             lease_ms=args.lease_ms,
             shutdown=shutdown,
             log_level=args.log_level,
+            tls_dir=args.tls_dir,
+            tls_name=args.tls_name or "router",
+            acl=acl,
         )
     finally:
         shutdown.restore()
