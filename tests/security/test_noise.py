@@ -53,7 +53,8 @@ def test_noise_attacker_changes_nothing(reaper, world, router_endpoint):
     assert plant.returncode == 0, dep.log("plant")[-3000:]
     wait_for(lambda: len(read_jsonl(record)) >= STEPS, 10, what="fusion recording all steps")
     wait_for(summary_path.exists, 45, interval=0.2, what="noise done")
-    codes = dep.stop_all()
+    # 20 s each, not 10: under the noise's load a service may need longer to drain and close.
+    codes = {name: dep.stop(name, timeout=20.0) for name in reversed(list(dep.procs))}
     assert codes == {name: 0 for name in codes}, codes
 
     lines = read_jsonl(record)
