@@ -211,7 +211,10 @@ class Observer:
     def __init__(self, session: zenoh.Session, streams: dict[str, str]) -> None:
         self.events: list[tuple[int, str, bytes]] = []
         self.counts: dict[str, int] = dict.fromkeys(streams, 0)
-        self.subs = [session.declare_subscriber(key, self._callback(tag)) for tag, key in streams.items()]
+        # Direct callbacks (on the Zenoh network thread, no Python thread in between): the stamp is taken
+        # when the sample arrives, and the observer costs the shared cores one thread wake-up less per sample.
+        self.subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._callback(tag), indirect=False))
+                     for tag, key in streams.items()]
 
     def _callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
         events, counts = self.events, self.counts

@@ -6,7 +6,8 @@ No mathematics lives here. This module holds what more than one service needs:
 - :class:`SeqSource`: per-source sequence numbers that keep increasing across restarts
   (``max(last + 1, time.time_ns())``).
 - :class:`Inbox`: the only thing a Zenoh callback touches. The callback appends ``(tag, key, bytes)``
-  to an unbounded ``queue.Queue`` and returns; the service's main thread does all the work.
+  to an unbounded ``queue.SimpleQueue`` and returns (on the network thread itself, no Python
+  thread in between); the service's main thread does all the work.
 - :class:`Receiver`: strict decoding (``mtd.wire.decode``), replay protection (``ReplayGuard``) and
   rejection counting by reason (``RejectCounter``) in one call; rejected messages return ``None`` and
   never reach a filter.
@@ -36,6 +37,7 @@ from services.common import key_prefix, log_event
 
 __all__ = [
     "ZERO_KEY",
+    "SWITCH_INTERVAL_S",
     "Topics",
     "SeqSource",
     "Inbox",
@@ -50,6 +52,12 @@ __all__ = [
     "query_inputs",
     "parse_skipped",
 ]
+
+#: GIL switch interval of the services (``sys.setswitchinterval``, set in each service's ``main``).
+#: Python's default is 5 ms: a thread that wants the GIL (the Zenoh network thread running an
+#: :class:`Inbox` callback) may wait that long behind a main thread that computes. 0.5 ms bounds that
+#: wait; it costs nothing when no other thread wants the GIL.
+SWITCH_INTERVAL_S = 0.0005
 
 #: The all-zero 32-byte key that tags the ``tampered/<sensor>`` stream. That stream models the
 #: physical transducer wire, which the threat model hands to the attacker: the tag only gives the
@@ -161,28 +169,36 @@ class SeqSource:
 class Inbox:
     """Unbounded queue of ``(tag, key, payload)`` fed by Zenoh callbacks, drained by the main thread.
 
-    The callback does one ``put_nowait`` on an unbounded queue: it never blocks the network thread,
-    never calls Zenoh, and loses nothing (a slow service grows its queue instead of stalling others).
+    The callback does one ``put_nowait`` on an unbounded ``queue.SimpleQueue``: it never blocks on
+    the queue, never calls Zenoh, and loses nothing (a slow service grows its queue instead of
+    stalling others).
+
+    The callback runs directly on the Zenoh network thread that received the sample
+    (``zenoh.handlers.Callback(..., indirect=False)``), not on a Python thread of its own: the
+    default (``indirect=True``) hands every sample to a per-subscriber Python thread first, which
+    costs one more thread wake-up and GIL hand-off per message (two wake-ups instead of one before
+    the main thread sees it). The network thread only ever waits for the GIL here, at most one
+    switch interval (the services set it to 0.5 ms), and runs three C calls under it.
     """
 
     def __init__(self) -> None:
-        self._q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+        self._q: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
 
     def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
-        q = self._q
+        put = self._q.put_nowait
 
         def on_sample(sample: zenoh.Sample) -> None:
-            q.put_nowait((tag, str(sample.key_expr), sample.payload.to_bytes()))
+            put((tag, str(sample.key_expr), sample.payload.to_bytes()))
 
         return on_sample
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
         """Declare a subscriber on ``key`` whose samples land here tagged ``tag``."""
-        return session.declare_subscriber(key, self.callback(tag))
+        return session.declare_subscriber(key, zenoh.handlers.Callback(self.callback(tag), indirect=False))
 
     def get(self, timeout: float) -> tuple[str, str, bytes] | None:
         try:
-            return self._q.get(timeout=timeout)
+            return self._q.get(timeout=max(timeout, 0.0))
         except queue.Empty:
             return None
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["JsonlRecorder", "AuditLog", "read_jsonl", "to_jsonable"]
+__all__ = ["JsonlRecorder", "AuditLog", "read_jsonl", "to_jsonable", "dumps_line"]
 
 
 def to_jsonable(value: Any) -> Any:
@@ -36,6 +36,29 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+def _json_default(value: Any) -> Any:
+    """``json.dumps`` hook: only called for what json cannot write itself (numpy arrays and scalars)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+
+
+def dumps_line(record: dict[str, Any]) -> str:
+    """One compact JSON line, equal to ``json.dumps(to_jsonable(record), separators=(",", ":"))``.
+
+    The C encoder walks the record and calls back into Python only for numpy values, instead of a
+    Python-level copy of the whole record first (about half the cost of a fusion record). Floats come
+    out the same (``float.__repr__``, also for ``np.float64``); a mapping key json cannot write (a
+    numpy integer) falls back to ``to_jsonable``. Records use str keys.
+    """
+    try:
+        return json.dumps(record, separators=(",", ":"), default=_json_default)
+    except TypeError:
+        return json.dumps(to_jsonable(record), separators=(",", ":"))
+
+
 class JsonlRecorder:
     """Append one JSON object per line to ``path`` (``None``: record nothing)."""
 
@@ -49,7 +72,7 @@ class JsonlRecorder:
     def write(self, record: dict[str, Any]) -> None:
         if self._fh is None:
             return
-        self._fh.write(json.dumps(to_jsonable(record), separators=(",", ":")) + "\n")
+        self._fh.write(dumps_line(record) + "\n")
         self._fh.flush()
 
     def close(self) -> None:

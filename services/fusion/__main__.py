@@ -39,6 +39,7 @@ pin_blas()
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -64,6 +65,7 @@ from services.common import (  # noqa: E402
     setup_logging,
 )
 from services.protocol import (  # noqa: E402
+    SWITCH_INTERVAL_S,
     Inbox,
     ModeBook,
     Receiver,
@@ -296,6 +298,16 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         started = [t for j, t in first_seen.items() if j >= k]
         return bool(started) and time.monotonic() - min(started) >= deadline
 
+    def wait_s() -> float:
+        """How long the main loop may wait for a message: 10 ms, or less when a realtime deadline of a
+        pending step comes sooner (the step is fused at its deadline, not at the next 10 ms poll)."""
+        if lockstep:
+            return 0.01
+        started = [t for j, t in first_seen.items() if j >= next_k]
+        if not started:
+            return 0.01
+        return min(0.01, max(0.0, min(started) + deadline - time.monotonic()))
+
     with zenoh.open(zconf) as session:
         subs = [
             inbox.subscribe(session, topics.switch, "switch"),
@@ -335,7 +347,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     inputs.setdefault(j, u)
 
         while not shutdown.is_set() and (cfg.steps == 0 or next_k < cfg.steps):
-            pump(0.01)
+            pump(wait_s())
             readmitted = [{"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
                            "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
                            "threshold": _num(ev.threshold), "requested_at": k_req}
@@ -475,6 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # see services.protocol.SWITCH_INTERVAL_S
     cfg = FusionConfig.from_args(args)
     shutdown = Shutdown()
     try:

@@ -33,6 +33,7 @@ pin_blas()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from typing import Any  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -55,7 +56,16 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import Inbox, ModeBook, Receiver, SeqSource, Topics, input_body, parse_input  # noqa: E402
+from services.protocol import (  # noqa: E402
+    SWITCH_INTERVAL_S,
+    Inbox,
+    ModeBook,
+    Receiver,
+    SeqSource,
+    Topics,
+    input_body,
+    parse_input,
+)
 from services.recording import JsonlRecorder  # noqa: E402
 
 NODE = "plant"
@@ -128,6 +138,15 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             item = inbox.get_nowait()
 
     recorder = JsonlRecorder(cfg.record)
+    # The truth record of step k is written after step k+1's messages are out (off the critical path
+    # fusion -> plant -> sensors); anything else written to the record flushes it first, so the file
+    # keeps its order.
+    truth_pending: list[dict[str, Any]] = []
+
+    def write_truth() -> None:
+        for rec in truth_pending:
+            recorder.write(rec)
+        truth_pending.clear()
 
     def answer_queries(queryable: Any) -> None:
         # plant/history/input/<first>/<last>: the input messages as published (signed, byte-identical).
@@ -161,6 +180,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 stall["noted"] = 1.0
                 log_event(logger, "plant.schedule_exhausted", level=logging.ERROR, step=k, epoch=k // N,
                           waited_s=round(now - start, 3))
+                write_truth()
                 recorder.write({"event": "schedule_exhausted", "k": k, "epoch": k // N, "t": time.time()})
             return shutdown.is_set()
         pub_input = session.declare_publisher(topics.input, congestion_control=cc)
@@ -182,6 +202,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if "noted" in stall:
                 waited = time.monotonic() - stall["since"]
                 log_event(logger, "plant.schedule_restored", level=logging.WARNING, step=k, waited_s=round(waited, 3))
+                write_truth()
                 recorder.write({"event": "schedule_restored", "k": k, "epoch": k // N, "waited_s": waited,
                                 "t": time.time()})
                 next_tick = time.monotonic()  # the clock halted: do not rush through the missed ticks
@@ -194,6 +215,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             pub_input.put(payload)
             for s, pub in enumerate(pub_reading):
                 pub.put(wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac))
+            write_truth()
             if lockstep:
                 waited = time.monotonic()
                 while k not in fused_u and not shutdown.is_set():
@@ -226,10 +248,11 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     u = u_prev  # nothing new from fusion: hold the previous input
                     log_event(logger, "plant.late_input", level=logging.DEBUG, step=k, applied_from="held")
             plant.advance(mode, u)
-            recorder.write({"k": k, "mode": mode, "x": x_k, "u": u, "t": time.time()})
+            truth_pending.append({"k": k, "mode": mode, "x": x_k, "u": u, "t": time.time()})
             u_prev = u
             k += 1
         log_event(logger, "plant.stopping", steps_done=k, rejected=receiver.rejects.as_dict())
+        write_truth()
         recorder.close()
         token.undeclare()
         queryable.undeclare()
@@ -262,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # see services.protocol.SWITCH_INTERVAL_S
     cfg = PlantConfig.from_args(args)
     shutdown = Shutdown()
     try:

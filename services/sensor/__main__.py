@@ -29,6 +29,7 @@ pin_blas()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -53,6 +54,7 @@ from services.common import (  # noqa: E402
     setup_logging,
 )
 from services.protocol import (  # noqa: E402
+    SWITCH_INTERVAL_S,
     ZERO_KEY,
     Inbox,
     ModeBook,
@@ -262,9 +264,13 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                                 "updated": False}
                         log_event(logger, "sensor.skip", level=logging.DEBUG, sensor=i, step=k)
                     body["skipped"] = skips[i].report(k, SKIP_REPORT_HORIZON)
-                    out.append((i, wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)))
+                    env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
                     next_k[i] = k + 1
                     progress = True
+                    if cfg.checkpoint is None:
+                        pubs[i].put(wire.encode(env, keys[i].mac))  # at once: nothing to write first
+                    else:
+                        out.append((i, env))
                 if out:
                     # Checkpoint first, then publish: a crash in between loses a message fusion never
                     # saw (it assumes "updated", which the checkpoint says too), never a state it used.
@@ -312,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # see services.protocol.SWITCH_INTERVAL_S
     cfg = SensorConfig.from_args(args)
     shutdown = Shutdown()
     try:
