@@ -5,7 +5,8 @@ so each ratio is against a baseline measured minutes earlier on the same loaded 
 
 1. floor: ping/pong of a 64-byte payload between two client sessions through the Python router
    service (``bench.zenoh_floor``), p50/p99 round trip, bare (Zenoh FIFO channel) and through the
-   services' receive path (callback -> ``queue.Queue`` -> main thread).
+   services' receive path (``services.protocol.Inbox``: a direct callback on the Zenoh network
+   thread -> ``queue.SimpleQueue`` -> main thread).
 2. lockstep, paper topology (router, scheduler, fusion, 10 sensors in 2 processes, plant; no
    attacker): steps per second and the per-step time split by hop as seen by an observer session,
    against the in-process compute (``mtd.sim.simulate`` of the same steps) and the goal
@@ -660,7 +661,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rt-steps", type=int, default=0, help="steps of the 100 Hz run (default 10,000; quick 1,000)")
     p.add_argument("--deadline-frac", type=float, default=0.5, help="fusion deadline as a fraction of the period")
     p.add_argument("--switch-interval-ms", type=float, default=0.0,
-                   help="diagnostic: run every service with sys.setswitchinterval(this) (Python's default: 5 ms)")
+                   help="diagnostic: run every service with sys.setswitchinterval(this) (Python's default: 5 ms; plant, "
+                        "sensor and fusion set 0.5 ms themselves, and this runs before their main, so it only changes "
+                        "the others)")
     p.add_argument("--out", default=str(REPO_ROOT / "runs" / "bench" / "distributed.json"))
     p.add_argument("--work", default=str(REPO_ROOT / "runs" / "bench" / "work"),
                    help="run folder for models, keys, logs and recordings (emptied first)")

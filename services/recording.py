@@ -49,7 +49,7 @@ def dumps_line(record: dict[str, Any]) -> str:
     """One compact JSON line, equal to ``json.dumps(to_jsonable(record), separators=(",", ":"))``.
 
     The C encoder walks the record and calls back into Python only for numpy values, instead of a
-    Python-level copy of the whole record first (about half the cost of a fusion record). Floats come
+    Python-level copy of the whole record first (a fusion record: about 80 -> 65 us). Floats come
     out the same (``float.__repr__``, also for ``np.float64``); a mapping key json cannot write (a
     numpy integer) falls back to ``to_jsonable``. Records use str keys.
     """
