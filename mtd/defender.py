@@ -81,6 +81,7 @@ class Defender:
         self.quarantine = Quarantine(model.m, strikes=config.strikes, readmit_after=config.readmit_after)
         self.L = lqr_gains(model) if config.feedback else None
         self.exclusion = ExclusionBank(model, config.exclusion) if config.exclusion is not None else None
+        self._prepared: tuple[int, int | None] | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
 
@@ -146,13 +147,27 @@ class Defender:
         self.last = res
         return res
 
+    def prepare(self, next_mode: int, mode: int) -> None:
+        """Compute the next step's data-independent exclusion covariances now, off the critical path
+        (call after publishing step k, with the modes of k+1 and k)."""
+        if self.exclusion is not None and self._prepared is None:
+            self.exclusion.advance_covariance(next_mode, mode)
+            self._prepared = (next_mode, mode)
+
     def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received) -> list[QuarantineEvent]:
         bank = self.exclusion
         u = None if u_prev is None else np.asarray(u_prev, float)[None]
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and (prepared != (mode, prev_mode) or not received.all()):
+            bank.undo_covariance()
+            prepared = None
         if not received.all():
             bank.skip_step(mode, prev_mode, u)
             return []
-        accepted, new = bank.step(mode, prev_mode, np.asarray(readings, float)[None], u)
+        if prepared is None:
+            bank.advance_covariance(mode, prev_mode)
+        accepted = bank.update_means(np.asarray(readings, float)[None], u)
+        new = bank.identify(accepted)
         events: list[QuarantineEvent] = []
         if new.any():
             ev = bank.evidence(accepted)
@@ -189,6 +204,7 @@ class Defender:
             self.last = StepResult(int(last["k"]), np.array(last["x_fused"], dtype=float), np.full((n, n), np.nan),
                                    np.full(n, np.nan), np.full((n, n), np.nan), nan, nan, nan,
                                    np.zeros(self.model.m, bool), np.nan, np.nan, False, (), (), False)
+        self._prepared = None
         if self.exclusion is not None:
             # The candidate filters are not checkpointed (~1 MB per step): they restart from the last
             # fused estimate with an inflated prior and decide nothing for two epochs.

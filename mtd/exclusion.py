@@ -141,7 +141,12 @@ class ExclusionBank:
 
     # --- covariance part: data independent ---------------------------------------------------
     def advance_covariance(self, mode: int, prev_mode: int | None) -> None:
-        """P^- = A_c P A_c^T + Q_c, gain and whitening for step k (the same for every stream)."""
+        """P^- = A_c P A_c^T + Q_c, gain and whitening for step k (the same for every stream).
+
+        May run ahead of the data (the schedule is known ``lead`` epochs in advance);
+        :meth:`undo_covariance` takes it back if the step then goes differently.
+        """
+        self._P_before = self.P
         if self.P is None:
             P_pred = self.P0
         else:
@@ -162,6 +167,10 @@ class ExclusionBank:
         self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
+
+    def undo_covariance(self) -> None:
+        """Revert the last :meth:`advance_covariance` (before any :meth:`update_means` of that step)."""
+        self.P = self._P_before
 
     def skip_step(self, mode: int, prev_mode: int | None, u_prev: np.ndarray | None = None) -> None:
         """A step without a complete set of readings: every candidate filter predicts only (an exact

@@ -120,3 +120,30 @@ def test_restarted_bank_identifies_nothing_during_holdoff_and_stays_sound(paper)
         if 20 <= k < 80:
             assert not new.any()
     assert set(np.flatnonzero(bank.identified[0])) <= {5, 6, 7, 8, 9}
+
+
+def test_prepared_covariances_give_identical_decisions(paper):
+    """Computing the next step's covariances ahead (Defender.prepare) changes no number, also when a
+    prepared step turns out to have a missing reading or different modes (the preparation is undone)."""
+    from mtd.defender import Defender, DefenderConfig
+    from mtd.filters import ReducedFilter, reduce_all
+
+    modes = _modes(paper, 90, 5)
+    rec = simulate(paper, modes, seed=7, attack=AttackSpec("guess"), feedback=False)
+    reduced = reduce_all(paper)
+    cfg = DefenderConfig(exclusion=ExclusionConfig())
+    a, b = Defender(paper, cfg, reduced), Defender(paper, cfg, reduced)
+    fa = [ReducedFilter(rm) for rm in reduced]
+    for k in range(90):
+        prev = int(modes[k - 1]) if k else None
+        est = {s: (e.zeta, e.z) for s, f in enumerate(fa) for e in [f.step(rec.y[k][s], int(modes[k]), prev)]}
+        if k == 40:
+            est.pop(3)          # a missing estimate on a prepared step
+        y = rec.y[k].copy()
+        ra = a.step(k, int(modes[k]), prev, None, est, y)
+        rb = b.step(k, int(modes[k]), prev, None, est, y)
+        np.testing.assert_array_equal(ra.x_fused, rb.x_fused)
+        assert [(e.step, e.sensor, e.reason) for e in ra.events] == [(e.step, e.sensor, e.reason) for e in rb.events]
+        if k + 1 < 90:
+            b.prepare(int(modes[k + 1]) if k != 60 else (int(modes[k + 1]) + 1) % 7, int(modes[k]))
+    assert a.quarantine.quarantined[5:].any()
