@@ -266,9 +266,15 @@ def test_operator_readmission_is_authenticated_and_audited(reaper, world, router
         good = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 5}), operator.mac)
         forged = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 6}), bytes(32))
         other = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {}), operator.mac)
-        session.put(topics.readmit, forged)
-        session.put(topics.readmit, good)
-        session.put(f"{topics.prefix}/admin/shutdown", other)
+        # A put from a fresh session is dropped until the router has told it about fusion's
+        # subscription: wait until each publisher has a match, then publish.
+        pub_readmit = session.declare_publisher(topics.readmit)
+        pub_other = session.declare_publisher(f"{topics.prefix}/admin/shutdown")
+        wait_for(lambda: pub_readmit.matching_status.matching and pub_other.matching_status.matching, 10,
+                 what="fusion's admin subscription reaching the test session")
+        pub_readmit.put(forged)
+        pub_readmit.put(good)
+        pub_other.put(other)
         db_path = world["dir"] / "audit.sqlite"
 
         def readmitted() -> list:
