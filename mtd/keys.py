@@ -75,7 +75,7 @@ VERIFIES: Mapping[str, frozenset[str]] = MappingProxyType(
         "sensor": frozenset({"plant", "scheduler"}),
         "fusion": frozenset({"sensor", "plant", "scheduler", "operator"}),
         "plant": frozenset({"scheduler", "fusion"}),
-        "scheduler": frozenset({"operator"}),
+        "scheduler": frozenset({"operator", "plant"}),
         "observer": frozenset({"fusion"}),
         "operator": frozenset(),
     }

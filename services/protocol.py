@@ -250,7 +250,10 @@ class Receiver:
             env = wire.decode(payload, keys, expect_type=expect_type, shapes=shapes)
             if source is not None and env.source != source:
                 raise wire.WireError("unknown_source", f"{env.source!r} may not publish on {stream}")
-            self._guards.setdefault(stream, wire.ReplayGuard()).check(env, payload)
+            guard = self._guards.get(stream)
+            if guard is None:
+                guard = self._guards[stream] = wire.ReplayGuard()
+            guard.check(env, payload)
         except wire.WireError as err:
             if err.reason != "duplicate":
                 self.reject(err.reason, stream, str(err))
@@ -292,8 +295,8 @@ def raw_header(payload: bytes) -> tuple[int, Mapping[str, Any]] | None:
     """Step and body of an envelope *without* verifying its tag, or ``None`` if it does not parse.
 
     Only for nodes that by design hold no key for the stream: the attacker reading the transducer
-    stream, and the scheduler following the plant's step counter (it verifies nobody but the
-    operator). Never use this where the content drives a filter.
+    stream, the eavesdropper, and the benchmark's observer. Never use this where the content drives a
+    filter or a clock.
     """
     try:
         doc = msgpack.unpackb(payload, raw=False, strict_map_key=True)
@@ -327,13 +330,14 @@ class ModeBook:
       ``decrypt``; an epoch length other than the model's is ``field``.
 
     ``mode(k)`` looks the mode up; ``query(e)`` asks the ``sched/epoch/<e>`` queryable (main thread
-    only, with a timeout). A query reply is checked with the same decode and decryption and must be
+    only, with a timeout), with the payload ``sign_query(e)`` when given (the plant signs its queries,
+    which lets them move the scheduler's idea of the current epoch; see services/scheduler). A query reply is checked with the same decode and decryption and must be
     for the epoch asked; it bypasses the monotonic epoch window, because it answers our own question
     for a specific epoch and the mode of an epoch is a fixed function of the secret.
     """
 
     def __init__(self, keys: NodeKeys, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
-                 logger: logging.Logger) -> None:
+                 logger: logging.Logger, sign_query: Callable[[int], bytes] | None = None) -> None:
         if keys.schedule_aead is None:
             raise ValueError(f"node {keys.node!r} holds no schedule AEAD key")
         self._keyring = {k: v for k, v in keys.keyring().items() if k == "scheduler"}
@@ -348,6 +352,7 @@ class ModeBook:
         self.modes: dict[int, int] = {}
         self._bytes: dict[int, bytes] = {}
         self.current = 0
+        self._sign_query = sign_query
 
     @property
     def max_ahead(self) -> int:
@@ -409,7 +414,8 @@ class ModeBook:
         if epoch > self.current + self.max_ahead:
             return False
         stream = "sched/epoch"
-        for reply in session.get(topics.epoch(epoch), timeout=timeout):
+        payload = self._sign_query(epoch) if self._sign_query is not None else None
+        for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
             sample = reply.ok
             if sample is None:
                 continue

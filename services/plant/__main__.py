@@ -104,13 +104,20 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     plant = Plant(model, np.random.default_rng(plant_ss))
     topics = Topics(cfg.deployment)
     receiver = Receiver(logger)
+    seq = SeqSource()
+    N = model.epoch_length
+
+    def sign_query(e: int) -> bytes:
+        # The plant's queries for a missing epoch are signed: they are how a restarted scheduler learns
+        # the epoch of a plant that halted because the commands ran out (services/scheduler).
+        return wire.encode(wire.Envelope("query", NODE, seq.next(), e * N, e, {"epoch": e}), keys.mac)
+
     book = ModeBook(keys, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger)
+                    logger=logger, sign_query=sign_query)
     fusion_keys = {k: v for k, v in keys.keyring().items() if k == "fusion"}
     fused_u: dict[int, np.ndarray | None] = {}
     inbox = Inbox()
-    seq = SeqSource()
-    N, p = model.epoch_length, model.p
+    p = model.p
     lockstep = cfg.mode == "lockstep"
     # Lockstep: BLOCK, nothing may be lost (the run must equal the in-process one). Realtime: DROP, so
     # a stalled consumer (a frozen fusion or sensor) never delays the physical clock; a sensor whose

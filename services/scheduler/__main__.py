@@ -7,13 +7,18 @@ mode of epoch e is ``Schedule(schedule_secret, ...).mode_of_epoch(e)`` and the c
 ``wire.seal_switch(...)``: deterministic bytes, so receivers drop a standby's copies as duplicates.
 
 - publishes ``sched/switch`` for epochs 0..lead at start, then up to ``current + lead`` where
-  ``current`` is the epoch of the highest step seen on ``plant/input`` headers, and republishes
-  epochs ``current .. current + lead`` every ``--republish-s`` seconds for late joiners;
-- a queryable ``sched/epoch/*`` answers the command of any epoch ``0 <= e <= current + lead``.
+  ``current`` is the epoch of the highest step on a ``plant/input`` message that verifies with the
+  plant's MAC key, and republishes epochs ``current .. current + lead`` every ``--republish-s``
+  seconds for late joiners;
+- a queryable ``sched/epoch/*`` answers the command of any epoch ``0 <= e <= current + lead``. A
+  query that carries a ``query`` envelope signed by the plant (body ``{"epoch": e}``) also moves
+  ``current`` to ``e``: a plant halted because the commands ran out sends no inputs, only queries,
+  and a restarted scheduler must learn where the run is from them. Any other query (unsigned: the
+  sensors' and fusion's, or anyone's) is answered within the window and moves nothing.
 
-The scheduler verifies only the operator (docs/wire.md), so it reads the plant's step counter from
-the unverified header. A forged header can at worst make it announce epochs early: the modes stay
-encrypted, receivers reject commands beyond their own ``current + lead + 2`` and query later.
+So only the plant can move the scheduler's clock: forged headers and queries are rejected and
+counted (``scheduler.stopping`` logs the counts), and commands are never announced more than
+``lead`` epochs ahead of the plant.
 """
 
 from __future__ import annotations
@@ -44,10 +49,9 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import Inbox, Topics, raw_header  # noqa: E402
+from services.protocol import Inbox, Receiver, Topics  # noqa: E402
 
 NODE = "scheduler"
-MAX_EPOCH = 2**40   # sanity bound on epochs learned from unverified headers and queries
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,11 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     if keys.schedule_secret is None or keys.schedule_aead is None:
         raise SystemExit(f"{cfg.keys / (NODE + '.key')} holds no schedule secret")
     schedule = Schedule(keys.schedule_secret, model.n_modes, model.epoch_length, model.n)
+    plant_keys = {k: v for k, v in keys.keyring().items() if k == "plant"}
+    if not plant_keys:
+        raise SystemExit(f"{cfg.keys / (NODE + '.key')} holds no MAC key for the plant (made by an older "
+                         f"'mtd keys init'?): run 'mtd keys init' again")
+    receiver = Receiver(logger)
     N = model.epoch_length
     cache: dict[int, bytes] = {}
 
@@ -89,6 +98,24 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     inbox = Inbox()
     current = 0
     published = -1
+
+    def plant_epoch(payload: bytes) -> int | None:
+        """Epoch of a plant/input message that verifies as the plant's; None (counted) otherwise."""
+        env = receiver.accept(payload, plant_keys, expect_type="input", stream="plant/input", source="plant")
+        return None if env is None else env.step // N
+
+    def signed_query_epoch(query: zenoh.Query, e: int) -> int | None:
+        """``e`` if the query carries the plant's signed ``query`` envelope for epoch ``e``."""
+        if query.payload is None:
+            return None
+        try:
+            env = wire.decode(query.payload.to_bytes(), plant_keys, expect_type="query")
+            if env.source != "plant" or env.epoch != e or env.body.get("epoch") != e:
+                raise wire.WireError("field", f"signed query for epoch {env.epoch} on sched/epoch/{e}")
+        except wire.WireError as err:
+            receiver.reject(err.reason, "sched/epoch", str(err))
+            return None
+        return e
     with zenoh.open(zconf) as session:
         # Commands must arrive: BLOCK (they are few and small, so blocking costs nothing).
         pub = session.declare_publisher(topics.switch, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -110,8 +137,8 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         listen_until = time.monotonic() + cfg.startup_listen_s
         while time.monotonic() < listen_until and not shutdown.is_set():
             item = inbox.get(0.02)
-            if item is not None and (header := raw_header(item[2])) is not None:
-                current = max(current, header[0] // N)
+            if item is not None and (e := plant_epoch(item[2])) is not None:
+                current = max(current, e)
         published = current - 1
         publish_up_to(current + cfg.lead)
         log_event(logger, "scheduler.resumed", current=current, published=published)
@@ -120,9 +147,8 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         while not shutdown.is_set():
             item = inbox.get(0.02)
             while item is not None:
-                header = raw_header(item[2])
-                if header is not None:
-                    current = max(current, header[0] // N)
+                if (e := plant_epoch(item[2])) is not None:
+                    current = max(current, e)
                 item = inbox.get_nowait()
             if current + cfg.lead > published:
                 publish_up_to(current + cfg.lead)
@@ -132,13 +158,10 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     e = int(str(query.key_expr).rsplit("/", 1)[-1])
                 except ValueError:
                     e = -1
-                # A query for epoch e says a node is at epoch e, just like a plant/input header, and is
-                # trusted as little: it may move `current` forward (a restarted scheduler, or one that
-                # missed the plant's inputs during a router outage, learns where the run is; a stalled
-                # plant sends no inputs, only queries). Forged queries can only make it announce
-                # epochs early, which leaks nothing; at most lead + 1 commands are published at once.
-                if 0 <= e <= MAX_EPOCH:
-                    current = max(current, e)
+                # Only the plant's signed query moves `current` (a stalled plant sends no inputs, only
+                # queries); every other query is answered within the window and changes nothing.
+                if e >= 0 and (signed := signed_query_epoch(query, e)) is not None:
+                    current = max(current, signed)
                 if 0 <= e <= current + cfg.lead:
                     query.reply(query.key_expr, command(e))
                 else:
@@ -150,7 +173,8 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 for e in range(current, published + 1):
                     pub.put(command(e))
                 next_republish = now + cfg.republish_s
-        log_event(logger, "scheduler.stopping", published=published, current=current)
+        log_event(logger, "scheduler.stopping", published=published, current=current,
+                  rejected=receiver.rejects.as_dict())
         token.undeclare()
         queryable.undeclare()
         sub.undeclare()

@@ -286,3 +286,54 @@ def test_operator_readmission_is_authenticated_and_audited(reaper, world, router
     dep.stop_all()
     final = read_jsonl(world["dir"] / "fused.jsonl")[-1]
     assert final["final"] and final["rejected"] == {"admin_key": 1, "tag": 1}, final
+
+
+@pytest.mark.time_limit(60)
+def test_only_the_plant_moves_the_schedulers_clock(reaper, world, router_endpoint):
+    """Forged plant/input headers and unsigned queries do not make the scheduler announce or answer
+    epochs ahead of the plant; the plant's verified input and its signed query do."""
+    import zenoh
+
+    model = load_model(world["model"])
+    N = model.epoch_length
+    plant = load_node_keys(world["keys"] / "plant.key")
+    fusion_ring = load_node_keys(world["keys"] / "fusion.key").keyring()
+    dep = Deployment(reaper, world, router_endpoint)
+    topics = Topics(dep.deployment)
+    dep.start("router", "router")
+    announced: list[int] = []
+    with zenoh.open(zenoh_config(connect=[router_endpoint])) as session:
+        sub = session.declare_subscriber(
+            topics.switch, lambda s: announced.append(wire.decode(s.payload.to_bytes(), fusion_ring).epoch))
+        dep.start("scheduler", "scheduler", "--model", str(world["model"]), "--keys", str(world["keys"]),
+                  "--lead", "2", "--republish-s", "0.2")
+
+        def ask(e: int, payload: bytes | None = None) -> list[int]:
+            return [wire.decode(r.ok.payload.to_bytes(), fusion_ring).epoch
+                    for r in session.get(topics.epoch(e), timeout=1.0, payload=payload) if r.ok is not None]
+
+        def plant_input(step: int, key: bytes) -> bytes:
+            body = {"has_u": False, "u": np.zeros(model.p)}
+            return wire.encode(wire.Envelope("input", "plant", time.time_ns(), step, step // N, body), key)
+
+        wait_for(lambda: 2 in announced, 10, what="epochs 0..2 announced")
+        pub = session.declare_publisher(topics.input)
+        pub.put(plant_input(50 * N, bytes(range(32))))          # forged: not the plant's key
+        assert ask(50) == []                                    # unsigned query: refused, moves nothing
+        forged_query = wire.encode(wire.Envelope("query", "plant", 1, 40 * N, 40, {"epoch": 40}), bytes(32))
+        assert ask(40, forged_query) == []
+        time.sleep(0.5)
+        assert max(announced) == 2, announced
+        # The plant's own signed query for epoch 30 is answered and moves the clock to 30.
+        signed = wire.encode(wire.Envelope("query", "plant", 2, 30 * N, 30, {"epoch": 30}), plant.mac)
+        assert ask(30, signed) == [30]
+        wait_for(lambda: 32 in announced, 5, what="epochs up to 30 + lead announced")
+        # A verified input moves it too.
+        pub.put(plant_input(60 * N, plant.mac))
+        wait_for(lambda: 62 in announced, 5, what="epochs up to 60 + lead announced")
+        assert max(announced) == 62 and ask(50) == [50]
+        pub.undeclare()
+        sub.undeclare()
+    assert dep.stop_all() == {"scheduler": 0, "router": 0}
+    log = dep.log("scheduler")
+    assert "reason=tag" in log, log[-2000:]

@@ -67,7 +67,7 @@ def test_invalid_node_ids_are_refused(node: str) -> None:
         ("sensor-0", {"plant", "scheduler"}),
         ("fusion", {"sensor-0", "sensor-1", "sensor-2", "plant", "scheduler", "operator"}),
         ("plant", {"scheduler", "fusion"}),
-        ("scheduler", {"operator"}),
+        ("scheduler", {"operator", "plant"}),
         ("observer", {"fusion"}),
         ("operator", set()),
     ],
