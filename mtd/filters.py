@@ -90,19 +90,66 @@ class CentralKF:
         Bu = None if (u_prev is None or m.B is None) else m.B[prev_mode] @ u_prev
         return kf_predict(self.x, self.P, m.A[prev_mode], m.Q, Bu)
 
+    def gain(self, mode: int, prev_mode: int | None = None, used: np.ndarray | None = None) -> CentralGain:
+        """The data-independent part of the next step (covariances, gain, whitening) for ``used``.
+
+        Depends only on the current covariance, the modes and the sensor set, so it can be computed
+        before the readings arrive; :meth:`apply` then does the rest. ``step`` is ``apply(gain(...))``.
+        """
+        m = self.model
+        prev = prev_mode if prev_mode is not None else mode
+        if self.x is None:
+            P_pred = m.P0.copy()
+        else:
+            # P^- = A P A^T + Q (kf_predict's covariance half)
+            A = m.A[prev]
+            P_pred = A @ self.P @ A.T + m.Q
+            P_pred = 0.5 * (P_pred + P_pred.T)
+        idx = np.arange(m.m) if used is None else np.asarray(used, dtype=int)
+        if idx.size == 0:
+            return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, self.P)
+        C = m.C[mode][idx]
+        R = m.R[np.ix_(idx, idx)]
+        K, S = kf_gain(P_pred, C, R)
+        return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), np.linalg.cholesky(S), self.P)
+
+    def apply(self, gain: CentralGain, y: np.ndarray, u_prev: np.ndarray | None = None) -> CentralEstimate:
+        """Finish the step that ``gain`` was computed for, with the readings ``y`` (all m of them)."""
+        m = self.model
+        if self.x is None:
+            x_pred = m.x0.copy()
+        else:
+            Bu = None if (u_prev is None or m.B is None) else m.B[gain.prev_mode] @ u_prev
+            x_pred = m.A[gain.prev_mode] @ self.x if Bu is None else m.A[gain.prev_mode] @ self.x + Bu
+        if gain.idx.size == 0:
+            self.x, self.P = x_pred, gain.P
+            return CentralEstimate(x_pred, gain.P, np.zeros(0), gain.idx)
+        r = np.asarray(y)[gain.idx] - gain.C @ x_pred
+        # x = x^- + K (y - C x^-) ; z = L^-1 r with S = L L^T
+        self.x = x_pred + gain.K @ r
+        self.P = gain.P
+        z = sla.solve_triangular(gain.L, r, lower=True)
+        return CentralEstimate(self.x, self.P, z, gain.idx)
+
     def step(self, y: np.ndarray, mode: int, prev_mode: int | None = None,
              u_prev: np.ndarray | None = None, used: np.ndarray | None = None) -> CentralEstimate:
         """Predict from k-1 and update with the readings of the ``used`` sensors (default: all)."""
-        m = self.model
-        x_pred, P_pred = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
-        idx = np.arange(m.m) if used is None else np.asarray(used, dtype=int)
-        if idx.size == 0:
-            self.x, self.P = x_pred, P_pred
-            return CentralEstimate(x_pred, P_pred, np.zeros(0), idx)
-        C = m.C[mode][idx]
-        R = m.R[np.ix_(idx, idx)]
-        self.x, self.P, _, z, _ = kf_update(x_pred, P_pred, np.asarray(y)[idx], C, R)
-        return CentralEstimate(self.x, self.P, z, idx)
+        return self.apply(self.gain(mode, prev_mode, used), y, u_prev)
+
+
+@dataclass(frozen=True, eq=False)
+class CentralGain:
+    """What :meth:`CentralKF.gain` computes ahead of the data for one step and one sensor set."""
+
+    mode: int
+    prev_mode: int                 # mode whose A propagated k-1 -> k (= mode at k = 0)
+    idx: np.ndarray                # sensors used
+    C: np.ndarray | None           # C_k restricted to them
+    K: np.ndarray | None           # Kalman gain
+    P_pred: np.ndarray             # P_{k|k-1}
+    P: np.ndarray                  # P_{k|k} (Joseph form)
+    L: np.ndarray | None           # Cholesky factor of the innovation covariance S
+    base: np.ndarray | None        # the filter's covariance it was computed from (identity, to check)
 
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------
@@ -155,6 +202,20 @@ class LocalEstimate:
     y: float
 
 
+@dataclass(frozen=True, eq=False)
+class LocalGain:
+    """What :meth:`ReducedFilter.gain` computes ahead of the reading for one step."""
+
+    mode: int
+    prev_mode: int                 # mode whose A propagated k-1 -> k (= mode at k = 0)
+    c: np.ndarray                  # C_{k,s} in the reduced coordinates
+    K: np.ndarray                  # gain K_{k,s}
+    S: float                       # innovation variance
+    P: np.ndarray                  # P^{s,s}_{k|k}
+    P_pred: np.ndarray             # P^{s,s}_{k|k-1}
+    base: np.ndarray | None        # the covariance it was computed from (identity, to check)
+
+
 class ReducedFilter:
     """Kalman filter of one sensor on its reduced state, fed only its own scalar measurement."""
 
@@ -162,6 +223,7 @@ class ReducedFilter:
         self.rm = rm
         self.zeta: np.ndarray | None = None
         self.P: np.ndarray | None = None
+        self._next: LocalGain | None = None
 
     def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         rm = self.rm
@@ -171,27 +233,59 @@ class ReducedFilter:
         # zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k ; P^{s,s}_{k+1|k} = A P A^T + Q_{s,s}
         return kf_predict(self.zeta, self.P, rm.A[prev_mode], rm.Q, Bu)
 
-    def step(self, y: float, mode: int, prev_mode: int | None = None,
-             u_prev: np.ndarray | None = None) -> LocalEstimate:
+    def gain(self, mode: int, prev_mode: int | None = None) -> LocalGain:
+        """The data-independent part of a step (covariances and gain); :meth:`step` uses it.
+
+        :meth:`prepare` computes it for the next step ahead of the reading, off the critical path.
+        """
         rm = self.rm
-        zeta_pred, P_pred = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
+        prev = prev_mode if prev_mode is not None else mode
+        if self.zeta is None:
+            P_pred = rm.P0.copy()
+        else:
+            # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s} (kf_predict's covariance half)
+            A = rm.A[prev]
+            P_pred = A @ self.P @ A.T + rm.Q
+            P_pred = 0.5 * (P_pred + P_pred.T)
         c = rm.c[mode]
-        # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S, z = S^{-1/2} (y - c zeta^-)
+        # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S
         Pc = P_pred @ c
         S = float(c @ Pc) + rm.R
         K = Pc / S
-        r = float(y) - float(c @ zeta_pred)
-        zeta = zeta_pred + K * r
         IKC = np.eye(rm.dim) - np.outer(K, c)
         P = IKC @ P_pred @ IKC.T + rm.R * np.outer(K, K)
-        self.zeta, self.P = zeta, 0.5 * (P + P.T)
-        return LocalEstimate(rm.sensor, zeta, K, r / np.sqrt(S), float(y))
+        return LocalGain(mode, prev, c, K, S, 0.5 * (P + P.T), P_pred, self.P)
+
+    def prepare(self, next_mode: int, mode: int) -> None:
+        """Compute the next step's gain now (call after step k with the modes of k+1 and k); the next
+        :meth:`step` uses it if the modes match and the filter was not restored in between."""
+        self._next = self.gain(next_mode, mode)
+
+    def step(self, y: float, mode: int, prev_mode: int | None = None,
+             u_prev: np.ndarray | None = None) -> LocalEstimate:
+        rm = self.rm
+        g, self._next = self._next, None
+        prev = prev_mode if prev_mode is not None else mode
+        if g is None or g.mode != mode or g.prev_mode != prev or g.base is not self.P:
+            g = self.gain(mode, prev_mode)
+        if self.zeta is None:
+            zeta_pred = rm.zeta0.copy()
+        else:
+            Bu = None if (u_prev is None or rm.B is None) else rm.B[prev] @ u_prev
+            # zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k
+            zeta_pred = rm.A[prev] @ self.zeta if Bu is None else rm.A[prev] @ self.zeta + Bu
+        # z = S^{-1/2} (y - c zeta^-) ; zeta = zeta^- + K (y - c zeta^-)
+        r = float(y) - float(g.c @ zeta_pred)
+        zeta = zeta_pred + g.K * r
+        self.zeta, self.P = zeta, g.P
+        return LocalEstimate(rm.sensor, zeta, g.K, r / np.sqrt(g.S), float(y))
 
     def skip(self, mode: int, prev_mode: int | None = None, u_prev: np.ndarray | None = None) -> np.ndarray:
         """Step k without a reading (it never arrived): predict only, K_{k,s} = 0. Returns zeta^-_k.
 
         The ledger must then be told that this sensor did not update at k (``updated`` mask).
         """
+        self._next = None
         self.zeta, self.P = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
         return self.zeta
 
@@ -213,7 +307,16 @@ class CrossCovarianceLedger:
     with Q_{s1,s2} = T_{s1}^T Q T_{s2}. The gains are recomputed here from the diagonal blocks, so the
     ledger depends only on modes and on which sensors updated, never on data. A sensor that did not
     update at a step (its reading never reached it) has K = 0 there.
+
+    Two forms of the same recursion, chosen by the stacked size S = sum(r_s): up to ``DENSE_MAX`` the
+    dense stacked matrices (a few S x S products: numpy's per-call overhead dominates there); above it
+    the block structure: Abar and I - Kbar Cbar are block diagonal and Kbar R Kbar^T = (g g^T) o
+    R[sigma, sigma] (g the stacked gains, sigma(a) the sensor owning row a), so a step costs
+    O(S^2 max r_s) instead of O(S^3). ``bench/ledger.py`` measures both.
     """
+
+    DENSE_MAX = 96         # largest S run in the dense form (crossover measured with bench/ledger.py)
+    _SLAB = 96             # block form: about this many columns per slab (whole groups)
 
     def __init__(self, model: Model, reduced: list[ReducedModel]):
         self.model = model
@@ -230,6 +333,10 @@ class CrossCovarianceLedger:
             self.Cbar[:, s, self.slices[s]] = rm.c
         self.P: np.ndarray | None = None
         self.gains: np.ndarray | None = None                           # (sum r,) stacked K_{k,s}
+        self._sigma = np.repeat(np.arange(len(reduced)), self.dims)    # sensor owning each stacked row
+        self._cflat = self.Cbar.sum(axis=1)                            # (l, sum r): C_{k,s} on block s
+        self._blocks: dict | None = None                               # constants of the block form
+        self._recent: tuple = ()                                       # last 2 (exactly symmetric) P_k out
 
     @property
     def size(self) -> int:
@@ -240,25 +347,137 @@ class CrossCovarianceLedger:
 
     def step(self, mode: int, prev_mode: int | None = None, updated: np.ndarray | None = None) -> np.ndarray:
         """Advance to the posterior of step k. Returns the stacked posterior covariance."""
+        m = len(self.reduced)
+        upd = np.ones(m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
+        a = prev_mode if prev_mode is not None else mode
+        step = self._step_blocks if self.size > self.DENSE_MAX else self._step_dense
+        self.P, self.gains = step(mode, a, upd)
+        return self.P
+
+    def _step_dense(self, mode: int, a: int, upd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step on the dense stacked matrices. Returns (P_k, stacked gains)."""
         if self.P is None:
             P_pred = self.prior()
         else:
-            A = self.Abar[prev_mode if prev_mode is not None else mode]
+            A = self.Abar[a]
+            # P^{s1,s2}_{k|k-1} = A_{k-1,s1} P^{s1,s2}_{k-1} A_{k-1,s2}^T + Q_{s1,s2}, all blocks at once
             P_pred = A @ self.P @ A.T + self.Qbar
-        m = len(self.reduced)
-        upd = np.ones(m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
-        C = self.Cbar[mode]
-        Kbar = np.zeros((self.size, m))
-        for s in range(m):
-            if upd[s]:
-                sl = self.slices[s]
-                c = C[s, sl]
-                Pss = P_pred[sl, sl]
-                # K_{k,s} = P^{s,s}_{k|k-1} C_{k,s}^T (C_{k,s} P^{s,s}_{k|k-1} C_{k,s}^T + R_ss)^-1
-                Kbar[sl, s] = Pss @ c / (c @ Pss @ c + self.model.R[s, s])
-        self.P = joseph(P_pred, Kbar, C, self.model.R)
-        self.gains = Kbar.sum(axis=1)
-        return self.P
+        C, R, sig = self.Cbar[mode], self.model.R, self._sigma
+        rows = np.arange(self.size)
+        # K_{k,s} = P^{s,s}_{k|k-1} C_{k,s}^T (C_{k,s} P^{s,s}_{k|k-1} C_{k,s}^T + R_ss)^-1 for all s:
+        # column s of P_{k|k-1} Cbar^T reads only block s's columns, so at block s's rows it is P^{s,s} C_s^T
+        pc = (P_pred @ C.T)[rows, sig]
+        S = np.bincount(sig, weights=self._cflat[mode] * pc, minlength=len(self.reduced)) + np.diag(R)
+        g = np.where(upd[sig], pc / S[sig], 0.0)
+        Kbar = np.zeros((self.size, len(self.reduced)))
+        Kbar[rows, sig] = g
+        return joseph(P_pred, Kbar, C, R), g
+
+    def _structure(self) -> dict:
+        """Constants of the block form, built once.
+
+        The sensors are taken in classes j = 0..p-1, p the period of the sequence of block sizes (the
+        paper's groups: r = 12, 9, 6, 6, 3 repeated, p = 5), class j holding sensors j, j + p, ...: their
+        G = m / p blocks have one size and are evenly spaced, c = (rows of one period) apart, so one
+        batched matmul on a strided view applies them all. Without a period p = m, G = 1: one class per
+        sensor and a single slab (correct, but slower than with groups).
+        """
+        if self._blocks is None:
+            d = [int(r) for r in self.dims]
+            m = len(d)
+            p = next(p for p in range(1, m + 1) if m % p == 0 and d == d[:p] * (m // p))
+            G, c = m // p, sum(d[:p])
+            offsets = np.concatenate([[0], np.cumsum(d[:p])]).astype(int)
+            R = self.model.R
+            classes = []
+            for j in range(p):
+                o, r = int(offsets[j]), d[j]
+                if r == 0:
+                    continue
+                sens = np.arange(j, m, p)
+                A = np.stack([self.reduced[s].A for s in sens], axis=1)                  # (l, G, r, r)
+                classes.append(dict(
+                    o=o, r=r, sens=sens, A=A, At=np.ascontiguousarray(A.swapaxes(-1, -2)),
+                    c=np.stack([self.reduced[s].c for s in sens], axis=1),              # (l, G, r)
+                    Q=np.stack([self.Qbar[self.slices[s], self.slices[s]] for s in sens]),
+                    R=R[sens, sens], I=np.eye(r)))
+            self._blocks = dict(G=G, c=c, ar=np.arange(G), classes=classes, Tt=np.ascontiguousarray(self.T.T),
+                                q=max(1, min(G, round(self._SLAB / max(c, 1)))))
+        return self._blocks
+
+    def _rowop(self, mats: list[np.ndarray], X: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out = M X for the block-diagonal M whose blocks of class j are mats[j] (G, r, r)."""
+        b = self._blocks
+        X3, O3 = X.reshape(b["G"], b["c"], -1), out.reshape(b["G"], b["c"], -1)
+        for cl, M in zip(b["classes"], mats):
+            rows = slice(cl["o"], cl["o"] + cl["r"])
+            np.matmul(M, X3[:, rows], out=O3[:, rows])
+        return out
+
+    def _step_blocks(self, mode: int, a: int, upd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step on the block structure. Returns (P_k, stacked gains)."""
+        b = self._structure()
+        first = self.P is None
+        X = self.prior() if first else np.ascontiguousarray(self.P, dtype=float)
+        S, G, c = self.size, b["G"], b["c"]
+        X4 = X.reshape(G, c, G, c)
+        g = np.zeros(S)
+        g3 = g.reshape(G, c)
+        Ls, Gs = [], []
+        for cl in b["classes"]:
+            rows = slice(cl["o"], cl["o"] + cl["r"])
+            Pss = X4[b["ar"], rows, b["ar"], rows]                       # (G, r, r) diagonal blocks
+            if not first:
+                A = cl["A"][a]
+                # P^{s,s}_{k|k-1} = A_{k-1,s} P^{s,s}_{k-1} A_{k-1,s}^T + Q_{s,s}
+                Pss = A @ Pss @ cl["At"][a] + cl["Q"]
+            cs = cl["c"][mode]
+            # K_{k,s} = P^{s,s}_{k|k-1} C_{k,s}^T (C_{k,s} P^{s,s}_{k|k-1} C_{k,s}^T + R_ss)^-1
+            pc = (Pss @ cs[:, :, None])[:, :, 0]
+            K = pc / (np.einsum("gi,gi->g", cs, pc) + cl["R"])[:, None]
+            K[~upd[cl["sens"]]] = 0.0
+            g3[:, rows] = K
+            L = cl["I"] - K[:, :, None] * cs[:, None, :]                 # I - K_{k,s} C_{k,s}
+            Ls.append(L)
+            Gs.append(L if first else L @ A)
+        if not any(X is Y for Y in self._recent):
+            X = 0.5 * (X + X.T)       # not one of our (exactly symmetric) posteriors: the prior, a restore
+        # Prediction folded into the Joseph update ("Robust Estimation and Identification"), F = I - Kbar C:
+        # P_k = (F Abar) P_{k-1} (F Abar)^T + F Qbar F^T + Kbar R Kbar^T, with F Abar and F block diagonal,
+        # so block (s1, s2) of the first term reads only block (s1, s2) of P_{k-1}. Built by column slabs
+        # of whole groups: the upper triangle is computed, the lower one mirrored (P_k exactly symmetric).
+        if not first:
+            M = self._rowop(Ls, b["Tt"], np.empty(b["Tt"].shape))        # F T^T, so F Qbar F^T = M Q M^T
+            N = M @ self.model.Q
+        X3 = X.reshape(G, c, S)
+        R, sig, q = self.model.R, self._sigma, b["q"]
+        P = np.empty((S, S))
+        for g0 in range(0, G, q):
+            g1 = min(G, g0 + q)
+            r0, r1 = g0 * c, g1 * c
+            # W = (F Abar)_sl P_{k-1}[sl, :r1], so P_{k-1}[:r1, sl] (F Abar)_sl^T = W^T (P_{k-1} symmetric)
+            W = np.empty((g1 - g0, c, r1))
+            for cl, Gm in zip(b["classes"], Gs):
+                rows = slice(cl["o"], cl["o"] + cl["r"])
+                np.matmul(Gm[g0:g1], X3[g0:g1, rows, :r1], out=W[:, rows])
+            Wt = W.reshape(r1 - r0, r1).T.reshape(g1, c, r1 - r0)
+            Z = np.empty((g1, c, r1 - r0))
+            for cl, Gm in zip(b["classes"], Gs):
+                rows = slice(cl["o"], cl["o"] + cl["r"])
+                np.matmul(Gm[:g1], Wt[:, rows], out=Z[:, rows])
+            Z = Z.reshape(r1, r1 - r0)                                   # (F Abar P (F Abar)^T)[:r1, sl]
+            if not first:                                                # Z += (M Q M^T)[:r1, sl] = N M_sl^T
+                Z = sla.blas.dgemm(1.0, M[r0:r1].T, N[:r1].T, beta=1.0, c=Z.T, trans_a=1, overwrite_c=1).T
+            # (Kbar R Kbar^T)[a, b] = g_a R[sigma(a), sigma(b)] g_b
+            KRK = np.take(R[:, sig[r0:r1]] * g[r0:r1], sig[:r1], axis=0)
+            KRK *= g[:r1, None]
+            np.add(Z, KRK, out=P[:r1, r0:r1])
+            D = P[r0:r1, r0:r1]                                          # diagonal tile: symmetrize
+            D += D.T.copy()
+            D *= 0.5
+            P[r0:r1, :r0] = P[:r0, r0:r1].T                              # lower triangle: mirror
+        self._recent = (P, *self._recent[:1])
+        return P, g
 
     def state(self) -> dict:
         return {"P": None if self.P is None else self.P.copy()}
