@@ -81,6 +81,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SEED = 1
+PROFILED = {"services.plant", "services.sensor", "services.fusion"}
 HOPS = 3  # sequential one-way hops per lockstep step: reading, estimate, fused
 
 
@@ -128,6 +129,7 @@ class Cluster:
 
     work: Path
     switch_interval_s: float | None = None  # diagnostic: sys.setswitchinterval in every service
+    profile_dir: Path | None = None          # diagnostic: plant, sensors, fusion under cProfile
     procs: list[Proc] = field(default_factory=list)
 
     def spawn(self, name: str, argv: Sequence[str]) -> Proc:
@@ -136,6 +138,9 @@ class Cluster:
             code = (f"import runpy, sys; sys.setswitchinterval({self.switch_interval_s!r}); "
                     f"sys.argv = {[argv[1], *argv[2:]]!r}; runpy.run_module({argv[1]!r}, run_name='__main__')")
             argv = ["-c", code]
+        elif self.profile_dir is not None and argv[0] == "-m" and argv[1] in PROFILED:
+            self.profile_dir.mkdir(parents=True, exist_ok=True)
+            argv = ["-m", "bench.profiled", str(self.profile_dir / f"{name}.prof"), *argv[1:]]
         out, err = self.work / f"{name}.out", self.work / f"{name}.log"
         env = {**os.environ, **_BLAS_ENV, "PYTHONPATH": str(REPO_ROOT)}
         with open(out, "wb") as fo, open(err, "wb") as fe:
@@ -419,10 +424,15 @@ def lockstep_figures(res: RunResult, m: int, skip: int) -> dict[str, Any]:
     fused = obs.get("fused", {})
     readings = obs.get("reading", {})
     ests = obs.get("estimate", {})
-    ks = sorted(k for k in fused if k >= skip and k + 1 in readings and k in ests and k in readings)
+    light = not ests  # the observer took only the first sensor's reading and the fused estimate
+    ks = sorted(k for k in fused if k >= skip and k + 1 in readings and (light or k in ests) and k in readings)
     split = {"publish_readings": [], "reading_to_first_estimate": [], "estimate_spread": [],
              "reading_to_last_estimate": [], "last_estimate_to_fused": [], "fused_to_next_reading": [], "step": []}
     for k in ks:
+        if light:
+            split["step"].append(min(readings[k + 1]) - min(readings[k]))
+            split["fused_to_next_reading"].append(min(readings[k + 1]) - min(fused[k]))
+            continue
         r0, r_last = min(readings[k]), max(readings[k])
         e_last, f = max(ests[k]), min(fused[k])
         split["publish_readings"].append(r_last - r0)
@@ -488,11 +498,11 @@ class Plan:
 
 def plan_from(args: argparse.Namespace) -> Plan:
     if args.smoke:
-        return Plan(100, 50, None, (), (), 0, None, (), 0, args.deadline_frac)
+        return Plan(100, args.lock_steps or 50, None, (), (), 0, None, (), 0, args.deadline_frac)
     if args.quick:
-        return Plan(2000, 300, args.rt_steps or 1000, (200, 400, 800), (50, 25, 10), 3.0, 40, (20, 10, 5, 2), 4.0,
+        return Plan(2000, args.lock_steps or 300, args.rt_steps or 1000, (200, 400, 800), (50, 25, 10), 3.0, 40, (20, 10, 5, 2), 4.0,
                     args.deadline_frac)
-    return Plan(2000, 1000, args.rt_steps or 10_000, (200, 400, 800), (50, 25, 10), 5.0, 100, (20, 10, 5, 2), 8.0,
+    return Plan(2000, args.lock_steps or 1000, args.rt_steps or 10_000, (200, 400, 800), (50, 25, 10), 5.0, 100, (20, 10, 5, 2), 8.0,
                 args.deadline_frac)
 
 
@@ -516,7 +526,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         shutil.rmtree(work)
     work.mkdir(parents=True)
     interval = args.switch_interval_ms / 1e3 if args.switch_interval_ms else None
-    cluster = Cluster(work, interval)
+    cluster = Cluster(work, interval, Path(args.profile) if args.profile else None)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     result: dict[str, Any] = {"machine": {"cores": os.cpu_count(), "blas_threads": 1, "python": sys.version.split()[0],
                                           "zenoh": getattr(zenoh, "__version__", "?")},
@@ -544,6 +554,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             lock["network_over_floor_hops"] = lock["network_share_ms"] / (hop * HOPS)
             lock["step_over_floor_hops_plus_compute"] = lock["step_ms"] / (hop * HOPS + lock["compute_ms"])
             result["lockstep10"] = lock
+            # The observer above takes 21 extra deliveries per step on the same two cores (to split the
+            # step by hop); the same run with it taking only two streams is the figure for the goal.
+            res = run_topology(cluster, session, endpoint, w10, name="lock10-light", mode="lockstep",
+                               steps=plan.lock_steps, per_process=5, timeout_s=600, streams="light")
+            light = lockstep_figures(res, 10, skip=min(20, plan.lock_steps // 5))
+            light["goal_ms"] = lock["goal_ms"]
+            light["step_over_floor_hops_plus_compute"] = light["step_ms"] / (hop * HOPS + lock["compute_ms"])
+            light["network_over_floor_hops"] = (light["step_ms"] - lock["compute_ms"]) / (hop * HOPS)
+            result["lockstep10_light"] = light
 
             if plan.rt_steps:
                 print(f"real time, 10 sensors: 100 Hz x {plan.rt_steps}", flush=True)
@@ -605,20 +624,28 @@ def print_table(r: dict[str, Any]) -> None:
         rows.append((f"floor RTT ({h}) p50 / p99 [ms]", f"{_f(t['p50'], '.3f')} / {_f(t['p99'], '.3f')}"))
     lock = r["lockstep10"]
     sp = lock["split_ms"]
+    light = r.get("lockstep10_light")
+    if light:
+        rows += [
+            ("lockstep 10 sensors (observer on 2 streams): steps/s", _f(light["steps_per_s"], ".0f")),
+            ("  mean step / step p50 [ms]", f"{_f(light['step_ms'], '.3f')} / {_f(light['split_ms']['step']['p50'], '.3f')}"),
+            ("  in-process compute per step [ms]", _f(lock["compute_ms"], ".3f")),
+            (f"  goal 3 x hop x {HOPS} + compute [ms]", _f(light["goal_ms"], ".3f")),
+            ("  goal (mean step <= goal)", "met" if light["step_ms"] <= light["goal_ms"] else "NOT met"),
+            ("  (step - compute) / (hop x hops)  (goal <= 3)", _f(light["network_over_floor_hops"], ".1f")),
+            ("  CPU cores: fusion / sensors / plant / router",
+             " / ".join(_f(light["cpu_cores"].get(k), ".2f") for k in ("fusion", "sensors-0-4", "plant", "router"))),
+        ]
     rows += [
-        ("lockstep 10 sensors: steps/s", _f(lock["steps_per_s"], ".0f")),
+        ("lockstep 10 sensors (observer on all streams): steps/s", _f(lock["steps_per_s"], ".0f")),
         ("  step p50 [ms]", _f(sp["step"]["p50"], ".3f")),
         ("  first -> last reading published p50 [ms]", _f(sp["publish_readings"]["p50"], ".3f")),
         ("  reading -> first sensor estimate p50 [ms]", _f(sp["reading_to_first_estimate"]["p50"], ".3f")),
         ("  reading -> last sensor estimate p50 [ms]", _f(sp["reading_to_last_estimate"]["p50"], ".3f")),
         ("  last estimate -> fused p50 [ms]", _f(sp["last_estimate_to_fused"]["p50"], ".3f")),
         ("  fused -> next reading p50 [ms]", _f(sp["fused_to_next_reading"]["p50"], ".3f")),
-        ("  in-process compute per step [ms]", _f(lock["compute_ms"], ".3f")),
-        (f"  goal 3 x hop x {HOPS} + compute [ms]", _f(lock["goal_ms"], ".3f")),
-        ("  (step - compute) / (hop x hops)  (goal <= 3)", _f(lock["network_over_floor_hops"], ".1f")),
-        ("  step / (hop x hops + compute)", _f(lock["step_over_floor_hops_plus_compute"], ".1f")),
-        ("  CPU cores: fusion / sensors / plant / router",
-         " / ".join(_f(lock["cpu_cores"].get(k), ".2f") for k in ("fusion", "sensors-0-4", "plant", "router"))),
+        ("  CPU ms per step: fusion / sensors / plant / router",
+         " / ".join(_f(lock["cpu_ms_per_step"].get(k), ".2f") for k in ("fusion", "sensors-0-4", "plant", "router"))),
     ]
     rt = r.get("realtime10")
     if rt:
@@ -664,6 +691,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="diagnostic: run every service with sys.setswitchinterval(this) (Python's default: 5 ms; plant, "
                         "sensor and fusion set 0.5 ms themselves, and this runs before their main, so it only changes "
                         "the others)")
+    p.add_argument("--profile", default="",
+                   help="diagnostic: run plant, sensors and fusion under cProfile (main thread) and write one "
+                        "<process>.prof per run into this folder (slows them down; read with python -m pstats)")
+    p.add_argument("--lock-steps", type=int, default=0, help="steps of the 10-sensor lockstep run (default 1,000; "
+                   "quick 300, smoke 50)")
     p.add_argument("--out", default=str(REPO_ROOT / "runs" / "bench" / "distributed.json"))
     p.add_argument("--work", default=str(REPO_ROOT / "runs" / "bench" / "work"),
                    help="run folder for models, keys, logs and recordings (emptied first)")

@@ -16,8 +16,8 @@ import numpy as np
 from .control import lqr_gains
 from .detect import CentralDetector, SensorDetectors
 from .exclusion import ExclusionBank, ExclusionConfig
-from .filters import CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
-from .fusion import EPS_REL, FusedEstimate, Quarantine, QuarantineEvent, fuse_gls, lost_subspace
+from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
+from .fusion import EPS_REL, FusedEstimate, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
 
 
@@ -66,6 +66,20 @@ class StepResult:
     u: np.ndarray | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """The data-independent part of one defender step (see :meth:`Defender.prepare`)."""
+
+    modes: tuple[int, int | None]      # (mode_k, mode_{k-1})
+    updated: np.ndarray                # update mask the ledger step assumed
+    ledger_base: np.ndarray | None     # ledger posterior of k-1 it started from (identity)
+    P: np.ndarray                      # ledger posterior of k
+    gains: np.ndarray                  # stacked local gains of k
+    used: tuple[int, ...]              # fused sensor set the gains are for
+    fusion: GlsGain
+    central: CentralGain
+
+
 class Defender:
     """Fusion-side state: ledger, detectors, quarantine, centralized baseline, feedback."""
 
@@ -82,6 +96,7 @@ class Defender:
         self.L = lqr_gains(model) if config.feedback else None
         self.exclusion = ExclusionBank(model, config.exclusion) if config.exclusion is not None else None
         self._prepared: tuple[int, int | None] | None = None
+        self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
 
@@ -93,6 +108,40 @@ class Defender:
             T_blocks = [self.reduced[s].T_o for s in used]
             self._layout_cache[used] = (idx, T_blocks, lost_subspace(T_blocks, self.model.n))
         return self._layout_cache[used]
+
+    def _ledger_next(self, mode: int, prev_mode: int | None, updated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ledger's posterior of the next step without committing it (the ledger is left as it was)."""
+        ledger = self.ledger
+        saved = (ledger.P, ledger.gains)
+        try:
+            P = ledger.step(mode, prev_mode, updated)
+            return P, ledger.gains
+        finally:
+            ledger.P, ledger.gains = saved
+
+    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...]) -> GlsGain:
+        idx, T_blocks, lost = self._layout(used)
+        if not used:
+            return gls_gain([], P, n=self.model.n, used=used)
+        return gls_gain(T_blocks, P[np.ix_(idx, idx)], eps_rel=self.config.eps_rel, used=used, lost=lost)
+
+    def _plan(self, mode: int, prev_mode: int | None, updated: np.ndarray, used: tuple[int, ...]) -> _Plan:
+        """The data-independent part of this step: the one :meth:`prepare` computed if it was computed
+        for exactly this step (modes, update mask, fused set, and the ledger and centralized covariances
+        it started from), else whatever part does not fit, computed now. Same functions either way, so
+        the result does not depend on whether :meth:`prepare` ran."""
+        plan, self._next = self._next, None
+        fits = (plan is not None and plan.modes == (mode, prev_mode) and plan.ledger_base is self.ledger.P
+                and np.array_equal(plan.updated, updated))
+        if not fits:
+            P, gains = self._ledger_next(mode, prev_mode, updated)
+            return _Plan((mode, prev_mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
+                         self.central.gain(mode, prev_mode, np.array(used, dtype=int)))
+        assert plan is not None
+        if plan.used == used and plan.central.base is self.central.P:
+            return plan
+        return _Plan(plan.modes, updated, plan.ledger_base, plan.P, plan.gains, used,
+                     self._fusion_gain(plan.P, used), self.central.gain(mode, prev_mode, np.array(used, dtype=int)))
 
     def step(self, k: int, mode: int, prev_mode: int | None, u_prev: np.ndarray | None,
              estimates: Mapping[int, tuple[np.ndarray, float]], readings: np.ndarray,
@@ -118,10 +167,12 @@ class Defender:
         events = self.quarantine.update(k, alarms, stats, thr, received)
         if self.exclusion is not None:
             events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received)
-        P = self.ledger.step(mode, prev_mode, updated)
+        upd = np.ones(m.m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
-        idx, T_blocks, lost = self._layout(used)
+        plan = self._plan(mode, prev_mode, upd, used)
+        # Commit the ledger: P_{k|k} of every local filter pair (data independent).
+        self.ledger.P, self.ledger.gains = plan.P, plan.gains
         prediction = None
         if self.last is not None:
             prev = prev_mode if prev_mode is not None else mode
@@ -129,13 +180,12 @@ class Defender:
             if u_prev is not None and m.B is not None:
                 prediction = prediction + m.B[prev] @ u_prev
         if used:
-            fused = fuse_gls(T_blocks, [estimates[s][0] for s in used], P[np.ix_(idx, idx)],
-                             eps_rel=self.config.eps_rel, prediction=prediction, used=used, lost=lost)
+            fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
         else:
             n = m.n
             x = np.zeros(n) if prediction is None else prediction
             fused = FusedEstimate(x, np.full((n, n), np.nan), used, True, np.eye(n))
-        kf = self.central.step(np.nan_to_num(readings), mode, prev_mode, u_prev, used=np.array(used, dtype=int))
+        kf = self.central.apply(plan.central, np.nan_to_num(readings), u_prev)
         c_alarm, c_stat, c_thr = self.central_detector.update(kf.z)
         u = None
         if self.L is not None:
@@ -148,11 +198,23 @@ class Defender:
         return res
 
     def prepare(self, next_mode: int, mode: int) -> None:
-        """Compute the next step's data-independent exclusion covariances now, off the critical path
-        (call after publishing step k, with the modes of k+1 and k)."""
+        """Compute the next step's data-independent part now, off the critical path: call after
+        publishing step k, with the modes of k+1 and k.
+
+        It assumes that every sensor delivers and updates at k+1 and that no sensor is quarantined or
+        readmitted there: the ledger's next posterior, the GLS gain of the currently active sensors, the
+        centralized filter's gain and covariance, and (with exclusion) the candidate filters'
+        covariances. :meth:`step` uses what fits and recomputes the rest, so results are the same
+        with or without this call (only faster).
+        """
         if self.exclusion is not None and self._prepared is None:
             self.exclusion.advance_covariance(next_mode, mode)
             self._prepared = (next_mode, mode)
+        used = tuple(int(s) for s in np.flatnonzero(~self.quarantine.quarantined))
+        updated = np.ones(self.model.m, dtype=bool)
+        P, gains = self._ledger_next(next_mode, mode, updated)
+        self._next = _Plan((next_mode, mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
+                           self.central.gain(next_mode, mode, np.array(used, dtype=int)))
 
     def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received) -> list[QuarantineEvent]:
         bank = self.exclusion
@@ -205,6 +267,7 @@ class Defender:
                                    np.full(n, np.nan), np.full((n, n), np.nan), nan, nan, nan,
                                    np.zeros(self.model.m, bool), np.nan, np.nan, False, (), (), False)
         self._prepared = None
+        self._next = None
         if self.exclusion is not None:
             # The candidate filters are not checkpointed (~1 MB per step): they restart from the last
             # fused estimate with an inflated prior and decide nothing for two epochs.

@@ -43,11 +43,73 @@ def _eps(P: np.ndarray, eps: float | None, eps_rel: float = EPS_REL) -> float:
     return eps_rel * max(float(np.mean(np.diag(P))), 1e-300)
 
 
+@dataclass(frozen=True, eq=False)
+class GlsGain:
+    """The data-independent part of GLS fusion for one sensor set: x_hat = G zeta_hat + H x_pred.
+
+    G, H and P depend only on the ledger covariance and on which sensors are fused, never on the
+    estimates, so the fusion service computes them for the next step before its data arrive
+    (:meth:`mtd.defender.Defender.prepare`); :meth:`apply` is then one matrix-vector product.
+    """
+
+    G: np.ndarray                  # (n, sum r_s) gain on the stacked reduced estimates
+    H: np.ndarray | None           # (n, n) projection onto the lost subspace (None: nothing lost)
+    P: np.ndarray                  # (n, n) fused covariance (NaN when nothing is fused)
+    used: tuple[int, ...]
+    degraded: bool
+    lost: np.ndarray
+
+    def apply(self, zetas: list[np.ndarray], prediction: np.ndarray | None = None) -> FusedEstimate:
+        """The fused estimate of ``zetas`` (in the order of ``used``) and, along the lost subspace,
+        ``prediction`` (default 0)."""
+        n = self.P.shape[0]
+        x = self.G @ np.concatenate(zetas) if self.G.shape[1] else np.zeros(n)
+        if self.H is not None and prediction is not None:
+            x = x + self.H @ prediction
+        return FusedEstimate(x, self.P, self.used, self.degraded, self.lost)
+
+
+def gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, *, n: int | None = None, eps: float | None = None,
+             eps_rel: float = EPS_REL, used: tuple[int, ...] = (), lost: np.ndarray | None = None,
+             rank_rtol: float = 1e-9) -> GlsGain:
+    """GLS fusion weights of the given sensors (see :func:`fuse_gls` for the parameters).
+
+    ``n`` (state dimension) is needed only when ``T_blocks`` is empty.
+    """
+    if not T_blocks:
+        if n is None:
+            raise ValueError("gls_gain: n is required when no sensor is fused")
+        return GlsGain(np.zeros((n, 0)), np.eye(n), np.full((n, n), np.nan), used, True, np.eye(n))
+    n = T_blocks[0].shape[0]
+    T = np.hstack(T_blocks)
+    Pt = P + _eps(P, eps, eps_rel) * np.eye(P.shape[0])
+    cho = sla.cho_factor(Pt, lower=True)
+    # J = T P~^-1 T^T ; x_hat = J^-1 T P~^-1 zeta_hat = G zeta_hat ; cov = J^-1
+    Pinv_Tt = sla.cho_solve(cho, T.T)
+    J = T @ Pinv_Tt
+    Lost = lost_subspace(T_blocks, n, rank_rtol) if lost is None else lost
+    if Lost.shape[1] == 0:
+        J = 0.5 * (J + J.T)
+        cJ = sla.cho_factor(J, lower=True)
+        G = sla.cho_solve(cJ, Pinv_Tt.T)
+        Pf = sla.cho_solve(cJ, np.eye(n))
+        return GlsGain(G, None, 0.5 * (Pf + Pf.T), used, False, np.zeros((n, 0)))
+    # Degraded: solve on the observed subspace V only; x_hat = V Jv^-1 V^T T P~^-1 zeta_hat + Lost Lost^T x_pred
+    V = sla.null_space(Lost.T)
+    rank = V.shape[1]
+    Jv = V.T @ J @ V
+    Jv = 0.5 * (Jv + Jv.T)
+    cJ = sla.cho_factor(Jv, lower=True)
+    G = V @ sla.cho_solve(cJ, V.T @ Pinv_Tt.T)
+    Pf = V @ sla.cho_solve(cJ, np.eye(rank)) @ V.T
+    return GlsGain(G, Lost @ Lost.T, 0.5 * (Pf + Pf.T), used, True, Lost)
+
+
 def fuse_gls(T_blocks: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray, *,
              eps: float | None = None, eps_rel: float = EPS_REL, prediction: np.ndarray | None = None,
              used: tuple[int, ...] = (), lost: np.ndarray | None = None,
              rank_rtol: float = 1e-9) -> FusedEstimate:
-    """GLS fusion of the given sensors' reduced estimates.
+    """GLS fusion of the given sensors' reduced estimates: ``gls_gain(...).apply(zetas, prediction)``.
 
     Parameters
     ----------
@@ -64,34 +126,11 @@ def fuse_gls(T_blocks: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray,
         Used along the lost subspace when the sensors do not observe the state (default 0).
     """
     n = T_blocks[0].shape[0] if T_blocks else (0 if prediction is None else prediction.shape[0])
+    gain = gls_gain(T_blocks, P, n=n, eps=eps, eps_rel=eps_rel, used=used, lost=lost, rank_rtol=rank_rtol)
     if not T_blocks:
         x = np.zeros(n) if prediction is None else prediction.copy()
-        return FusedEstimate(x, np.full((n, n), np.nan), used, True, np.eye(n))
-    T = np.hstack(T_blocks)
-    zeta = np.concatenate(zetas)
-    Pt = P + _eps(P, eps, eps_rel) * np.eye(P.shape[0])
-    cho = sla.cho_factor(Pt, lower=True)
-    # J = T P~^-1 T^T ; b = T P~^-1 zeta_hat
-    Pinv_Tt = sla.cho_solve(cho, T.T)
-    J = T @ Pinv_Tt
-    b = Pinv_Tt.T @ zeta
-    Lost = lost_subspace(T_blocks, n, rank_rtol) if lost is None else lost
-    if Lost.shape[1] == 0:
-        J = 0.5 * (J + J.T)
-        cJ = sla.cho_factor(J, lower=True)
-        x = sla.cho_solve(cJ, b)
-        Pf = sla.cho_solve(cJ, np.eye(n))
-        return FusedEstimate(x, 0.5 * (Pf + Pf.T), used, False, np.zeros((n, 0)))
-    V = sla.null_space(Lost.T)
-    rank = V.shape[1]
-    Jv = V.T @ J @ V
-    Jv = 0.5 * (Jv + Jv.T)
-    cJ = sla.cho_factor(Jv, lower=True)
-    xv = sla.cho_solve(cJ, V.T @ b)
-    pred = np.zeros(n) if prediction is None else prediction
-    x = V @ xv + Lost @ (Lost.T @ pred)
-    Pf = V @ sla.cho_solve(cJ, np.eye(rank)) @ V.T
-    return FusedEstimate(x, 0.5 * (Pf + Pf.T), used, True, Lost)
+        return FusedEstimate(x, gain.P, used, True, gain.lost)
+    return gain.apply(zetas, prediction)
 
 
 def fuse_paper(T_o: list[np.ndarray], T_uo: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray,

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import gc
 import json
 import logging
 import os
@@ -486,8 +487,25 @@ def add_common_args(
     return parser
 
 
+def freeze_startup_heap() -> None:
+    """Collect once, then exclude everything allocated so far from the cyclic garbage collector.
+
+    After start-up a service holds ~64,000 tracked objects (numpy, scipy, zenoh, the model); a full
+    collection walks them all and took 16 ms here, in the middle of whichever step triggered it. The
+    start-up objects live until exit anyway, so ``gc.freeze()`` moves them to a generation the
+    collector never scans: a full collection then costs microseconds (measured 0.001 ms). The
+    per-step garbage is freed by reference counting and the young generations as before.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def announce_ready() -> None:
-    """Print ``READY_MARKER`` on stdout and flush: call once subscriptions and token are declared."""
+    """Print ``READY_MARKER`` on stdout and flush: call once subscriptions and token are declared.
+
+    Also :func:`freeze_startup_heap`: everything a service needs for its loop exists by now.
+    """
+    freeze_startup_heap()
     sys.stdout.write(READY_MARKER + "\n")
     sys.stdout.flush()
 

@@ -416,8 +416,9 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 pub_fused.put(wire.encode(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), keys.mac))
                 for ev in events:
                     publish_event(k, ev)
-                # Off the critical path: the next step's data-independent covariances (exclusion).
-                if cfg.defender.exclusion is not None and (next_mode := book.mode(k + 1)) is not None:
+                # Off the critical path: the next step's data-independent part (ledger, fusion and
+                # centralized gains, exclusion covariances), assuming every sensor delivers.
+                if (next_mode := book.mode(k + 1)) is not None:
                     defender.prepare(next_mode, mode)
                 missing = sorted(set(range(m)) - set(got))
                 recorder.write({

@@ -138,6 +138,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     newest_input = -1
     next_query = 0.0
     seq = {i: SeqSource() for i in cfg.ids}
+    to_prepare: list[tuple[int, int]] = []           # (sensor, step) published since the last prepare
     inbox = Inbox()
     N, p = model.epoch_length, model.p
     grace = cfg.skip_grace_ms / 1000.0
@@ -267,6 +268,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
                     next_k[i] = k + 1
                     progress = True
+                    to_prepare.append((i, k))
                     if cfg.checkpoint is None:
                         pubs[i].put(wire.encode(env, keys[i].mac))  # at once: nothing to write first
                     else:
@@ -284,6 +286,13 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 for i in cfg.ids:
                     for j in [j for j in readings[i] if j < next_k[i]]:
                         del readings[i][j]
+            # Off the critical path (every estimate that could be computed is out): the next step's
+            # gains, which need only the modes of k+1 and k.
+            for i, k in to_prepare:
+                mode_k, mode_next = book.mode(k), book.mode(k + 1)
+                if next_k[i] == k + 1 and mode_k is not None and mode_next is not None:
+                    filters[i].prepare(mode_next, mode_k)
+            to_prepare.clear()
         log_event(logger, "sensor.stopping", next_step=",".join(str(next_k[i]) for i in cfg.ids),
                   skipped=",".join(f"{i}:{skipped_total[i]}" for i in cfg.ids), rejected=receiver.rejects.as_dict())
         token.undeclare()
