@@ -121,6 +121,68 @@ def test_big_endian_array_travels_little_endian() -> None:
     np.testing.assert_array_equal(out.body["a"], a)
 
 
+def test_message_is_the_untagged_map_plus_the_tag() -> None:
+    """The message is the 7-entry untagged map with its header raised to 8 entries and the tag entry
+    appended, which is what encode and decode rely on to pack once and to tag a slice."""
+    payload = wire.encode(Envelope("estimate", "sensor-0", 1, 2, 3, body_with_arrays()), KEY)
+    raw = msgpack.unpackb(payload)
+    untagged = msgpack.packb({k: raw[k] for k in list(raw)[:-1]}, use_bin_type=True)
+    assert payload == b"\x88" + untagged[1:] + b"\xa3tag\xc4\x20" + raw["tag"]
+    assert untagged[0] == 0x87
+
+
+def test_decoded_envelope_is_a_plain_envelope() -> None:
+    """decode builds its Envelope without re-checking the header, but it is an ordinary Envelope: equal
+    to the one encoded, and dataclasses.replace still validates."""
+    env = Envelope("reading", "sensor-0", 2**63 - 1, 5, 6, {"y": 1.5, "ok": True, "n": [1, 2]})
+    out = wire.decode(wire.encode(env, KEY), KEYS)
+    assert type(out) is Envelope and out == env and out.version == wire.VERSION
+    with pytest.raises(WireError, match="seq"):
+        replace(out, seq=-1)
+
+
+@pytest.mark.parametrize("kind", [bytearray, memoryview])
+def test_decode_accepts_bytes_like_payloads(kind: type) -> None:
+    """A bytearray or memoryview payload decodes like the bytes."""
+    payload = wire.encode(Envelope("reading", "sensor-0", 1, 0, 0, {"a": np.ones(2)}), KEY)
+    np.testing.assert_array_equal(wire.decode(kind(payload), KEYS).body["a"], np.ones(2))
+
+
+@pytest.mark.parametrize("length", [16, 31, 64, 65, 200])
+def test_tags_verify_for_keys_of_any_length(length: int) -> None:
+    """Keys shorter and longer than the SHA-256 block tag and verify as hmac.new does."""
+    key = bytes((7 * i + 1) % 256 for i in range(length))
+    payload = wire.encode(Envelope("estimate", "sensor-0", 1, 2, 0, {"z": np.array([0.5])}), key)
+    raw = msgpack.unpackb(payload)
+    untagged = msgpack.packb({k: raw[k] for k in list(raw)[:-1]}, use_bin_type=True)
+    assert raw["tag"] == hmac.new(key, untagged, hashlib.sha256).digest()
+    assert wire.decode(payload, {"sensor-0": key}).seq == 1
+    assert wire.decode(raw_message(header(), key=key), {"sensor-0": key}).seq == 1
+    with pytest.raises(WireError, match="tag"):
+        wire.decode(payload, {"sensor-0": key[:-1] + bytes([key[-1] ^ 1])})
+
+
+def test_huge_finite_floats_are_not_taken_for_nan_or_inf() -> None:
+    """Finite floats whose top byte looks like NaN's (|x| >= 2**1008) are accepted; NaN and Inf are not."""
+    huge = np.array([2.0**1008, -(2.0**1020), np.finfo(np.float64).max, -np.finfo(np.float64).max])
+    for a in (huge, huge.astype(">f8"), huge.reshape(2, 2).T):
+        out = wire.decode(wire.encode(Envelope("reading", "sensor-0", 1, 0, 0, {"a": a}), KEY), KEYS)
+        np.testing.assert_array_equal(out.body["a"], a)
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(WireError, match="nonfinite"):
+            wire.encode(Envelope("reading", "sensor-0", 1, 0, 0, {"a": np.append(huge, bad)}), KEY)
+        data = np.append(huge, bad).tobytes()
+        assert reason_of(raw_message(header(b={"a": nd("<f8", [5], data)}))) == "nonfinite"
+
+
+def test_array_layouts_travel_as_c_order_little_endian() -> None:
+    """Fortran-order, strided and big-endian arrays are sent as C-order little-endian bytes."""
+    base = np.arange(12, dtype=np.int64).reshape(3, 4)
+    for a in (np.asfortranarray(base), base[:, ::2], base.T, base.astype(">i8")):
+        raw = msgpack.unpackb(wire.encode(Envelope("reading", "sensor-0", 1, 0, 0, {"a": a}), KEY))
+        assert raw["b"]["a"] == nd("<i8", list(a.shape), np.ascontiguousarray(a, dtype="<i8").tobytes())
+
+
 def test_decoded_arrays_are_read_only() -> None:
     """Arrays in a decoded body cannot be written to."""
     out = wire.decode(wire.encode(Envelope("reading", "sensor-0", 1, 0, 0, {"a": np.ones(2)}), KEY), KEYS)
@@ -274,6 +336,14 @@ def test_ill_formed_header_or_body_is_rejected_as_field(fields: dict[str, Any]) 
     assert reason_of(raw_message(fields)) == "field"
 
 
+@pytest.mark.parametrize("name", ["seq", "k", "e"])
+@pytest.mark.parametrize("value", [2**63, 2**64 - 1, -1, -(2**63), True, 1.0, "1", None])
+def test_header_ints_must_be_int64_and_not_negative(name: str, value: Any) -> None:
+    """Each of seq, k and e, out of [0, 2**63 - 1] or not an int, is a field error, tagged or not."""
+    assert reason_of(raw_message(header(**{name: value}))) == "field"
+    assert reason_of(raw_message(header(**{name: value}), tag=bytes(32))) == "field"
+
+
 def test_tag_of_wrong_type_or_length_is_rejected() -> None:
     """The tag must be 32 bytes."""
     assert reason_of(raw_message(header(), tag=b"\0" * 16)) == "tag"
@@ -358,6 +428,19 @@ def test_replay_guard_forgets_digests_beyond_its_window() -> None:
         guard.check(*message(seq))
     with pytest.raises(WireError, match="replay"):
         guard.check(*old)
+
+
+def test_replay_guard_window_slides() -> None:
+    """After many accepted messages, copies of the last DUPLICATE_WINDOW are duplicates and copies of
+    older ones replays."""
+    guard = wire.ReplayGuard()
+    sent = [message(seq) for seq in range(wire.DUPLICATE_WINDOW + 40)]
+    for env, payload in sent:
+        guard.check(env, payload)
+    for i, copy in enumerate(sent):
+        with pytest.raises(WireError) as info:
+            guard.check(*copy)
+        assert info.value.reason == ("replay" if i < 40 else "duplicate")
 
 
 def test_replay_guard_is_thread_safe() -> None:

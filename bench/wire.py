@@ -1,0 +1,148 @@
+"""Benchmark of the wire codec: microseconds per call of ``mtd.wire`` against its first implementation.
+
+Printed, not asserted (these machines are noisy): for the three messages that dominate the traffic,
+
+* a plant ``reading`` (body ``{"y": float}``),
+* a sensor ``estimate`` (``zeta`` and ``gain`` float64 (5,), ``z``, ``y``, ``updated``, ``skipped``),
+  decoded as fusion decodes it (``expect_type`` and ``shapes``),
+* a ``fused`` message as fusion publishes it (n = 15, m = 10: ``x``, ``P`` (15, 15), ``x_kf``,
+  ``stats``, ``thresholds``, ``u`` and a few lists and bools, about 2.6 KB),
+
+the cost of ``encode`` and ``decode``, and of ``ReplayGuard.check`` with a full duplicate window,
+for ``mtd.wire`` and for the frozen copy of the first implementation that the property tests check it
+against (``REFERENCE`` in ``tests/property/test_wire_props.py``; importing it needs the test extra,
+hypothesis), measured in the same run, calls of the two alternating, best of several repeats. The bench
+also checks that both encoders give the same bytes.
+
+BLAS is pinned to one thread through the environment before numpy is imported (as in the services;
+the codec itself does no linear algebra). Run from the repository root: ``python -m bench.wire``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mtd import wire  # noqa: E402
+from tests.property.test_wire_props import REFERENCE  # noqa: E402
+
+KEY = bytes(range(32))
+
+
+def messages() -> list[tuple[str, str, dict[str, Any], dict[str, Any]]]:
+    """(name, source, body, decode options) of the benchmarked messages."""
+    rng = np.random.default_rng(0)
+    n, m, r = 15, 10, 5
+    estimate = {
+        "zeta": rng.standard_normal(r),
+        "gain": rng.standard_normal(r),
+        "z": float(rng.standard_normal()),
+        "y": float(rng.standard_normal()),
+        "updated": True,
+        "skipped": [],
+    }
+    P = rng.standard_normal((n, n))
+    fused = {
+        "x": rng.standard_normal(n),
+        "P": P @ P.T,
+        "P_finite": True,
+        "x_kf": rng.standard_normal(n),
+        "used": [0, 1, 2, 3, 5, 6, 7, 8, 9],
+        "quarantined": [4],
+        "degraded": False,
+        "stats": rng.standard_normal(m),
+        "thresholds": rng.standard_normal(m),
+        "central_alarm": False,
+        "has_u": True,
+        "u": rng.standard_normal(n),
+    }
+    return [
+        ("reading", "plant", {"y": float(rng.standard_normal())}, {"expect_type": "reading"}),
+        ("estimate", "sensor-3", estimate,
+         {"expect_type": "estimate", "shapes": {"zeta": (r,), "gain": (r,)}}),
+        ("fused", "fusion", fused, {"expect_type": "fused", "shapes": {"x": (n,), "P": (n, n)}}),
+    ]
+
+
+def best_per_call(fns: dict[str, Callable[[], object]], calls: int, repeats: int) -> dict[str, float]:
+    """Best time per call, in microseconds, of each function; the functions take turns per repeat so
+    that drift of the machine affects all of them alike."""
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            best[name] = min(best[name], (time.perf_counter() - t0) / calls * 1e6)
+    return best
+
+
+def replay_check(impl: Any, payloads: list[tuple[wire.Envelope, bytes]], calls: int, repeats: int) -> float:
+    """Best time per ReplayGuard.check of a new message, the duplicate window already full."""
+    window = wire.DUPLICATE_WINDOW
+    best = float("inf")
+    for _ in range(repeats):
+        guard = impl.ReplayGuard()
+        for env, payload in payloads[:window]:
+            guard.check(env, payload)
+        t0 = time.perf_counter()
+        for env, payload in payloads[window : window + calls]:
+            guard.check(env, payload)
+        best = min(best, (time.perf_counter() - t0) / calls * 1e6)
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.wire", description=__doc__.split("\n")[0])
+    parser.add_argument("--calls", type=int, default=5000, help="calls per timed batch (default 5000)")
+    parser.add_argument("--repeats", type=int, default=7, help="timed batches, best kept (default 7)")
+    args = parser.parse_args(argv)
+
+    rows: list[tuple[str, int, str, float, float]] = []
+    for name, source, body, options in messages():
+        env = wire.Envelope(name, source, 1_700_000_000_000_000_000, 1000, 100, body)
+        payload = wire.encode(env, KEY)
+        if REFERENCE.encode(env, KEY) != payload:
+            raise SystemExit(f"{name}: mtd.wire.encode and the reference give different bytes")
+        keyring = {source: KEY}
+        times = best_per_call(
+            {
+                "encode old": lambda env=env: REFERENCE.encode(env, KEY),
+                "encode new": lambda env=env: wire.encode(env, KEY),
+                "decode old": lambda p=payload, k=keyring, o=options: REFERENCE.decode(p, k, **o),
+                "decode new": lambda p=payload, k=keyring, o=options: wire.decode(p, k, **o),
+            },
+            args.calls,
+            args.repeats,
+        )
+        for op in ("encode", "decode"):
+            rows.append((name, len(payload), op, times[f"{op} old"], times[f"{op} new"]))
+
+    first = 1_700_000_000_000_000_000
+    stream = [
+        wire.Envelope("reading", "plant", seq, 1000, 100, {"y": 0.5})
+        for seq in range(first, first + wire.DUPLICATE_WINDOW + args.calls)
+    ]
+    payloads = [(env, wire.encode(env, KEY)) for env in stream]
+    old = replay_check(REFERENCE, payloads, args.calls, args.repeats)
+    new = replay_check(wire, payloads, args.calls, args.repeats)
+    rows.append(("reading", len(payloads[0][1]), "replay check", old, new))
+
+    print(f"mtd.wire, microseconds per call (best of {args.repeats} x {args.calls} calls, BLAS 1 thread)")
+    print(f"{'message':<10}{'bytes':>6}  {'operation':<13}{'reference':>10}{'now':>8}{'speed-up':>10}")
+    for name, size, op, t_old, t_new in rows:
+        print(f"{name:<10}{size:>6}  {op:<13}{t_old:>10.1f}{t_new:>8.1f}{t_old / t_new:>9.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
