@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from .linalg import cho, cho_solve
 from .model import Model
 from .observability import SensorSubspace, subspaces
 
@@ -29,10 +30,18 @@ def kf_predict(x: np.ndarray, P: np.ndarray, A: np.ndarray, Q: np.ndarray,
 
 def kf_gain(P_pred: np.ndarray, C: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """K = P^- C^T S^-1 with S = C P^- C^T + R. Returns (K, S)."""
+    K, S, _ = _gain_and_factor(P_pred, C, R)
+    return K, S
+
+
+def _gain_and_factor(P_pred: np.ndarray, C: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, S, lower Cholesky factor of S): the factor also whitens the innovation."""
     S = C @ P_pred @ C.T + R
     S = 0.5 * (S + S.T)
-    K = sla.solve(S, C @ P_pred, assume_a="pos").T
-    return K, S
+    c = cho(S)
+    # K = P^- C^T S^-1, i.e. K^T = S^-1 C P^- (P^- and S symmetric)
+    K = cho_solve(c, C @ P_pred).T
+    return K, S, c
 
 
 def joseph(P_pred: np.ndarray, K: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -48,13 +57,12 @@ def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarr
     Returns ``(x, P, K, z, S)`` where ``z = L^-1 (y - C x^-)`` with ``S = L L^T`` (Cholesky), so
     ``z^T z = r^T S^-1 r`` is chi-square with dim(y) degrees of freedom under H0.
     """
-    K, S = kf_gain(P_pred, C, R)
+    K, S, L = _gain_and_factor(P_pred, C, R)
     r = y - C @ x_pred
     # x = x^- + K (y - C x^-)
     x = x_pred + K @ r
     P = joseph(P_pred, K, C, R)
-    L = np.linalg.cholesky(S)
-    z = sla.solve_triangular(L, r, lower=True)
+    z = sla.solve_triangular(L, r, lower=True, check_finite=False)
     return x, P, K, z, S
 
 
@@ -110,8 +118,8 @@ class CentralKF:
             return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, self.P)
         C = m.C[mode][idx]
         R = m.R[np.ix_(idx, idx)]
-        K, S = kf_gain(P_pred, C, R)
-        return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), np.linalg.cholesky(S), self.P)
+        K, _, L = _gain_and_factor(P_pred, C, R)
+        return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), L, self.P)
 
     def apply(self, gain: CentralGain, y: np.ndarray, u_prev: np.ndarray | None = None) -> CentralEstimate:
         """Finish the step that ``gain`` was computed for, with the readings ``y`` (all m of them)."""
@@ -128,7 +136,7 @@ class CentralKF:
         # x = x^- + K (y - C x^-) ; z = L^-1 r with S = L L^T
         self.x = x_pred + gain.K @ r
         self.P = gain.P
-        z = sla.solve_triangular(gain.L, r, lower=True)
+        z = sla.solve_triangular(gain.L, r, lower=True, check_finite=False)
         return CentralEstimate(self.x, self.P, z, gain.idx)
 
     def step(self, y: np.ndarray, mode: int, prev_mode: int | None = None,
@@ -148,7 +156,7 @@ class CentralGain:
     K: np.ndarray | None           # Kalman gain
     P_pred: np.ndarray             # P_{k|k-1}
     P: np.ndarray                  # P_{k|k} (Joseph form)
-    L: np.ndarray | None           # Cholesky factor of the innovation covariance S
+    L: np.ndarray | None           # lower Cholesky factor of S (strict upper triangle: not zeroed, unused)
     base: np.ndarray | None        # the filter's covariance it was computed from (identity, to check)
 
 

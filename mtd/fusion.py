@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
+from .linalg import cho, cho_solve
+
 #: Default eps of P~ = P + eps I, relative to the mean diagonal of the fused block of P.
 EPS_REL = 1e-9
 
@@ -83,25 +85,25 @@ def gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, *, n: int | None = None,
     n = T_blocks[0].shape[0]
     T = np.hstack(T_blocks)
     Pt = P + _eps(P, eps, eps_rel) * np.eye(P.shape[0])
-    cho = sla.cho_factor(Pt, lower=True)
+    c = cho(Pt)
     # J = T P~^-1 T^T ; x_hat = J^-1 T P~^-1 zeta_hat = G zeta_hat ; cov = J^-1
-    Pinv_Tt = sla.cho_solve(cho, T.T)
+    Pinv_Tt = cho_solve(c, T.T)
     J = T @ Pinv_Tt
     Lost = lost_subspace(T_blocks, n, rank_rtol) if lost is None else lost
     if Lost.shape[1] == 0:
         J = 0.5 * (J + J.T)
-        cJ = sla.cho_factor(J, lower=True)
-        G = sla.cho_solve(cJ, Pinv_Tt.T)
-        Pf = sla.cho_solve(cJ, np.eye(n))
+        cJ = cho(J)
+        G = cho_solve(cJ, Pinv_Tt.T)
+        Pf = cho_solve(cJ, np.eye(n))
         return GlsGain(G, None, 0.5 * (Pf + Pf.T), used, False, np.zeros((n, 0)))
     # Degraded: solve on the observed subspace V only; x_hat = V Jv^-1 V^T T P~^-1 zeta_hat + Lost Lost^T x_pred
     V = sla.null_space(Lost.T)
     rank = V.shape[1]
     Jv = V.T @ J @ V
     Jv = 0.5 * (Jv + Jv.T)
-    cJ = sla.cho_factor(Jv, lower=True)
-    G = V @ sla.cho_solve(cJ, V.T @ Pinv_Tt.T)
-    Pf = V @ sla.cho_solve(cJ, np.eye(rank)) @ V.T
+    cJ = cho(Jv)
+    G = V @ cho_solve(cJ, V.T @ Pinv_Tt.T)
+    Pf = V @ cho_solve(cJ, np.eye(rank)) @ V.T
     return GlsGain(G, Lost @ Lost.T, 0.5 * (Pf + Pf.T), used, True, Lost)
 
 

@@ -236,7 +236,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             progress = True
             while progress and not shutdown.is_set():
                 progress = False
-                out: list[tuple[int, wire.Envelope]] = []
+                out: list[tuple[int, bytes]] = []
                 for i in cfg.ids:
                     k = next_k[i]
                     have_reading = k in readings[i]
@@ -269,16 +269,16 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     next_k[i] = k + 1
                     progress = True
                     to_prepare.append((i, k))
-                    if cfg.checkpoint is None:
-                        pubs[i].put(wire.encode(env, keys[i].mac))  # at once: nothing to write first
-                    else:
-                        out.append((i, env))
+                    out.append((i, wire.encode(env, keys[i].mac)))
                 if out:
                     # Checkpoint first, then publish: a crash in between loses a message fusion never
                     # saw (it assumes "updated", which the checkpoint says too), never a state it used.
                     save_checkpoint()
-                    for i, env in out:
-                        pubs[i].put(wire.encode(env, keys[i].mac))
+                    # All of a round's estimates in one burst: each put that finds Zenoh's transmit
+                    # thread asleep wakes it, and on two busy cores the waker then waits for it
+                    # (measured 30-40 us per isolated put against 3-6 us per put in a burst).
+                    for i, payload in out:
+                        pubs[i].put(payload)
                 done = min(next_k.values())
                 for j in [j for j in inputs if j < done - 1]:
                     del inputs[j]
