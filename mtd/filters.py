@@ -232,6 +232,7 @@ class ReducedFilter:
         self.zeta: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self._next: LocalGain | None = None
+        self._eye = np.eye(rm.dim)
 
     def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         rm = self.rm
@@ -260,8 +261,9 @@ class ReducedFilter:
         Pc = P_pred @ c
         S = float(c @ Pc) + rm.R
         K = Pc / S
-        IKC = np.eye(rm.dim) - np.outer(K, c)
-        P = IKC @ P_pred @ IKC.T + rm.R * np.outer(K, K)
+        # Joseph form P = (I - K c) P^- (I - K c)^T + R_ss K K^T (K[:, None] * c is np.outer(K, c))
+        IKC = self._eye - K[:, None] * c
+        P = IKC @ P_pred @ IKC.T + rm.R * (K[:, None] * K)
         return LocalGain(mode, prev, c, K, S, 0.5 * (P + P.T), P_pred, self.P)
 
     def prepare(self, next_mode: int, mode: int) -> None:
