@@ -6,6 +6,9 @@ sensors, the per-step time of
 * the centralized time-varying Kalman filter alone (the baseline), and
 * the whole defender pipeline: m reduced filters, the cross-covariance ledger, MVUB fusion, detectors
   and the centralized filter (what one fusion step plus all sensors cost in one process),
+* the fusion side alone, and split as the fusion service runs it: ``Defender.step`` with the
+  data-independent part already computed by ``Defender.prepare`` (the critical path) and the
+  ``prepare`` itself (after publishing),
 
 with their ratio measured in the same run. Scaling rule: the state stays n = 15 (five 3x3 blocks of
 the paper's A(j)); sensors come in groups of five, each group reading blocks 1..5 with its own
@@ -78,13 +81,30 @@ def bench_model(m: int, steps: int) -> dict:
         t0 = time.perf_counter()
         for k in range(T):
             d.step(k, modes[k], modes[k - 1] if k else None, None, ests[k], ys[k])
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, ests
+
+    def fusion_prepared(T, ests):
+        # As the fusion service runs it: Defender.prepare for k+1 right after step k (off the critical path).
+        d = Defender(model, DefenderConfig(), reduced)
+        t_step = t_prep = 0.0
+        for k in range(T):
+            t0 = time.perf_counter()
+            d.step(k, modes[k], modes[k - 1] if k else None, None, ests[k], ys[k])
+            t1 = time.perf_counter()
+            if k + 1 < T:
+                d.prepare(int(modes[k + 1]), int(modes[k]))
+            t_step += t1 - t0
+            t_prep += time.perf_counter() - t1
+        return t_step / T, t_prep / max(T - 1, 1)
 
     t_c = _time_per_step(central, steps)
     t_p = _time_per_step(pipeline, steps)
-    t_f = min(fusion_only(steps) for _ in range(3)) / steps
+    runs = [fusion_only(steps) for _ in range(3)]
+    t_f = min(r[0] for r in runs) / steps
+    prepared = min((fusion_prepared(steps, runs[0][1]) for _ in range(3)), key=lambda r: r[0])
     return {"m": m, "sum_r": int(sum(rm.dim for rm in reduced)), "central_us": t_c * 1e6,
-            "pipeline_us": t_p * 1e6, "fusion_side_us": t_f * 1e6, "ratio": t_p / t_c}
+            "pipeline_us": t_p * 1e6, "fusion_side_us": t_f * 1e6, "ratio": t_p / t_c,
+            "critical_us": prepared[0] * 1e6, "prepare_us": prepared[1] * 1e6}
 
 
 def bench_exclusion(m: int, q: int, steps: int = 60) -> dict:
@@ -114,11 +134,15 @@ def main(args=None) -> int:
         p.add_argument("--sensors", type=int, nargs="+", default=[10, 20, 40, 80])
         args = p.parse_args()
     print("per-step cost (best of 3), BLAS pinned to 1 thread; n = 15, sensors in groups of 5")
-    print(f"{'m':>4} {'sum r_s':>8} {'central KF':>12} {'pipeline':>12} {'fusion side':>12} {'pipeline/KF':>12}")
+    print("  fusion side = Defender.step alone; prepared = the same steps with Defender.prepare(k+1) after")
+    print("  each step, as the fusion service runs: step (the critical path) + prepare (after publishing)")
+    print(f"{'m':>4} {'sum r_s':>8} {'central KF':>12} {'pipeline':>12} {'fusion side':>12} {'pipeline/KF':>12}"
+          f" {'prepared: step':>15} {'+ prepare':>11}")
     for m in args.sensors:
         r = bench_model(m, args.steps)
         print(f"{r['m']:>4} {r['sum_r']:>8} {r['central_us']:>10.1f}us {r['pipeline_us']:>10.1f}us "
-              f"{r['fusion_side_us']:>10.1f}us {r['ratio']:>12.1f}")
+              f"{r['fusion_side_us']:>10.1f}us {r['ratio']:>12.1f} {r['critical_us']:>13.1f}us "
+              f"{r['prepare_us']:>9.1f}us")
     print("identification by exclusion (candidate sets |K'| <= q), per step; covariances are data independent")
     print(f"{'m':>4} {'q':>3} {'candidates':>11} {'covariances':>12} {'means+rule':>11} {'KF (same run)':>14}")
     for m, q in getattr(args, "exclusion", None) or [(10, 5), (10, 3), (20, 2), (20, 3), (40, 2)]:

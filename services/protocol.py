@@ -414,7 +414,9 @@ class ModeBook:
         if epoch > self.current + self.max_ahead:
             return False
         stream = "sched/epoch"
-        payload = self._sign_query(epoch) if self._sign_query is not None else None
+        # Signed only for an epoch this node has reached: a signed query tells the scheduler "I am at
+        # epoch e" (it moves the scheduler's clock); asking ahead (prime) is an ordinary query.
+        payload = self._sign_query(epoch) if self._sign_query is not None and epoch <= self.current else None
         for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
             sample = reply.ok
             if sample is None:
@@ -429,6 +431,18 @@ class ModeBook:
                 continue
             self._store(env, mode, payload, "query")
         return epoch in self.modes
+
+    def prime(self, session: zenoh.Session, topics: Topics, first_step: int, *, timeout: float = 0.3) -> list[int]:
+        """Fetch the commands of the epochs from ``first_step``'s to ``lead`` beyond it, before the loop.
+
+        A node that subscribes after the scheduler published them would otherwise learn them only
+        from the next periodic republish or from a query in :meth:`wait_mode` once the first step is
+        due (50 ms and more: five steps at 100 Hz, measured as deadline misses). Returns the epochs
+        still missing (the scheduler is not up yet: :meth:`wait_mode` keeps asking).
+        """
+        self.advance(first_step)
+        first = first_step // self.N
+        return [e for e in range(first, first + self.lead + 1) if not self.query(session, topics, e, timeout=timeout)]
 
     def wait_mode(self, k: int, session: zenoh.Session, topics: Topics, pump: Callable[[float], None],
                   should_stop: Callable[[], bool], *, timeout: float = 0.5) -> int | None:

@@ -321,6 +321,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "fusion", cfg.node_id))
         log_event(logger, "fusion.up", mode=cfg.mode, deadline_ms=cfg.deadline_ms, feedback=cfg.defender.feedback,
                   sensors=m, resumed_at=next_k if resumed else "-")
+        if missing_epochs := book.prime(session, topics, next_k):  # the first commands, before the clock runs
+            log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
         announce_ready()
 
         def publish_event(k: int, body: dict) -> None:

@@ -195,6 +195,8 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                        for name in model.sensor_names]
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "plant", cfg.node_id))
         log_event(logger, "plant.up", mode=cfg.mode, steps=cfg.steps, seed=cfg.seed, n=model.n, m=model.m)
+        if missing_epochs := book.prime(session, topics, 0):  # the first commands, before the clock runs
+            log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
         announce_ready()
         u_prev: np.ndarray | None = None
         k = 0
