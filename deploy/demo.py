@@ -38,38 +38,75 @@ def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
     (run_dir / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": model_seed}))
 
 
-def _last_line(path: Path) -> dict | None:
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(0, 2)
-            size = fh.tell()
-            fh.seek(max(0, size - 65536))
-            lines = fh.read().splitlines()
-    except FileNotFoundError:
-        return None
-    for line in reversed(lines):
-        try:
-            return json.loads(line)
-        except json.JSONDecodeError:
-            continue
-    return None
+class JsonlTail:
+    """The records appended to a JSON-lines file since the last call; a line still being written
+    (no newline yet) is kept for the next call instead of being dropped as unparsable."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fh = None
+        self._partial = b""
+
+    def read_new(self) -> list[dict]:
+        if self._fh is None:
+            try:
+                self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+            except FileNotFoundError:
+                return []
+        data = self._partial + self._fh.read()
+        *lines, self._partial = data.split(b"\n")
+        out = []
+        for line in lines:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # not a record (the recorders write whole lines; nothing else is expected)
+        return out
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
-def _truth_at(path: Path, k: int, cache: dict) -> list | None:
-    # Read the plant's recording incrementally (it only grows).
-    fh = cache.get("fh")
-    if fh is None:
-        try:
-            fh = cache["fh"] = open(path, encoding="utf-8")
-        except FileNotFoundError:
+class Status:
+    """Live status from the two recordings: the newest fused step, and the fused error at the newest
+    step that both fusion and the plant have recorded (the plant writes the truth of step k after
+    step k+1's messages are out, one period after fusion's record of k)."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.fusion, self.plant = JsonlTail(run_dir / "fusion.jsonl"), JsonlTail(run_dir / "plant.jsonl")
+        self.last: dict | None = None
+        self._fused: dict[int, list] = {}
+        self.err, self.err_step = float("nan"), None
+        self.misses = 0
+
+    def update(self) -> None:
+        for rec in self.fusion.read_new():
+            if "k" in rec:
+                self.last = rec
+                self.misses += bool(rec.get("deadline_miss"))
+                self._fused[rec["k"]] = rec["x_fused"]
+        for rec in self.plant.read_new():
+            x_fused = self._fused.get(rec.get("k"))
+            if x_fused is not None and "x" in rec:
+                self.err = float(np.linalg.norm(np.subtract(rec["x"], x_fused)))
+                self.err_step = rec["k"]
+                for k in [k for k in self._fused if k <= rec["k"]]:
+                    del self._fused[k]
+
+    def line(self) -> str | None:
+        rec = self.last
+        if rec is None:
             return None
-    for line in fh:
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        cache[rec["k"]] = rec["x"]
-    return cache.get(k)
+        at = f" (k={self.err_step})" if self.err_step is not None else ""
+        return (f"\r  step {rec['k']:5d}  quarantined {str(rec['quarantined']):18s} "
+                f"fused error {self.err:8.3f}{at:9s} degraded {str(rec['degraded']):5s} "
+                f"missing {len(rec.get('missing', [])):2d}  deadline misses {self.misses}   ")
+
+    def close(self) -> None:
+        self.fusion.close()
+        self.plant.close()
 
 
 def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
@@ -78,24 +115,16 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
     prepare(run_dir, attacked, model_seed)
     dep = Deployment.from_file(deploy_file, run_dir=run_dir)
     print(f"starting {deploy_file} (run folder {run_dir}) ...", flush=True)
-    cache: dict = {}
+    status = Status(run_dir)
     try:
         dep.up()
         print("all services ready; plant running in real time (Ctrl-C stops early)", flush=True)
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             rows = {r.instance: r for r in dep.ps()}
-            rec = _last_line(run_dir / "fusion.jsonl")
-            if rec is not None and "k" in rec:
-                x = _truth_at(run_dir / "plant.jsonl", rec["k"], cache)
-                if x is not None:
-                    cache["err"] = np.linalg.norm(np.subtract(x, rec["x_fused"]))
-                err = cache.get("err", float("nan"))
-                misses = rec.get("deadline_misses", None)
-                sys.stdout.write(f"\r  step {rec['k']:5d}  quarantined {str(rec['quarantined']):18s} "
-                                 f"fused error {err:8.3f}  degraded {str(rec['degraded']):5s} "
-                                 f"missing {len(rec.get('missing', [])):2d}  "
-                                 + (f"deadline misses {misses}" if misses is not None else "") + "   ")
+            status.update()
+            if (line := status.line()) is not None:
+                sys.stdout.write(line)
                 sys.stdout.flush()
             plant = rows.get("plant")
             if plant is not None and plant.status.startswith("exited"):
@@ -116,12 +145,15 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
     finally:
         time.sleep(0.5)  # let fusion record the last step
         dep.down()
+        status.close()
     paths = report_run(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"attacked {summary['attacked']}  identified {summary['identified']}  honest quarantined "
           f"{summary['honest_quarantined']}")
     print(f"first alarm at step {summary['detect_step']}, all attacked quarantined by step {summary['identify_step']}")
-    print(f"MSE fusion {summary['mse_fusion']:.3f}  MSE KF {summary['mse_kf']:.3f}  steps {summary['steps']}  "
+    print(f"MSE fusion {summary['mse_fusion']:.3f} (after identification "
+          f"{summary.get('mse_fusion_after_identification', float('nan')):.3f})  MSE KF {summary['mse_kf']:.3f}  "
+          f"steps {summary['steps']}  "
           f"deadline misses {summary['deadline_misses']}  rejected {summary['rejected_messages']}")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
