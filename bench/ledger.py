@@ -5,7 +5,8 @@ sensors (n = 15; sensors in groups of five, sum(r_s) = 36 per group), the time p
 
 * ``CrossCovarianceLedger`` as shipped (it picks its dense or its block form by size), and each of its
   two forms forced (to show the crossover behind ``CrossCovarianceLedger.DENSE_MAX``), and
-* a frozen copy of the original dense recursion (:class:`DenseLedger` below, O(S^3) per step),
+* a frozen copy of the original dense recursion (``DenseLedger`` in ``tests/unit/test_ledger_fast.py``,
+  the reference the tests compare with; O(S^3) per step),
 
 all measured in the same run, with their ratio and the largest difference of the posteriors relative
 to the reference's largest entry. Modes follow the schedule; about 10% of the sensors miss each step
@@ -31,53 +32,7 @@ import numpy as np
 from mtd.filters import CrossCovarianceLedger, reduce_all
 from mtd.model import paper_model
 from mtd.schedule import Schedule
-
-
-def _joseph(P_pred, K, C, R):
-    IKC = np.eye(P_pred.shape[0]) - K @ C
-    P = IKC @ P_pred @ IKC.T + K @ R @ K.T
-    return 0.5 * (P + P.T)
-
-
-class DenseLedger:
-    """Frozen copy of the original dense ledger step (the reference; do not optimize)."""
-
-    def __init__(self, model, reduced):
-        self.model = model
-        self.reduced = reduced
-        dims = np.array([rm.dim for rm in reduced])
-        offsets = np.concatenate([[0], np.cumsum(dims)])
-        self.slices = [slice(int(offsets[i]), int(offsets[i + 1])) for i in range(len(reduced))]
-        self.T = np.hstack([rm.T_o for rm in reduced])
-        self.Qbar = self.T.T @ model.Q @ self.T
-        S = self.T.shape[1]
-        self.Abar = np.zeros((model.n_modes, S, S))
-        self.Cbar = np.zeros((model.n_modes, len(reduced), S))
-        for s, rm in enumerate(reduced):
-            self.Abar[:, self.slices[s], self.slices[s]] = rm.A
-            self.Cbar[:, s, self.slices[s]] = rm.c
-        self.P = None
-        self.gains = None
-
-    def step(self, mode, prev_mode=None, updated=None):
-        if self.P is None:
-            P_pred = self.T.T @ self.model.P0 @ self.T
-        else:
-            A = self.Abar[prev_mode if prev_mode is not None else mode]
-            P_pred = A @ self.P @ A.T + self.Qbar
-        m = len(self.reduced)
-        upd = np.ones(m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
-        C = self.Cbar[mode]
-        Kbar = np.zeros((self.T.shape[1], m))
-        for s in range(m):
-            if upd[s]:
-                sl = self.slices[s]
-                c = C[s, sl]
-                Pss = P_pred[sl, sl]
-                Kbar[sl, s] = Pss @ c / (c @ Pss @ c + self.model.R[s, s])
-        self.P = _joseph(P_pred, Kbar, C, self.model.R)
-        self.gains = Kbar.sum(axis=1)
-        return self.P
+from tests.unit.test_ledger_fast import DenseLedger  # the frozen reference the tests check against
 
 
 def _ms_per_step(ledger, modes, masks, steps: int, repeats: int = 3) -> float:

@@ -24,8 +24,13 @@ def kf_predict(x: np.ndarray, P: np.ndarray, A: np.ndarray, Q: np.ndarray,
                Bu: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Time update. x^- = A x + B u ; P^- = A P A^T + Q."""
     x_pred = A @ x if Bu is None else A @ x + Bu
+    return x_pred, predict_cov(P, A, Q)
+
+
+def predict_cov(P: np.ndarray, A: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Covariance half of the time update: P^- = A P A^T + Q, symmetrized."""
     P_pred = A @ P @ A.T + Q
-    return x_pred, 0.5 * (P_pred + P_pred.T)
+    return 0.5 * (P_pred + P_pred.T)
 
 
 def kf_gain(P_pred: np.ndarray, C: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,10 +114,7 @@ class CentralKF:
         if self.x is None:
             P_pred = m.P0.copy()
         else:
-            # P^- = A P A^T + Q (kf_predict's covariance half)
-            A = m.A[prev]
-            P_pred = A @ self.P @ A.T + m.Q
-            P_pred = 0.5 * (P_pred + P_pred.T)
+            P_pred = predict_cov(self.P, m.A[prev], m.Q)
         idx = np.arange(m.m) if used is None else np.asarray(used, dtype=int)
         if idx.size == 0:
             return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, self.P)
@@ -252,10 +254,8 @@ class ReducedFilter:
         if self.zeta is None:
             P_pred = rm.P0.copy()
         else:
-            # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s} (kf_predict's covariance half)
-            A = rm.A[prev]
-            P_pred = A @ self.P @ A.T + rm.Q
-            P_pred = 0.5 * (P_pred + P_pred.T)
+            # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s}
+            P_pred = predict_cov(self.P, rm.A[prev], rm.Q)
         c = rm.c[mode]
         # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S
         Pc = P_pred @ c

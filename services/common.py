@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import faulthandler
 import gc
 import json
 import logging
@@ -514,7 +515,13 @@ def run_service(main: Callable[[], int | None]) -> NoReturn:
     """Run ``main()`` and exit with its return code; log an escaping exception, exit 1.
 
     ``main`` opens its session with ``with`` so it is closed before the exception reaches here.
+
+    SIGUSR1 dumps the Python stack of every thread to stderr (the service's log) and the service
+    goes on: the integration tests send it before SIGKILL to a service that did not stop in time, so
+    a hang leaves its stack behind (``faulthandler``; async-signal-safe, works while another thread
+    holds the GIL). By hand: ``kill -USR1 <pid>``.
     """
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         code = main()
     except KeyboardInterrupt:

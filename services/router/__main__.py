@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -39,6 +38,7 @@ from services.common import (
     liveliness_key,
     log_event,
     key_prefix,
+    run_service,
     setup_logging,
     tls_entries,
     zenoh_config,
@@ -241,4 +241,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_service(main)

@@ -75,9 +75,12 @@ class Deployment:
             try:
                 proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGUSR1)  # services dump every thread's stack to their log
+                time.sleep(0.5)
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=5)
-                pytest.fail(f"{name} did not exit on SIGINT within {timeout} s")
+                pytest.fail(f"{name} did not exit on SIGINT within {timeout} s; its log ends:\n"
+                            f"{self.logs[name].read_text()[-6000:]}")
         return proc.returncode
 
     def stop_all(self) -> dict[str, int]:
@@ -337,3 +340,15 @@ def test_only_the_plant_moves_the_schedulers_clock(reaper, world, router_endpoin
     assert dep.stop_all() == {"scheduler": 0, "router": 0}
     log = dep.log("scheduler")
     assert "reason=tag" in log, log[-2000:]
+
+
+@pytest.mark.time_limit(30)
+def test_sigusr1_dumps_stacks_and_the_service_goes_on(reaper, world, router_endpoint):
+    """The harnesses send SIGUSR1 before SIGKILL to a service that did not stop: it must leave every
+    thread's stack in its log and keep running."""
+    dep = Deployment(reaper, world, router_endpoint)
+    proc = dep.start("router", "router")
+    os.kill(proc.pid, signal.SIGUSR1)
+    wait_for(lambda: "most recent call first" in dep.log("router"), 5, what="stack dump in the log")
+    assert proc.poll() is None
+    assert dep.stop_all() == {"router": 0}

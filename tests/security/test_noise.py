@@ -17,7 +17,7 @@ from services.recording import read_jsonl
 from tests.integration.conftest import wait_for
 from tests.integration.test_services import Deployment, compare, reference, start_lockstep
 
-STEPS = 150
+STEPS = 1500  # lockstep runs ~250 steps/s now: long enough to be under noise for several seconds
 
 #: Reasons that the noise must provoke at fusion (every kind it sends reaches fusion's streams).
 FUSION_REASONS = {"malformed", "version", "field", "type", "unknown_source", "tag", "oversize", "epoch_old",
