@@ -25,7 +25,6 @@ kind           applied                                              healed (afte
 
 from __future__ import annotations
 
-import json
 import signal
 import sqlite3
 import subprocess
@@ -34,6 +33,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from mtd.report import read_jsonl
 
 __all__ = [
     "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector",
@@ -253,16 +254,8 @@ def _plain(value: Any) -> Any:
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    out = []
-    if not path.exists():
-        return out
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
+    """The records of a recording, none if the service never wrote one."""
+    return read_jsonl(path) if path.exists() else []
 
 
 def load_history(history: History, run_dir: Path, launcher_events: Sequence[Any] = ()) -> History:

@@ -78,6 +78,29 @@ def _worker_init() -> None:
         os.environ[var] = "1"
 
 
+def run_jobs(fn: Callable[[Any], dict[str, Any]], jobs: list[Any], workers: int,
+             progress: Callable[[int, int, float], None] | None = None, *, chunksize: int = 1) -> list[dict[str, Any]]:
+    """``[fn(job) for job in jobs]`` in completion order, on ``workers`` spawned processes (BLAS pinned
+    to one thread in each) when ``workers > 1``; ``progress(done, total, seconds)`` after each."""
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+
+    def done(res: dict[str, Any]) -> None:
+        results.append(res)
+        if progress:
+            progress(len(results), len(jobs), time.perf_counter() - t0)
+
+    if workers > 1:
+        # spawn, not fork: a forked child of a process running threads (a Zenoh session, BLAS) can hang.
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            for res in pool.imap_unordered(fn, jobs, chunksize=chunksize):
+                done(res)
+    else:
+        for job in jobs:
+            done(fn(job))
+    return results
+
+
 def _pctl(values: list[float | None], horizon: int) -> dict[str, Any]:
     """median / p90 over runs; runs without the event count as 'never' (reported separately)."""
     got = np.array([v for v in values if v is not None], dtype=float)
@@ -109,19 +132,7 @@ def run_paper(model: Model, settings: PaperSettings, *, config: DefenderConfig |
             jobs.append((model, "guess", r, settings.seed, settings.horizon, kappa, settings.attacked,
                          settings.start, cfg, r == 0))
     t0 = time.perf_counter()
-    results: list[dict[str, Any]] = []
-    if settings.workers > 1:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(settings.workers, initializer=_worker_init) as pool:
-            for res in pool.imap_unordered(_one_run, jobs, chunksize=4):
-                results.append(res)
-                if progress:
-                    progress(len(results), len(jobs), time.perf_counter() - t0)
-    else:
-        for job in jobs:
-            results.append(_one_run(job))
-            if progress:
-                progress(len(results), len(jobs), time.perf_counter() - t0)
+    results = run_jobs(_one_run, jobs, settings.workers, progress, chunksize=4)
     elapsed = time.perf_counter() - t0
     return _summarize(model, settings, cfg, results, elapsed)
 

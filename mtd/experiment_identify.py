@@ -22,7 +22,6 @@ detects with probability 1/2.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -31,7 +30,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .exclusion import ExclusionBank, ExclusionConfig
-from .experiment import _pctl, _worker_init, run_secret
+from .experiment import _pctl, run_jobs, run_secret
 from .model import Model
 from .schedule import Schedule
 from .sim import AttackSpec, simulate
@@ -139,18 +138,7 @@ def run_identify(model: Model, st: IdentifySettings,
                  progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
     jobs = [(model, st, r) for r in range(st.runs)]
     t0 = time.perf_counter()
-    results = []
-    if st.workers > 1:
-        with mp.get_context("spawn").Pool(st.workers, initializer=_worker_init) as pool:
-            for res in pool.imap_unordered(_one_run, jobs):
-                results.append(res)
-                if progress:
-                    progress(len(results), len(jobs), time.perf_counter() - t0)
-    else:
-        for job in jobs:
-            results.append(_one_run(job))
-            if progress:
-                progress(len(results), len(jobs), time.perf_counter() - t0)
+    results = run_jobs(_one_run, jobs, st.workers, progress)
     results.sort(key=lambda r: r["run"])
     summary: dict[str, Any] = {
         "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,

@@ -17,7 +17,8 @@ import numpy as np
 from .plots import finish
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """All records of a JSON-lines recording (a torn last line of a killed process is skipped)."""
     out = []
     with open(path, encoding="utf-8") as fh:
         for line in fh:
@@ -34,8 +35,8 @@ def load_run(run_dir: Path) -> dict[str, Any]:
         if not (run_dir / name).exists():
             raise FileNotFoundError(f"{run_dir / name} is missing: not a recorded run folder")
     # Records without a step (headers, shutdown notes) carry no estimate.
-    truth = {r["k"]: r for r in _read_jsonl(run_dir / "plant.jsonl") if "k" in r}
-    fused = {r["k"]: r for r in _read_jsonl(run_dir / "fusion.jsonl") if "k" in r}
+    truth = {r["k"]: r for r in read_jsonl(run_dir / "plant.jsonl") if "k" in r}
+    fused = {r["k"]: r for r in read_jsonl(run_dir / "fusion.jsonl") if "k" in r}
     meta = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     return {"truth": truth, "fused": fused, "meta": meta}
 

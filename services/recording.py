@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from mtd.report import read_jsonl  # re-exported: the reader of what JsonlRecorder writes
+
 __all__ = ["JsonlRecorder", "AuditLog", "read_jsonl", "to_jsonable", "dumps_line"]
 
 
@@ -86,17 +88,6 @@ class JsonlRecorder:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    """All records of a JSON-lines file (a torn last line is skipped)."""
-    out = []
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
 
 
 _SCHEMA = """
