@@ -88,7 +88,7 @@ class ExclusionBank:
     def __init__(self, model: Model, config: ExclusionConfig = ExclusionConfig(),
                  candidates: list[tuple[int, ...]] | None = None, batch: int = 1):
         self.model, self.config, self.batch = model, config, batch
-        m, n, l = model.m, model.n, model.n_modes
+        m, n = model.m, model.n
         self.candidates = candidates if candidates is not None else candidate_sets(m, config.q)
         N = len(self.candidates)
         self.member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
