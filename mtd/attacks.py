@@ -82,15 +82,18 @@ class ModeSequenceAttack:
         self.guesses: dict[int, int] = {self._epoch: self._mode}
 
     def injection(self, k: int) -> np.ndarray:
+        """d_k for step k >= the last step asked. A later step (an attacker that was down and missed
+        readings) advances the sequence through the steps in between, as if each had been asked, so
+        the attack after a gap is the one the policy would have run without it."""
         if k < self.start:
             return np.zeros(len(self.sensors))
-        if k != self._k:
-            if k != self._k + 1:
-                raise ValueError(f"injection must be asked for consecutive steps (got {k} after {self._k})")
-            # x*_{k} = A(l_{k-1}) x*_{k-1}
+        if k < self._k:
+            raise ValueError(f"injection cannot go back in time (asked for {k} after {self._k})")
+        while self._k < k:
+            # x*_{j+1} = A(l_j) x*_j
             self.x_star = self.pub.A[self._mode] @ self.x_star
-            self._k = k
-            epoch = k // self.pub.epoch_length
+            self._k += 1
+            epoch = self._k // self.pub.epoch_length
             if epoch != self._epoch:
                 self._epoch = epoch
                 self._mode = self._mode_source(epoch)

@@ -67,3 +67,17 @@ def test_unknown_policy_is_a_clear_error(paper):
     """An unknown policy name lists the valid ones."""
     with pytest.raises(ValueError, match="choose from"):
         make_policy("teleport", paper, (5,), rng=np.random.default_rng(0))
+
+
+def test_a_gap_in_the_steps_continues_the_same_attack(paper):
+    """An attacker that missed readings (it was down) and is next asked for a later step injects what
+    it would have injected had it been asked every step; going back in time is an error."""
+    K = (5, 6, 7)
+    every = guess_attack(PublicKnowledge.of(paper), K, rng=np.random.default_rng(4))
+    gapped = guess_attack(PublicKnowledge.of(paper), K, rng=np.random.default_rng(4))
+    ref = [every.injection(k) for k in range(200)]
+    for k in [0, 1, 2, 166, 167, 199]:
+        np.testing.assert_array_equal(gapped.injection(k), ref[k])
+    assert gapped.guesses == every.guesses
+    with pytest.raises(ValueError, match="back in time"):
+        gapped.injection(150)
