@@ -6,8 +6,8 @@ No mathematics lives here. This module holds what more than one service needs:
 - :class:`SeqSource`: per-source sequence numbers that keep increasing across restarts
   (``max(last + 1, time.time_ns())``).
 - :class:`Inbox`: the only thing a Zenoh callback touches. The callback appends ``(tag, key, bytes)``
-  to an unbounded ``queue.SimpleQueue`` and returns (on the network thread itself, no Python
-  thread in between); the service's main thread does all the work.
+  to an unbounded ``queue.SimpleQueue``, rings a doorbell lock and returns (on the network thread
+  itself, no Python thread in between); the service's main thread does all the work.
 - :class:`Receiver`: strict decoding (``mtd.wire.decode``), replay protection (``ReplayGuard``) and
   rejection counting by reason (``RejectCounter``) in one call; rejected messages return ``None`` and
   never reach a filter.
@@ -169,38 +169,72 @@ class SeqSource:
 class Inbox:
     """Unbounded queue of ``(tag, key, payload)`` fed by Zenoh callbacks, drained by the main thread.
 
-    The callback does one ``put_nowait`` on an unbounded ``queue.SimpleQueue``: it never blocks on
-    the queue, never calls Zenoh, and loses nothing (a slow service grows its queue instead of
-    stalling others).
+    The callback does one ``put_nowait`` on an unbounded ``queue.SimpleQueue`` and rings a doorbell
+    (one ``Lock.release``): it never blocks, never calls Zenoh, and loses nothing (a slow service
+    grows its queue instead of stalling others).
 
     The callback runs directly on the Zenoh network thread that received the sample
     (``zenoh.handlers.Callback(..., indirect=False)``), not on a Python thread of its own: the
     default (``indirect=True``) hands every sample to a per-subscriber Python thread first, which
     costs one more thread wake-up and GIL hand-off per message (two wake-ups instead of one before
     the main thread sees it). The network thread only ever waits for the GIL here, at most one
-    switch interval (the services set it to 0.5 ms), and runs three C calls under it.
+    switch interval (the services set it to 0.5 ms), and runs a few C calls under it.
+
+    Why a doorbell instead of ``SimpleQueue.get(timeout=...)``: in CPython 3.11 that call can block
+    *forever* when a signal interrupts its wait and the handler finishes after the deadline (the
+    remaining time comes out negative, which the lock layer reads as "no timeout"; ``Lock.acquire``
+    checks for that, ``SimpleQueue.get`` does not). A service idle in ``get`` then never sees the
+    SIGINT that its own handler turned into a shutdown request: seen as a scheduler that ignored
+    SIGINT after the plant had stopped (about one in twenty stops under a stress loop,
+    ``tests/unit/test_inbox.py`` reproduces it in a second). So the queue is only ever read with
+    ``get_nowait`` and the waiting is ``Lock.acquire(timeout=...)``, which re-checks its deadline
+    after every interruption. The doorbell is a lock held while nothing is announced; a producer
+    releases it after each put (releasing an unheld lock, i.e. an announcement still pending,
+    raises and is ignored). A wake-up may find the queue already drained; the loop then waits again.
     """
 
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._bell = threading.Lock()
+        self._bell.acquire()
 
     def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
-        put = self._q.put_nowait
+        put, ring = self._q.put_nowait, self._bell.release
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+            try:
+                ring()
+            except RuntimeError:  # already rung and not yet answered
+                pass
 
         return on_sample
+
+    def put(self, item: tuple[str, str, bytes]) -> None:
+        """Add an item from any thread, as a callback does (for services' own hand-offs and tests)."""
+        self._q.put_nowait(item)
+        try:
+            self._bell.release()
+        except RuntimeError:
+            pass
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
         """Declare a subscriber on ``key`` whose samples land here tagged ``tag``."""
         return session.declare_subscriber(key, zenoh.handlers.Callback(self.callback(tag), indirect=False))
 
     def get(self, timeout: float) -> tuple[str, str, bytes] | None:
-        try:
-            return self._q.get(timeout=max(timeout, 0.0))
-        except queue.Empty:
-            return None
+        """The oldest item, waiting up to ``timeout`` seconds for one; ``None`` when none came."""
+        get_nowait, wait = self._q.get_nowait, self._bell.acquire
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return get_nowait()
+            except queue.Empty:
+                pass
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return None
+            wait(timeout=remaining)  # rung or timed out: look again either way
 
     def get_nowait(self) -> tuple[str, str, bytes] | None:
         try:

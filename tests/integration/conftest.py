@@ -99,6 +99,39 @@ def pid_running(pid: int) -> bool:
     return raw[raw.rfind(")") + 2:].split()[0] != "Z"
 
 
+def signal_state(pid: int) -> str:
+    """The kernel's view of ``pid``'s signals and threads, for a service that ignored a signal.
+
+    One line for the process (pending, shared pending, blocked, ignored, caught masks in hex) and one
+    per thread (name, state, its own pending and blocked masks, the kernel function it sleeps in), so a
+    hang report shows whether SIGINT (bit 1, mask 0x2) is pending, blocked or never arrived.
+    """
+    def fields(path: str) -> dict[str, str]:
+        try:
+            with open(path) as handle:
+                return dict(line.split(":\t", 1) for line in handle.read().splitlines() if ":\t" in line)
+        except OSError:
+            return {}
+
+    wanted = ("State", "SigQ", "SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt")
+    top = fields(f"/proc/{pid}/status")
+    lines = [f"pid {pid}: " + " ".join(f"{k}={top.get(k, '?').strip()}" for k in wanted)]
+    try:
+        tids = sorted(os.listdir(f"/proc/{pid}/task"), key=int)
+    except OSError:
+        tids = []
+    for tid in tids:
+        st = fields(f"/proc/{pid}/task/{tid}/status")
+        try:
+            with open(f"/proc/{pid}/task/{tid}/wchan") as handle:
+                wchan = handle.read().strip()
+        except OSError:
+            wchan = "?"
+        lines.append(f"  tid {tid} {st.get('Name', '?').strip()} State={st.get('State', '?').strip()} "
+                     f"SigPnd={st.get('SigPnd', '?').strip()} SigBlk={st.get('SigBlk', '?').strip()} wchan={wchan}")
+    return "\n".join(lines)
+
+
 def group_members(pgid: int) -> list[int]:
     """Pids of the non-zombie processes in process group ``pgid``."""
     members = []

@@ -25,7 +25,7 @@ from mtd.sim import AttackSpec, simulate
 from services.common import READY_MARKER, zenoh_config
 from services.protocol import Topics
 from services.recording import read_jsonl
-from tests.integration.conftest import PYTHON, REPO_ROOT, wait_for
+from tests.integration.conftest import PYTHON, REPO_ROOT, signal_state, wait_for
 
 SEED = 3
 ATTACKED = (5, 6, 7, 8, 9)
@@ -75,12 +75,13 @@ class Deployment:
             try:
                 proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
+                kernel = signal_state(proc.pid)  # before SIGUSR1 changes the pending masks
                 os.killpg(proc.pid, signal.SIGUSR1)  # services dump every thread's stack to their log
                 time.sleep(0.5)
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=5)
-                pytest.fail(f"{name} did not exit on SIGINT within {timeout} s; its log ends:\n"
-                            f"{self.logs[name].read_text()[-6000:]}")
+                pytest.fail(f"{name} did not exit on SIGINT within {timeout} s; its signals and threads:\n"
+                            f"{kernel}\nits log ends:\n{self.logs[name].read_text()[-6000:]}")
         return proc.returncode
 
     def stop_all(self) -> dict[str, int]:
