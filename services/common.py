@@ -501,12 +501,44 @@ def freeze_startup_heap() -> None:
     gc.freeze()
 
 
+class GcPauseLog:
+    """A ``gc.callbacks`` entry that logs each collection longer than ``threshold_s`` (``msg=gc.slow``).
+
+    A collection runs inside whichever step allocated the object that crossed the threshold, so a
+    long one is a stall of that step; this makes such stalls visible in the service's log (with the
+    generation, the pause and how many objects it found) instead of leaving them to guesswork. Cost:
+    two ``perf_counter`` calls per collection.
+    """
+
+    def __init__(self, logger: logging.Logger, threshold_s: float = 0.001) -> None:
+        self.logger, self.threshold_s = logger, threshold_s
+        self.slow = 0
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        pause = time.perf_counter() - self._t0
+        if pause > self.threshold_s:
+            self.slow += 1
+            log_event(self.logger, "gc.slow", level=logging.WARNING, generation=info.get("generation"),
+                      ms=round(pause * 1e3, 3), collected=info.get("collected"), slow=self.slow)
+
+    def install(self) -> GcPauseLog:
+        if self not in gc.callbacks:
+            gc.callbacks.append(self)
+        return self
+
+
 def announce_ready() -> None:
     """Print ``READY_MARKER`` on stdout and flush: call once subscriptions and token are declared.
 
-    Also :func:`freeze_startup_heap`: everything a service needs for its loop exists by now.
+    Also :func:`freeze_startup_heap` (everything a service needs for its loop exists by now) and a
+    :class:`GcPauseLog` on the ``mtd`` logger: from here on a collection over 1 ms is logged.
     """
     freeze_startup_heap()
+    GcPauseLog(logging.getLogger("mtd")).install()
     sys.stdout.write(READY_MARKER + "\n")
     sys.stdout.flush()
 
