@@ -277,12 +277,17 @@ class RunResult:
     cpu: dict[str, float]       # process -> CPU seconds over the run
     wall_s: float
     plant_code: int | None
+    probe: dict[str, Any] | None = None  # bench.stall_probe's result (real-time runs)
 
 
 def run_topology(cluster: Cluster, session: zenoh.Session, endpoint: str, world: World, *, name: str,
                  mode: str, steps: int, per_process: int, rate: float = 0.0, deadline_ms: float = 0.0,
-                 streams: str = "full", timeout_s: float = 600.0) -> RunResult:
-    """Start scheduler, fusion, sensors and plant under deployment ``name``, run ``steps``, stop them."""
+                 streams: str = "full", timeout_s: float = 600.0, probe: bool = False) -> RunResult:
+    """Start scheduler, fusion, sensors and plant under deployment ``name``, run ``steps``, stop them.
+
+    ``probe``: also run ``bench.stall_probe`` from just before the plant starts to after it stops, so
+    the machine's own stalls during the run can be set against the deadline misses.
+    """
     m, k = str(world.model_path), str(world.keys)
     run_dir = cluster.work / name
     if run_dir.exists():
@@ -321,6 +326,10 @@ def run_topology(cluster: Cluster, session: zenoh.Session, endpoint: str, world:
         if mode == "realtime":
             plant_args += ["--rate", f"{rate:g}"]
         services = {"fusion": fusion, **{p.name.split(".", 1)[1]: p for p in sensors}, "scheduler": sched}
+        probe_proc = (cluster.spawn(f"{name}.probe", ["-m", "bench.stall_probe", "--out", str(run_dir / "probe.json")])
+                      if probe else None)
+        if probe_proc is not None:
+            started.append(probe_proc)
         plant = cluster.spawn(f"{name}.plant", ["-m", "services.plant", "--model", m, "--keys", k, *plant_args,
                                                 *common, "--record", str(run_dir / "truth.jsonl")])
         started.append(plant)
@@ -360,11 +369,17 @@ def run_topology(cluster: Cluster, session: zenoh.Session, endpoint: str, world:
         observer.close()
         for proc in reversed(started):
             cluster.stop(proc)
+        probe_result = None
+        if probe_proc is not None:
+            try:
+                probe_result = json.loads((run_dir / "probe.json").read_text())
+            except (OSError, ValueError) as err:
+                raise BenchError(f"{name}: stall probe wrote no result ({err}):\n{probe_proc.tail()}") from err
         lines = read_jsonl(record) if record.exists() else []
         records = [r for r in lines if "k" in r]
         final = next((r for r in reversed(lines) if r.get("final")), {})
         cpu = {key: cpu1[key] - cpu0[key] for key in cpu1} if cpu0 and cpu1 else {}
-        return RunResult(observer.by_step(), records, final, cpu, wall, plant.popen.returncode)
+        return RunResult(observer.by_step(), records, final, cpu, wall, plant.popen.returncode, probe_result)
     finally:
         if observer is not None:
             observer.close()
@@ -473,10 +488,39 @@ def realtime_figures(res: RunResult, rate: float, steps: int, deadline_ms: float
     fused_seen = sum(1 for k in fused if k < steps)
     holds = bool(misses == 0 and steps_done >= steps and fused_seen >= steps and lat_ms["p99"] < period_ms
                  and achieved >= 0.95 * rate)
-    return {"rate_hz": rate, "steps": steps, "deadline_ms": deadline_ms, "latency_ms": lat_ms,
-            "deadline_misses": int(misses), "steps_done": steps_done, "fused_seen": fused_seen,
-            "achieved_rate_hz": achieved, "holds": holds, "cpu_cores": cpu_share(res), "wall_s": res.wall_s,
-            "late": int(res.final.get("late", 0))}
+    fig = {"rate_hz": rate, "steps": steps, "deadline_ms": deadline_ms, "latency_ms": lat_ms,
+           "deadline_misses": int(misses), "steps_done": steps_done, "fused_seen": fused_seen,
+           "achieved_rate_hz": achieved, "holds": holds, "cpu_cores": cpu_share(res), "wall_s": res.wall_s,
+           "late": int(res.final.get("late", 0))}
+    if res.probe is not None:
+        miss_ks = [r["k"] for r in res.records if r.get("deadline_miss")]
+        fig["stalls"] = stall_figures(res.probe, miss_ks, readings, deadline_ms)
+    return fig
+
+
+def stall_figures(probe: dict[str, Any], miss_ks: Sequence[int], readings: dict[int, list[int]],
+                  deadline_ms: float) -> dict[str, Any]:
+    """The stall probe's gaps, and how many deadline misses had one inside their step's window.
+
+    A step's window is [first reading seen - 1 ms, first reading seen + deadline]; a gap [start,
+    start + length] inside it means the machine left a sleeping process without CPU while that step
+    was being computed. It only shows what the probe's own core saw (two cores here), so it is a
+    lower bound on how many misses met a machine stall.
+    """
+    gaps = [(int(a), int(g)) for a, g in probe.get("gaps", [])]
+    lengths = np.array([g / 1e6 for _, g in gaps]) if gaps else np.zeros(0)
+    with_stall = 0
+    for k in miss_ks:
+        if k not in readings:
+            continue
+        lo, hi = min(readings[k]) - 1_000_000, min(readings[k]) + int(deadline_ms * 1e6)
+        if any(a < hi and a + g > lo for a, g in gaps):
+            with_stall += 1
+    duration = float(probe.get("duration_s", 0.0))
+    return {"probe_s": duration, "over_2ms": int((lengths > 2).sum()), "over_3ms": int((lengths > 3).sum()),
+            "over_5ms": int((lengths > 5).sum()), "max_ms": float(lengths.max()) if len(lengths) else 0.0,
+            "steal_ticks": int(probe.get("steal_ticks", -1)), "misses_with_stall": with_stall,
+            "misses_checked": len(miss_ks)}
 
 
 # ---- main -----------------------------------------------------------------------------------------
@@ -511,11 +555,16 @@ def realtime_run(cluster: Cluster, session: zenoh.Session, endpoint: str, world:
     deadline_ms = round(frac * 1e3 / rate, 3)
     res = run_topology(cluster, session, endpoint, world, name=name, mode="realtime", steps=steps,
                        per_process=per_process, rate=rate, deadline_ms=deadline_ms, streams="light",
-                       timeout_s=steps / rate * 3 + 60)
+                       timeout_s=steps / rate * 3 + 60, probe=True)
     fig = realtime_figures(res, rate, steps, deadline_ms, skip=min(10, steps // 10))
     print(f"  {name}: {rate:g} Hz x {steps}: latency p50 {fig['latency_ms']['p50']:.2f} ms, "
           f"p99 {fig['latency_ms']['p99']:.2f} ms, misses {fig['deadline_misses']}, "
           f"achieved {fig['achieved_rate_hz']:.1f} Hz -> {'holds' if fig['holds'] else 'does not hold'}", flush=True)
+    st = fig.get("stalls")
+    if st:
+        print(f"    machine stalls seen by a sleeping probe: {st['over_2ms']} > 2 ms, {st['over_3ms']} > 3 ms, "
+              f"{st['over_5ms']} > 5 ms (max {st['max_ms']:.1f} ms), steal {st['steal_ticks']} ticks; "
+              f"{st['misses_with_stall']} of {st['misses_checked']} misses had one in their window", flush=True)
     return fig
 
 
@@ -656,6 +705,13 @@ def print_table(r: dict[str, Any]) -> None:
             ("  goal p99 < 5 ms and no miss", "met" if rt["latency_ms"]["p99"] < 5 and rt["deadline_misses"] == 0
              else "NOT met"),
         ]
+        st = rt.get("stalls")
+        if st:
+            rows += [
+                ("  machine stalls (sleeping probe) > 2 / > 3 / > 5 ms, max [ms]",
+                 f"{st['over_2ms']} / {st['over_3ms']} / {st['over_5ms']}, {_f(st['max_ms'], '.1f')}"),
+                ("  misses with a probe stall in their window", f"{st['misses_with_stall']} of {st['misses_checked']}"),
+            ]
         for f in r.get("sweep10", []):
             rows.append((f"  {f['rate_hz']:g} Hz x {f['steps']}: p99 [ms], misses, holds",
                          f"{_f(f['latency_ms']['p99'])}, {f['deadline_misses']}, {'yes' if f['holds'] else 'no'}"))
