@@ -221,9 +221,14 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             payload = wire.encode(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)), keys.mac)
             history[k] = payload
             history.pop(k - HISTORY, None)
+            # Encode the whole step first, then put it in one burst: the first put wakes Zenoh's
+            # transmit thread, and the puts right behind it are cheap while it is awake (measured in
+            # the sensors: 30-40 us of wall time for an isolated put under load, 3-6 us in a burst).
+            readings = [wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac)
+                        for s in range(len(pub_reading))]
             pub_input.put(payload)
-            for s, pub in enumerate(pub_reading):
-                pub.put(wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac))
+            for pub, reading in zip(pub_reading, readings):
+                pub.put(reading)
             write_truth()
             if lockstep:
                 waited = time.monotonic()
