@@ -507,20 +507,27 @@ def stall_figures(probe: dict[str, Any], miss_ks: Sequence[int], readings: dict[
     was being computed. It only shows what the probe's own core saw (two cores here), so it is a
     lower bound on how many misses met a machine stall.
     """
-    gaps = [(int(a), int(g)) for a, g in probe.get("gaps", [])]
+    gaps = sorted((int(a), int(g)) for a, g in probe.get("gaps", []))
     lengths = np.array([g / 1e6 for _, g in gaps]) if gaps else np.zeros(0)
-    with_stall = 0
-    for k in miss_ks:
-        if k not in readings:
-            continue
+    starts = np.array([a for a, _ in gaps], dtype=np.int64)
+    ends = np.array([a + g for a, g in gaps], dtype=np.int64)
+
+    def stalled(k: int) -> bool:
         lo, hi = min(readings[k]) - 1_000_000, min(readings[k]) + int(deadline_ms * 1e6)
-        if any(a < hi and a + g > lo for a, g in gaps):
-            with_stall += 1
+        # gaps sorted by start; those starting before hi, any of them ending after lo
+        i = int(np.searchsorted(starts, hi))
+        return bool(i and (ends[:i] > lo).any())
+
+    checked = [k for k in miss_ks if k in readings]
+    with_stall = sum(stalled(k) for k in checked)
+    # The same test on every step is the chance of a stall falling into a window at random.
+    every = [k for k in readings]
+    share = sum(stalled(k) for k in every) / len(every) if every and gaps else 0.0
     duration = float(probe.get("duration_s", 0.0))
     return {"probe_s": duration, "over_2ms": int((lengths > 2).sum()), "over_3ms": int((lengths > 3).sum()),
             "over_5ms": int((lengths > 5).sum()), "max_ms": float(lengths.max()) if len(lengths) else 0.0,
             "steal_ticks": int(probe.get("steal_ticks", -1)), "misses_with_stall": with_stall,
-            "misses_checked": len(miss_ks)}
+            "misses_checked": len(checked), "steps_with_stall_share": share}
 
 
 # ---- main -----------------------------------------------------------------------------------------
@@ -564,7 +571,8 @@ def realtime_run(cluster: Cluster, session: zenoh.Session, endpoint: str, world:
     if st:
         print(f"    machine stalls seen by a sleeping probe: {st['over_2ms']} > 2 ms, {st['over_3ms']} > 3 ms, "
               f"{st['over_5ms']} > 5 ms (max {st['max_ms']:.1f} ms), steal {st['steal_ticks']} ticks; "
-              f"{st['misses_with_stall']} of {st['misses_checked']} misses had one in their window", flush=True)
+              f"{st['misses_with_stall']} of {st['misses_checked']} misses had one in their window "
+              f"(of all steps: {100 * st['steps_with_stall_share']:.1f} %)", flush=True)
     return fig
 
 
@@ -710,7 +718,8 @@ def print_table(r: dict[str, Any]) -> None:
             rows += [
                 ("  machine stalls (sleeping probe) > 2 / > 3 / > 5 ms, max [ms]",
                  f"{st['over_2ms']} / {st['over_3ms']} / {st['over_5ms']}, {_f(st['max_ms'], '.1f')}"),
-                ("  misses with a probe stall in their window", f"{st['misses_with_stall']} of {st['misses_checked']}"),
+                ("  misses with a probe stall in their window (all steps)",
+                 f"{st['misses_with_stall']} of {st['misses_checked']} ({100 * st['steps_with_stall_share']:.1f} %)"),
             ]
         for f in r.get("sweep10", []):
             rows.append((f"  {f['rate_hz']:g} Hz x {f['steps']}: p99 [ms], misses, holds",
