@@ -376,12 +376,19 @@ class CrossCovarianceLedger:
         rows = np.arange(self.size)
         # K_{k,s} = P^{s,s}_{k|k-1} C_{k,s}^T (C_{k,s} P^{s,s}_{k|k-1} C_{k,s}^T + R_ss)^-1 for all s:
         # column s of P_{k|k-1} Cbar^T reads only block s's columns, so at block s's rows it is P^{s,s} C_s^T
-        pc = (P_pred @ C.T)[rows, sig]
+        PC = P_pred @ C.T
+        pc = PC[rows, sig]
         S = np.bincount(sig, weights=self._cflat[mode] * pc, minlength=len(self.reduced)) + np.diag(R)
         g = np.where(upd[sig], pc / S[sig], 0.0)
         Kbar = np.zeros((self.size, len(self.reduced)))
         Kbar[rows, sig] = g
-        return joseph(P_pred, Kbar, C, R), g
+        # Joseph form P_k = (I - Kbar C) P^- (I - Kbar C)^T + Kbar R Kbar^T without forming I - Kbar C:
+        # D P^- = P^- - Kbar (C P^-) and (D P^-) D^T = D P^- - ((D P^-) C^T) Kbar^T are products with the
+        # m columns of Kbar, not with a dense S x S matrix. (C P^- is computed, not taken as (P^- C^T)^T:
+        # a covariance restored from a checkpoint may be slightly asymmetric.)
+        DP = P_pred - Kbar @ (C @ P_pred)
+        P = DP - (DP @ C.T) @ Kbar.T + Kbar @ R @ Kbar.T
+        return 0.5 * (P + P.T), g
 
     def _structure(self) -> dict:
         """Constants of the block form, built once.
