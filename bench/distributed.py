@@ -414,6 +414,31 @@ def floor_figures(cluster: Cluster, session: zenoh.Session, endpoint: str, round
     return out
 
 
+def skeleton_figures(cluster: Cluster, endpoint: str, steps: int) -> dict[str, Any]:
+    """The lockstep message pattern of 10 sensors in 2 processes with no work (``bench.skeleton``)."""
+    prefix, out = "bench/skeleton", cluster.work / "skeleton.json"
+    common = ["-m", "bench.skeleton", "--connect", endpoint, "--prefix", prefix]
+    procs = [cluster.spawn("skeleton.fusion", [*common, "--role", "fusion", "--sensors", "10"]),
+             cluster.spawn("skeleton.sensors-0-4", [*common, "--role", "sensors", "--ids", "0-4"]),
+             cluster.spawn("skeleton.sensors-5-9", [*common, "--role", "sensors", "--ids", "5-9"])]
+    try:
+        cluster.wait_ready(procs)
+        skip = min(50, steps // 5)
+        plant = cluster.spawn("skeleton.plant", [*common, "--role", "plant", "--sensors", "10", "--steps", str(steps),
+                                                 "--skip", str(skip), "--out", str(out)])
+        procs.append(plant)
+        try:
+            code = plant.popen.wait(timeout=120 + steps * 0.05)
+        except subprocess.TimeoutExpired as err:
+            raise BenchError(f"skeleton plant still running:\n{plant.tail()}") from err
+        if code != 0 or not out.exists():
+            raise BenchError(f"skeleton plant exited with {code}:\n{plant.tail()}")
+        return json.loads(out.read_text())
+    finally:
+        for proc in reversed(procs):
+            cluster.stop(proc)
+
+
 def in_process_compute(world: World, steps: int) -> float:
     """Seconds per step of ``mtd.sim.simulate`` (plant, all reduced filters, defender) for the same steps."""
     secret = schedule_secret(load_root(world.keys / "root.key"))
@@ -620,6 +645,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             light["step_over_floor_hops_plus_compute"] = light["step_ms"] / (hop * HOPS + lock["compute_ms"])
             light["network_over_floor_hops"] = (light["step_ms"] - lock["compute_ms"]) / (hop * HOPS)
             result["lockstep10_light"] = light
+            # The same messages with no work in any process: what the design's messages alone cost.
+            skel = skeleton_figures(cluster, endpoint, plan.lock_steps)
+            skel["work_on_path_ms"] = light["step_ms"] - skel["step_ms"]["mean"]
+            result["skeleton10"] = skel
+            print(f"  skeleton (same messages, no work): mean step {skel['step_ms']['mean']:.3f} ms", flush=True)
 
             if plan.rt_steps:
                 print(f"real time, 10 sensors: 100 Hz x {plan.rt_steps}", flush=True)
@@ -692,6 +722,13 @@ def print_table(r: dict[str, Any]) -> None:
             ("  (step - compute) / (hop x hops)  (goal <= 3)", _f(light["network_over_floor_hops"], ".1f")),
             ("  CPU cores: fusion / sensors / plant / router",
              " / ".join(_f(light["cpu_cores"].get(k), ".2f") for k in ("fusion", "sensors-0-4", "plant", "router"))),
+        ]
+    skel = r.get("skeleton10")
+    if skel:
+        rows += [
+            ("  skeleton (same messages, no work): mean / p99 step [ms]",
+             f"{_f(skel['step_ms']['mean'], '.3f')} / {_f(skel['step_ms']['p99'], '.3f')}"),
+            ("  the services' work on the path (step - skeleton) [ms]", _f(skel["work_on_path_ms"], ".3f")),
         ]
     rows += [
         ("lockstep 10 sensors (observer on all streams): steps/s", _f(lock["steps_per_s"], ".0f")),

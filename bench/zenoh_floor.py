@@ -10,8 +10,8 @@ Two receive paths, measured separately:
 
 - ``channel``: Zenoh's default FIFO channel, ``subscriber.recv()`` in the main thread (the bare floor);
 - ``inbox``: what every service does (``services.protocol.Inbox``): a Python callback appends to a
-  ``queue.Queue`` and the main thread takes it out, i.e. the floor plus one Python thread hand-off
-  on each side.
+  ``queue.SimpleQueue`` and rings a doorbell lock, the main thread takes it out: the floor plus one
+  thread hand-off on each side.
 
 Both publishers use congestion control BLOCK, as the services' lockstep streams do. Shared memory is
 off (the services keep it off). The pong process stops on a ``stop`` payload or on SIGINT/SIGTERM.

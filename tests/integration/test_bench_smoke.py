@@ -45,8 +45,13 @@ def test_smoke_mode_writes_positive_finite_figures(reaper, tmp_path: Path):
     for hop, stats in lock["split_ms"].items():
         assert _positive_finite(stats["p50"]), (hop, stats)
     assert _positive_finite(lock["cpu_cores"]["fusion"]), lock["cpu_cores"]
+    skel = result["skeleton10"]
+    assert skel["steps"] == 40, skel  # 50 steps, the first 10 not timed
+    assert all(_positive_finite(skel["step_ms"][q]) for q in ("mean", "p50", "p99")), skel
+    assert math.isfinite(skel["work_on_path_ms"]), skel
     # Every process the benchmark started is gone (it stops them by pid in a finally).
-    for name in ("router", "pong-channel", "pong-inbox", "lock10.fusion", "lock10.plant"):
+    for name in ("router", "pong-channel", "pong-inbox", "lock10.fusion", "lock10.plant", "skeleton.plant",
+                 "skeleton.sensors-5-9"):
         assert (work / f"{name}.out").exists(), name
     leftovers = [pid for pid in _processes_mentioning(str(work), result["router"]) if pid_running(pid)]
     assert leftovers == [], leftovers
