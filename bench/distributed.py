@@ -414,18 +414,22 @@ def floor_figures(cluster: Cluster, session: zenoh.Session, endpoint: str, round
     return out
 
 
-def skeleton_figures(cluster: Cluster, endpoint: str, steps: int) -> dict[str, Any]:
-    """The lockstep message pattern of 10 sensors in 2 processes with no work (``bench.skeleton``)."""
-    prefix, out = "bench/skeleton", cluster.work / "skeleton.json"
-    common = ["-m", "bench.skeleton", "--connect", endpoint, "--prefix", prefix]
-    procs = [cluster.spawn("skeleton.fusion", [*common, "--role", "fusion", "--sensors", "10"]),
-             cluster.spawn("skeleton.sensors-0-4", [*common, "--role", "sensors", "--ids", "0-4"]),
-             cluster.spawn("skeleton.sensors-5-9", [*common, "--role", "sensors", "--ids", "5-9"])]
+def skeleton_figures(cluster: Cluster, endpoint: str, steps: int, batch: bool = False) -> dict[str, Any]:
+    """The lockstep message pattern of 10 sensors in 2 processes with no work (``bench.skeleton``).
+
+    ``batch``: the what-if of one estimate message per sensors process instead of one per sensor.
+    """
+    tag = "skeleton-batched" if batch else "skeleton"
+    prefix, out = f"bench/{tag}", cluster.work / f"{tag}.json"
+    common = ["-m", "bench.skeleton", "--connect", endpoint, "--prefix", prefix, *(["--batch"] if batch else [])]
+    procs = [cluster.spawn(f"{tag}.fusion", [*common, "--role", "fusion", "--sensors", "10"]),
+             cluster.spawn(f"{tag}.sensors-0-4", [*common, "--role", "sensors", "--ids", "0-4"]),
+             cluster.spawn(f"{tag}.sensors-5-9", [*common, "--role", "sensors", "--ids", "5-9"])]
     try:
         cluster.wait_ready(procs)
         skip = min(50, steps // 5)
-        plant = cluster.spawn("skeleton.plant", [*common, "--role", "plant", "--sensors", "10", "--steps", str(steps),
-                                                 "--skip", str(skip), "--out", str(out)])
+        plant = cluster.spawn(f"{tag}.plant", [*common, "--role", "plant", "--sensors", "10", "--steps", str(steps),
+                                               "--skip", str(skip), "--out", str(out)])
         procs.append(plant)
         try:
             code = plant.popen.wait(timeout=120 + steps * 0.05)
@@ -649,7 +653,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             skel = skeleton_figures(cluster, endpoint, plan.lock_steps)
             skel["work_on_path_ms"] = light["step_ms"] - skel["step_ms"]["mean"]
             result["skeleton10"] = skel
-            print(f"  skeleton (same messages, no work): mean step {skel['step_ms']['mean']:.3f} ms", flush=True)
+            batched = skeleton_figures(cluster, endpoint, plan.lock_steps, batch=True)
+            result["skeleton10_batched"] = batched
+            print(f"  skeleton (same messages, no work): mean step {skel['step_ms']['mean']:.3f} ms; "
+                  f"with one estimate message per sensors process: {batched['step_ms']['mean']:.3f} ms", flush=True)
 
             if plan.rt_steps:
                 print(f"real time, 10 sensors: 100 Hz x {plan.rt_steps}", flush=True)
@@ -730,6 +737,10 @@ def print_table(r: dict[str, Any]) -> None:
              f"{_f(skel['step_ms']['mean'], '.3f')} / {_f(skel['step_ms']['p99'], '.3f')}"),
             ("  the services' work on the path (step - skeleton) [ms]", _f(skel["work_on_path_ms"], ".3f")),
         ]
+        batched = r.get("skeleton10_batched")
+        if batched:
+            rows.append(("  what-if skeleton, one estimate message per process [ms]",
+                         _f(batched["step_ms"]["mean"], ".3f")))
     rows += [
         ("lockstep 10 sensors (observer on all streams): steps/s", _f(lock["steps_per_s"], ".0f")),
         ("  step p50 [ms]", _f(sp["step"]["p50"], ".3f")),

@@ -1,7 +1,7 @@
 """The deployment's message pattern with the work taken out: what one lockstep step costs in messages alone.
 
     python -m bench.skeleton --role plant|sensors|fusion --connect ENDPOINT --prefix PREFIX
-        [--sensors 10] [--ids LO-HI] [--steps 1000] [--skip 50] [--out FILE]
+        [--sensors 10] [--ids LO-HI] [--processes 2] [--batch] [--steps 1000] [--skip 50] [--out FILE]
 
 Same processes, keys, payload sizes, congestion control and receive path (``services.protocol.Inbox``)
 as the paper topology in lockstep, but no codec, no MAC and no mathematics: per step the *plant*
@@ -15,6 +15,10 @@ The plant times the steps after ``--skip`` and writes ``{"steps", "step_ms": {"m
 "p99"}}`` to ``--out``, then exits. The other roles run until SIGINT/SIGTERM. So the skeleton's mean
 step is the floor of *this design's* messages on this machine: the real deployment's step minus it
 is what the services' own work (codec, filters, defender, records) costs on the critical path.
+
+``--batch`` (sensors and fusion) is a what-if, not the deployment: each sensors process puts its
+round as *one* message (the estimates concatenated) instead of one per sensor, and fusion waits for
+one per process (``--processes``). It shows what the number of messages per step costs.
 """
 
 from __future__ import annotations
@@ -89,7 +93,8 @@ def run(args: argparse.Namespace, shutdown: Shutdown) -> int:
             ids = parse_ids(args.ids)
             subs = [inbox.subscribe(session, f"{p}/input", "input")]
             subs += [inbox.subscribe(session, f"{p}/reading/{s}", f"r{s}") for s in ids]
-            pubs = [session.declare_publisher(f"{p}/estimate/{s}", congestion_control=block) for s in ids]
+            keys = [f"{p}/estimate/{ids[0]}-{ids[-1]}"] if args.batch else [f"{p}/estimate/{s}" for s in ids]
+            pubs = [session.declare_publisher(key, congestion_control=block) for key in keys]
             sys.stdout.write(READY_MARKER + "\n")
             sys.stdout.flush()
             seen: dict[int, set[str]] = {}
@@ -102,7 +107,8 @@ def run(args: argparse.Namespace, shutdown: Shutdown) -> int:
                     if len(got) == need:
                         k = step_of(item[2])
                         del seen[k]
-                        msgs = [payload("estimate", k) for _ in pubs]
+                        msgs = ([payload("estimate", k) * len(ids)] if args.batch
+                                else [payload("estimate", k) for _ in pubs])
                         for pub, msg in zip(pubs, msgs):
                             pub.put(msg)
                     item = inbox.get_nowait()
@@ -113,12 +119,13 @@ def run(args: argparse.Namespace, shutdown: Shutdown) -> int:
             sys.stdout.write(READY_MARKER + "\n")
             sys.stdout.flush()
             counts: dict[int, int] = {}
+            expected = 1 + (args.processes if args.batch else args.sensors)
             while not shutdown.is_set():
                 item = inbox.get(0.05)
                 while item is not None:
                     k = step_of(item[2])
                     counts[k] = counts.get(k, 0) + 1
-                    if counts[k] == 1 + args.sensors:
+                    if counts[k] == expected:
                         del counts[k]
                         pub.put(payload("fused", k))
                     item = inbox.get_nowait()
@@ -134,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prefix", required=True, help="key prefix of this run, e.g. bench/skeleton")
     ap.add_argument("--sensors", type=int, default=10, help="sensors in the deployment (plant, fusion)")
     ap.add_argument("--ids", default="0-4", help="sensors hosted by a sensors process, LO-HI (default 0-4)")
+    ap.add_argument("--processes", type=int, default=2, help="fusion with --batch: sensors processes (default 2)")
+    ap.add_argument("--batch", action="store_true", help="what-if: one estimate message per sensors process")
     ap.add_argument("--steps", type=int, default=1000, help="plant: steps to run (default 1000)")
     ap.add_argument("--skip", type=int, default=50, help="plant: first steps not timed (default 50)")
     ap.add_argument("--out", help="plant: write the step times here (JSON)")

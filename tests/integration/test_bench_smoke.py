@@ -49,9 +49,11 @@ def test_smoke_mode_writes_positive_finite_figures(reaper, tmp_path: Path):
     assert skel["steps"] == 40, skel  # 50 steps, the first 10 not timed
     assert all(_positive_finite(skel["step_ms"][q]) for q in ("mean", "p50", "p99")), skel
     assert math.isfinite(skel["work_on_path_ms"]), skel
+    batched = result["skeleton10_batched"]
+    assert batched["steps"] == 40 and _positive_finite(batched["step_ms"]["mean"]), batched
     # Every process the benchmark started is gone (it stops them by pid in a finally).
     for name in ("router", "pong-channel", "pong-inbox", "lock10.fusion", "lock10.plant", "skeleton.plant",
-                 "skeleton.sensors-5-9"):
+                 "skeleton.sensors-5-9", "skeleton-batched.fusion"):
         assert (work / f"{name}.out").exists(), name
     leftovers = [pid for pid in _processes_mentioning(str(work), result["router"]) if pid_running(pid)]
     assert leftovers == [], leftovers
