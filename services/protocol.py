@@ -185,8 +185,8 @@ class Inbox:
     remaining time comes out negative, which the lock layer reads as "no timeout"; ``Lock.acquire``
     checks for that, ``SimpleQueue.get`` does not). A service idle in ``get`` then never sees the
     SIGINT that its own handler turned into a shutdown request: seen as a scheduler that ignored
-    SIGINT after the plant had stopped (about one in twenty stops under a stress loop,
-    ``tests/unit/test_inbox.py`` reproduces it in a second). So the queue is only ever read with
+    SIGINT after the plant had stopped (8 of 384 stops in a stress loop of schedulers under noise;
+    ``tests/unit/test_inbox.py`` reproduces it in about a second). So the queue is only ever read with
     ``get_nowait`` and the waiting is ``Lock.acquire(timeout=...)``, which re-checks its deadline
     after every interruption. The doorbell is a lock held while nothing is announced; a producer
     releases it after each put (releasing an unheld lock, i.e. an announcement still pending,
@@ -199,23 +199,19 @@ class Inbox:
         self._bell.acquire()
 
     def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
-        put, ring = self._q.put_nowait, self._bell.release
+        put = self.put
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, str(sample.key_expr), sample.payload.to_bytes()))
-            try:
-                ring()
-            except RuntimeError:  # already rung and not yet answered
-                pass
 
         return on_sample
 
     def put(self, item: tuple[str, str, bytes]) -> None:
-        """Add an item from any thread, as a callback does (for services' own hand-offs and tests)."""
+        """Add an item and ring the doorbell; safe from any thread (what every callback does)."""
         self._q.put_nowait(item)
         try:
             self._bell.release()
-        except RuntimeError:
+        except RuntimeError:  # already rung and not yet answered
             pass
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
