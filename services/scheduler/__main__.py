@@ -49,9 +49,11 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import Inbox, Receiver, Topics  # noqa: E402
+from services.protocol import Receiver, Topics  # noqa: E402
 
 NODE = "scheduler"
+POLL_S = 0.01      # main loop period: plant/input batches, queries, republishing
+INPUT_RING = 256   # plant/input samples kept between two polls (about 2.5 s at 100 Hz, 0.8 s in lockstep)
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,6 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         return cache[e]
 
     topics = Topics(cfg.deployment)
-    inbox = Inbox()
     current = 0
     published = -1
 
@@ -119,7 +120,12 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     with zenoh.open(zconf) as session:
         # Commands must arrive: BLOCK (they are few and small, so blocking costs nothing).
         pub = session.declare_publisher(topics.switch, congestion_control=zenoh.CongestionControl.BLOCK)
-        sub = inbox.subscribe(session, topics.input, "input")
+        # plant/input only moves a clock that matters at epoch granularity, so it is read in batches
+        # every POLL_S from a Rust-side ring instead of waking this thread for every step: the
+        # scheduler's CPU was ~0.2 ms per lockstep step, spent when the plant's input goes out, i.e.
+        # exactly while the sensors compute. The ring drops the oldest when full; what counts is the
+        # newest verified input, and a flood of forged ones only costs verifications (all counted).
+        sub = session.declare_subscriber(topics.input, zenoh.handlers.RingChannel(INPUT_RING))
         queryable = session.declare_queryable(topics.epochs, zenoh.handlers.FifoChannel(256))
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "scheduler", cfg.node_id))
         log_event(logger, "scheduler.up", epoch_length=N, modes=model.n_modes, lead=cfg.lead)
@@ -134,22 +140,23 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         # A restarted or standby scheduler first listens briefly for the plant's step counter, so it
         # resumes at the current epoch instead of republishing epochs 0..lead (which every receiver
         # would count as replays of old commands).
+        def drain_inputs() -> None:
+            nonlocal current
+            while (sample := sub.try_recv()) is not None:
+                if (e := plant_epoch(sample.payload.to_bytes())) is not None:
+                    current = max(current, e)
+
         listen_until = time.monotonic() + cfg.startup_listen_s
         while time.monotonic() < listen_until and not shutdown.is_set():
-            item = inbox.get(0.02)
-            if item is not None and (e := plant_epoch(item[2])) is not None:
-                current = max(current, e)
+            shutdown.wait(POLL_S)
+            drain_inputs()
         published = current - 1
         publish_up_to(current + cfg.lead)
         log_event(logger, "scheduler.resumed", current=current, published=published)
         announce_ready()
         next_republish = time.monotonic() + cfg.republish_s
         while not shutdown.is_set():
-            item = inbox.get(0.02)
-            while item is not None:
-                if (e := plant_epoch(item[2])) is not None:
-                    current = max(current, e)
-                item = inbox.get_nowait()
+            drain_inputs()
             if current + cfg.lead > published:
                 publish_up_to(current + cfg.lead)
                 log_event(logger, "scheduler.published", level=logging.DEBUG, up_to=published)
@@ -173,6 +180,7 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 for e in range(current, published + 1):
                     pub.put(command(e))
                 next_republish = now + cfg.republish_s
+            shutdown.wait(POLL_S)
         log_event(logger, "scheduler.stopping", published=published, current=current,
                   rejected=receiver.rejects.as_dict())
         token.undeclare()
