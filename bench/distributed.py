@@ -550,7 +550,7 @@ def stall_figures(probe: dict[str, Any], miss_ks: Sequence[int], readings: dict[
     checked = [k for k in miss_ks if k in readings]
     with_stall = sum(stalled(k) for k in checked)
     # The same test on every step is the chance of a stall falling into a window at random.
-    every = [k for k in readings]
+    every = list(readings)
     share = sum(stalled(k) for k in every) / len(every) if every and gaps else 0.0
     duration = float(probe.get("duration_s", 0.0))
     return {"probe_s": duration, "over_2ms": int((lengths > 2).sum()), "over_3ms": int((lengths > 3).sum()),
