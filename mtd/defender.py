@@ -17,7 +17,7 @@ from .control import lqr_gains
 from .detect import CentralDetector, SensorDetectors
 from .exclusion import ExclusionBank, ExclusionConfig
 from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
-from .fusion import EPS_REL, FusedEstimate, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
+from .fusion import EPS_REL, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
 
 
@@ -179,12 +179,8 @@ class Defender:
             prediction = m.A[prev] @ self.last.x_fused
             if u_prev is not None and m.B is not None:
                 prediction = prediction + m.B[prev] @ u_prev
-        if used:
-            fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
-        else:
-            n = m.n
-            x = np.zeros(n) if prediction is None else prediction
-            fused = FusedEstimate(x, np.full((n, n), np.nan), used, True, np.eye(n))
+        # With nothing fused the gain is empty and the estimate is the prediction (0 at k = 0), degraded.
+        fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
         kf = self.central.apply(plan.central, np.nan_to_num(readings), u_prev)
         c_alarm, c_stat, c_thr = self.central_detector.update(kf.z)
         u = None

@@ -23,8 +23,12 @@ from .observability import SensorSubspace, subspaces
 def kf_predict(x: np.ndarray, P: np.ndarray, A: np.ndarray, Q: np.ndarray,
                Bu: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Time update. x^- = A x + B u ; P^- = A P A^T + Q."""
-    x_pred = A @ x if Bu is None else A @ x + Bu
-    return x_pred, predict_cov(P, A, Q)
+    return predict_mean(x, A, Bu), predict_cov(P, A, Q)
+
+
+def predict_mean(x: np.ndarray, A: np.ndarray, Bu: np.ndarray | None = None) -> np.ndarray:
+    """Mean half of the time update: x^- = A x + B u (``Bu`` precomputed, or None without input)."""
+    return A @ x if Bu is None else A @ x + Bu
 
 
 def predict_cov(P: np.ndarray, A: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -96,12 +100,18 @@ class CentralKF:
         self.x = None if state["x"] is None else np.array(state["x"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
-    def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _mean_pred(self, prev_mode: int, u_prev: np.ndarray | None) -> np.ndarray:
+        """x_{k|k-1} (x0 before the first step)."""
         m = self.model
         if self.x is None:
-            return m.x0.copy(), m.P0.copy()
+            return m.x0.copy()
         Bu = None if (u_prev is None or m.B is None) else m.B[prev_mode] @ u_prev
-        return kf_predict(self.x, self.P, m.A[prev_mode], m.Q, Bu)
+        return predict_mean(self.x, m.A[prev_mode], Bu)
+
+    def _cov_pred(self, prev_mode: int) -> np.ndarray:
+        """P_{k|k-1} (P0 before the first step)."""
+        m = self.model
+        return m.P0.copy() if self.x is None else predict_cov(self.P, m.A[prev_mode], m.Q)
 
     def gain(self, mode: int, prev_mode: int | None = None, used: np.ndarray | None = None) -> CentralGain:
         """The data-independent part of the next step (covariances, gain, whitening) for ``used``.
@@ -111,10 +121,7 @@ class CentralKF:
         """
         m = self.model
         prev = prev_mode if prev_mode is not None else mode
-        if self.x is None:
-            P_pred = m.P0.copy()
-        else:
-            P_pred = predict_cov(self.P, m.A[prev], m.Q)
+        P_pred = self._cov_pred(prev)
         idx = np.arange(m.m) if used is None else np.asarray(used, dtype=int)
         if idx.size == 0:
             return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, self.P)
@@ -125,12 +132,7 @@ class CentralKF:
 
     def apply(self, gain: CentralGain, y: np.ndarray, u_prev: np.ndarray | None = None) -> CentralEstimate:
         """Finish the step that ``gain`` was computed for, with the readings ``y`` (all m of them)."""
-        m = self.model
-        if self.x is None:
-            x_pred = m.x0.copy()
-        else:
-            Bu = None if (u_prev is None or m.B is None) else m.B[gain.prev_mode] @ u_prev
-            x_pred = m.A[gain.prev_mode] @ self.x if Bu is None else m.A[gain.prev_mode] @ self.x + Bu
+        x_pred = self._mean_pred(gain.prev_mode, u_prev)
         if gain.idx.size == 0:
             self.x, self.P = x_pred, gain.P
             return CentralEstimate(x_pred, gain.P, np.zeros(0), gain.idx)
@@ -236,13 +238,21 @@ class ReducedFilter:
         self._next: LocalGain | None = None
         self._eye = np.eye(rm.dim)
 
-    def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _mean_pred(self, prev_mode: int, u_prev: np.ndarray | None) -> np.ndarray:
+        """zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k (zeta0 before the first step)."""
         rm = self.rm
         if self.zeta is None:
-            return rm.zeta0.copy(), rm.P0.copy()
+            return rm.zeta0.copy()
         Bu = None if (u_prev is None or rm.B is None) else rm.B[prev_mode] @ u_prev
-        # zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k ; P^{s,s}_{k+1|k} = A P A^T + Q_{s,s}
-        return kf_predict(self.zeta, self.P, rm.A[prev_mode], rm.Q, Bu)
+        return predict_mean(self.zeta, rm.A[prev_mode], Bu)
+
+    def _cov_pred(self, prev_mode: int) -> np.ndarray:
+        """P^{s,s}_{k+1|k} = A P A^T + Q_{s,s} (P0 before the first step)."""
+        rm = self.rm
+        return rm.P0.copy() if self.zeta is None else predict_cov(self.P, rm.A[prev_mode], rm.Q)
+
+    def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        return self._mean_pred(prev_mode, u_prev), self._cov_pred(prev_mode)
 
     def gain(self, mode: int, prev_mode: int | None = None) -> LocalGain:
         """The data-independent part of a step (covariances and gain); :meth:`step` uses it.
@@ -251,11 +261,7 @@ class ReducedFilter:
         """
         rm = self.rm
         prev = prev_mode if prev_mode is not None else mode
-        if self.zeta is None:
-            P_pred = rm.P0.copy()
-        else:
-            # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s}
-            P_pred = predict_cov(self.P, rm.A[prev], rm.Q)
+        P_pred = self._cov_pred(prev)
         c = rm.c[mode]
         # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S
         Pc = P_pred @ c
@@ -278,12 +284,7 @@ class ReducedFilter:
         prev = prev_mode if prev_mode is not None else mode
         if g is None or g.mode != mode or g.prev_mode != prev or g.base is not self.P:
             g = self.gain(mode, prev_mode)
-        if self.zeta is None:
-            zeta_pred = rm.zeta0.copy()
-        else:
-            Bu = None if (u_prev is None or rm.B is None) else rm.B[prev] @ u_prev
-            # zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k
-            zeta_pred = rm.A[prev] @ self.zeta if Bu is None else rm.A[prev] @ self.zeta + Bu
+        zeta_pred = self._mean_pred(prev, u_prev)
         # z = S^{-1/2} (y - c zeta^-) ; zeta = zeta^- + K (y - c zeta^-)
         r = float(y) - float(g.c @ zeta_pred)
         zeta = zeta_pred + g.K * r

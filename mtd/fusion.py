@@ -64,10 +64,12 @@ class GlsGain:
     def apply(self, zetas: list[np.ndarray], prediction: np.ndarray | None = None) -> FusedEstimate:
         """The fused estimate of ``zetas`` (in the order of ``used``) and, along the lost subspace,
         ``prediction`` (default 0)."""
-        n = self.P.shape[0]
-        x = self.G @ np.concatenate(zetas) if self.G.shape[1] else np.zeros(n)
-        if self.H is not None and prediction is not None:
-            x = x + self.H @ prediction
+        if not self.G.shape[1]:  # nothing fused: the prediction itself (H is the identity)
+            x = np.zeros(self.P.shape[0]) if prediction is None else prediction.copy()
+        else:
+            x = self.G @ np.concatenate(zetas)
+            if self.H is not None and prediction is not None:
+                x = x + self.H @ prediction
         return FusedEstimate(x, self.P, self.used, self.degraded, self.lost)
 
 
@@ -129,9 +131,6 @@ def fuse_gls(T_blocks: list[np.ndarray], zetas: list[np.ndarray], P: np.ndarray,
     """
     n = T_blocks[0].shape[0] if T_blocks else (0 if prediction is None else prediction.shape[0])
     gain = gls_gain(T_blocks, P, n=n, eps=eps, eps_rel=eps_rel, used=used, lost=lost, rank_rtol=rank_rtol)
-    if not T_blocks:
-        x = np.zeros(n) if prediction is None else prediction.copy()
-        return FusedEstimate(x, gain.P, used, True, gain.lost)
     return gain.apply(zetas, prediction)
 
 
