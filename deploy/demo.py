@@ -34,7 +34,7 @@ def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
     save_model(paper_model(model_seed), run_dir / "model.npz")
-    init_keys(run_dir / "keys", default_nodes(10))
+    init_keys(run_dir / "keys", default_nodes(10, attacker=bool(attacked)), attacked=attacked)
     (run_dir / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": model_seed}))
 
 

@@ -169,10 +169,31 @@ def cmd_bench(args) -> int:
 def cmd_keys(args) -> int:
     from .keys import default_nodes, init_keys
 
-    nodes = args.nodes.split(",") if args.nodes else default_nodes(args.sensors)
-    paths = init_keys(Path(args.dir), nodes, overwrite=args.force)
+    attacked = parse_index_list(args.attacker) if args.attacker else ()
+    if args.nodes:
+        nodes = args.nodes.split(",") + (["attacker"] if attacked and "attacker" not in args.nodes.split(",") else [])
+    else:
+        nodes = default_nodes(args.sensors, attacker=bool(attacked))
+    try:
+        paths = init_keys(Path(args.dir), nodes, attacked=attacked, overwrite=args.force)
+    except ValueError as exc:
+        raise SystemExit(f"mtd keys init: {exc}") from exc
     print(f"wrote {len(paths)} key files to {args.dir} (mode 0600); give each service only its own file")
+    if attacked:
+        print(f"attacker.key holds the transducer keys of sensors {','.join(map(str, attacked))} (the scenario's "
+              "compromise) and nothing else")
     return 0
+
+
+def parse_index_list(text: str) -> tuple[int, ...]:
+    """``"5-9"`` or ``"1,3,5"`` -> a tuple of ints; a clear error for anything else."""
+    out: list[int] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        lo, _, hi = part.partition("-")
+        if not lo.isdigit() or (hi and not hi.isdigit()):
+            raise SystemExit(f"bad sensor list {text!r}: use indices like 5-9 or 1,3,5")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return tuple(out)
 
 
 def cmd_keys_certs(args) -> int:
@@ -263,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("dir")
     k.add_argument("--sensors", type=int, default=10, help="number of sensor nodes (default 10)")
     k.add_argument("--nodes", help="comma-separated node ids instead of the default set")
+    k.add_argument("--attacker", metavar="SENSORS",
+                   help="also write attacker.key with the transducer keys of these sensors (e.g. 5-9): the "
+                        "scenario's compromised transducers, and no other key")
     k.add_argument("--force", action="store_true", help="overwrite existing key files")
     k.set_defaults(func=cmd_keys)
     k = keys.add_parser("certs", help="create a CA and one mTLS certificate per node (common name = node name)")

@@ -1,21 +1,44 @@
-"""Key material: a root secret, per-node keys derived from it with HKDF, and node key files.
+"""Key material: a root secret, per-stream keys derived from it with HKDF, and node key files.
 
-Every key is HKDF-SHA256 (no salt, 32 bytes) of the 32-byte root secret with a label:
+Least privilege (DESIGN section 5): every stream of the deployment has its own pair of keys, and a
+node holds only the pairs of the streams its role reads or writes.
 
-=========================  ==========================================  ===========================
-key                        HKDF info                                    held by
-=========================  ==========================================  ===========================
-MAC key of node ``X``      ``b"mtd/mac/" + X``                          ``X`` and the nodes that
-                                                                        verify ``X`` (:data:`VERIFIES`)
-schedule AEAD key          ``b"mtd/schedule/aead"``                     plant, sensors, fusion,
-                                                                        scheduler
-schedule secret            ``b"mtd/schedule/modes"``                    scheduler only
-=========================  ==========================================  ===========================
+=====================  ==========================================  =================================
+key                    HKDF-SHA256 info (no salt, 32 bytes)        what it does
+=====================  ==========================================  =================================
+stream MAC key         ``b"mtd/stream/" + stream + b"/mac"``       HMAC tag over the whole envelope
+stream AEAD key        ``b"mtd/stream/" + stream + b"/aead"``      ChaCha20-Poly1305 seal of the body
+schedule secret        ``b"mtd/schedule/modes"``                   computes the mode schedule
+=====================  ==========================================  =================================
+
+A grant of a stream is ``write`` (seal and send), ``read`` (open), ``readwrite`` (both: the
+attacker on the transducer wire it owns) or ``verify`` (the MAC key only: the header is
+authenticated, the body stays sealed; the scheduler on ``plant/input``, which needs the plant's step,
+never the input). Streams, and who holds them (``m`` sensors; the attacker's sensors are given when
+the keys are made, since a compromise is a fact of the scenario, not of a role):
+
+==================  ==============================================  =================================
+stream              topics                                          grants
+==================  ==============================================  =================================
+``transducer/<i>``  ``plant/reading/<name_i>``, ``tampered/<name_i>``  plant W, sensor-i R, attacker RW
+                                                                    (only for the sensors it owns)
+``input``           ``plant/input``, its history replies            plant W, sensors R, fusion R,
+                                                                    scheduler V
+``estimate/<i>``    ``sensor/<name_i>/estimate``                    sensor-i W, fusion R
+``control``         ``fusion/control`` (the input for the plant)    fusion W, plant R
+``fused``           ``fusion/estimate``                             fusion W, observer R
+``event``           ``fusion/event``                                fusion W, observer R
+``switch``          ``sched/switch``, ``sched/epoch/<e>`` replies   scheduler W, plant, sensors,
+                                                                    fusion R
+``admin``           ``admin/**``                                    operator W, fusion R
+``query/<node>``    the node's queries (epochs, input history)      that node W, scheduler R, plant R
+==================  ==============================================  =================================
 
 A node's role is the part of its id before the first ``"-"`` (``"sensor-3"`` has role ``"sensor"``).
 The only file functions are the explicit :func:`init_keys`, :func:`save_node_keys`,
 :func:`load_node_keys` and :func:`load_root`; files are JSON with hex strings, mode 0600, in a 0700
-directory, and loading refuses a file that the group or others can read.
+directory, and loading refuses a file that the group or others can read, or that holds a grant its
+role may not hold (:func:`allowed`).
 
 Exceptions
 ----------
@@ -23,6 +46,8 @@ Exceptions
 
     ValueError
     └── KeyFileError     a key file that cannot be written, read or trusted; .path names it
+    KeyError
+    └── MissingKey       a node asked for a stream it holds no (or not this) grant for
 """
 
 from __future__ import annotations
@@ -32,7 +57,7 @@ import os
 import re
 import secrets
 import stat
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -44,16 +69,18 @@ from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 __all__ = [
     "KEY_SIZE",
     "ROLES",
-    "VERIFIES",
-    "AEAD_ROLES",
-    "SECRET_ROLES",
+    "ACCESS",
     "KeyFileError",
+    "MissingKey",
+    "Grant",
     "NodeKeys",
     "new_root",
     "role",
-    "mac_key",
-    "schedule_aead_key",
+    "stream_mac_key",
+    "stream_aead_key",
     "schedule_secret",
+    "grants",
+    "allowed",
     "node_keys",
     "default_nodes",
     "init_keys",
@@ -66,27 +93,20 @@ KEY_SIZE = 32
 ROOT_FILE = "root.key"
 ROOT_FORMAT = "mtd-root-key"
 NODE_FORMAT = "mtd-node-key"
-FILE_VERSION = 1
+ROOT_VERSION = 1
+FILE_VERSION = 2
 MAX_FILE_SIZE = 1 << 20
 
-#: Roles, and the roles whose messages each role verifies.
-VERIFIES: Mapping[str, frozenset[str]] = MappingProxyType(
-    {
-        "sensor": frozenset({"plant", "scheduler"}),
-        "fusion": frozenset({"sensor", "plant", "scheduler", "operator"}),
-        "plant": frozenset({"scheduler", "fusion"}),
-        "scheduler": frozenset({"operator", "plant"}),
-        "observer": frozenset({"fusion"}),
-        "operator": frozenset(),
-    }
-)
-ROLES = frozenset(VERIFIES)
-#: Roles that must know the current mode, so hold the schedule AEAD key.
-AEAD_ROLES = frozenset({"plant", "sensor", "fusion", "scheduler"})
+ROLES = frozenset({"plant", "sensor", "fusion", "scheduler", "operator", "observer", "attacker"})
+#: Grant kinds: what the holder may do with the stream.
+ACCESS = frozenset({"write", "read", "readwrite", "verify"})
 #: Roles that compute the mode schedule, so hold the schedule secret.
 SECRET_ROLES = frozenset({"scheduler"})
+#: Roles whose queries the scheduler and the plant answer.
+QUERY_ROLES = frozenset({"plant", "sensor", "fusion"})
 
 _NODE_ID = re.compile(r"[a-z][a-z0-9]*(-[a-z0-9]+)*")
+_STREAM = re.compile(r"[a-z]+(/[a-z0-9-]+)?")
 _MAX_NODE_LEN = 64
 
 
@@ -106,6 +126,13 @@ class KeyFileError(ValueError):
         super().__init__(f"{path}: {message}")
 
 
+class MissingKey(KeyError):
+    """A node asked for a key it does not hold; the message names the node, the stream and the use."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 def role(node_id: str) -> str:
     """Role of a node id: the part before the first ``"-"``.
 
@@ -122,10 +149,22 @@ def role(node_id: str) -> str:
     return name
 
 
+def _sensor_index(node_id: str) -> int | None:
+    """``3`` for ``sensor-3``; None for a sensor id without a plain index."""
+    tail = node_id.split("-", 1)[1] if "-" in node_id else ""
+    return int(tail) if tail.isdigit() else None
+
+
 def _derive(root: bytes, info: bytes) -> bytes:
     if not isinstance(root, bytes) or len(root) != KEY_SIZE:
         raise ValueError(f"root secret must be {KEY_SIZE} bytes")
     return HKDF(algorithm=hashes.SHA256(), length=KEY_SIZE, salt=None, info=info).derive(root)
+
+
+def _check_stream(stream: str) -> str:
+    if not isinstance(stream, str) or _STREAM.fullmatch(stream) is None:
+        raise ValueError(f"stream {stream!r} must look like 'input' or 'estimate/3'")
+    return stream
 
 
 def new_root() -> bytes:
@@ -133,15 +172,14 @@ def new_root() -> bytes:
     return secrets.token_bytes(KEY_SIZE)
 
 
-def mac_key(root: bytes, node_id: str) -> bytes:
-    """MAC key of ``node_id``: HKDF-SHA256(root, info=b"mtd/mac/" + node_id), 32 bytes."""
-    role(node_id)
-    return _derive(root, b"mtd/mac/" + node_id.encode("ascii"))
+def stream_mac_key(root: bytes, stream: str) -> bytes:
+    """MAC key of ``stream``: HKDF-SHA256(root, info=b"mtd/stream/" + stream + b"/mac")."""
+    return _derive(root, b"mtd/stream/" + _check_stream(stream).encode("ascii") + b"/mac")
 
 
-def schedule_aead_key(root: bytes) -> bytes:
-    """Key that encrypts the mode in switching commands (info b"mtd/schedule/aead")."""
-    return _derive(root, b"mtd/schedule/aead")
+def stream_aead_key(root: bytes, stream: str) -> bytes:
+    """AEAD key of ``stream``: HKDF-SHA256(root, info=b"mtd/stream/" + stream + b"/aead")."""
+    return _derive(root, b"mtd/stream/" + _check_stream(stream).encode("ascii") + b"/aead")
 
 
 def schedule_secret(root: bytes) -> bytes:
@@ -149,41 +187,161 @@ def schedule_secret(root: bytes) -> bytes:
     return _derive(root, b"mtd/schedule/modes")
 
 
-@dataclass(frozen=True)
-class NodeKeys:
-    """The keys one node holds. ``repr`` shows no key material.
+# --------------------------------------------------------------------------- who holds what
+
+
+def grants(node: str, *, n_sensors: int, attacked: Collection[int] = (),
+           askers: Iterable[str] = ()) -> dict[str, str]:
+    """The row of the role x stream table for ``node``: stream -> access.
 
     Parameters
     ----------
     node : str
         Node id.
-    mac : bytes
-        The node's own MAC key, for tagging what it sends.
-    verify : Mapping[str, bytes]
-        MAC keys of the sources the node accepts messages from.
-    schedule_aead : bytes or None
-        Schedule AEAD key, for roles in :data:`AEAD_ROLES`.
+    n_sensors : int
+        Number of sensors m of the deployment.
+    attacked : Collection of int, optional
+        The sensors whose transducers the attacker owns (only the ``attacker`` row uses it).
+    askers : Iterable of str, optional
+        Node ids whose queries the scheduler and the plant answer (they read ``query/<asker>``).
+    """
+    mine = role(node)
+    m = n_sensors
+    if mine == "plant":
+        row = {f"transducer/{i}": "write" for i in range(m)}
+        row |= {"input": "write", "control": "read", "switch": "read", "query/plant": "write"}
+        row |= {f"query/{a}": "read" for a in askers if a != node and role(a) in ("sensor", "fusion")}
+        return row
+    if mine == "sensor":
+        i = _sensor_index(node)
+        if i is None or not 0 <= i < m:
+            raise ValueError(f"sensor node {node!r} must be sensor-<index> with index < {m}")
+        return {f"transducer/{i}": "read", "input": "read", f"estimate/{i}": "write", "switch": "read",
+                f"query/{node}": "write"}
+    if mine == "fusion":
+        row = {f"estimate/{i}": "read" for i in range(m)}
+        return row | {"input": "read", "control": "write", "fused": "write", "event": "write",
+                      "switch": "read", "admin": "read", f"query/{node}": "write"}
+    if mine == "scheduler":
+        return {"switch": "write", "input": "verify"} | {
+            f"query/{a}": "read" for a in askers if role(a) in QUERY_ROLES}
+    if mine == "operator":
+        return {"admin": "write"}
+    if mine == "observer":
+        return {"fused": "read", "event": "read"}
+    # attacker: exactly the transducers it compromised
+    bad = [i for i in attacked if not 0 <= i < m]
+    if bad:
+        raise ValueError(f"attacked sensors {bad} out of range 0..{m - 1}")
+    return {f"transducer/{i}": "readwrite" for i in sorted(set(attacked))}
+
+
+def allowed(node: str, stream: str, access: str) -> bool:
+    """Whether ``node``'s role may ever hold ``stream`` with ``access`` (whatever the deployment size).
+
+    This is the check :func:`load_node_keys` applies to every grant in a file.
+    """
+    mine = role(node)
+    kind, _, arg = stream.partition("/")
+    if mine == "attacker":
+        return kind == "transducer" and arg.isdigit() and access == "readwrite"
+    if kind == "query":
+        if arg == node:
+            return access == "write" and mine in QUERY_ROLES
+        if mine == "scheduler" and access == "read":
+            return True
+        return mine == "plant" and access == "read" and arg.split("-", 1)[0] in ("sensor", "fusion")
+    if mine == "sensor":
+        own = str(_sensor_index(node))
+        return {("transducer", own): "read", ("estimate", own): "write", ("input", ""): "read",
+                ("switch", ""): "read"}.get((kind, arg)) == access
+    if kind in ("transducer", "estimate"):
+        expected = {("plant", "transducer"): "write", ("fusion", "estimate"): "read"}.get((mine, kind))
+        return arg.isdigit() and expected == access
+    fixed = {
+        "plant": {"input": "write", "control": "read", "switch": "read"},
+        "fusion": {"input": "read", "control": "write", "fused": "write", "event": "write",
+                   "switch": "read", "admin": "read"},
+        "scheduler": {"switch": "write", "input": "verify"},
+        "operator": {"admin": "write"},
+        "observer": {"fused": "read", "event": "read"},
+    }
+    return not arg and fixed.get(mine, {}).get(kind) == access
+
+
+@dataclass(frozen=True)
+class Grant:
+    """One stream's keys as a node holds them. ``repr`` shows no key material.
+
+    ``aead`` is None for a ``verify`` grant (header only).
+    """
+
+    access: str
+    mac: bytes = field(repr=False)
+    aead: bytes | None = field(repr=False, default=None)
+
+    def __post_init__(self) -> None:
+        if self.access not in ACCESS:
+            raise ValueError(f"access must be one of {sorted(ACCESS)}, got {self.access!r}")
+        if (self.aead is None) != (self.access == "verify"):
+            raise ValueError("a verify grant holds the MAC key only; every other grant both keys")
+
+    @property
+    def can_write(self) -> bool:
+        return self.access in ("write", "readwrite")
+
+    @property
+    def can_read(self) -> bool:
+        return self.access in ("read", "readwrite")
+
+
+@dataclass(frozen=True)
+class NodeKeys:
+    """The keys one node holds: one :class:`Grant` per stream of its row. ``repr`` shows no keys.
+
+    Parameters
+    ----------
+    node : str
+        Node id.
+    streams : Mapping[str, Grant]
+        Stream name -> grant.
     schedule_secret : bytes or None
-        Schedule secret, for roles in :data:`SECRET_ROLES`.
+        Schedule secret, for roles in :data:`SECRET_ROLES` only.
     """
 
     node: str
-    mac: bytes = field(repr=False)
-    verify: Mapping[str, bytes] = field(repr=False)
-    schedule_aead: bytes | None = field(repr=False)
-    schedule_secret: bytes | None = field(repr=False)
+    streams: Mapping[str, Grant] = field(repr=False)
+    schedule_secret: bytes | None = field(repr=False, default=None)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "verify", MappingProxyType(dict(self.verify)))
+        object.__setattr__(self, "streams", MappingProxyType(dict(self.streams)))
 
     @property
     def role(self) -> str:
         """The node's role."""
         return role(self.node)
 
-    def keyring(self) -> Mapping[str, bytes]:
-        """Source id -> MAC key for :func:`mtd.wire.decode`: the verify keys and the node's own."""
-        return MappingProxyType({**self.verify, self.node: self.mac})
+    def grant(self, stream: str, use: str = "read") -> Grant:
+        """The grant of ``stream`` that allows ``use`` (``"read"``, ``"write"`` or ``"verify"``).
+
+        Raises
+        ------
+        MissingKey
+            If the node holds no grant of ``stream``, or one that does not allow ``use``.
+        """
+        g = self.streams.get(stream)
+        ok = g is not None and (use == "verify" or (g.can_read if use == "read" else g.can_write))
+        if not ok:
+            held = "no key" if g is None else f"only {g.access} access"
+            raise MissingKey(f"node {self.node!r} holds {held} for stream {stream!r} (needs {use}); "
+                             "see the role x stream table in docs/security.md")
+        assert g is not None
+        return g
+
+
+def _grant(root: bytes, stream: str, access: str) -> Grant:
+    aead = None if access == "verify" else stream_aead_key(root, stream)
+    return Grant(access, stream_mac_key(root, stream), aead)
 
 
 def _check_nodes(nodes: Sequence[str]) -> list[str]:
@@ -192,12 +350,18 @@ def _check_nodes(nodes: Sequence[str]) -> list[str]:
         role(node)
     if len(set(nodes)) != len(nodes):
         raise ValueError(f"node ids must be unique, got {nodes}")
-    if ROOT_FILE.removesuffix(".key") in nodes:
-        raise ValueError("'root' cannot be a node id")
     return nodes
 
 
-def node_keys(root: bytes, node: str, nodes: Sequence[str]) -> NodeKeys:
+def _n_sensors(nodes: Sequence[str]) -> int:
+    idx = sorted(i for n in nodes if role(n) == "sensor" and (i := _sensor_index(n)) is not None)
+    if idx != list(range(len(idx))) or len(idx) != sum(role(n) == "sensor" for n in nodes):
+        raise ValueError(f"sensor nodes must be sensor-0 .. sensor-<m-1>, got {[n for n in nodes if role(n) == 'sensor']}")
+    return len(idx)
+
+
+def node_keys(root: bytes, node: str, nodes: Sequence[str], *, attacked: Collection[int] = (),
+              n_sensors: int | None = None) -> NodeKeys:
     """Derive the keys that ``node`` holds in a deployment of ``nodes``.
 
     Parameters
@@ -207,7 +371,12 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str]) -> NodeKeys:
     node : str
         The node, one of ``nodes``.
     nodes : Sequence[str]
-        All node ids of the deployment; ``node`` verifies those whose role it verifies.
+        All node ids of the deployment (the sensors ``sensor-0 .. sensor-<m-1>`` give m, the nodes
+        that may query give the scheduler's and the plant's query grants).
+    attacked : Collection of int, optional
+        Sensors whose transducers the ``attacker`` node owns.
+    n_sensors : int, optional
+        m, when the deployment lists no sensor nodes (defaults to the count of ``sensor-<i>``).
 
     Returns
     -------
@@ -216,33 +385,28 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str]) -> NodeKeys:
     nodes = _check_nodes(nodes)
     if node not in nodes:
         raise ValueError(f"node {node!r} is not in {nodes}")
-    mine = role(node)
-    verify = {
-        other: mac_key(root, other) for other in nodes if other != node and role(other) in VERIFIES[mine]
-    }
+    m = _n_sensors(nodes) if n_sensors is None else n_sensors
+    askers = [n for n in nodes if role(n) in QUERY_ROLES]
+    row = grants(node, n_sensors=m, attacked=attacked, askers=askers)
     return NodeKeys(
         node=node,
-        mac=mac_key(root, node),
-        verify=verify,
-        schedule_aead=schedule_aead_key(root) if mine in AEAD_ROLES else None,
-        schedule_secret=schedule_secret(root) if mine in SECRET_ROLES else None,
+        streams={stream: _grant(root, stream, access) for stream, access in row.items()},
+        schedule_secret=schedule_secret(root) if role(node) in SECRET_ROLES else None,
     )
 
 
-def default_nodes(n_sensors: int) -> list[str]:
-    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, sensor-0..."""
+def default_nodes(n_sensors: int, *, attacker: bool = False) -> list[str]:
+    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, sensor-0...
+
+    With ``attacker`` the list ends with ``"attacker"`` (the scenario's compromised transducers).
+    """
     if isinstance(n_sensors, bool) or not isinstance(n_sensors, int) or n_sensors < 1:
         raise ValueError(f"n_sensors must be an int >= 1, got {n_sensors!r}")
-    return ["plant", "fusion", "scheduler", "operator", "observer"] + [
-        f"sensor-{i}" for i in range(n_sensors)
-    ]
+    nodes = ["plant", "fusion", "scheduler", "operator", "observer"] + [f"sensor-{i}" for i in range(n_sensors)]
+    return nodes + (["attacker"] if attacker else [])
 
 
 # --------------------------------------------------------------------------- files
-
-
-def _hex(key: bytes | None) -> str | None:
-    return None if key is None else key.hex()
 
 
 def _write_private(path: Path, content: bytes, *, overwrite: bool) -> None:
@@ -288,16 +452,18 @@ def save_node_keys(path: Path, keys: NodeKeys, *, overwrite: bool = False) -> Pa
         "format": NODE_FORMAT,
         "version": FILE_VERSION,
         "node": keys.node,
-        "mac": keys.mac.hex(),
-        "verify": {node: key.hex() for node, key in sorted(keys.verify.items())},
-        "schedule_aead": _hex(keys.schedule_aead),
-        "schedule_secret": _hex(keys.schedule_secret),
+        "streams": {
+            stream: {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex()}
+            for stream, g in sorted(keys.streams.items())
+        },
+        "schedule_secret": None if keys.schedule_secret is None else keys.schedule_secret.hex(),
     }
     _write_private(path, (json.dumps(doc, indent=2) + "\n").encode(), overwrite=overwrite)
     return path
 
 
-def init_keys(directory: Path, nodes: Sequence[str], *, overwrite: bool = False) -> list[Path]:
+def init_keys(directory: Path, nodes: Sequence[str], *, attacked: Collection[int] = (),
+              overwrite: bool = False) -> list[Path]:
     """Create a root secret and one key file per node.
 
     Parameters
@@ -306,6 +472,8 @@ def init_keys(directory: Path, nodes: Sequence[str], *, overwrite: bool = False)
         Created with mode 0700 if missing; refused if the group or others have access to it.
     nodes : Sequence[str]
         Node ids, e.g. :func:`default_nodes`.
+    attacked : Collection of int, optional
+        The sensors whose transducer keys the ``attacker`` node gets (it must be in ``nodes``).
     overwrite : bool, optional
         Replace existing files (atomically, each one). Without it nothing is written if any of the
         files exists.
@@ -320,9 +488,12 @@ def init_keys(directory: Path, nodes: Sequence[str], *, overwrite: bool = False)
     KeyFileError
         If a file exists and ``overwrite`` is false, or the directory is not private.
     ValueError
-        If a node id is invalid or repeated.
+        If a node id is invalid or repeated, or ``attacked`` is given without an attacker node.
     """
     nodes = _check_nodes(nodes)
+    if attacked and "attacker" not in nodes:
+        raise ValueError("attacked sensors given but no 'attacker' node in the list")
+    m = _n_sensors(nodes)
     directory = Path(directory)
     _private_dir(directory)
     paths = [directory / ROOT_FILE] + [directory / f"{node}.key" for node in nodes]
@@ -331,10 +502,12 @@ def init_keys(directory: Path, nodes: Sequence[str], *, overwrite: bool = False)
         if existing:
             raise KeyFileError(directory, f"key files already exist: {existing}; refusing to overwrite")
     root = new_root()
-    doc = {"format": ROOT_FORMAT, "version": FILE_VERSION, "root": root.hex()}
+    # Validate every row before writing anything (nothing half-written on bad input).
+    rows = [node_keys(root, node, nodes, attacked=attacked, n_sensors=m) for node in nodes]
+    doc = {"format": ROOT_FORMAT, "version": ROOT_VERSION, "root": root.hex()}
     _write_private(paths[0], (json.dumps(doc, indent=2) + "\n").encode(), overwrite=overwrite)
-    for node, path in zip(nodes, paths[1:], strict=True):
-        save_node_keys(path, node_keys(root, node, nodes), overwrite=overwrite)
+    for keys, path in zip(rows, paths[1:], strict=True):
+        save_node_keys(path, keys, overwrite=overwrite)
     return paths
 
 
@@ -367,19 +540,17 @@ def _key_field(path: Path, value: object, name: str) -> bytes:
     if not isinstance(value, str) or len(value) != 2 * KEY_SIZE:
         raise KeyFileError(path, f"field {name!r} must be {2 * KEY_SIZE} hex digits")
     try:
-        key = bytes.fromhex(value)
+        return bytes.fromhex(value)
     except ValueError as exc:
         raise KeyFileError(path, f"field {name!r} is not hex") from exc
-    if len(key) != KEY_SIZE:
-        raise KeyFileError(path, f"field {name!r} must be {KEY_SIZE} bytes of hex")
-    return key
 
 
-def _check_header(path: Path, doc: dict[str, Any], fmt: str, fields: set[str]) -> None:
+def _check_header(path: Path, doc: dict[str, Any], fmt: str, version: int, fields: set[str]) -> None:
     if doc.get("format") != fmt:
         raise KeyFileError(path, f"field 'format' must be {fmt!r}, got {doc.get('format')!r}")
-    if doc.get("version") != FILE_VERSION:
-        raise KeyFileError(path, f"field 'version' must be {FILE_VERSION}, got {doc.get('version')!r}")
+    if doc.get("version") != version:
+        hint = " (a key file of an older release: run mtd keys init --force)" if fmt == NODE_FORMAT else ""
+        raise KeyFileError(path, f"field 'version' must be {version}, got {doc.get('version')!r}{hint}")
     if set(doc) != fields:
         missing, extra = sorted(fields - set(doc)), sorted(set(doc) - fields)
         raise KeyFileError(path, f"fields missing {missing}, unexpected {extra}")
@@ -395,8 +566,25 @@ def load_root(path: Path) -> bytes:
     """
     path = Path(path)
     doc = _read_private(path)
-    _check_header(path, doc, ROOT_FORMAT, {"format", "version", "root"})
+    _check_header(path, doc, ROOT_FORMAT, ROOT_VERSION, {"format", "version", "root"})
     return _key_field(path, doc["root"], "root")
+
+
+def _load_grant(path: Path, node: str, stream: str, value: object) -> Grant:
+    where = f"streams.{stream}"
+    if not isinstance(value, dict) or set(value) != {"access", "mac", "aead"}:
+        raise KeyFileError(path, f"field {where!r} must be an object with access, mac, aead")
+    try:
+        _check_stream(stream)
+    except ValueError as exc:
+        raise KeyFileError(path, f"field {where!r}: {exc}") from exc
+    access = value["access"]
+    if access not in ACCESS or not allowed(node, stream, access):
+        raise KeyFileError(path, f"field {where!r}: a {role(node)} may not hold {access!r} access to {stream!r}")
+    if (value["aead"] is None) != (access == "verify"):
+        raise KeyFileError(path, f"field {where}.aead must be {'null' if access == 'verify' else 'a key'}")
+    aead = None if value["aead"] is None else _key_field(path, value["aead"], f"{where}.aead")
+    return Grant(access, _key_field(path, value["mac"], f"{where}.mac"), aead)
 
 
 def load_node_keys(path: Path) -> NodeKeys:
@@ -405,42 +593,23 @@ def load_node_keys(path: Path) -> NodeKeys:
     Raises
     ------
     KeyFileError
-        If the file is missing, readable by group or others, malformed, or holds keys its role
-        must not hold (or lacks keys it needs); the message names the file and the field.
+        If the file is missing, readable by group or others, malformed, or holds a grant or a secret
+        its role must not hold (or lacks one it needs); the message names the file and the field.
     """
     path = Path(path)
     doc = _read_private(path)
-    fields = {"format", "version", "node", "mac", "verify", "schedule_aead", "schedule_secret"}
-    _check_header(path, doc, NODE_FORMAT, fields)
+    _check_header(path, doc, NODE_FORMAT, FILE_VERSION, {"format", "version", "node", "streams", "schedule_secret"})
     node = doc["node"]
     try:
         mine = role(node)
     except ValueError as exc:
         raise KeyFileError(path, f"field 'node': {exc}") from exc
-    verify_doc = doc["verify"]
-    if not isinstance(verify_doc, dict):
-        raise KeyFileError(path, "field 'verify' must be an object of node id -> hex key")
-    verify = {}
-    for other, value in verify_doc.items():
-        try:
-            other_role = role(other)
-        except ValueError as exc:
-            raise KeyFileError(path, f"field 'verify': {exc}") from exc
-        if other == node or other_role not in VERIFIES[mine]:
-            raise KeyFileError(path, f"field 'verify': a {mine} does not verify {other!r}")
-        verify[other] = _key_field(path, value, f"verify.{other}")
-    optional = {}
-    for name, roles in (("schedule_aead", AEAD_ROLES), ("schedule_secret", SECRET_ROLES)):
-        value = doc[name]
-        if mine in roles and value is None:
-            raise KeyFileError(path, f"field {name!r} is required for role {mine!r}")
-        if mine not in roles and value is not None:
-            raise KeyFileError(path, f"field {name!r} must be null for role {mine!r}")
-        optional[name] = None if value is None else _key_field(path, value, name)
-    return NodeKeys(
-        node=node,
-        mac=_key_field(path, doc["mac"], "mac"),
-        verify=verify,
-        schedule_aead=optional["schedule_aead"],
-        schedule_secret=optional["schedule_secret"],
-    )
+    if not isinstance(doc["streams"], dict):
+        raise KeyFileError(path, "field 'streams' must be an object of stream -> grant")
+    streams = {stream: _load_grant(path, node, stream, value) for stream, value in doc["streams"].items()}
+    secret = doc["schedule_secret"]
+    if (mine in SECRET_ROLES) != (secret is not None):
+        need = "is required" if mine in SECRET_ROLES else "must be null"
+        raise KeyFileError(path, f"field 'schedule_secret' {need} for role {mine!r}")
+    return NodeKeys(node=node, streams=streams,
+                    schedule_secret=None if secret is None else _key_field(path, secret, "schedule_secret"))

@@ -20,8 +20,8 @@ depth first; then the whole map against its re-encoding), tag, then the body (ar
 floats, depth first, then ``shapes``), so no array is decoded from a message whose tag has not been
 verified.
 
-Switching commands (type ``"switch"``) carry the mode encrypted with ChaCha20-Poly1305 and the header
-as associated data (:func:`seal_switch`, :func:`open_switch`); see ``docs/wire.md``.
+Every body on the wire is sealed (:mod:`mtd.seal`): the services send ``{"c": nonce || ciphertext}``
+bodies through this codec, and open them after :func:`decode` has checked the tag; see ``docs/wire.md``.
 
 Speed (numbers in ``docs/wire.md``, "Cost"): a message is the 7-entry untagged map with its map
 header raised to 8 entries and the tag entry appended, so :func:`encode` packs once and :func:`decode`
@@ -36,7 +36,7 @@ Exceptions
 ::
 
     ValueError
-    └── WireError        .reason in REASONS; every rejection by decode, ReplayGuard, open_switch
+    └── WireError        .reason in REASONS; every rejection by decode, ReplayGuard, mtd.seal
 """
 
 from __future__ import annotations
@@ -47,34 +47,28 @@ import math
 import threading
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
 import numpy as np
-from cryptography.exceptions import InvalidTag
-from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 __all__ = [
     "VERSION",
     "MESSAGE_TYPES",
     "REASONS",
     "TAG_SIZE",
-    "NONCE_SIZE",
     "WireError",
     "Envelope",
     "encode",
     "decode",
     "ReplayGuard",
     "RejectCounter",
-    "seal_switch",
-    "open_switch",
-    "switch_associated_data",
 ]
 
 VERSION = 1
 MESSAGE_TYPES = frozenset(
-    {"reading", "tampered", "input", "estimate", "fused", "event", "switch", "admin", "query"}
+    {"reading", "tampered", "input", "estimate", "control", "fused", "event", "switch", "admin", "query"}
 )
 REASONS = frozenset(
     {
@@ -95,7 +89,6 @@ REASONS = frozenset(
     }
 )
 TAG_SIZE = 32
-NONCE_SIZE = 12
 MAX_SOURCE_LEN = 64
 MAX_DEPTH = 16
 MAX_NDIM = 32
@@ -109,9 +102,7 @@ DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("?"), 
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 UINT64_MAX = 2**64 - 1
-MODE_MAX = 2**32 - 1
 
-_NONCE_LABEL = b"mtd/switch/nonce\x00"
 
 
 class WireError(ValueError):
@@ -711,15 +702,7 @@ def decode(
     # Canonical form: only one spelling of each message is valid, so byte-identity means identity.
     if not keys_in_order:
         raise WireError("malformed", "header keys not in canonical order")
-    # The body is held in a one-element list so that a body that is itself an array map can be
-    # replaced by its array like any other deferred value.
-    root = [body]
-    later: list[_Deferred] = []
-    if ND_KEY in body:
-        later.append((root, 0, None, None))
-        _check_plain(body, None, 0, None)
-    else:
-        _check_plain(body, None, 0, later)
+    root, later = _plain_body(body)
     if _pack(obj) != payload:
         raise WireError("malformed", "not in canonical msgpack form")
 
@@ -730,6 +713,26 @@ def decode(
     if not hmac.compare_digest(_tag(key, _MAP7 + payload[1:-_TAG_SUFFIX]), tag):
         raise WireError("tag", f"bad tag for source {source!r}")
 
+    return _trusted_envelope(msg_type, source, seq, step, epoch, _finish_body(root, later, shapes))
+
+
+def _plain_body(body: dict[str, Any]) -> tuple[list[Any], list[_Deferred]]:
+    """The checks of a parsed body that need no key (value types, canonical key order), depth first;
+    returns the body in a one-element list and what :func:`_finish_body` has to convert."""
+    # The body is held in a one-element list so that a body that is itself an array map can be
+    # replaced by its array like any other deferred value.
+    root = [body]
+    later: list[_Deferred] = []
+    if ND_KEY in body:
+        later.append((root, 0, None, None))
+        _check_plain(body, None, 0, None)
+    else:
+        _check_plain(body, None, 0, later)
+    return root, later
+
+
+def _finish_body(root: list[Any], later: list[_Deferred], shapes: Mapping[str, tuple[int, ...]] | None) -> Any:
+    """Arrays and non-finite floats of an authenticated body (in place, depth first), then ``shapes``."""
     # The body conversion, in place (the parsed containers are ours). A valid array map becomes its
     # array directly; anything else, or an array numpy refuses or holding NaN/Inf, goes through
     # _array_from_wire, which finds the error.
@@ -752,7 +755,7 @@ def decode(
             )
     if type(decoded) is not dict:  # the body was an array map
         raise WireError("field", f"body must be a mapping, got {type(decoded).__name__}")
-    return _trusted_envelope(msg_type, source, seq, step, epoch, decoded)
+    return decoded
 
 
 # --------------------------------------------------------------------------- replay and counters
@@ -889,123 +892,3 @@ class RejectCounter:
         """Number of rejections counted so far."""
         with self._lock:
             return sum(self._counts.values())
-
-
-# --------------------------------------------------------------------------- switching commands
-
-
-def switch_associated_data(
-    *, version: int, source: str, seq: int, step: int, epoch: int, epoch_length: int
-) -> bytes:
-    """Header bytes that a switching command's ciphertext is bound to (AEAD associated data)."""
-    return _pack([version, "switch", source, seq, step, epoch, epoch_length])
-
-
-def _mode_plaintext(mode: int) -> bytes:
-    # msgpack uint32, always 5 bytes, so the ciphertext length does not depend on the mode.
-    return b"\xce" + mode.to_bytes(4, "big")
-
-
-def seal_switch(
-    *,
-    epoch: int,
-    mode: int,
-    start_step: int,
-    epoch_length: int,
-    mac_key: bytes,
-    aead_key: bytes,
-    source: str = "scheduler",
-) -> bytes:
-    """Build the tagged switching command for one epoch, with the mode encrypted.
-
-    Parameters
-    ----------
-    epoch : int
-        Epoch number, ``>= 0``; also the message's ``seq``.
-    mode : int
-        Mode index for the epoch, ``0 <= mode < 2**32``.
-    start_step : int
-        First step of the epoch; the message's ``step``.
-    epoch_length : int
-        Steps in the epoch (N), ``>= 1``; body field ``"n"``.
-    mac_key : bytes
-        The scheduler's MAC key.
-    aead_key : bytes
-        The 32-byte schedule AEAD key (:func:`mtd.keys.schedule_aead_key`).
-    source : str, optional
-        Sender id.
-
-    Returns
-    -------
-    bytes
-        An encoded ``"switch"`` message with body ``{"ct", "n", "nonce"}``.
-
-    Notes
-    -----
-    ``ct = ChaCha20Poly1305(aead_key).encrypt(nonce, mode, ad)`` with ``ad`` from
-    :func:`switch_associated_data`. The nonce is synthetic:
-    ``HMAC-SHA-256(aead_key, label || ad || mode)[:12]``. It is deterministic, so a standby scheduler
-    holding the same secrets publishes byte-identical commands, and it changes whenever the header or
-    the mode does, so one nonce never encrypts two different (header, mode) pairs under the key.
-    """
-    if not _is_int(mode) or not 0 <= mode <= MODE_MAX:
-        raise ValueError(f"mode must be an int in [0, 2**32 - 1], got {mode!r}")
-    if not _is_int(epoch_length) or not 1 <= epoch_length <= INT64_MAX:
-        raise ValueError(f"epoch_length must be an int >= 1, got {epoch_length!r}")
-    if not isinstance(aead_key, bytes) or len(aead_key) != 32:
-        raise TypeError("aead_key must be 32 bytes")
-    header = Envelope(type="switch", source=source, seq=epoch, step=start_step, epoch=epoch, body={})
-    ad = switch_associated_data(
-        version=VERSION, source=source, seq=epoch, step=start_step, epoch=epoch, epoch_length=epoch_length
-    )
-    plaintext = _mode_plaintext(mode)
-    nonce = hmac.new(aead_key, _NONCE_LABEL + ad + plaintext, hashlib.sha256).digest()[:NONCE_SIZE]
-    ciphertext = ChaCha20Poly1305(aead_key).encrypt(nonce, plaintext, ad)
-    body = {"n": epoch_length, "ct": ciphertext, "nonce": nonce}
-    return encode(replace(header, body=body), mac_key)
-
-
-def open_switch(env: Envelope, aead_key: bytes) -> int:
-    """Decrypt the mode of a decoded switching command.
-
-    Parameters
-    ----------
-    env : Envelope
-        A ``"switch"`` message that :func:`decode` accepted.
-    aead_key : bytes
-        The 32-byte schedule AEAD key.
-
-    Returns
-    -------
-    int
-        The mode.
-
-    Raises
-    ------
-    WireError
-        ``"type"`` if ``env`` is not a switching command, ``"field"`` if its body is not
-        ``{"ct": bytes, "n": int >= 1, "nonce": 12 bytes}``, ``"decrypt"`` if the ciphertext does not
-        authenticate under ``aead_key`` with this header.
-    """
-    if not isinstance(aead_key, bytes) or len(aead_key) != 32:
-        raise TypeError("aead_key must be 32 bytes")
-    if env.type != "switch":
-        raise WireError("type", f"expected a switch command, got {env.type!r}")
-    body = env.body
-    if set(body) != {"ct", "n", "nonce"}:
-        raise WireError("field", f"switch body must have keys ct, n, nonce, got {sorted(body)}")
-    ct, n, nonce = body["ct"], body["n"], body["nonce"]
-    if not isinstance(ct, bytes) or not isinstance(nonce, bytes) or len(nonce) != NONCE_SIZE:
-        raise WireError("field", "switch body: ct must be bytes and nonce 12 bytes")
-    if not _is_int(n) or not 1 <= n <= INT64_MAX:
-        raise WireError("field", f"switch body: n must be an int >= 1, got {n!r}")
-    ad = switch_associated_data(
-        version=env.version, source=env.source, seq=env.seq, step=env.step, epoch=env.epoch, epoch_length=n
-    )
-    try:
-        plaintext = ChaCha20Poly1305(aead_key).decrypt(nonce, ct, ad)
-    except InvalidTag as exc:
-        raise WireError("decrypt", f"switch command for epoch {env.epoch} does not decrypt") from exc
-    if len(plaintext) != 5 or plaintext[0] != 0xCE:
-        raise WireError("decrypt", "switch plaintext is not a uint32 mode")
-    return int.from_bytes(plaintext[1:], "big")

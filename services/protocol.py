@@ -31,12 +31,13 @@ import msgpack
 import numpy as np
 import zenoh
 
-from mtd import wire
-from mtd.keys import NodeKeys
+from mtd import seal, wire
+from mtd.keys import MissingKey, NodeKeys
+from mtd.seal import SealKey
 from services.common import key_prefix, log_event
 
 __all__ = [
-    "ZERO_KEY",
+    "Keychain",
     "SWITCH_INTERVAL_S",
     "Topics",
     "SeqSource",
@@ -59,15 +60,60 @@ __all__ = [
 #: wait; it costs nothing when no other thread wants the GIL.
 SWITCH_INTERVAL_S = 0.0005
 
-#: The all-zero 32-byte key that tags the ``tampered/<sensor>`` stream. That stream models the
-#: physical transducer wire, which the threat model hands to the attacker: the tag only gives the
-#: stream the common envelope format (strict decoding, replay window), it authenticates nothing.
-ZERO_KEY = bytes(32)
-
-
 def transducer_id(sensor_name: str) -> str:
-    """Source id of a transducer stream: ``transducer-<sensor name>``."""
+    """Source id of a tampered transducer stream: ``transducer-<sensor name>``."""
     return f"transducer-{sensor_name}"
+
+
+class Keychain:
+    """A node's stream keys as :class:`mtd.seal.SealKey` objects, prepared once per stream.
+
+    Takes one or more :class:`mtd.keys.NodeKeys` (a sensor process holds one file per hosted sensor;
+    streams they share, ``input`` and ``switch``, must carry the same keys).
+    """
+
+    def __init__(self, *node_keys: NodeKeys) -> None:
+        if not node_keys:
+            raise ValueError("a keychain needs at least one key file")
+        self.nodes = node_keys
+        self._cache: dict[tuple[str, str], SealKey] = {}
+
+    def key(self, stream: str, use: str = "read") -> SealKey:
+        """The key of ``stream`` for ``use`` (``read``, ``write`` or ``verify``).
+
+        Raises
+        ------
+        MissingKey
+            If none of the node's files grants that use of the stream.
+        """
+        got = self._cache.get((stream, use))
+        if got is not None:
+            return got
+        errors = []
+        for nk in self.nodes:
+            try:
+                g = nk.grant(stream, use)
+            except MissingKey as err:
+                errors.append(err)
+                continue
+            got = self._cache[(stream, use)] = SealKey(g.mac, None if use == "verify" else g.aead)
+            return got
+        raise errors[0]
+
+    def ring(self, stream: str, source: str, use: str = "read") -> dict[str, SealKey]:
+        """``{source: key}`` for :meth:`Receiver.accept` on ``stream``."""
+        return {source: self.key(stream, use)}
+
+    def seal(self, stream: str, env: wire.Envelope) -> bytes:
+        """``env`` sealed and tagged with this node's write key of ``stream``."""
+        return seal.seal(env, self.key(stream, "write"))
+
+    def holds(self, stream: str, use: str = "read") -> bool:
+        try:
+            self.key(stream, use)
+        except MissingKey:
+            return False
+        return True
 
 
 def parse_ids(text: str) -> tuple[int, ...]:
@@ -116,6 +162,11 @@ class Topics:
     @property
     def fused(self) -> str:
         return f"{self.prefix}/fusion/estimate"
+
+    @property
+    def control(self) -> str:
+        """The input fusion computed for the plant (feedback), apart from the estimate observers read."""
+        return f"{self.prefix}/fusion/control"
 
     @property
     def event(self) -> str:
@@ -263,21 +314,27 @@ class Receiver:
     def accept(
         self,
         payload: bytes,
-        keys: Mapping[str, bytes],
+        keys: Mapping[str, SealKey],
         *,
         expect_type: str,
         stream: str,
         shapes: Mapping[str, tuple[int, ...]] | None = None,
         source: str | None = None,
+        header_only: bool = False,
     ) -> wire.Envelope | None:
-        """Decode, authenticate and replay-check ``payload``; ``None`` if rejected or a duplicate.
+        """Authenticate, open and replay-check ``payload``; ``None`` if rejected or a duplicate.
 
-        ``source`` (optional) is the only source id allowed on this stream (e.g. ``sensor-3`` on
-        ``sensor/s3/estimate``): a validly tagged message from another source is rejected as
-        ``"unknown_source"``, so one node cannot speak for another on its key.
+        ``keys`` maps each source allowed on the stream to the stream key it seals with
+        (:meth:`Keychain.ring`). ``source`` (optional) is the only source id allowed on this stream
+        (e.g. ``sensor-3`` on ``sensor/s3/estimate``): a validly tagged message from another source
+        is rejected as ``"unknown_source"``. ``header_only`` checks the tag and header and leaves
+        the body sealed (a ``verify`` grant).
         """
         try:
-            env = wire.decode(payload, keys, expect_type=expect_type, shapes=shapes)
+            if header_only:
+                env = seal.verify_header(payload, keys, expect_type=expect_type)
+            else:
+                env = seal.open_sealed(payload, keys, expect_type=expect_type, shapes=shapes)
             if source is not None and env.source != source:
                 raise wire.WireError("unknown_source", f"{env.source!r} may not publish on {stream}")
             guard = self._guards.get(stream)
@@ -366,14 +423,9 @@ class ModeBook:
     for a specific epoch and the mode of an epoch is a fixed function of the secret.
     """
 
-    def __init__(self, keys: NodeKeys, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
+    def __init__(self, keys: Keychain, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
                  logger: logging.Logger, sign_query: Callable[[int], bytes] | None = None) -> None:
-        if keys.schedule_aead is None:
-            raise ValueError(f"node {keys.node!r} holds no schedule AEAD key")
-        self._keyring = {k: v for k, v in keys.keyring().items() if k == "scheduler"}
-        if not self._keyring:
-            raise ValueError(f"node {keys.node!r} cannot verify the scheduler")
-        self._aead = keys.schedule_aead
+        self._keyring = keys.ring("switch", "scheduler")
         self.receiver = receiver
         self.N = epoch_length
         self.lead = lead
@@ -394,9 +446,9 @@ class ModeBook:
 
     def _open(self, payload: bytes, stream: str) -> tuple[wire.Envelope, int] | None:
         try:
-            env = wire.decode(payload, self._keyring, expect_type="switch")
-            mode = wire.open_switch(env, self._aead)
-            if env.body["n"] != self.N or env.step != env.epoch * self.N or not 0 <= mode < self.n_modes:
+            env = seal.open_sealed(payload, self._keyring, expect_type="switch")
+            mode, n = seal.switch_mode(env)
+            if n != self.N or env.step != env.epoch * self.N or not 0 <= mode < self.n_modes:
                 raise wire.WireError("field", f"switch for epoch {env.epoch} does not fit the model")
         except wire.WireError as err:
             self.receiver.reject(err.reason, stream, str(err))
@@ -444,9 +496,9 @@ class ModeBook:
         if epoch > self.current + self.max_ahead:
             return False
         stream = "sched/epoch"
-        # Signed only for an epoch this node has reached: a signed query tells the scheduler "I am at
-        # epoch e" (it moves the scheduler's clock); asking ahead (prime) is an ordinary query.
-        payload = self._sign_query(epoch) if self._sign_query is not None and epoch <= self.current else None
+        # Every query is sealed with the node's query key (the scheduler answers nothing else); the
+        # plant's queries for an epoch it has reached also move the scheduler's clock.
+        payload = self._sign_query(epoch) if self._sign_query is not None else None
         for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
             sample = reply.ok
             if sample is None:
@@ -498,12 +550,13 @@ class ModeBook:
 # --------------------------------------------------------------------------- lost inputs
 
 
-def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, plant_key: Mapping[str, bytes],
-                 p: int, receiver: Receiver, *, timeout: float = 0.3) -> dict[int, np.ndarray | None]:
+def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, plant_key: Mapping[str, SealKey],
+                 p: int, receiver: Receiver, *, query: bytes | None = None,
+                 timeout: float = 0.3) -> dict[int, np.ndarray | None]:
     """Ask the plant's input history for steps ``first..last``; ``{step: u_prev}`` for those answered.
 
     Each reply is the byte-identical ``plant/input`` message the plant published for that step,
-    verified with the plant's key; it must be for a step inside the range asked. It bypasses the
+    sealed with the input stream's key; it must be for a step inside the range asked. It bypasses the
     stream's replay window, as a ``sched/epoch`` reply does: it answers our own question, and an old
     message is what was asked for. Main thread only (``get`` blocks up to ``timeout``).
     """
@@ -512,13 +565,13 @@ def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, 
         return out
     stream = "plant/history/input"
     # Every reply has the query's key: without consolidation NONE, Zenoh would keep only the latest.
-    for reply in session.get(topics.input_history(first, last), timeout=timeout,
+    for reply in session.get(topics.input_history(first, last), timeout=timeout, payload=query,
                              consolidation=zenoh.ConsolidationMode.NONE):
         sample = reply.ok
         if sample is None:
             continue
         try:
-            env = wire.decode(sample.payload.to_bytes(), plant_key, expect_type="input", shapes={"u": (p,)})
+            env = seal.open_sealed(sample.payload.to_bytes(), plant_key, expect_type="input", shapes={"u": (p,)})
             if env.source != "plant" or not first <= env.step <= last:
                 raise wire.WireError("field", f"asked for steps {first}..{last}, got {env.step}")
             out[env.step] = parse_input(env.body)

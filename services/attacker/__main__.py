@@ -1,15 +1,14 @@
 """Attacker: sits on the transducer wires of the compromised sensors and tampers with their readings.
 
-    python -m services.attacker --model model.npz --policy guess --sensors 5,6,7,8,9 --kappa 2 \\
-        --start 0 --seed 0 [--leaked-keys keys/scheduler.key]
+    python -m services.attacker --model model.npz --keys keys/ --policy guess --sensors 5,6,7,8,9 \\
+        --kappa 2 --start 0 --seed 0 [--leaked-keys keys/scheduler.key]
 
-It holds no key of the deployment. Threat model (DESIGN section 6): the attacker owns the transducer
-stream of each compromised sensor. Here that stream is modelled as: the plant's reading message on
-``plant/reading/<s>`` (the attacker reads its step and value without verifying it, it has no key),
-and the attacker's output on ``tampered/<s>``, which the compromised sensor reads instead. The output
-is an ordinary envelope (type ``tampered``, source ``transducer-<s>``) tagged with the public
-all-zero key: the wire format stays uniform (strict decoding, replay window), but the tag proves
-nothing, because the physical wire is the attacker's.
+Threat model (DESIGN section 6): the attacker owns the transducers of the compromised sensors and
+nothing else. It holds ``attacker.key``, which grants exactly the transducer keys of those sensors
+(``mtd keys init --attacker 5-9``): it opens their true readings on ``plant/reading/<s>`` and writes
+what they report on ``tampered/<s>`` (type ``tampered``, source ``transducer-<s>``), which the
+compromised sensor reads instead. It cannot open any other stream (inputs, estimates, the schedule).
+The paper's additive policies never look at the readings (``mtd.attacks.Attacker``).
 
 Per step k it waits until it has the readings of *all* compromised sensors, calls
 ``Attacker(policy).tamper(k, readings)`` once for them together, and publishes them. Its generator is
@@ -33,6 +32,8 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from mtd import wire  # noqa: E402
+from mtd.keys import MissingKey  # noqa: E402
+from mtd.seal import seal  # noqa: E402
 from mtd.attacks import POLICIES, Attacker, make_policy  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
@@ -47,12 +48,13 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import ZERO_KEY, Inbox, SeqSource, Topics, parse_ids, raw_header, transducer_id  # noqa: E402
+from services.protocol import Inbox, Keychain, Receiver, SeqSource, Topics, parse_ids, transducer_id  # noqa: E402
 
 
 @dataclass(frozen=True)
 class AttackerConfig:
     model: Path
+    keys: Path
     policy: str
     sensors: tuple[int, ...]
     kappa: float
@@ -70,7 +72,7 @@ class AttackerConfig:
             raise SystemExit("--sensors: at least one sensor index")
         if a.policy == "oracle" and not a.leaked_keys:
             raise SystemExit("--policy oracle needs --leaked-keys (the scheduler's key file)")
-        return cls(Path(a.model), a.policy, sensors, a.kappa, a.start, a.seed,
+        return cls(Path(a.model), Path(a.keys), a.policy, sensors, a.kappa, a.start, a.seed,
                    Path(a.leaked_keys) if a.leaked_keys else None, a.id, a.deployment, a.log_level)
 
 
@@ -92,6 +94,14 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     policy = make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
                          rng=np.random.default_rng(attack_ss), leaked_schedule=leaked)
     attacker = Attacker(policy)
+    chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
+    try:
+        reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
+        tamper_keys = {s: chain.key(f"transducer/{s}", "write") for s in cfg.sensors}
+    except MissingKey as err:
+        raise SystemExit(f"{cfg.keys / 'attacker.key'}: {err}; make it with mtd keys init --attacker "
+                         f"{','.join(map(str, cfg.sensors))}") from err
+    receiver = Receiver(logger)
     topics = Topics(cfg.deployment)
     inbox = Inbox()
     seq = SeqSource()
@@ -113,10 +123,11 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             while item is not None:
                 tag, _, payload = item
                 s = int(tag.split(":", 1)[1])
-                header = raw_header(payload)
-                y = header[1].get("y") if header else None
-                if header is not None and isinstance(y, float) and header[0] >= next_k:
-                    pending.setdefault(header[0], {})[s] = y
+                env = receiver.accept(payload, reading_keys[s], expect_type="reading",
+                                      stream=f"plant/reading/{names[s]}", source="plant")
+                y = env.body.get("y") if env is not None else None
+                if env is not None and isinstance(y, float) and env.step >= next_k:
+                    pending.setdefault(env.step, {})[s] = y
                 item = inbox.get_nowait()
             while True:
                 if not (next_k in pending and len(pending[next_k]) == len(cfg.sensors)):
@@ -137,10 +148,10 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 for s, value in zip(cfg.sensors, tampered):
                     src = transducer_id(names[s])
                     env = wire.Envelope("tampered", src, seq.next(), k, k // N, {"y": float(value)})
-                    pubs[s].put(wire.encode(env, ZERO_KEY))
+                    pubs[s].put(seal(env, tamper_keys[s]))
                 log_event(logger, "attacker.step", level=logging.DEBUG, step=k)
                 next_k = k + 1
-        log_event(logger, "attacker.stopping", next_step=next_k)
+        log_event(logger, "attacker.stopping", next_step=next_k, rejected=receiver.rejects.as_dict())
         token.undeclare()
         for sub in subs:
             sub.undeclare()
@@ -151,9 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m services.attacker",
         description="Tamper with the transducer streams of compromised sensors: reads plant/reading/<s>, "
-                    "publishes tampered/<s>. Holds no key; --leaked-keys models a leaked scheduler key.",
+                    "publishes tampered/<s>. Holds only the transducer keys of those sensors (attacker.key); "
+                    "--leaked-keys models a leaked scheduler key.",
     )
     p.add_argument("--model", required=True, help="model file (.npz): public knowledge Gamma")
+    p.add_argument("--keys", required=True,
+                   help="key directory; only attacker.key is read (the compromised sensors' transducer keys)")
     p.add_argument("--policy", choices=POLICIES, default="guess", help="attack policy (default guess)")
     p.add_argument("--sensors", required=True, help="compromised sensor indices, e.g. 5,6,7,8,9 or 5-9")
     p.add_argument("--kappa", type=float, default=2.0, help="attack size in innovation std devs (default 2)")

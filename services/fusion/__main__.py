@@ -10,10 +10,11 @@ after the first message of step k (realtime; a deadline miss is counted and the 
 passed to the defender as absent, which keeps the covariance bookkeeping equal to an in-process run fed
 the same delivered data). Then ``Defender.step`` and:
 
-- ``fusion/estimate`` (type ``fused``): x, P (``P_finite`` False and zeros where it is undefined),
-  x_kf, used, quarantined, degraded, ``has_u``/``u`` (u_k for the plant when feedback is on), stats,
-  thresholds, central_alarm. Lockstep BLOCK (the plant waits for it), realtime DROP (observers must not
-  stall the loop; the plant holds its previous input);
+- ``fusion/control`` (type ``control``, read by the plant only): ``has_u``/``u``, u_k when feedback
+  is on. Lockstep BLOCK (the plant waits for it), realtime DROP (the plant holds its previous input);
+- ``fusion/estimate`` (type ``fused``, read by observers): x, P (``P_finite`` False and zeros where it
+  is undefined), x_kf, used, quarantined, degraded, stats, thresholds, central_alarm; same
+  congestion control;
 - ``fusion/event`` (type ``event``) per quarantine/readmission event and per centralized alarm, with
   statistic and threshold, BLOCK (rare and must arrive); the same rows go to the SQLite audit log;
 - one JSONL record per step (``--record``), and at exit one record ``{"final": true, ...}`` with the
@@ -53,6 +54,7 @@ from mtd.exclusion import ExclusionConfig  # noqa: E402
 from mtd.filters import reduce_all  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
+from mtd.seal import seal  # noqa: E402
 from services import checkpoint  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
@@ -67,6 +69,7 @@ from services.common import (  # noqa: E402
 from services.protocol import (  # noqa: E402
     SWITCH_INTERVAL_S,
     Inbox,
+    Keychain,
     ModeBook,
     Receiver,
     SeqSource,
@@ -127,7 +130,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     logger = setup_logging("fusion", cfg.node_id, cfg.log_level)
     model = load_model(cfg.model)
     keys = load_node_keys(cfg.keys / f"{NODE}.key")
-    ring = keys.keyring()
+    chain = Keychain(keys)
     reduced = reduce_all(model)
     defender = Defender(model, cfg.defender, reduced)
     log_event(logger, "fusion.detector", describe=defender.detectors.describe())
@@ -136,15 +139,22 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     index = {name: i for i, name in enumerate(names)}
     topics = Topics(cfg.deployment)
     receiver = Receiver(logger)
-    book = ModeBook(keys, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger)
-    sensor_keys = {i: {f"sensor-{i}": ring[f"sensor-{i}"]} for i in range(model.m) if f"sensor-{i}" in ring}
-    missing_keys = [i for i in range(model.m) if i not in sensor_keys]
+
+    def sealed_query(step: int) -> bytes:
+        env = wire.Envelope("query", NODE, seq.next(), step, step // model.epoch_length, {})
+        return chain.seal(f"query/{NODE}", env)
+
+    book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
+                    logger=logger, sign_query=lambda e: sealed_query(e * model.epoch_length))
+    missing_keys = [i for i in range(model.m) if not chain.holds(f"estimate/{i}")]
     if missing_keys:
-        raise SystemExit(f"fusion.key holds no MAC key for sensors {missing_keys}")
-    plant_keys = {"plant": ring["plant"]}
-    operator_keys = {"operator": ring["operator"]} if "operator" in ring else {}
-    shapes = {i: {"zeta": (reduced[i].dim,), "gain": (reduced[i].dim,)} for i in range(model.m)}
+        raise SystemExit(f"fusion.key holds no key for the estimates of sensors {missing_keys}: run mtd keys init "
+                         f"for a deployment of {model.m} sensors")
+    sensor_keys = {i: chain.ring(f"estimate/{i}", f"sensor-{i}") for i in range(model.m)}
+    plant_keys = chain.ring("input", "plant")
+    operator_keys = chain.ring("admin", "operator")
+    fused_key, control_key, event_key = (chain.key(s, "write") for s in ("fused", "control", "event"))
+    shapes = {i: {"zeta": (reduced[i].dim,)} for i in range(model.m)}
     N, p, m = model.epoch_length, model.p, model.m
     lockstep = cfg.mode == "lockstep"
     deadline = cfg.deadline_ms / 1000.0
@@ -317,6 +327,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         ]
         cc_fused = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
         pub_fused = session.declare_publisher(topics.fused, congestion_control=cc_fused)
+        pub_control = session.declare_publisher(topics.control, congestion_control=cc_fused)
         pub_event = session.declare_publisher(topics.event, congestion_control=zenoh.CongestionControl.BLOCK)
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "fusion", cfg.node_id))
         log_event(logger, "fusion.up", mode=cfg.mode, deadline_ms=cfg.deadline_ms, feedback=cfg.defender.feedback,
@@ -327,7 +338,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
 
         def publish_event(k: int, body: dict) -> None:
             env = wire.Envelope("event", NODE, seq.next(), k, k // N, body)
-            pub_event.put(wire.encode(env, keys.mac))
+            pub_event.put(seal(env, event_key))
             log_event(logger, "fusion.event", **body)
 
         def audit_row(k: int, body: dict) -> dict:
@@ -343,7 +354,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if lockstep or now < next_input_query or newest_input <= k:
                 return
             next_input_query = now + 0.2
-            got = query_inputs(session, topics, k, newest_input - 1, plant_keys, p, receiver, timeout=0.2)
+            got = query_inputs(session, topics, k, newest_input - 1, plant_keys, p, receiver,
+                               query=sealed_query(k), timeout=0.2)
             for j, u in got.items():
                 if j >= next_k:
                     inputs.setdefault(j, u)
@@ -397,8 +409,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 thr, _ = finite_or_zero(res.thresholds)
                 body = {"x": res.x_fused, "P": P, "P_finite": P_ok, "x_kf": res.x_kf,
                         "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
-                        "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
-                        **input_body(res.u, p)}
+                        "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm)}
                 events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
                            "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
                            **({"evidence": ev.evidence} if ev.evidence else {})}
@@ -415,7 +426,10 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 save_checkpoint()
                 for ev in events:
                     audit.append(**audit_row(k, ev))
-                pub_fused.put(wire.encode(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), keys.mac))
+                # The plant's input first (lockstep waits on it), then the estimate for observers.
+                pub_control.put(seal(wire.Envelope("control", NODE, seq.next(), k, k // N, input_body(res.u, p)),
+                                     control_key))
+                pub_fused.put(seal(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), fused_key))
                 for ev in events:
                     publish_event(k, ev)
                 # Off the critical path: the next step's data-independent part (ledger, fusion and

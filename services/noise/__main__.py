@@ -20,8 +20,7 @@ fields         wrong header types: ``seq`` a string, ``k`` a bool, missing ``e``
 type           an envelope of the wrong type for the key (``type``)
 source         an envelope from a source nobody knows (``unknown_source``)
 shape          an array of the wrong shape, tagged with a random key (``tag``: tags are checked first)
-nonfinite      NaN/Inf arrays (random key: ``tag``); on ``tampered/*``, whose key is the public zero
-               key, a NaN reading with a valid tag (``nonfinite``)
+nonfinite      NaN/Inf arrays (random key: ``tag``)
 oversize       70 kB payloads (``oversize``)
 bad_tag        a captured message with one tag bit flipped, or its body changed (``tag``)
 replay         exact copies of captured messages, re-published 1 s or more later (``duplicate``,
@@ -29,16 +28,17 @@ replay         exact copies of captured messages, re-published 1 s or more later
 epoch_old      captured switching commands of past epochs (``epoch_old``)
 epoch_forged   switching commands for the next and far-future epochs sealed with random keys
                (``tag``)
+sealed         a captured sealed body with one ciphertext bit flipped and the tag recomputed with a
+               random key (``tag``), or a plaintext body where a sealed one belongs (``tag``)
 admin          a forged ``admin/readmit`` (``tag``) and commands under other ``admin/**`` keys
                (``admin_key``)
-queries        one a second: ``sched/epoch/0`` and ``/1`` (valid old commands, kept for
-               ``epoch_old`` replays), ``sched/epoch/<bad>``, ``plant/history/input/<bad>/<bad>``
+queries        one a second, without a sealed query envelope (refused and counted
+               ``unauthenticated``, or with a random-key envelope, ``tag``): ``sched/epoch/0``,
+               ``sched/epoch/<bad>``, ``plant/history/input/<bad>/<bad>``
 ============== ====================================================================================
 
-It never forges a *valid* message on the ``tampered/*`` stream even though that stream's key is
-public: that wire belongs to the (separate) transducer attacker, and a valid reading there would be
-an attack on the estimate, not noise. Its zero-key messages there always fail a check (NaN, or a
-sequence number too old to be new).
+Switching commands for ``epoch_old`` replays come from what it overhears on ``sched/switch``: the
+scheduler answers only sealed queries.
 
 Bounded: it stops publishing after ``--count`` messages or ``--duration`` seconds, whichever comes
 first, then idles until SIGINT/SIGTERM (exit 0). ``--summary`` writes what it sent, by kind and key.
@@ -75,10 +75,11 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import ZERO_KEY, Topics, transducer_id  # noqa: E402
+from mtd.seal import SealKey, seal, seal_switch  # noqa: E402
+from services.protocol import Topics, transducer_id  # noqa: E402
 
 KINDS = ("garbage", "noncanonical", "version", "fields", "type", "source", "shape", "nonfinite", "oversize",
-         "bad_tag", "replay", "epoch_old", "epoch_forged", "admin")
+         "bad_tag", "sealed", "replay", "epoch_old", "epoch_forged", "admin")
 
 #: Per key expression: the message type its receivers expect and the source they accept.
 _STREAM_TYPES = {"reading": ("reading", "plant"), "input": ("input", "plant"), "estimate": ("estimate", None),
@@ -132,7 +133,7 @@ class Capture:
                     self._switch_by_epoch.setdefault(doc["e"], (time.monotonic(), payload))
 
     def add_switch(self, payload: bytes) -> None:
-        """A valid-looking command obtained by querying ``sched/epoch/<e>`` (anyone may query)."""
+        """A valid-looking command obtained by querying ``sched/epoch/<e>``."""
         doc = _parse(payload)
         if doc is not None and isinstance(doc.get("e"), int):
             with self._lock:
@@ -191,7 +192,7 @@ class Forger:
     def _body(self, stream: str) -> dict:
         n, p = self.model.n, self.model.p
         if stream == "estimate":
-            return {"zeta": np.zeros(n), "gain": np.zeros(1), "z": 0.0, "y": 0.0, "updated": True, "skipped": []}
+            return {"zeta": np.zeros(n), "z": 0.0, "y": 0.0, "updated": True, "skipped": []}
         if stream == "input":
             return {"has_u": True, "u": np.zeros(p)}
         if stream == "fused":
@@ -252,13 +253,6 @@ class Forger:
             return self._envelope(stream, {**self._body(stream), "zeta": np.zeros(int(rng.integers(1, 50))),
                                            "u": np.zeros((2, 3)), "x": np.zeros(7)})
         if kind == "nonfinite":
-            if stream == "tampered":
-                name = key_expr.rsplit("/", 1)[-1]
-                bad = float(rng.choice([np.nan, np.inf, -np.inf]))
-                # The zero key is public, so this tag is valid: the NaN itself must be what is refused.
-                payload = msgpack.packb(_header("tampered", transducer_id(name), int(rng.integers(0, 2**62)),
-                                                self._step(), 0, {"y": bad}), use_bin_type=True)
-                return self._retag_raw(payload, ZERO_KEY)
             arr = np.full(self.model.n, np.nan)
             arr[0] = np.inf
             return self._raw_with_array(stream, arr)
@@ -292,9 +286,17 @@ class Forger:
             newest = max((d.get("e", 0) for d in map(_parse, self.capture.older_than(self.topics.switch, 0.0))
                           if d is not None and isinstance(d.get("e"), int)), default=0)
             epoch = newest + int(rng.choice([1, 2, 1000, 10**9]))
-            return wire.seal_switch(epoch=epoch, mode=int(rng.integers(0, self.model.n_modes)),
-                                    start_step=epoch * self.N, epoch_length=self.N, mac_key=self._key(),
-                                    aead_key=self._key())
+            return seal_switch(epoch=epoch, mode=int(rng.integers(0, self.model.n_modes)), start_step=epoch * self.N,
+                               epoch_length=self.N, key=SealKey(self._key(), self._key()))
+        if kind == "sealed":
+            captured = self.capture.older_than(key_expr, 0.0)
+            doc = _parse(captured[int(rng.integers(0, len(captured)))]) if captured else None
+            if doc is None or not isinstance(doc.get("b"), dict) or not isinstance(doc["b"].get("c"), bytes):
+                return self._envelope(stream)  # a plaintext body where a sealed one belongs
+            c = bytearray(doc["b"]["c"])
+            c[int(rng.integers(0, len(c)))] ^= 1 << int(rng.integers(0, 8))
+            doc["b"]["c"] = bytes(c)
+            return self._retag_raw(_pack({k: v for k, v in doc.items() if k != "tag"}), self._key())
         if kind == "admin":
             return self._envelope("readmit", key=self._key(), seq=time.time_ns())
         raise ValueError(f"unknown kind {kind!r}")
@@ -336,7 +338,7 @@ def _kinds_for(stream: str) -> tuple[str, ...]:
 
 
 def _queries(topics: Topics) -> list[str]:
-    # sched/epoch/0 and /1: valid old commands to replay later (the queryable answers anyone).
+    # Unauthenticated: the scheduler and the plant must refuse every one of them.
     return [topics.epoch(0), f"{topics.prefix}/sched/epoch/-1", topics.epoch(1), f"{topics.prefix}/sched/epoch/abc",
             f"{topics.prefix}/sched/epoch/{2**63 + 5}", topics.input_history(5, 2),
             f"{topics.prefix}/plant/history/input/0/{2**70}", f"{topics.prefix}/plant/history/input/x/y"]
@@ -382,7 +384,10 @@ def run(cfg: NoiseConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             total += 1
             if time.monotonic() >= next_query:
                 query = _queries(topics)[queries % len(_queries(topics))]
-                for reply in session.get(query, timeout=0.2):
+                # Every other query carries a query envelope sealed with a random key (``tag``).
+                forged = None if queries % 2 == 0 else seal(
+                    wire.Envelope("query", "plant", time.time_ns(), 0, 0, {}), SealKey(rng.bytes(32), rng.bytes(32)))
+                for reply in session.get(query, timeout=0.2, payload=forged):
                     if reply.ok is not None and "/sched/epoch/" in query:
                         capture.add_switch(reply.ok.payload.to_bytes())
                 queries += 1

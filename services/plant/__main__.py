@@ -9,7 +9,10 @@ Node id ``plant``. Per step k:
 2. publishes ``plant/input`` for step k: the input u_{k-1} it applied to reach x_k (``has_u`` False
    when none was applied: step 0, or no feedback), then one ``plant/reading/<sensor>`` per sensor
    (body ``{"y": float}``; the readings draw v_k);
-3. lockstep: waits for ``fusion/estimate`` of step k and advances with its ``u`` (``None`` if fusion
+Every body is sealed with its stream's key (``mtd.seal``): the readings with each sensor's
+transducer key, the input with the input key; the plant reads only ``fusion/control``.
+
+3. lockstep: waits for ``fusion/control`` of step k and advances with its ``u`` (``None`` if fusion
    sends none); realtime: at the next tick advances with the latest fused input it has received
    (for step k if it arrived, else the newest older one, else none) and says so in the next
    ``plant/input``;
@@ -17,7 +20,8 @@ Node id ``plant``. Per step k:
    the network.
 
 Real time uses congestion control DROP (a frozen consumer never delays the clock); the published
-inputs stay available on the queryable ``plant/history/input/<first>/<last>`` for whoever lost one.
+inputs stay available on the queryable ``plant/history/input/<first>/<last>`` for a sensor or fusion
+that lost one (the query must carry its sealed ``query`` envelope).
 When no switching command is known for the next step (the scheduler is down longer than its lead),
 the plant halts, records ``schedule_exhausted`` and, once a command arrives, ``schedule_restored``.
 
@@ -35,8 +39,8 @@ import argparse  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from typing import Any  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from typing import Any  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -46,6 +50,7 @@ from mtd import wire  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
 from mtd.plant import Plant  # noqa: E402
+from mtd.seal import SealKey, seal  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -59,6 +64,7 @@ from services.common import (  # noqa: E402
 from services.protocol import (  # noqa: E402
     SWITCH_INTERVAL_S,
     Inbox,
+    Keychain,
     ModeBook,
     Receiver,
     SeqSource,
@@ -107,14 +113,22 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     seq = SeqSource()
     N = model.epoch_length
 
-    def sign_query(e: int) -> bytes:
-        # The plant's queries for a missing epoch are signed: they are how a restarted scheduler learns
-        # the epoch of a plant that halted because the commands ran out (services/scheduler).
-        return wire.encode(wire.Envelope("query", NODE, seq.next(), e * N, e, {"epoch": e}), keys.mac)
+    chain = Keychain(keys)
 
-    book = ModeBook(keys, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
+    def sign_query(e: int) -> bytes:
+        # The plant's queries for a missing epoch are sealed with its query key: they are how a
+        # restarted scheduler learns the epoch of a plant that halted because the commands ran out.
+        return chain.seal("query/plant", wire.Envelope("query", NODE, seq.next(), e * N, e, {}))
+
+    def query_key(source: str) -> SealKey | None:
+        stream = f"query/{source}"
+        return chain.key(stream) if chain.holds(stream) else None
+
+    book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
                     logger=logger, sign_query=sign_query)
-    fusion_keys = {k: v for k, v in keys.keyring().items() if k == "fusion"}
+    control_keys = chain.ring("control", "fusion")
+    input_key = chain.key("input", "write")
+    reading_keys = [chain.key(f"transducer/{s}", "write") for s in range(model.m)]
     fused_u: dict[int, np.ndarray | None] = {}
     inbox = Inbox()
     p = model.p
@@ -129,14 +143,14 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         tag, _, payload = item
         if tag == "switch":
             book.offer(payload)
-        elif tag == "fused":
-            env = receiver.accept(payload, fusion_keys, expect_type="fused", stream="fusion/estimate",
+        elif tag == "control":
+            env = receiver.accept(payload, control_keys, expect_type="control", stream="fusion/control",
                                   shapes={"u": (p,)}, source="fusion")
             if env is not None:
                 try:
                     fused_u[env.step] = parse_input(env.body)
                 except (wire.WireError, KeyError) as err:
-                    receiver.reject("field", "fusion/estimate", str(err))
+                    receiver.reject("field", "fusion/control", str(err))
 
     def pump(timeout: float) -> None:
         item = inbox.get(timeout)
@@ -156,11 +170,20 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         truth_pending.clear()
 
     def answer_queries(queryable: Any) -> None:
-        # plant/history/input/<first>/<last>: the input messages as published (signed, byte-identical).
+        # plant/history/input/<first>/<last>: the input messages as published (sealed, byte-identical),
+        # only to a query sealed by a node that reads the input (a sensor or fusion).
         while (query := queryable.try_recv()) is not None:
             try:
                 first, last = (int(x) for x in str(query.key_expr).rsplit("/", 2)[-2:])
             except ValueError:
+                first, last = 0, -1
+            asker = None
+            if query.payload is None:
+                receiver.reject("unauthenticated", "plant/history", "query without a sealed envelope")
+            else:
+                asker = receiver.accept(query.payload.to_bytes(), query_key, expect_type="query",
+                                        stream="plant/history")
+            if asker is None:
                 first, last = 0, -1
             for j in range(max(first, 0), min(last, first + HISTORY) + 1):
                 if j in history:
@@ -168,7 +191,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             query.drop()
 
     with zenoh.open(zconf) as session:
-        subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.fused, "fused")]
+        subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.control, "control")]
         queryable = session.declare_queryable(topics.input_histories, zenoh.handlers.FifoChannel(256))
         inner_pump = pump
 
@@ -218,13 +241,13 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             y = plant.read(mode)
             x_k = plant.x.copy()
             e = k // N
-            payload = wire.encode(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)), keys.mac)
+            payload = seal(wire.Envelope("input", NODE, seq.next(), k, e, input_body(u_prev, p)), input_key)
             history[k] = payload
             history.pop(k - HISTORY, None)
             # Encode the whole step first, then put it in one burst: the first put wakes Zenoh's
             # transmit thread, and the puts right behind it are cheap while it is awake (measured in
             # the sensors: 30-40 us of wall time for an isolated put under load, 3-6 us in a burst).
-            readings = [wire.encode(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), keys.mac)
+            readings = [seal(wire.Envelope("reading", NODE, seq.next(), k, e, {"y": float(y[s])}), reading_keys[s])
                         for s in range(len(pub_reading))]
             pub_input.put(payload)
             for pub, reading in zip(pub_reading, readings):

@@ -4,17 +4,18 @@
 
 Node id ``scheduler`` (a standby uses the same key file; ``--id`` only changes its liveliness id). The
 mode of epoch e is ``Schedule(schedule_secret, ...).mode_of_epoch(e)`` and the command is
-``wire.seal_switch(...)``: deterministic bytes, so receivers drop a standby's copies as duplicates.
+``mtd.seal.seal_switch(...)``: sealed, deterministic bytes, so receivers drop a standby's copies as
+duplicates.
 
 - publishes ``sched/switch`` for epochs 0..lead at start, then up to ``current + lead`` where
-  ``current`` is the epoch of the highest step on a ``plant/input`` message that verifies with the
-  plant's MAC key, and republishes epochs ``current .. current + lead`` every ``--republish-s``
-  seconds for late joiners;
-- a queryable ``sched/epoch/*`` answers the command of any epoch ``0 <= e <= current + lead``. A
-  query that carries a ``query`` envelope signed by the plant (body ``{"epoch": e}``) also moves
+  ``current`` is the epoch of the highest step on a ``plant/input`` message whose header verifies
+  with the input stream's MAC key (this node cannot open the input itself), and republishes epochs
+  ``current .. current + lead`` every ``--republish-s`` seconds for late joiners;
+- a queryable ``sched/epoch/*`` answers the command of any epoch ``0 <= e <= current + lead`` to a
+  query that carries a fresh ``query`` envelope for epoch e sealed with the asking node's query key
+  (plant, sensors, fusion); anything else is refused and counted. The plant's queries also move
   ``current`` to ``e``: a plant halted because the commands ran out sends no inputs, only queries,
-  and a restarted scheduler must learn where the run is from them. Any other query (unsigned: the
-  sensors' and fusion's, or anyone's) is answered within the window and moves nothing.
+  and a restarted scheduler must learn where the run is from them.
 
 So only the plant can move the scheduler's clock: forged headers and queries are rejected and
 counted (``scheduler.stopping`` logs the counts), and commands are never announced more than
@@ -35,10 +36,10 @@ from pathlib import Path  # noqa: E402
 
 import zenoh  # noqa: E402
 
-from mtd import wire  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
 from mtd.schedule import Schedule  # noqa: E402
+from mtd.seal import SealKey, seal_switch  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -49,7 +50,7 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import Receiver, Topics  # noqa: E402
+from services.protocol import Keychain, Receiver, Topics  # noqa: E402
 
 NODE = "scheduler"
 POLL_S = 0.01      # main loop period: plant/input batches, queries, republishing
@@ -79,22 +80,27 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     logger = setup_logging("scheduler", cfg.node_id, cfg.log_level)
     model = load_model(cfg.model)
     keys = load_node_keys(cfg.keys / f"{NODE}.key")
-    if keys.schedule_secret is None or keys.schedule_aead is None:
+    if keys.schedule_secret is None:
         raise SystemExit(f"{cfg.keys / (NODE + '.key')} holds no schedule secret")
     schedule = Schedule(keys.schedule_secret, model.n_modes, model.epoch_length, model.n)
-    plant_keys = {k: v for k, v in keys.keyring().items() if k == "plant"}
-    if not plant_keys:
-        raise SystemExit(f"{cfg.keys / (NODE + '.key')} holds no MAC key for the plant (made by an older "
-                         f"'mtd keys init'?): run 'mtd keys init' again")
+    chain = Keychain(keys)
+    # The plant's step counter: the header of plant/input, verified (the body, the input, stays sealed:
+    # this node holds the stream's MAC key only).
+    plant_keys = chain.ring("input", "plant", "verify")
+    switch_key = chain.key("switch", "write")
     receiver = Receiver(logger)
     N = model.epoch_length
     cache: dict[int, bytes] = {}
 
     def command(e: int) -> bytes:
         if e not in cache:
-            cache[e] = wire.seal_switch(epoch=e, mode=schedule.mode_of_epoch(e), start_step=e * N,
-                                        epoch_length=N, mac_key=keys.mac, aead_key=keys.schedule_aead)
+            cache[e] = seal_switch(epoch=e, mode=schedule.mode_of_epoch(e), start_step=e * N, epoch_length=N,
+                                   key=switch_key)
         return cache[e]
+
+    def query_key(source: str) -> SealKey | None:
+        stream = f"query/{source}"
+        return chain.key(stream) if chain.holds(stream) else None
 
     topics = Topics(cfg.deployment)
     current = 0
@@ -102,21 +108,24 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
 
     def plant_epoch(payload: bytes) -> int | None:
         """Epoch of a plant/input message that verifies as the plant's; None (counted) otherwise."""
-        env = receiver.accept(payload, plant_keys, expect_type="input", stream="plant/input", source="plant")
+        env = receiver.accept(payload, plant_keys, expect_type="input", stream="plant/input", source="plant",
+                              header_only=True)
         return None if env is None else env.step // N
 
-    def signed_query_epoch(query: zenoh.Query, e: int) -> int | None:
-        """``e`` if the query carries the plant's signed ``query`` envelope for epoch ``e``."""
+    def query_source(query: zenoh.Query, e: int) -> str | None:
+        """The node that sent a query for epoch ``e``, if the query carries its sealed ``query`` envelope
+        for that epoch (fresh: a replayed query is refused); None (counted) otherwise."""
         if query.payload is None:
+            receiver.reject("unauthenticated", "sched/epoch", "query without a sealed envelope")
             return None
-        try:
-            env = wire.decode(query.payload.to_bytes(), plant_keys, expect_type="query")
-            if env.source != "plant" or env.epoch != e or env.body.get("epoch") != e:
-                raise wire.WireError("field", f"signed query for epoch {env.epoch} on sched/epoch/{e}")
-        except wire.WireError as err:
-            receiver.reject(err.reason, "sched/epoch", str(err))
+        env = receiver.accept(query.payload.to_bytes(), query_key, expect_type="query", stream="sched/epoch")
+        if env is None:
             return None
-        return e
+        if env.epoch != e:
+            receiver.reject("field", "sched/epoch", f"query envelope for epoch {env.epoch} on sched/epoch/{e}")
+            return None
+        return env.source
+
     with zenoh.open(zconf) as session:
         # Commands must arrive: BLOCK (they are few and small, so blocking costs nothing).
         pub = session.declare_publisher(topics.switch, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -165,15 +174,16 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     e = int(str(query.key_expr).rsplit("/", 1)[-1])
                 except ValueError:
                     e = -1
-                # Only the plant's signed query moves `current` (a stalled plant sends no inputs, only
-                # queries); every other query is answered within the window and changes nothing.
-                if e >= 0 and (signed := signed_query_epoch(query, e)) is not None:
-                    current = max(current, signed)
-                if 0 <= e <= current + cfg.lead:
+                # Only authenticated queries are answered; only the plant's move `current` (a stalled
+                # plant sends no inputs, only queries); the others are answered within the window.
+                source = query_source(query, e) if e >= 0 else None
+                if source == "plant":
+                    current = max(current, e)
+                if source is not None and 0 <= e <= current + cfg.lead:
                     query.reply(query.key_expr, command(e))
                 else:
                     log_event(logger, "scheduler.query_refused", level=logging.WARNING, key=str(query.key_expr),
-                              current=current)
+                              current=current, source=source or "-")
                 query.drop()
             now = time.monotonic()
             if now >= next_republish:

@@ -4,13 +4,13 @@
 
 For each hosted sensor i (node id ``sensor-<i>``, key file ``keys/sensor-<i>.key``):
 
-- subscribes ``plant/reading/<name_i>`` (plant-signed), or ``tampered/<name_i>`` when i is listed
-  in ``--tampered`` (source ``transducer-<name_i>``, all-zero key: the transducer wire the attacker
-  owns), plus ``plant/input`` and ``sched/switch``;
+- subscribes ``plant/reading/<name_i>`` (sealed by the plant with sensor i's transducer key), or
+  ``tampered/<name_i>`` when i is listed in ``--tampered`` (source ``transducer-<name_i>``, the same
+  transducer key: the wire the attacker owns), plus ``plant/input`` and ``sched/switch``;
 - buffers by step (any arrival order) and, when reading k and input k are both present and steps
   0..k-1 are done, runs ``ReducedFilter.step(y, mode_k, mode_{k-1}, u_{k-1})``;
-- publishes ``sensor/<name_i>/estimate`` (body ``zeta``, ``gain``, ``z``, ``y``, ``updated``,
-  ``skipped``; header step k, epoch k // N) with congestion control BLOCK (lockstep needs every
+- publishes ``sensor/<name_i>/estimate`` sealed with its estimate key (body ``zeta``, ``z``, ``y``,
+  ``updated``, ``skipped``; header step k, epoch k // N; the gain is not sent: fusion computes it) with congestion control BLOCK (lockstep needs every
   estimate) or DROP with ``--realtime`` (a frozen fusion must not stall the sensor).
 
 A reading that will never come (a later one arrived on the same key, or a later input has been here
@@ -41,6 +41,7 @@ from mtd import wire  # noqa: E402
 from mtd.filters import ReducedFilter, reduce_all  # noqa: E402
 from mtd.keys import NodeKeys, load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
+from mtd.seal import seal  # noqa: E402
 from services import checkpoint  # noqa: E402
 from services.checkpoint import SkipRanges  # noqa: E402
 from services.common import (  # noqa: E402
@@ -55,8 +56,8 @@ from services.common import (  # noqa: E402
 )
 from services.protocol import (  # noqa: E402
     SWITCH_INTERVAL_S,
-    ZERO_KEY,
     Inbox,
+    Keychain,
     ModeBook,
     Receiver,
     SeqSource,
@@ -107,13 +108,23 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             raise SystemExit(f"sensor index {i} out of range 0..{model.m - 1}")
     reduced = reduce_all(model)
     keys: dict[int, NodeKeys] = {i: load_node_keys(cfg.keys / f"sensor-{i}.key") for i in cfg.ids}
-    first = keys[cfg.ids[0]]
+    chain = Keychain(*keys.values())
+    asker = f"sensor-{cfg.ids[0]}"      # queries go out under the first hosted sensor's query key
+    query_seq = SeqSource()
     names = model.sensor_names
     topics = Topics(cfg.deployment)
     receiver = Receiver(logger)
-    book = ModeBook(first, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger)
-    plant_keys = {"plant": first.keyring()["plant"]}
+
+    def sealed_query(step: int) -> bytes:
+        env = wire.Envelope("query", asker, query_seq.next(), step, step // model.epoch_length, {})
+        return chain.seal(f"query/{asker}", env)
+
+    book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
+                    logger=logger, sign_query=lambda e: sealed_query(e * model.epoch_length))
+    plant_keys = chain.ring("input", "plant")
+    estimate_keys = {i: chain.key(f"estimate/{i}", "write") for i in cfg.ids}
+    transducer_keys = {i: ({transducer_id(names[i]): chain.key(f"transducer/{i}")} if i in cfg.tampered
+                           else chain.ring(f"transducer/{i}", "plant")) for i in cfg.ids}
     filters = {i: ReducedFilter(reduced[i]) for i in cfg.ids}
     next_k = {i: 0 for i in cfg.ids}
     skips = {i: SkipRanges() for i in cfg.ids}
@@ -163,11 +174,10 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         else:
             i = int(tag.split(":", 1)[1])
             if i in cfg.tampered:
-                src = transducer_id(names[i])
-                env = receiver.accept(payload, {src: ZERO_KEY}, expect_type="tampered",
-                                      stream=f"tampered/{names[i]}", source=src)
+                env = receiver.accept(payload, transducer_keys[i], expect_type="tampered",
+                                      stream=f"tampered/{names[i]}", source=transducer_id(names[i]))
             else:
-                env = receiver.accept(payload, plant_keys, expect_type="reading",
+                env = receiver.accept(payload, transducer_keys[i], expect_type="reading",
                                       stream=f"plant/reading/{names[i]}", source="plant")
             if env is None:
                 return
@@ -205,7 +215,8 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         wanted = [j for j in range(k, newest_input) if j not in inputs]
         if not wanted:
             return
-        got = query_inputs(session, topics, wanted[0], wanted[-1], plant_keys, p, receiver)
+        got = query_inputs(session, topics, wanted[0], wanted[-1], plant_keys, p, receiver,
+                           query=sealed_query(wanted[0]))
         for j, u in got.items():
             inputs.setdefault(j, u)
         log_event(logger, "sensor.inputs_fetched", level=logging.INFO if got else logging.WARNING,
@@ -256,22 +267,21 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                         break
                     if have_reading:
                         est = filters[i].step(readings[i].pop(k), mode, prev, inputs[k])
-                        body = {"zeta": est.zeta, "gain": est.gain, "z": float(est.z), "y": float(est.y),
-                                "updated": True}
+                        # No gain: it depends on the modes only, and fusion computes it itself.
+                        body = {"zeta": est.zeta, "z": float(est.z), "y": float(est.y), "updated": True}
                     else:
                         # Predict only (K = 0): fusion's ledger is told through updated/skipped below.
                         zeta = filters[i].skip(mode, prev, inputs[k])
                         skips[i].add(k)
                         skipped_total[i] += 1
-                        body = {"zeta": zeta, "gain": np.zeros(reduced[i].dim), "z": 0.0, "y": 0.0,
-                                "updated": False}
+                        body = {"zeta": zeta, "z": 0.0, "y": 0.0, "updated": False}
                         log_event(logger, "sensor.skip", level=logging.DEBUG, sensor=i, step=k)
                     body["skipped"] = skips[i].report(k, SKIP_REPORT_HORIZON)
                     env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
                     next_k[i] = k + 1
                     progress = True
                     to_prepare.append((i, k))
-                    out.append((i, wire.encode(env, keys[i].mac)))
+                    out.append((i, seal(env, estimate_keys[i])))
                 if out:
                     # Checkpoint first, then publish: a crash in between loses a message fusion never
                     # saw (it assumes "updated", which the checkpoint says too), never a state it used.

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from mtd import wire
+from mtd.seal import SealKey, seal, seal_switch, verify_header
 from mtd.defender import DefenderConfig
 from mtd.keys import load_node_keys, load_root, schedule_secret
 from mtd.model import load_model
@@ -26,6 +27,21 @@ from services.common import READY_MARKER, zenoh_config
 from services.protocol import Topics
 from services.recording import read_jsonl
 from tests.integration.conftest import PYTHON, REPO_ROOT, signal_state, wait_for
+
+
+def stream_key(keys_dir: Path, node: str, stream: str, use: str = "read") -> SealKey:
+    """The :class:`SealKey` that ``node``'s key file grants for ``stream``."""
+    grant = load_node_keys(keys_dir / f"{node}.key").grant(stream, use)
+    return SealKey(grant.mac, None if use == "verify" else grant.aead)
+
+
+def switch_epoch(payload: bytes, keys_dir: Path) -> int:
+    """Epoch of a switching command, its header verified with a reader's switch key."""
+    return verify_header(payload, {"scheduler": stream_key(keys_dir, "fusion", "switch")}).epoch
+
+
+def random_key() -> SealKey:
+    return SealKey(os.urandom(32), os.urandom(32))
 
 SEED = 3
 ATTACKED = (5, 6, 7, 8, 9)
@@ -41,7 +57,7 @@ def world(tmp_path: Path) -> dict:
     model_path = tmp_path / "model.npz"
     _mtd("model", "generate", "--paper", "--seed", "0", "--out", str(model_path))
     keys = tmp_path / "keys"
-    _mtd("keys", "init", str(keys), "--sensors", "10")
+    _mtd("keys", "init", str(keys), "--sensors", "10", "--attacker", "5-9")
     return {"model": model_path, "keys": keys, "dir": tmp_path}
 
 
@@ -107,7 +123,7 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5,6,7,8,9", "--tampered", tampered)
     if attacker:
         leaked = ["--leaked-keys", str(w["keys"] / "scheduler.key")] if policy == "oracle" else []
-        dep.start("attacker", "attacker", "--model", m, "--policy", policy, "--sensors", "5,6,7,8,9",
+        dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", policy, "--sensors", "5,6,7,8,9",
                   "--kappa", "2", "--start", "0", "--seed", str(SEED), *leaked)
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
               "--mode", "lockstep", "--record", str(w["dir"] / "truth.jsonl"))
@@ -184,11 +200,10 @@ def test_forged_and_replayed_switch_commands_are_rejected(reaper, world, router_
         dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--record", str(record))
         dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
         dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
-        dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
-        wait_for(lambda: any(wire.decode(c, load_node_keys(world["keys"] / "fusion.key").keyring()).epoch == 0
-                             for c in list(captured)), 10, what="epoch 0 command captured")
-        epoch0 = next(c for c in list(captured)
-                      if wire.decode(c, load_node_keys(world["keys"] / "fusion.key").keyring()).epoch == 0)
+        dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
+        wait_for(lambda: any(switch_epoch(c, world["keys"]) == 0 for c in list(captured)), 10,
+                 what="epoch 0 command captured")
+        epoch0 = next(c for c in list(captured) if switch_epoch(c, world["keys"]) == 0)
         dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
                   "--mode", "lockstep")
         # Wait until the run is in epoch 3, then inject: the replayed epoch-0 command and a command for
@@ -196,8 +211,7 @@ def test_forged_and_replayed_switch_commands_are_rejected(reaper, world, router_
         wait_for(lambda: record.exists() and len(read_jsonl(record)) > 3 * N + 2, 60, what="epoch 3")
         pub = session.declare_publisher(topics.switch)
         pub.put(epoch0)
-        forged = wire.seal_switch(epoch=4, mode=0, start_step=4 * N, epoch_length=N, mac_key=bytes(range(32)),
-                                  aead_key=bytes(32))
+        forged = seal_switch(epoch=4, mode=0, start_step=4 * N, epoch_length=N, key=random_key())
         pub.put(forged)
         wait_for(lambda: dep.procs["plant"].poll() is not None, 90, interval=0.2, what="plant finishing")
         pub.undeclare()
@@ -232,7 +246,7 @@ def test_realtime_run_identifies_the_attacker(reaper, world, router_endpoint):
               "--record", str(record), "--audit", str(world["dir"] / "audit.sqlite"))
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
-    dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
+    dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
               "--mode", "realtime", "--rate", "40")
     plant = dep.procs["plant"]
@@ -264,12 +278,12 @@ def test_operator_readmission_is_authenticated_and_audited(reaper, world, router
     dep = Deployment(reaper, world, router_endpoint)
     start_lockstep(dep, steps)
     wait_for(lambda: dep.procs["plant"].poll() is not None, 60, interval=0.2, what="plant finishing")
-    operator = load_node_keys(world["keys"] / "operator.key")
+    operator = stream_key(world["keys"], "operator", "admin", "write")
     topics = Topics(dep.deployment)
     with zenoh.open(zenoh_config(connect=[router_endpoint])) as session:
-        good = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 5}), operator.mac)
-        forged = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 6}), bytes(32))
-        other = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {}), operator.mac)
+        good = seal(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 5}), operator)
+        forged = seal(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {"sensor": 6}), random_key())
+        other = seal(wire.Envelope("admin", "operator", time.time_ns(), steps, 0, {}), operator)
         # A put from a fresh session is dropped until the router has told it about fusion's
         # subscription: wait until each publisher has a match, then publish.
         pub_readmit = session.declare_publisher(topics.readmit)
@@ -294,53 +308,58 @@ def test_operator_readmission_is_authenticated_and_audited(reaper, world, router
 
 @pytest.mark.time_limit(60)
 def test_only_the_plant_moves_the_schedulers_clock(reaper, world, router_endpoint):
-    """Forged plant/input headers and unsigned queries do not make the scheduler announce or answer
-    epochs ahead of the plant; the plant's verified input and its signed query do."""
+    """Forged plant/input headers and forged or unauthenticated queries neither move the scheduler's clock
+    nor get an answer; fusion's sealed query is answered within the window and moves nothing; the
+    plant's verified input and its sealed query move it."""
     import zenoh
 
     model = load_model(world["model"])
     N = model.epoch_length
-    plant = load_node_keys(world["keys"] / "plant.key")
-    fusion_ring = load_node_keys(world["keys"] / "fusion.key").keyring()
+    keys_dir = world["keys"]
+    input_key = stream_key(keys_dir, "plant", "input", "write")
+    plant_query, fusion_query = (stream_key(keys_dir, n, f"query/{n}", "write") for n in ("plant", "fusion"))
     dep = Deployment(reaper, world, router_endpoint)
     topics = Topics(dep.deployment)
     dep.start("router", "router")
     announced: list[int] = []
     with zenoh.open(zenoh_config(connect=[router_endpoint])) as session:
-        sub = session.declare_subscriber(
-            topics.switch, lambda s: announced.append(wire.decode(s.payload.to_bytes(), fusion_ring).epoch))
-        dep.start("scheduler", "scheduler", "--model", str(world["model"]), "--keys", str(world["keys"]),
+        sub = session.declare_subscriber(topics.switch, lambda s: announced.append(switch_epoch(s.payload.to_bytes(),
+                                                                                                 keys_dir)))
+        dep.start("scheduler", "scheduler", "--model", str(world["model"]), "--keys", str(keys_dir),
                   "--lead", "2", "--republish-s", "0.2")
 
         def ask(e: int, payload: bytes | None = None) -> list[int]:
-            return [wire.decode(r.ok.payload.to_bytes(), fusion_ring).epoch
+            return [switch_epoch(r.ok.payload.to_bytes(), keys_dir)
                     for r in session.get(topics.epoch(e), timeout=1.0, payload=payload) if r.ok is not None]
 
-        def plant_input(step: int, key: bytes) -> bytes:
+        def query(node: str, e: int, key: SealKey) -> bytes:
+            return seal(wire.Envelope("query", node, time.time_ns(), e * N, e, {}), key)
+
+        def plant_input(step: int, key: SealKey) -> bytes:
             body = {"has_u": False, "u": np.zeros(model.p)}
-            return wire.encode(wire.Envelope("input", "plant", time.time_ns(), step, step // N, body), key)
+            return seal(wire.Envelope("input", "plant", time.time_ns(), step, step // N, body), key)
 
         wait_for(lambda: 2 in announced, 10, what="epochs 0..2 announced")
         pub = session.declare_publisher(topics.input)
-        pub.put(plant_input(50 * N, bytes(range(32))))          # forged: not the plant's key
-        assert ask(50) == []                                    # unsigned query: refused, moves nothing
-        forged_query = wire.encode(wire.Envelope("query", "plant", 1, 40 * N, 40, {"epoch": 40}), bytes(32))
-        assert ask(40, forged_query) == []
+        pub.put(plant_input(50 * N, random_key()))             # forged: not the input stream's key
+        assert ask(1) == []                                     # no envelope: refused
+        assert ask(40, query("plant", 40, random_key())) == []  # forged envelope: refused
+        assert ask(1, query("fusion", 1, fusion_query)) == [1]  # fusion's sealed query: answered
+        assert ask(40, query("fusion", 40, fusion_query)) == []  # ... within the window only
         time.sleep(0.5)
         assert max(announced) == 2, announced
-        # The plant's own signed query for epoch 30 is answered and moves the clock to 30.
-        signed = wire.encode(wire.Envelope("query", "plant", 2, 30 * N, 30, {"epoch": 30}), plant.mac)
-        assert ask(30, signed) == [30]
+        # The plant's own sealed query for epoch 30 is answered and moves the clock to 30.
+        assert ask(30, query("plant", 30, plant_query)) == [30]
         wait_for(lambda: 32 in announced, 5, what="epochs up to 30 + lead announced")
         # A verified input moves it too.
-        pub.put(plant_input(60 * N, plant.mac))
+        pub.put(plant_input(60 * N, input_key))
         wait_for(lambda: 62 in announced, 5, what="epochs up to 60 + lead announced")
-        assert max(announced) == 62 and ask(50) == [50]
+        assert max(announced) == 62 and ask(50, query("fusion", 50, fusion_query)) == [50]
         pub.undeclare()
         sub.undeclare()
     assert dep.stop_all() == {"scheduler": 0, "router": 0}
     log = dep.log("scheduler")
-    assert "reason=tag" in log, log[-2000:]
+    assert "reason=tag" in log and "reason=unauthenticated" in log, log[-2000:]
 
 
 @pytest.mark.time_limit(30)

@@ -11,26 +11,35 @@ import pytest
 
 from mtd import keys, wire
 from mtd.keys import KeyFileError
+from mtd.seal import SealKey, open_sealed, seal, verify_header
 
 ROOT = bytes(range(32))
-NODES = keys.default_nodes(3)
+ATTACKED = (1, 2)
+NODES = keys.default_nodes(3, attacker=True)
+ALL_STREAMS = sorted({s for n in NODES for s in keys.node_keys(ROOT, n, NODES, attacked=(0, 1, 2)).streams})
 
 
 def mode_of(path: Path) -> int:
     return stat.S_IMODE(path.stat().st_mode)
 
 
+def held(node: str) -> keys.NodeKeys:
+    return keys.node_keys(ROOT, node, NODES, attacked=ATTACKED)
+
+
 # --------------------------------------------------------------------------- derivation
 
 
 def test_derived_keys_are_deterministic_and_distinct() -> None:
-    """Each node's MAC key and each schedule key is 32 bytes, reproducible, and unlike the others."""
-    derived = [keys.mac_key(ROOT, node) for node in NODES]
-    derived += [keys.schedule_aead_key(ROOT), keys.schedule_secret(ROOT)]
+    """Every stream's MAC and AEAD key and the schedule secret are 32 bytes, reproducible, all different."""
+    derived = [keys.stream_mac_key(ROOT, s) for s in ALL_STREAMS] + [keys.stream_aead_key(ROOT, s) for s in ALL_STREAMS]
+    derived.append(keys.schedule_secret(ROOT))
     assert all(len(k) == 32 for k in derived)
     assert len(set(derived)) == len(derived)
-    assert keys.mac_key(ROOT, "sensor-1") == keys.mac_key(bytes(range(32)), "sensor-1")
-    assert keys.mac_key(bytes(32), "sensor-1") != keys.mac_key(ROOT, "sensor-1")
+    assert keys.stream_mac_key(ROOT, "input") == keys.stream_mac_key(bytes(range(32)), "input")
+    assert keys.stream_mac_key(bytes(32), "input") != keys.stream_mac_key(ROOT, "input")
+    with pytest.raises(ValueError, match="stream"):
+        keys.stream_mac_key(ROOT, "Bad Stream")
 
 
 def test_new_root_is_random() -> None:
@@ -40,76 +49,119 @@ def test_new_root_is_random() -> None:
 
 
 def test_default_nodes() -> None:
-    """The standard deployment lists the five service nodes and then the sensors."""
-    assert keys.default_nodes(2) == [
-        "plant",
-        "fusion",
-        "scheduler",
-        "operator",
-        "observer",
-        "sensor-0",
-        "sensor-1",
-    ]
+    """The standard deployment lists the five service nodes, the sensors, and the attacker if asked."""
+    assert keys.default_nodes(2) == ["plant", "fusion", "scheduler", "operator", "observer", "sensor-0", "sensor-1"]
+    assert keys.default_nodes(1, attacker=True)[-1] == "attacker"
     with pytest.raises(ValueError, match="n_sensors"):
         keys.default_nodes(0)
 
 
-@pytest.mark.parametrize("node", ["", "Sensor-1", "sensor_1", "sensor-", "attacker", "router-1", "-x"])
+@pytest.mark.parametrize("node", ["", "Sensor-1", "sensor_1", "sensor-", "router-1", "-x", "noise"])
 def test_invalid_node_ids_are_refused(node: str) -> None:
     """Node ids must be lowercase dash-separated and have a known role."""
     with pytest.raises(ValueError, match="node id"):
-        keys.mac_key(ROOT, node)
+        keys.role(node)
 
 
-@pytest.mark.parametrize(
-    ("node", "verifies"),
-    [
-        ("sensor-0", {"plant", "scheduler"}),
-        ("fusion", {"sensor-0", "sensor-1", "sensor-2", "plant", "scheduler", "operator"}),
-        ("plant", {"scheduler", "fusion"}),
-        ("scheduler", {"operator", "plant"}),
-        ("observer", {"fusion"}),
-        ("operator", set()),
-    ],
-)
-def test_each_node_verifies_exactly_its_table_row(node: str, verifies: set[str]) -> None:
-    """A node holds the MAC keys of the sources its role verifies and no others."""
-    held = keys.node_keys(ROOT, node, NODES)
-    assert set(held.verify) == verifies
-    assert all(held.verify[other] == keys.mac_key(ROOT, other) for other in verifies)
-    assert held.mac == keys.mac_key(ROOT, node)
+ROWS = {
+    "plant": {"transducer/0": "write", "transducer/1": "write", "transducer/2": "write", "input": "write",
+              "control": "read", "switch": "read", "query/plant": "write", "query/fusion": "read",
+              "query/sensor-0": "read", "query/sensor-1": "read", "query/sensor-2": "read"},
+    "fusion": {"estimate/0": "read", "estimate/1": "read", "estimate/2": "read", "input": "read",
+               "control": "write", "fused": "write", "event": "write", "switch": "read", "admin": "read",
+               "query/fusion": "write"},
+    "scheduler": {"switch": "write", "input": "verify", "query/plant": "read", "query/fusion": "read",
+                  "query/sensor-0": "read", "query/sensor-1": "read", "query/sensor-2": "read"},
+    "operator": {"admin": "write"},
+    "observer": {"fused": "read", "event": "read"},
+    "sensor-1": {"transducer/1": "read", "input": "read", "estimate/1": "write", "switch": "read",
+                 "query/sensor-1": "write"},
+    "attacker": {"transducer/1": "readwrite", "transducer/2": "readwrite"},
+}
 
 
-def test_schedule_keys_go_only_to_the_roles_that_need_them() -> None:
-    """Plant, sensors, fusion and scheduler hold the AEAD key; only the scheduler the schedule secret."""
+@pytest.mark.parametrize("node", sorted(ROWS))
+def test_each_node_holds_exactly_its_table_row(node: str) -> None:
+    """A node's grants are its row of the role x stream table (docs/security.md), with the derived keys."""
+    got = held(node)
+    assert {s: g.access for s, g in got.streams.items()} == ROWS[node]
+    for stream, g in got.streams.items():
+        assert g.mac == keys.stream_mac_key(ROOT, stream)
+        assert g.aead == (None if g.access == "verify" else keys.stream_aead_key(ROOT, stream))
+        assert keys.allowed(node, stream, g.access)
+
+
+@pytest.mark.parametrize("node", NODES)
+def test_a_key_file_opens_no_stream_outside_its_row(node: str) -> None:
+    """For every stream of the deployment, a message sealed with that stream's true keys opens with the
+    node's keys exactly when its row holds the stream (read or write: the keys are symmetric); a
+    header-only grant verifies but cannot open; ``grant(stream, "read")`` is refused without read access."""
+    mine = held(node)
+    for stream in ALL_STREAMS:
+        true_key = SealKey(keys.stream_mac_key(ROOT, stream), keys.stream_aead_key(ROOT, stream))
+        payload = seal(wire.Envelope("reading", "x", 1, 5, 0, {"y": 1.5}), true_key)
+        grant = mine.streams.get(stream)
+        can_open = grant is not None and grant.aead is not None
+        can_read = grant is not None and grant.can_read
+        # Try everything the file holds, not just the matching grant.
+        opened = []
+        for g in mine.streams.values():
+            if g.aead is None:
+                continue
+            try:
+                opened.append(open_sealed(payload, {"x": SealKey(g.mac, g.aead)}).body["y"])
+            except wire.WireError:
+                pass
+        assert opened == ([1.5] if can_open else []), (node, stream)
+        if grant is not None and grant.access == "verify":
+            assert verify_header(payload, {"x": SealKey(grant.mac)}).step == 5
+        with pytest.raises(keys.MissingKey) if not can_read else _nothing():
+            mine.grant(stream, "read")
+
+
+class _nothing:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def test_the_attacker_holds_only_its_transducers() -> None:
+    """The attacker's file grants read and write of exactly the compromised transducers, nothing else."""
+    got = held("attacker")
+    assert set(got.streams) == {f"transducer/{i}" for i in ATTACKED}
+    assert got.schedule_secret is None
+    with pytest.raises(ValueError, match="out of range"):
+        keys.node_keys(ROOT, "attacker", NODES, attacked=(7,))
+    with pytest.raises(ValueError, match="no 'attacker' node"):
+        keys.init_keys(Path("/nonexistent/never-written"), keys.default_nodes(3), attacked=(1,))
+
+
+def test_only_the_scheduler_holds_the_schedule_secret() -> None:
+    """The schedule secret goes to the scheduler and nobody else."""
     for node in NODES:
-        held = keys.node_keys(ROOT, node, NODES)
-        needs_aead = keys.role(node) in {"plant", "sensor", "fusion", "scheduler"}
-        assert (
-            (held.schedule_aead == keys.schedule_aead_key(ROOT)) if needs_aead else held.schedule_aead is None
-        )
-        expected_secret = keys.schedule_secret(ROOT) if node == "scheduler" else None
-        assert held.schedule_secret == expected_secret
+        expected = keys.schedule_secret(ROOT) if node == "scheduler" else None
+        assert held(node).schedule_secret == expected
 
 
-def test_keyring_includes_own_key_and_works_with_decode() -> None:
-    """A node's keyring verifies its own messages and those of the sources it verifies."""
-    fusion = keys.node_keys(ROOT, "fusion", NODES)
-    sensor = keys.node_keys(ROOT, "sensor-1", NODES)
-    assert fusion.keyring()["fusion"] == fusion.mac
-    payload = wire.encode(wire.Envelope("estimate", "sensor-1", 1, 0, 0, {}), sensor.mac)
-    assert wire.decode(payload, fusion.keyring()).source == "sensor-1"
-    with pytest.raises(wire.WireError, match="unknown_source"):
-        wire.decode(payload, keys.node_keys(ROOT, "observer", NODES).keyring())
+def test_missing_grant_names_node_stream_and_use() -> None:
+    """Asking for a grant not held raises MissingKey with what was asked."""
+    with pytest.raises(keys.MissingKey, match="'sensor-1' holds no key for stream 'estimate/2'"):
+        held("sensor-1").grant("estimate/2", "write")
+    with pytest.raises(keys.MissingKey, match="only verify access"):
+        held("scheduler").grant("input", "read")
 
 
 def test_repr_shows_no_key_material() -> None:
     """The repr of NodeKeys names the node and prints no keys."""
-    held = keys.node_keys(ROOT, "scheduler", NODES)
-    text = repr(held)
-    assert "scheduler" in text
-    for secret in (held.mac, held.schedule_aead, held.schedule_secret, *held.verify.values()):
-        assert secret is not None and secret.hex() not in text and repr(secret) not in text
+    got = held("scheduler")
+    text = repr(got) + repr(list(got.streams.values()))
+    assert "scheduler" in repr(got)
+    secrets = [got.schedule_secret] + [g.mac for g in got.streams.values()] + [g.aead for g in got.streams.values()]
+    for secret in secrets:
+        if secret is not None:
+            assert secret.hex() not in text and repr(secret) not in text
 
 
 # --------------------------------------------------------------------------- files
@@ -118,23 +170,23 @@ def test_repr_shows_no_key_material() -> None:
 def test_init_keys_writes_private_files(tmp_path: Path) -> None:
     """The directory is 0700, every file 0600, and each node file loads to the derived keys."""
     directory = tmp_path / "keys"
-    paths = keys.init_keys(directory, NODES)
+    paths = keys.init_keys(directory, NODES, attacked=ATTACKED)
     assert [p.name for p in paths] == ["root.key"] + [f"{n}.key" for n in NODES]
     assert mode_of(directory) == 0o700
     assert all(mode_of(p) == 0o600 for p in paths)
     root = keys.load_root(paths[0])
     for node in NODES:
-        assert keys.load_node_keys(directory / f"{node}.key") == keys.node_keys(root, node, NODES)
+        assert keys.load_node_keys(directory / f"{node}.key") == keys.node_keys(root, node, NODES, attacked=ATTACKED)
 
 
 def test_init_keys_refuses_to_overwrite(tmp_path: Path) -> None:
     """A second init_keys fails, naming the existing files, and leaves them untouched."""
     directory = tmp_path / "keys"
-    keys.init_keys(directory, NODES)
+    keys.init_keys(directory, NODES, attacked=ATTACKED)
     before = (directory / "root.key").read_bytes()
     (directory / "sensor-2.key").unlink()
     with pytest.raises(KeyFileError, match="refusing to overwrite"):
-        keys.init_keys(directory, NODES)
+        keys.init_keys(directory, NODES, attacked=ATTACKED)
     assert (directory / "root.key").read_bytes() == before
     assert not (directory / "sensor-2.key").exists()
 
@@ -142,9 +194,9 @@ def test_init_keys_refuses_to_overwrite(tmp_path: Path) -> None:
 def test_init_keys_overwrite_replaces_everything(tmp_path: Path) -> None:
     """With overwrite=True a new root is written and the files stay 0600."""
     directory = tmp_path / "keys"
-    keys.init_keys(directory, NODES)
+    keys.init_keys(directory, NODES, attacked=ATTACKED)
     before = keys.load_root(directory / "root.key")
-    paths = keys.init_keys(directory, NODES, overwrite=True)
+    paths = keys.init_keys(directory, NODES, attacked=ATTACKED, overwrite=True)
     assert keys.load_root(directory / "root.key") != before
     assert all(mode_of(p) == 0o600 for p in paths)
     assert sorted(p.name for p in directory.iterdir()) == sorted(p.name for p in paths)
@@ -156,23 +208,23 @@ def test_init_keys_refuses_a_shared_directory(tmp_path: Path) -> None:
     directory.mkdir()
     os.chmod(directory, 0o755)
     with pytest.raises(KeyFileError, match="chmod 700"):
-        keys.init_keys(directory, NODES)
+        keys.init_keys(directory, NODES, attacked=ATTACKED)
 
 
 def test_save_node_keys_refuses_to_overwrite(tmp_path: Path) -> None:
     """save_node_keys will not replace an existing file unless asked."""
     path = tmp_path / "plant.key"
-    held = keys.node_keys(ROOT, "plant", NODES)
-    keys.save_node_keys(path, held)
+    plant = held("plant")
+    keys.save_node_keys(path, plant)
     with pytest.raises(KeyFileError, match="already exists"):
-        keys.save_node_keys(path, held)
-    keys.save_node_keys(path, held, overwrite=True)
-    assert keys.load_node_keys(path) == held
+        keys.save_node_keys(path, plant)
+    keys.save_node_keys(path, plant, overwrite=True)
+    assert keys.load_node_keys(path) == plant
 
 
 def test_load_refuses_group_or_world_readable_files(tmp_path: Path) -> None:
     """A key file readable by group or others is refused with the chmod to run."""
-    path = keys.save_node_keys(tmp_path / "plant.key", keys.node_keys(ROOT, "plant", NODES))
+    path = keys.save_node_keys(tmp_path / "plant.key", held("plant"))
     os.chmod(path, 0o640)
     with pytest.raises(KeyFileError, match="chmod 600"):
         keys.load_node_keys(path)
@@ -192,45 +244,67 @@ def write_doc(path: Path, doc: object) -> Path:
 
 
 def good_doc(node: str = "observer") -> dict[str, object]:
-    path_doc = keys.node_keys(ROOT, node, NODES)
+    got = held(node)
     return {
         "format": "mtd-node-key",
-        "version": 1,
+        "version": 2,
         "node": node,
-        "mac": path_doc.mac.hex(),
-        "verify": {k: v.hex() for k, v in path_doc.verify.items()},
-        "schedule_aead": None if path_doc.schedule_aead is None else path_doc.schedule_aead.hex(),
-        "schedule_secret": None,
+        "streams": {s: {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex()}
+                    for s, g in got.streams.items()},
+        "schedule_secret": None if got.schedule_secret is None else got.schedule_secret.hex(),
     }
+
+
+GRANT = {"access": "read", "mac": "ab" * 32, "aead": "cd" * 32}
 
 
 @pytest.mark.parametrize(
     ("change", "match"),
     [
         ({"format": "other"}, "'format'"),
-        ({"version": 2}, "'version'"),
-        ({"mac": "zz" * 32}, "'mac' is not hex"),
-        ({"mac": "ab" * 16}, "'mac' must be 64 hex"),
+        ({"version": 1}, "'version' must be 2"),
+        ({"streams": {"fused": {**GRANT, "mac": "zz" * 32}}}, "'streams.fused.mac' is not hex"),
+        ({"streams": {"fused": {**GRANT, "mac": "ab" * 16}}}, "'streams.fused.mac' must be 64 hex"),
         ({"node": "Bad Node"}, "'node'"),
-        ({"verify": {"plant": "ab" * 32}}, "observer does not verify 'plant'"),
-        ({"verify": {"fusion": "ab"}}, "'verify.fusion'"),
-        ({"verify": []}, "'verify' must be an object"),
-        ({"schedule_aead": "ab" * 32}, "'schedule_aead' must be null"),
+        ({"streams": {"input": GRANT}}, "observer may not hold 'read' access to 'input'"),
+        ({"streams": {"fused": {**GRANT, "access": "write"}}}, "may not hold 'write' access to 'fused'"),
+        ({"streams": {"fused": {**GRANT, "aead": None}}}, "streams.fused.aead must be a key"),
+        ({"streams": {"fused": {"access": "read"}}}, "must be an object with access, mac, aead"),
+        ({"streams": []}, "'streams' must be an object"),
+        ({"schedule_secret": "ab" * 32}, "'schedule_secret' must be null"),
         ({"extra": 1}, "unexpected \\['extra'\\]"),
     ],
 )
 def test_load_validates_content(tmp_path: Path, change: dict[str, object], match: str) -> None:
-    """A malformed node key file is refused with the file and field named."""
+    """A malformed node key file, or one holding a grant its role may not hold, is refused naming the field."""
     path = write_doc(tmp_path / "observer.key", {**good_doc(), **change})
     with pytest.raises(KeyFileError, match=match) as info:
         keys.load_node_keys(path)
     assert info.value.path == path and str(path) in str(info.value)
 
 
-def test_load_requires_the_keys_a_role_needs(tmp_path: Path) -> None:
-    """A sensor file without the schedule AEAD key is refused."""
-    path = write_doc(tmp_path / "sensor-0.key", {**good_doc("sensor-0"), "schedule_aead": None})
-    with pytest.raises(KeyFileError, match="'schedule_aead' is required"):
+@pytest.mark.parametrize(("node", "stream", "access"), [
+    ("sensor-1", "transducer/2", "read"),       # another sensor's transducer
+    ("sensor-1", "estimate/1", "read"),         # only fusion reads estimates
+    ("attacker", "input", "read"),              # the attacker owns transducers, nothing else
+    ("attacker", "transducer/1", "read"),       # ... read and write, as a whole
+    ("scheduler", "input", "read"),             # header only
+    ("plant", "query/operator", "read"),
+    ("fusion", "query/plant", "write"),
+])
+def test_load_refuses_grants_outside_the_role(tmp_path: Path, node: str, stream: str, access: str) -> None:
+    """A file that grants a stream its role must not hold is refused, whatever the deployment."""
+    doc = good_doc(node)
+    doc["streams"][stream] = {"access": access, "mac": "ab" * 32, "aead": None if access == "verify" else "cd" * 32}
+    path = write_doc(tmp_path / f"{node}.key", doc)
+    with pytest.raises(KeyFileError, match="may not hold"):
+        keys.load_node_keys(path)
+
+
+def test_load_requires_the_secret_a_role_needs(tmp_path: Path) -> None:
+    """A scheduler file without the schedule secret is refused."""
+    path = write_doc(tmp_path / "scheduler.key", {**good_doc("scheduler"), "schedule_secret": None})
+    with pytest.raises(KeyFileError, match="'schedule_secret' is required"):
         keys.load_node_keys(path)
 
 

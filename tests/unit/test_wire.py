@@ -17,7 +17,6 @@ from mtd.wire import Envelope, WireError
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
-AEAD = b"\xa5" * 32
 KEYS = {"sensor-0": KEY, "scheduler": KEY}
 
 
@@ -469,7 +468,7 @@ def test_replay_guard_is_thread_safe() -> None:
 def test_check_epoch_rules() -> None:
     """Old epochs, far-future epochs and identical copies of switching commands are rejected."""
     guard = wire.ReplayGuard()
-    cmd = wire.seal_switch(epoch=3, mode=1, start_step=30, epoch_length=10, mac_key=KEY, aead_key=AEAD)
+    cmd = b"a command for epoch 3"
     guard.check_epoch("scheduler", 3, 3, 1, payload=cmd)
     with pytest.raises(WireError) as info:
         guard.check_epoch("scheduler", 3, 3, 1, payload=cmd)
@@ -506,78 +505,3 @@ def test_reject_counter_counts_by_reason() -> None:
     counter.add("replay")
     assert counter.as_dict() == {"replay": 1, "tag": 2000}
     assert counter.total == 2001
-
-
-# --------------------------------------------------------------------------- switch commands
-
-
-def seal(epoch: int = 4, mode: int = 2, **kwargs: Any) -> bytes:
-    args: dict[str, Any] = dict(start_step=40, epoch_length=10, mac_key=KEY, aead_key=AEAD)
-    args.update(kwargs)
-    return wire.seal_switch(epoch=epoch, mode=mode, **args)
-
-
-def test_switch_round_trip() -> None:
-    """A sealed command decodes to a switch envelope whose mode opens with the AEAD key."""
-    env = wire.decode(seal(), KEYS, expect_type="switch")
-    assert (env.source, env.seq, env.step, env.epoch, env.body["n"]) == ("scheduler", 4, 40, 4, 10)
-    assert wire.open_switch(env, AEAD) == 2
-
-
-def test_independent_seals_are_byte_identical() -> None:
-    """Two schedulers sealing the same epoch with the same secrets publish the same bytes."""
-    assert seal() == seal()
-    assert seal(epoch=5) != seal()
-
-
-def test_mode_is_not_visible_on_the_wire() -> None:
-    """The body holds only ciphertext, length and nonce; ciphertexts differ across modes, lengths do not."""
-    raw = msgpack.unpackb(seal(mode=2))
-    assert sorted(raw["b"]) == ["ct", "n", "nonce"]
-    cts = {mode: msgpack.unpackb(seal(mode=mode))["b"]["ct"] for mode in (0, 1, 2, 300, 2**32 - 1)}
-    assert len(set(cts.values())) == len(cts)
-    assert len({len(ct) for ct in cts.values()}) == 1
-    assert msgpack.packb(2) not in cts[2]
-
-
-def test_nonces_differ_across_epochs() -> None:
-    """Each epoch's command has its own nonce."""
-    nonces = {msgpack.unpackb(seal(epoch=e, start_step=10 * e))["b"]["nonce"] for e in range(50)}
-    assert len(nonces) == 50
-
-
-def test_wrong_aead_key_fails_to_decrypt() -> None:
-    """Opening with another AEAD key raises WireError('decrypt')."""
-    env = wire.decode(seal(), KEYS)
-    with pytest.raises(WireError) as info:
-        wire.open_switch(env, b"\x00" * 32)
-    assert info.value.reason == "decrypt"
-
-
-@pytest.mark.parametrize("change", [{"step": 41}, {"epoch": 5}, {"seq": 5}, {"source": "sensor-0"}])
-def test_ciphertext_is_bound_to_the_header(change: dict[str, Any]) -> None:
-    """Moving a ciphertext to another header (even one tagged by a MAC-key holder) fails to decrypt."""
-    env = replace(wire.decode(seal(), KEYS), **change)
-    with pytest.raises(WireError, match="decrypt"):
-        wire.open_switch(env, AEAD)
-    moved = replace(wire.decode(seal(), KEYS), body={**wire.decode(seal(), KEYS).body, "n": 11})
-    with pytest.raises(WireError, match="decrypt"):
-        wire.open_switch(moved, AEAD)
-
-
-def test_open_switch_rejects_other_messages() -> None:
-    """open_switch refuses non-switch envelopes and switch bodies of the wrong form."""
-    with pytest.raises(WireError, match="type"):
-        wire.open_switch(Envelope("event", "scheduler", 1, 0, 0, {}), AEAD)
-    with pytest.raises(WireError, match="field"):
-        wire.open_switch(Envelope("switch", "scheduler", 1, 0, 1, {"ct": b"", "n": 1}), AEAD)
-
-
-def test_seal_switch_validates_arguments() -> None:
-    """Negative modes, zero epoch lengths and short AEAD keys are refused."""
-    with pytest.raises(ValueError, match="mode"):
-        seal(mode=-1)
-    with pytest.raises(ValueError, match="epoch_length"):
-        seal(epoch_length=0)
-    with pytest.raises(TypeError, match="aead_key"):
-        seal(aead_key=b"short")
