@@ -156,7 +156,27 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
           f"steps {summary['steps']}  "
           f"deadline misses {summary['deadline_misses']}  rejected {summary['rejected_messages']}")
     print("wrote " + ", ".join(str(p) for p in paths))
+    for line in eavesdropper_lines(run_dir):
+        print(line)
     return 0
+
+
+def eavesdropper_lines(run_dir: Path) -> list[str]:
+    """The keyless eavesdropper's verdict per inference (runs/<scenario>/eavesdropper.json)."""
+    path = run_dir / "eavesdropper.json"
+    if not path.exists():
+        return ["eavesdropper: no verdict (it did not write eavesdropper.json; see its log)"]
+    doc = json.loads(path.read_text())
+    out = [f"eavesdropper (no key): {doc['messages']} messages overheard, {doc['sealed']} sealed, "
+           f"{doc['plaintext']} readable"]
+    for name, r in doc["inference"].items():
+        if not r["steps"]:
+            out.append(f"  {name}: nothing to infer from")
+            continue
+        verdict = "at chance" if r["at_chance"] else "ABOVE CHANCE: the schedule leaks"
+        out.append(f"  {name}: mode right at {r['accuracy']:.1%} of {r['steps']} steps (chance {r['chance']:.1%}, "
+                   f"3-sigma bound {r['bound']:.1%}): {verdict}")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -61,10 +61,15 @@ class SealKey:
         MAC key (at least 16 bytes).
     aead : bytes or None
         32-byte AEAD key; None for a header-only (``verify``) key, which cannot seal or open.
+    plaintext : bool, optional
+        INSECURE, for measuring what sealing costs only: :func:`seal` sends the body in the clear
+        (tagged, not encrypted) and :func:`open_sealed` accepts only such bodies. Never a default;
+        the services turn it on only under ``MTD_INSECURE_PLAINTEXT=1`` and say so in their log.
     """
 
     mac: bytes = field(repr=False)
     aead: bytes | None = field(repr=False, default=None)
+    plaintext: bool = False
     _cipher: Any = field(init=False, repr=False, default=None)
     _nonce_mac: Any = field(init=False, repr=False, default=None)
 
@@ -123,6 +128,8 @@ def seal(env: Envelope, key: SealKey) -> bytes:
     """
     if key.aead is None:
         raise TypeError("a header-only (verify) key cannot seal")
+    if key.plaintext:
+        return wire.encode(env, key.mac)
     body = wire._pack(wire._to_wire(env.body, None, 0))
     plaintext = _pad(body)
     ad = associated_data(env.version, env.type, env.source, env.seq, env.step, env.epoch)
@@ -152,7 +159,9 @@ def verify_header(
     Returns the envelope with the sealed body ``{"c": ...}``.
     """
     env = wire.decode(payload, _mac_lookup(keys), expect_type=expect_type, max_size=max_size)
-    _sealed_part(env)
+    key = (keys.get if isinstance(keys, Mapping) else keys)(env.source)
+    if key is None or not key.plaintext:
+        _sealed_part(env)
     return env
 
 
@@ -200,11 +209,14 @@ def open_sealed(
     """
     get = keys.get if isinstance(keys, Mapping) else keys
     env = wire.decode(payload, _mac_lookup(keys), expect_type=expect_type, max_size=max_size)
-    c = _sealed_part(env)
     key = get(env.source)
     assert key is not None  # decode found its MAC key
     if key.aead is None:
         raise TypeError(f"the key for {env.source!r} is header-only; use verify_header")
+    if key.plaintext:
+        wire._finish_body([env.body], [], shapes)  # the shape checks only: decode converted the rest
+        return env
+    c = _sealed_part(env)
     ad = associated_data(env.version, env.type, env.source, env.seq, env.step, env.epoch)
     try:
         plaintext = key._cipher.decrypt(c[:NONCE_SIZE], c[NONCE_SIZE:], ad)

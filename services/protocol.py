@@ -20,6 +20,7 @@ No mathematics lives here. This module holds what more than one service needs:
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -65,6 +66,10 @@ def transducer_id(sensor_name: str) -> str:
     return f"transducer-{sensor_name}"
 
 
+#: Environment variable that turns sealing off in every service (``1``): INSECURE, benchmarks only.
+INSECURE_PLAINTEXT_ENV = "MTD_INSECURE_PLAINTEXT"
+
+
 class Keychain:
     """A node's stream keys as :class:`mtd.seal.SealKey` objects, prepared once per stream.
 
@@ -77,6 +82,12 @@ class Keychain:
             raise ValueError("a keychain needs at least one key file")
         self.nodes = node_keys
         self._cache: dict[tuple[str, str], SealKey] = {}
+        # INSECURE and only for measuring what sealing costs (bench.sealing): bodies in the clear.
+        self.plaintext = os.environ.get(INSECURE_PLAINTEXT_ENV) == "1"
+        if self.plaintext:
+            logging.getLogger("mtd").warning(
+                "%s=1: message bodies go UNENCRYPTED (tagged only); any subscriber reads the schedule off "
+                "them. For benchmarks only.", INSECURE_PLAINTEXT_ENV)
 
     def key(self, stream: str, use: str = "read") -> SealKey:
         """The key of ``stream`` for ``use`` (``read``, ``write`` or ``verify``).
@@ -96,7 +107,7 @@ class Keychain:
             except MissingKey as err:
                 errors.append(err)
                 continue
-            got = self._cache[(stream, use)] = SealKey(g.mac, None if use == "verify" else g.aead)
+            got = self._cache[(stream, use)] = SealKey(g.mac, None if use == "verify" else g.aead, self.plaintext)
             return got
         raise errors[0]
 

@@ -13,8 +13,10 @@ The paper's additive policies never look at the readings (``mtd.attacks.Attacker
 Per step k it waits until it has the readings of *all* compromised sensors, calls
 ``Attacker(policy).tamper(k, readings)`` once for them together, and publishes them. Its generator is
 ``default_rng(SeedSequence(seed).spawn(2)[1])``, as in ``mtd.sim.simulate``. ``--policy oracle``
-needs ``--leaked-keys`` (the scheduler's key file): it then computes the true schedule from the
-leaked schedule secret, the leaked-secret case.
+needs ``--leaked-keys``, the leaked-secret case: the scheduler's key file (it computes the schedule
+from the secret), or any file that opens the ``switch`` stream, a sensor's say (it decrypts every
+switching command it overhears on ``sched/switch`` and waits, before a step, until it knows that
+step's mode; commands come ``lead`` epochs ahead, so in lockstep it never waits).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import zenoh  # noqa: E402
 
 from mtd import wire  # noqa: E402
 from mtd.keys import MissingKey  # noqa: E402
-from mtd.seal import seal  # noqa: E402
+from mtd.seal import SealKey, open_sealed, seal, switch_mode  # noqa: E402
 from mtd.attacks import POLICIES, Attacker, make_policy  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
@@ -71,7 +73,7 @@ class AttackerConfig:
         if not sensors:
             raise SystemExit("--sensors: at least one sensor index")
         if a.policy == "oracle" and not a.leaked_keys:
-            raise SystemExit("--policy oracle needs --leaked-keys (the scheduler's key file)")
+            raise SystemExit("--policy oracle needs --leaked-keys (a leaked key file that opens the schedule)")
         return cls(Path(a.model), Path(a.keys), a.policy, sensors, a.kappa, a.start, a.seed,
                    Path(a.leaked_keys) if a.leaked_keys else None, a.id, a.deployment, a.log_level)
 
@@ -85,15 +87,29 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             raise SystemExit(f"sensor index {s} out of range 0..{model.m - 1}")
     _, attack_ss = np.random.SeedSequence(cfg.seed).spawn(2)
     leaked = None
+    overheard: dict[int, int] = {}
+    switch_key: dict[str, SealKey] | None = None
     if cfg.leaked_keys is not None:
-        secret = load_node_keys(cfg.leaked_keys).schedule_secret
-        if secret is None:
-            raise SystemExit(f"{cfg.leaked_keys} holds no schedule secret (give the scheduler's key file)")
-        schedule = Schedule(secret, model.n_modes, model.epoch_length, model.n)
-        leaked = schedule.mode_of_epoch
-    policy = make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
-                         rng=np.random.default_rng(attack_ss), leaked_schedule=leaked)
-    attacker = Attacker(policy)
+        leaked_file = load_node_keys(cfg.leaked_keys)
+        grant = leaked_file.streams.get("switch")
+        if leaked_file.schedule_secret is not None:
+            leaked = Schedule(leaked_file.schedule_secret, model.n_modes, model.epoch_length, model.n).mode_of_epoch
+        elif grant is not None and grant.aead is not None:
+            switch_key = {"scheduler": SealKey(grant.mac, grant.aead)}
+            leaked = overheard.__getitem__
+        else:
+            raise SystemExit(f"{cfg.leaked_keys} holds neither the schedule secret nor a key of the switch stream")
+
+    def knows(k: int) -> bool:
+        """The policy can act at step k: no leaked commands needed, or the ones it needs overheard."""
+        N = model.epoch_length
+        return switch_key is None or (k // N in overheard and cfg.start // N in overheard)
+
+    attacker: Attacker | None = None
+
+    def make_attacker() -> Attacker:
+        return Attacker(make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
+                                    rng=np.random.default_rng(attack_ss), leaked_schedule=leaked))
     chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
     try:
         reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
@@ -110,6 +126,8 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     N = model.epoch_length
     with zenoh.open(zconf) as session:
         subs = [inbox.subscribe(session, topics.reading(names[s]), f"reading:{s}") for s in cfg.sensors]
+        if switch_key is not None:
+            subs.append(inbox.subscribe(session, topics.switch, "switch"))
         # BLOCK: the tampered stream replaces the sensor's transducer; losing it would be a fault of
         # the simulation, not an attack.
         pubs = {s: session.declare_publisher(topics.tampered(names[s]), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -122,6 +140,14 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             item = inbox.get(0.05)
             while item is not None:
                 tag, _, payload = item
+                if tag == "switch":
+                    assert switch_key is not None
+                    try:
+                        overheard.setdefault(*_epoch_mode(open_sealed(payload, switch_key)))
+                    except wire.WireError:
+                        pass  # a forged or noisy command: nothing to learn
+                    item = inbox.get_nowait()
+                    continue
                 s = int(tag.split(":", 1)[1])
                 env = receiver.accept(payload, reading_keys[s], expect_type="reading",
                                       stream=f"plant/reading/{names[s]}", source="plant")
@@ -142,6 +168,10 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     log_event(logger, "attacker.jump", level=logging.INFO, from_step=next_k, to_step=min(later))
                     next_k = min(later)
                 k = next_k
+                if not knows(k):
+                    break
+                if attacker is None:
+                    attacker = make_attacker()
                 got = pending.pop(k)
                 y = np.array([got[s] for s in cfg.sensors])
                 tampered = attacker.tamper(k, y)
@@ -156,6 +186,10 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         for sub in subs:
             sub.undeclare()
     return 0
+
+
+def _epoch_mode(env: wire.Envelope) -> tuple[int, int]:
+    return env.epoch, switch_mode(env)[0]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -173,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kappa", type=float, default=2.0, help="attack size in innovation std devs (default 2)")
     p.add_argument("--start", type=int, default=0, help="first attacked step (default 0)")
     p.add_argument("--seed", type=int, default=0, help="run seed, as mtd.sim.simulate(seed=...) (default 0)")
-    p.add_argument("--leaked-keys", help="the scheduler's key file, for --policy oracle (leaked secret)")
+    p.add_argument("--leaked-keys", help="a leaked key file for --policy oracle: the scheduler's (schedule "
+                                         "secret) or any that opens the switch stream, e.g. a sensor's")
     p.add_argument("--id", default="attacker", help="liveliness id (default attacker)")
     add_common_args(p)
     return p

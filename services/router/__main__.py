@@ -70,7 +70,7 @@ def deployment_acl(
     ==============  ===========================================================================
     plant           ``plant/input``, ``plant/reading/*``; replies under ``plant/history/**``
     scheduler(s)    ``sched/switch``; replies under ``sched/epoch/*``
-    fusion          ``fusion/estimate``, ``fusion/event``
+    fusion          ``fusion/control``, ``fusion/estimate``, ``fusion/event``
     sensor process  ``sensor/<name>/estimate`` of its own sensors only
     attacker        ``tampered/**`` (its role: the compromised transducer wires)
     operator        ``admin/**``
@@ -112,7 +112,7 @@ def deployment_acl(
 
     grant("plant", plants, ["plant/input", "plant/reading/*"], ["plant/history/**"])
     grant("scheduler", schedulers, ["sched/switch"], ["sched/epoch/*"])
-    grant("fusion", fusions, ["fusion/estimate", "fusion/event"])
+    grant("fusion", fusions, ["fusion/control", "fusion/estimate", "fusion/event"])
     for process, names in sensor_processes.items():
         if not names:
             raise ValueError(f"sensor process {process!r} lists no sensor names")

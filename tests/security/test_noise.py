@@ -74,7 +74,9 @@ def test_noise_attacker_changes_nothing(reaper, world, router_endpoint):
     for name in ("sensors-a", "sensors-b", "plant", "fusion"):
         reasons = _log_reasons(dep.log(name))
         assert {"malformed", "tag"} <= set(reasons), (name, reasons)
-    assert "nonfinite" in _log_reasons(dep.log("sensors-b"))  # NaN on the zero-key tampered stream
+    # The noise's queries carry no envelope or one sealed with a random key: refused and counted.
+    for name in ("scheduler", "plant"):
+        assert {"unauthenticated", "tag"} <= set(_log_reasons(dep.log(name))), (name, _log_reasons(dep.log(name)))
     summary = json.loads(summary_path.read_text())
     assert summary["sent"] >= 1000, summary
-    assert {"replay", "epoch_old", "epoch_forged", "bad_tag", "oversize"} <= set(summary["by_kind"]), summary
+    assert {"replay", "epoch_old", "epoch_forged", "bad_tag", "sealed", "oversize"} <= set(summary["by_kind"]), summary

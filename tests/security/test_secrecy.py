@@ -1,115 +1,178 @@
-"""Secrecy of the schedule: an eavesdropper without a key is identified like a guesser; with a leaked key
-it becomes the oracle. Both runs in one report, ``runs/security/secrecy.json``, and a printed table.
+"""Secrecy of the schedule on the wire, judged by adversaries who hold no key.
 
-Real processes on 127.0.0.1: the lockstep deployment of ``tests/integration/test_services.py`` with
-``python -m services.eavesdropper`` (records all of ``mtd/<deployment>/**``) in place of the
-transducer attacker. Each run is judged against ``mtd.sim.simulate`` with the same seeds: the
-no-key run must equal the guessing attacker's simulation, the leaked-key run the oracle's, to 1e-9
-with the same quarantine decisions. ``python -m pytest tests/security/test_secrecy.py -s`` prints the
-table; ``STEPS`` is 300.
+Real processes on 127.0.0.1: the lockstep deployment of ``tests/integration/test_services.py``, with
+two keyless listeners on ``mtd/<deployment>/**``: the third-party ``zenoh`` client of the
+``zenoh-cli`` package (what any subscriber sees, base64 payloads), and ``python -m
+services.eavesdropper`` (every inference of ``mtd.eavesdrop``, scored against the plant's ground
+truth). Then a second run in which a sensor's key file leaked: the attacker decrypts the switching
+commands it overhears and is the oracle, and the eavesdropper with the same file reads every mode,
+which shows that its scoring can fail. Both runs are judged against ``mtd.sim.simulate`` with the same
+seeds. ``python -m deploy.secrecy_report`` prints the table and leaves ``runs/security/secrecy.json``.
 """
 
 from __future__ import annotations
 
+import base64
 import json
+import struct
+import subprocess
+from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 
+from services.protocol import INSECURE_PLAINTEXT_ENV
 from services.recording import read_jsonl
-from tests.integration.conftest import REPO_ROOT, wait_for
+from tests.integration.conftest import PYTHON, REPO_ROOT, wait_for
 from tests.integration.test_services import ATTACKED, SEED, Deployment, compare, reference
 
-STEPS = 300
+STEPS = 1200          # every step is scored (cross-validated over epochs): at least 1,000
+STEPS_LEAKED = 300    # the oracle's error grows without bound: keep it short
+STEPS_PLAIN = 300     # the benchmark-only plaintext mode: enough to see it leak
 REPORT = REPO_ROOT / "runs" / "security" / "secrecy.json"
+ZENOH_CLI = str(Path(PYTHON).parent / "zenoh")
 
 
-def _run(reaper, world, endpoint: str, case: str) -> dict:
-    """One lockstep run with the eavesdropper; returns the case's row of the report."""
+def _run(reaper, world, endpoint: str, case: str, steps: int) -> dict:
+    """One lockstep run with the keyless listeners; returns the case's row of the report."""
     run_dir = world["dir"] / case
     run_dir.mkdir()
     w = {**world, "dir": run_dir}
     dep = Deployment(reaper, w, endpoint, deployment=f"sec{case.replace('_', '')}")
     m, k = str(world["model"]), str(world["keys"])
-    record = run_dir / "fused.jsonl"
+    record, truth = run_dir / "fused.jsonl", run_dir / "truth.jsonl"
     summary_path = run_dir / "eavesdropper.json"
+    leaked = ["--leaked-keys", str(world["keys"] / "sensor-0.key")] if case == "leaked_key" else []
     dep.start("router", "router")
+    capture = run_dir / "zenoh-cli.txt"
+    cli = None
+    if case == "no_key":
+        with open(capture, "wb") as out:
+            cli = reaper.spawn([ZENOH_CLI, "--mode", "client", "--connect", endpoint,
+                                "--cfg", "scouting/multicast/enabled:false", "subscribe", "-k",
+                                f"mtd/{dep.deployment}/**", "--decoder", "base64", "--line", "{key} {value}"],
+                               stdout=out)
+    dep.start("eavesdropper", "eavesdropper", "--model", m, "--truth", str(truth), "--summary", str(summary_path),
+              *leaked)
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
               "--record", str(record), "--audit", str(run_dir / "audit.sqlite"))
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
-    # A sensor's key file leaked: it holds the schedule AEAD key (not the schedule secret).
-    leaked = ["--leaked-keys", str(world["keys"] / "sensor-0.key")] if case == "leaked_key" else []
-    dep.start("eavesdropper", "eavesdropper", "--model", m, "--sensors", "5-9", "--kappa", "2", "--seed", str(SEED),
-              "--summary", str(summary_path), *leaked)
-    dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(STEPS),
-              "--mode", "lockstep", "--record", str(run_dir / "truth.jsonl"))
+    policy = "oracle" if leaked else "guess"
+    plaintext = case == "plaintext"
+    dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", policy, "--sensors", "5-9",
+              "--kappa", "2", "--seed", str(SEED), *leaked)
+    dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
+              "--mode", "lockstep", "--record", str(truth))
     plant = dep.procs["plant"]
-    wait_for(lambda: plant.poll() is not None, 80, interval=0.2, what=f"plant finishing {STEPS} steps ({case})")
+    wait_for(lambda: plant.poll() is not None, 150, interval=0.2, what=f"plant finishing {steps} steps ({case})")
     assert plant.returncode == 0, dep.log("plant")[-3000:]
-    wait_for(lambda: len(read_jsonl(record)) >= STEPS, 10, what="fusion recording all steps")
+    wait_for(lambda: len(read_jsonl(record)) >= steps, 10, what="fusion recording all steps")
+    if cli is not None:
+        cli.terminate()  # its output is flushed line by line: nothing is lost if it must be killed
+        try:
+            cli.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            cli.kill()
+            cli.wait(timeout=5)
     codes = dep.stop_all()
     assert codes == {name: 0 for name in codes}, codes
 
     records = [r for r in read_jsonl(record) if "k" in r]
-    policy = "oracle" if case == "leaked_key" else "guess"
-    model, modes, rec = reference(world, STEPS, policy)
-    compare(records, rec, modes, STEPS)  # the distributed run is exactly the simulated policy
+    model, modes, rec = reference(world, steps, policy)
+    assert plaintext or all(r["rejected"] == {} for r in records[-1:]), records[-1]["rejected"]
+    compare(records, rec, modes, steps)  # the distributed run is exactly the simulated policy
     summary = json.loads(summary_path.read_text())
-    truth = np.array([r["x"] for r in read_jsonl(run_dir / "truth.jsonl") if "k" in r][:STEPS])
-    x_fused = np.array([r["x_fused"] for r in records])
-    err = np.linalg.norm(x_fused - truth, axis=1)
     first_q: dict[int, int] = {}
     for r in records:
         for s in r["quarantined"]:
             first_q.setdefault(s, r["k"])
-    policy_modes = {int(e): m for e, m in summary["policy_modes"].items()}
-    true_modes = {e: int(modes[e * model.epoch_length]) for e in policy_modes if e * model.epoch_length < STEPS}
-    right = sum(policy_modes[e] == true_modes[e] for e in true_modes)
-    return {
+    row = {
         "case": case,
-        "policy_learned": summary["policy"],
-        "equals_simulation_of": policy,
+        "steps": steps,
         "messages_overheard": summary["messages"],
-        "switch_commands_overheard": summary["messages_by_key"].get("sched/switch", 0),
-        "modes_decrypted": len(summary["modes_decrypted"]),
-        "epochs_mode_right": f"{right}/{len(true_modes)}",
+        "sealed": summary["sealed"],
+        "plaintext": summary["plaintext"],
+        "body_sizes": {kind: v["body_sizes"] for kind, v in summary["bytes_by_kind"].items()},
+        "inference": summary["inference"],
         "quarantined": sorted(first_q),
-        "attacked_quarantined": sorted(set(first_q) & set(ATTACKED)),
         "honest_quarantined": sorted(set(first_q) - set(ATTACKED)),
         "first_quarantine_step": {str(s): k for s, k in sorted(first_q.items())},
-        "fused_error_rms_first_50": float(np.sqrt(np.mean(err[:50] ** 2))),
-        "fused_error_rms_last_50": float(np.sqrt(np.mean(err[-50:] ** 2))),
-        "fused_error_max": float(err.max()),
     }
+    if cli is not None:
+        row["zenoh_cli"] = _judge_capture(capture, records, read_jsonl(truth))
+    return row
+
+
+def _float_patterns(values: np.ndarray) -> set[bytes]:
+    """The float64 encodings a plaintext number would have on the wire: msgpack's (big-endian) and an
+    array's raw data (little-endian). Only values far from 0 and 1, which padding or flags never hit."""
+    flat = np.asarray(values, dtype=float).ravel()
+    flat = flat[np.isfinite(flat) & (np.abs(flat) > 1e-3) & (np.abs(np.abs(flat) - 1) > 1e-3)]
+    return {struct.pack(">d", v) for v in flat} | {struct.pack("<d", v) for v in flat}
+
+
+def _judge_capture(path, records: list[dict], truth: list[dict]) -> dict:
+    """What the third-party client saw: every body sealed, and no number of the run in any payload."""
+    lines = [line.split(b" ", 1) for line in path.read_bytes().splitlines() if b" " in line]
+    payloads = [base64.b64decode(v) for _, v in lines]
+    sealed = sum(1 for p in payloads if set(msgpack.unpackb(p, raw=False)["b"]) == {"c"})
+    numbers = np.concatenate([np.ravel([r["x_fused"] for r in records]), np.ravel([r["u"] for r in records
+                              if r.get("u") is not None]) if any(r.get("u") is not None for r in records)
+                              else np.zeros(0), np.ravel([r["x"] for r in truth if "x" in r])])
+    # 600 numbers spread over the run (each pattern is one scan of the capture, a few ms).
+    numbers = numbers[np.linspace(0, len(numbers) - 1, min(600, len(numbers))).astype(int)]
+    patterns = _float_patterns(numbers)
+    blob = b"\n".join(payloads)
+    found = sorted(p.hex() for p in patterns if p in blob)
+    return {"messages": len(payloads), "sealed": sealed, "numbers_checked": len(patterns) // 2,
+            "plaintext_numbers_found": found[:10]}
 
 
 def _table(rows: list[dict]) -> str:
-    head = ["case", "policy", "decrypted", "modes right", "quarantined (first step)", "err rms 1-50", "err rms last 50"]
+    head = ["case", "steps", "messages", "sealed", "inference", "steps scored", "accuracy", "chance", "3-sigma bound",
+            "quarantined (first step)"]
     lines = [" | ".join(head), " | ".join("-" * len(h) for h in head)]
     for r in rows:
         q = ", ".join(f"{s}@{k}" for s, k in r["first_quarantine_step"].items()) or "none"
-        lines.append(" | ".join([r["case"], r["policy_learned"], str(r["modes_decrypted"]), r["epochs_mode_right"], q,
-                                 f"{r['fused_error_rms_first_50']:.3g}", f"{r['fused_error_rms_last_50']:.3g}"]))
+        for name, s in r["inference"].items():
+            acc = "-" if not s["steps"] else f"{s['accuracy']:.3f}"
+            bound = "-" if not s["steps"] else f"{s['bound']:.3f}"
+            lines.append(" | ".join([r["case"], str(r["steps"]), str(r["messages_overheard"]), str(r["sealed"]), name,
+                                     str(s["steps"]), acc, f"{s['chance']:.3f}", bound, q]))
     return "\n".join(lines)
 
 
-@pytest.mark.time_limit(200)
-def test_eavesdropper_is_a_guesser_without_the_key_and_the_oracle_with_it(reaper, world, free_ports):
-    """Without a key the eavesdropper cannot open the switching commands and is identified like the guesser;
-    with a leaked key file it decrypts them and is the oracle, which the per-sensor detectors miss."""
-    ports = free_ports(2)
-    rows = [_run(reaper, world, f"tcp/127.0.0.1:{ports[0]}", "no_key"),
-            _run(reaper, world, f"tcp/127.0.0.1:{ports[1]}", "leaked_key")]
+@pytest.mark.time_limit(330)
+def test_a_keyless_listener_learns_nothing_and_a_leaked_key_is_the_oracle(reaper, world, free_ports, monkeypatch):
+    """Without a key: every body a third-party client sees is sealed and holds no number of the run, and
+    no inference of the eavesdropper beats chance over 1,000 scored steps, while the guessing attacker
+    is identified. With a leaked sensor key file: the attacker is the oracle and the eavesdropper reads
+    every mode. With the benchmark-only plaintext mode: the eavesdropper reads the mode off the
+    estimates and inputs. (Both scores far above chance: the measurement can fail.)"""
+    ports = free_ports(3)
+    rows = [_run(reaper, world, f"tcp/127.0.0.1:{ports[0]}", "no_key", STEPS),
+            _run(reaper, world, f"tcp/127.0.0.1:{ports[1]}", "leaked_key", STEPS_LEAKED)]
+    with monkeypatch.context() as patch:  # every service of this run sends its bodies in the clear
+        patch.setenv(INSECURE_PLAINTEXT_ENV, "1")
+        rows.append(_run(reaper, world, f"tcp/127.0.0.1:{ports[2]}", "plaintext", STEPS_PLAIN))
     REPORT.parent.mkdir(parents=True, exist_ok=True)
-    REPORT.write_text(json.dumps({"steps": STEPS, "seed": SEED, "attacked": list(ATTACKED), "runs": rows}, indent=2))
+    REPORT.write_text(json.dumps({"seed": SEED, "attacked": list(ATTACKED), "runs": rows}, indent=2))
     print("\n" + _table(rows) + f"\n(written to {REPORT})")
-    no_key, leaked = rows
-    assert no_key["policy_learned"] == "guess" and no_key["modes_decrypted"] == 0
-    assert no_key["switch_commands_overheard"] > 0
-    assert no_key["attacked_quarantined"] == list(ATTACKED) and no_key["honest_quarantined"] == []
-    assert leaked["policy_learned"] == "oracle"
-    assert leaked["epochs_mode_right"].split("/")[0] == leaked["epochs_mode_right"].split("/")[1]
-    assert leaked["attacked_quarantined"] == [], leaked  # not identified by the per-sensor detectors
-    assert leaked["fused_error_rms_last_50"] > 3 * no_key["fused_error_rms_last_50"], rows
+    no_key, leaked, plain = rows
+    cli = no_key["zenoh_cli"]
+    assert cli["messages"] > 10 * STEPS and cli["sealed"] == cli["messages"], cli
+    assert cli["plaintext_numbers_found"] == [] and cli["numbers_checked"] > 500, cli
+    assert no_key["plaintext"] == 0 and no_key["sealed"] == no_key["messages_overheard"]
+    assert no_key["inference"]["plaintext"]["steps"] == 0
+    traffic = no_key["inference"]["traffic"]
+    assert traffic["steps"] >= 1000 and traffic["at_chance"], traffic
+    for kind in ("reading", "tampered", "input", "estimate", "control", "switch"):  # fixed-shape bodies
+        for key, sizes in no_key["body_sizes"][kind].items():
+            assert len(sizes) == 1, (kind, key, sizes)
+    assert no_key["quarantined"] == list(ATTACKED) and no_key["honest_quarantined"] == []
+    assert leaked["inference"]["leaked_key"]["accuracy"] == 1.0 and not leaked["inference"]["leaked_key"]["at_chance"]
+    assert leaked["quarantined"] == []  # the oracle: not identified by the per-sensor detectors
+    assert plain["sealed"] == 0 and plain["inference"]["plaintext"]["accuracy"] > 0.95, plain["inference"]

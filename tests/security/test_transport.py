@@ -20,11 +20,12 @@ import zenoh
 
 from mtd import wire
 from mtd.certs import make_bundle, save_certs
+from mtd.seal import seal, seal_switch
 from services.common import tls_entries, zenoh_config
 from services.protocol import Topics
 from services.recording import read_jsonl
 from tests.integration.conftest import PYTHON, REPO_ROOT, wait_for
-from tests.integration.test_services import ATTACKED, SEED, Deployment, compare, reference
+from tests.integration.test_services import ATTACKED, SEED, Deployment, compare, random_key, reference
 
 STEPS = 120
 SENSORS_A, SENSORS_B = "0-4", "5-9"
@@ -71,7 +72,7 @@ def test_mtls_acl_run_and_denied_publishers(reaper, world, certs, free_ports):
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", SENSORS_A, *tls("sensors-a"))
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", SENSORS_B, "--tampered", SENSORS_B,
               *tls("sensors-b"))
-    dep.start("attacker", "attacker", "--model", m, "--policy", "guess", "--sensors", SENSORS_B, "--kappa", "2",
+    dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", SENSORS_B, "--kappa", "2",
               "--start", "0", "--seed", str(SEED), *tls("attacker"))
     topics = Topics(dep.deployment)
     N = 50
@@ -81,17 +82,16 @@ def test_mtls_acl_run_and_denied_publishers(reaper, world, certs, free_ports):
         dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(STEPS),
                   "--mode", "lockstep", "--record", str(world["dir"] / "truth.jsonl"), *tls("plant"))
         wait_for(lambda: record.exists() and len(read_jsonl(record)) > 20, 30, what="20 steps")
-        forged_switch = wire.seal_switch(epoch=1, mode=0, start_step=N, epoch_length=N, mac_key=bytes(range(32)),
-                                         aead_key=bytes(32))
-        forged_estimate = wire.encode(wire.Envelope("estimate", "sensor-5", time.time_ns(), 30, 0,
-                                                    {"zeta": np.zeros(3), "z": 0.0, "y": 0.0}), bytes(32))
+        forged_switch = seal_switch(epoch=1, mode=0, start_step=N, epoch_length=N, key=random_key())
+        forged_estimate = seal(wire.Envelope("estimate", "sensor-5", time.time_ns(), 30, 0,
+                                             {"zeta": np.zeros(3), "z": 0.0, "y": 0.0}), random_key())
         for _ in range(5):
             attacker.put(topics.switch, forged_switch)
             attacker.put(topics.estimate("s0"), forged_estimate)
             attacker.put(topics.estimate("s5"), forged_estimate)
             sensors_a.put(topics.estimate("s5"), forged_estimate)  # another process's sensor
             sensors_a.put(topics.switch, forged_switch)
-        forged_admin = wire.encode(wire.Envelope("admin", "operator", time.time_ns(), 0, 0, {"sensor": 5}), bytes(32))
+        forged_admin = seal(wire.Envelope("admin", "operator", time.time_ns(), 0, 0, {"sensor": 5}), random_key())
         operator.put(topics.readmit, forged_admin)  # allowed by the ACL, refused by its tag: counted
         plant = dep.procs["plant"]
         wait_for(lambda: plant.poll() is not None, 60, interval=0.2, what="plant finishing")

@@ -142,3 +142,13 @@ def test_switch_round_trip_and_validation() -> None:
         seal.switch_mode(Envelope("event", "scheduler", 1, 0, 0, {"mode": 1, "n": 1}))
     with pytest.raises(WireError, match="field"):
         seal.switch_mode(Envelope("switch", "scheduler", 1, 0, 0, {"mode": 1}))
+
+
+def test_insecure_plaintext_keys_send_the_body_in_the_clear() -> None:
+    """The benchmark-only plaintext kind tags without encrypting; a sealing receiver refuses its messages."""
+    plain_key = SealKey(KEY.mac, KEY.aead, plaintext=True)
+    payload = seal.seal(env(), plain_key)
+    assert b"has_u" in payload
+    assert seal.open_sealed(payload, {"plant": plain_key}, shapes={"u": (3,)}).body["has_u"] is True
+    assert reason(payload, {"plant": plain_key}, shapes={"u": (4,)}) == "shape"
+    assert reason(payload) == "field"     # a normal receiver: not the sealed form

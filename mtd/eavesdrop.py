@@ -1,0 +1,232 @@
+"""What a keyless observer of the wire can infer about the secret mode: the eavesdropper's analysis.
+
+Pure (no sockets): :func:`observe` turns one overheard payload into an :class:`Observation` using only
+what anyone on ``mtd/<deployment>/**`` has, the key expression, the arrival time, the size and every
+field that decodes without a key. The inferences, each scored per step against the plant's ground
+truth and chance (1/l) by :func:`score`:
+
+- :func:`plaintext_modes` ("Attacker Information": the control inputs must be secret): wherever a
+  fused estimate ``x`` and the input ``u`` computed from it are readable, the mode of the step is the
+  ``j`` that best explains ``u = -L(j) x`` with the public per-mode feedback gains. On the wire before
+  sealing this recovered 964 of 964 steps. Only plaintext bodies feed it; sealed ones give it nothing.
+- :func:`metadata_features` and :func:`supervised_modes`: traffic analysis. Per step, the sizes, counts
+  and arrival delays (from the step's ``plant/input``) of every stream; a Gaussian naive-Bayes
+  classifier per mode is *trained with the true modes* (a generous attacker: a real one has no
+  labels), cross-validated over interleaved groups of epochs so that every step is scored by a
+  classifier that never saw it, pooling the evidence of every step of the current epoch seen so far
+  (the epoch boundaries are public). If sizes or timing
+  depended on the mode, this would find it.
+- with a leaked key that opens ``switch`` (the oracle case), the modes themselves; the service does
+  this, the score is the same function.
+
+An accuracy within ``1/l + 3 standard errors`` is chance. What is not tried here: side channels of
+the hosts (CPU, cache, power), the Zenoh routers' own timestamps beyond arrival order, unsupervised
+clustering (dominated by the labelled classifier on the same features), and anything that needs a
+key.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+__all__ = ["Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
+           "supervised_modes", "score", "KINDS"]
+
+#: Stream kinds in feature order (the key expressions of DESIGN section 4).
+KINDS = ("input", "reading", "tampered", "estimate", "control", "fused", "event", "switch", "other")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One overheard message: what is visible without a key (``body`` only when not sealed)."""
+
+    t: float
+    kind: str
+    key: str
+    type: str
+    source: str
+    seq: int
+    step: int
+    epoch: int
+    size: int
+    body_size: int
+    body: Mapping[str, Any] | None
+
+
+def stream_kind(key: str) -> str:
+    """``"estimate"`` for ``.../sensor/s3/estimate`` and so on; ``"other"`` for anything unknown."""
+    parts = key.split("/")
+    tail = parts[2:] if len(parts) > 2 and parts[0] == "mtd" else parts
+    path = "/".join(tail)
+    if path.startswith("plant/reading/"):
+        return "reading"
+    if path.startswith("tampered/"):
+        return "tampered"
+    if path.startswith("sensor/") and path.endswith("/estimate"):
+        return "estimate"
+    return {"plant/input": "input", "fusion/control": "control", "fusion/estimate": "fused",
+            "fusion/event": "event", "sched/switch": "switch"}.get(path, "other")
+
+
+def _plain(value: Any) -> Any:
+    """A decoded body with array maps turned into arrays (no checks: this is an attacker's parser)."""
+    if isinstance(value, dict):
+        if value.get("__nd__") == 1:
+            try:
+                return np.frombuffer(value["data"], dtype=value["dtype"]).reshape(value["shape"])
+            except (KeyError, TypeError, ValueError):
+                return None
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def observe(payload: bytes, key: str, t: float) -> Observation | None:
+    """What a keyless observer learns from one payload; None if it is not an envelope at all."""
+    try:
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # noqa: BLE001 - garbage (the noise attacker's, say) teaches nothing
+        return None
+    if not isinstance(doc, dict):
+        return None
+    head = [doc.get(f) for f in ("t", "src", "seq", "k", "e")]
+    if not (isinstance(head[0], str) and isinstance(head[1], str)
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in head[2:])):
+        return None
+    b = doc.get("b")
+    sealed = isinstance(b, dict) and set(b) == {"c"} and isinstance(b["c"], bytes)
+    body = None if sealed or not isinstance(b, dict) else _plain(b)
+    # The body's own size (the ciphertext when sealed): the header's ints grow with the step number,
+    # which is public, so the body is where a mode-dependent size would show.
+    body_size = len(b["c"]) if sealed else len(msgpack.packb(b, use_bin_type=True))
+    return Observation(t, stream_kind(key), key, head[0], head[1], head[2], head[3], head[4], len(payload),
+                       body_size, body)
+
+
+# --------------------------------------------------------------------------- inference from plaintext
+
+
+def plaintext_modes(obs: Iterable[Observation], L: np.ndarray) -> dict[int, int]:
+    """Step -> the mode j minimising ||u_k + L(j) x_k||, wherever x_k and u_k of one step are readable.
+
+    ``x`` comes from a plaintext fused estimate of step k; ``u`` from the same message (the old wire
+    format carried both) or from a plaintext control message of step k. ``L`` is (l, p, n).
+    """
+    xs: dict[int, np.ndarray] = {}
+    us: dict[int, np.ndarray] = {}
+    for o in obs:
+        if o.body is None:
+            continue
+        if o.kind == "fused" and isinstance(o.body.get("x"), np.ndarray):
+            xs[o.step] = o.body["x"]
+        if o.kind in ("fused", "control") and o.body.get("has_u") and isinstance(o.body.get("u"), np.ndarray):
+            us[o.step] = o.body["u"]
+    out = {}
+    for k in sorted(set(xs) & set(us)):
+        x, u = xs[k], us[k]
+        if x.shape != (L.shape[2],) or u.shape != (L.shape[1],):
+            continue
+        # u_k = -L(j) x_k for the true mode j: the residual vanishes there (up to rounding).
+        residual = np.linalg.norm(u[None, :] + L @ x, axis=1)
+        out[k] = int(np.argmin(residual))
+    return out
+
+
+# --------------------------------------------------------------------------- traffic analysis
+
+
+def metadata_features(obs: Sequence[Observation]) -> tuple[np.ndarray, np.ndarray]:
+    """Per step: for every stream kind, mean body size, count, mean and max arrival delay after the
+    step's first overheard message. Returns ``(steps, X)`` with X of shape (len(steps), 4 * len(KINDS))."""
+    by_step: dict[int, list[Observation]] = defaultdict(list)
+    for o in obs:
+        if o.kind != "switch":  # commands are keyed by epoch and published ahead: not a step's traffic
+            by_step[o.step].append(o)
+    steps = np.array(sorted(by_step), dtype=int)
+    X = np.zeros((len(steps), 4 * len(KINDS)))
+    for row, k in enumerate(steps):
+        msgs = by_step[int(k)]
+        t0 = min(o.t for o in msgs)
+        for c, kind in enumerate(KINDS):
+            mine = [o for o in msgs if o.kind == kind]
+            if mine:
+                delays = [o.t - t0 for o in mine]
+                X[row, 4 * c:4 * c + 4] = (np.mean([o.body_size for o in mine]), len(mine), np.mean(delays), max(delays))
+    return steps, X
+
+
+def _naive_bayes(Xt: np.ndarray, yt: np.ndarray, Xs: np.ndarray, n_modes: int) -> np.ndarray:
+    """Per-row, per-mode log-likelihood of ``Xs`` under Gaussian naive Bayes fitted to ``(Xt, yt)``."""
+    keep = Xt.std(axis=0) > 0  # constant features carry no information
+    loglik = np.full((len(Xs), n_modes), -1e300)
+    if not keep.any():
+        return np.zeros((len(Xs), n_modes))  # nothing varies: every mode equally likely
+    Xt, Xs = Xt[:, keep], Xs[:, keep]
+    floor = 1e-3 * Xt.var(axis=0) + 1e-18
+    for j in range(n_modes):
+        rows = Xt[yt == j]
+        if len(rows) == 0:
+            continue
+        mu, var = rows.mean(axis=0), rows.var(axis=0) + floor
+        # log N(x; mu, var) per feature, summed (naive Bayes), plus the class's log frequency.
+        loglik[:, j] = (-0.5 * (((Xs - mu) ** 2) / var + np.log(2 * np.pi * var)).sum(axis=1)
+                        + math.log(len(rows) / len(Xt)))
+    return loglik
+
+
+def supervised_modes(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int], n_modes: int,
+                     epoch_length: int, *, folds: int = 5) -> dict[int, int]:
+    """Step -> predicted mode for every step with a known mode, by cross-validated naive Bayes.
+
+    The epochs are split into ``folds`` interleaved groups; the steps of each group are predicted by
+    a classifier trained on the other groups *with their true modes*, so every step is scored and
+    none is predicted by a classifier that saw it. Each step's prediction pools the log-likelihoods of
+    the steps of its epoch seen so far (causal within the epoch, whose boundaries are public).
+    """
+    known = np.array([int(k) in truth for k in steps], dtype=bool)
+    steps, X = steps[known], X[known]
+    if len(steps) < 2 * folds:
+        return {}
+    y = np.array([truth[int(k)] for k in steps])
+    epochs = steps // epoch_length
+    group = epochs % folds
+    out: dict[int, int] = {}
+    for f in range(folds):
+        test = group == f
+        if not test.any() or test.all():
+            continue
+        loglik = _naive_bayes(X[~test], y[~test], X[test], n_modes)
+        pooled, current = np.zeros(n_modes), None
+        for row, k in enumerate(steps[test]):
+            e = int(k) // epoch_length
+            if e != current:
+                pooled, current = np.zeros(n_modes), e
+            pooled = pooled + loglik[row]
+            out[int(k)] = int(np.argmax(pooled))
+    return out
+
+
+def score(predicted: Mapping[int, int], truth: Mapping[int, int], n_modes: int) -> dict[str, Any]:
+    """Per-step accuracy of ``predicted`` against ``truth``, with chance 1/l and its 3-sigma bound.
+
+    ``standard_error`` is that of an accuracy at chance over the scored steps, ``sqrt(p (1 - p) / n)``
+    with ``p = 1/l``; ``at_chance`` is ``accuracy <= 1/l + 3 standard errors``.
+    """
+    scored = [k for k in predicted if k in truth]
+    n = len(scored)
+    chance = 1.0 / n_modes
+    if not n:
+        return {"steps": 0, "accuracy": None, "chance": chance, "standard_error": None, "bound": None,
+                "at_chance": None}
+    se = math.sqrt(chance * (1 - chance) / n)
+    acc = sum(predicted[k] == truth[k] for k in scored) / n
+    return {"steps": n, "accuracy": acc, "chance": chance, "standard_error": se, "bound": chance + 3 * se,
+            "at_chance": acc <= chance + 3 * se}

@@ -1,0 +1,111 @@
+"""Unit tests for mtd.eavesdrop: each inference finds the mode where the wire gives it away, and only there."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from mtd import eavesdrop, wire
+from mtd.control import lqr_gains
+from mtd.model import paper_model
+from mtd.schedule import Schedule
+from mtd.seal import SealKey, seal
+from mtd.sim import simulate
+
+KEY = SealKey(b"\x01" * 32, b"\x02" * 32)
+
+
+@pytest.fixture(scope="module")
+def run():
+    model = paper_model(0)
+    modes = Schedule(b"\x03" * 32, model.n_modes, model.epoch_length, model.n).modes(300)
+    return model, modes, simulate(model, modes, seed=1, feedback=True)
+
+
+def _fused_messages(rec, *, sealed: bool) -> list[eavesdrop.Observation]:
+    """The fused estimates of a run as the old wire format carried them (x and u in one body)."""
+    out = []
+    for k in range(1, len(rec.modes) - 1):
+        body = {"x": rec.x_fused[k], "has_u": True, "u": rec.u[k]}
+        env = wire.Envelope("fused", "fusion", k, k, k // 30, body)
+        payload = seal(env, KEY) if sealed else wire.encode(env, KEY.mac)
+        out.append(eavesdrop.observe(payload, "mtd/demo/fusion/estimate", float(k)))
+    return out
+
+
+def test_plaintext_estimates_give_every_mode_away(run) -> None:
+    """On the pre-sealing wire (x and u readable), u = -L(j) x names the mode of every step."""
+    model, modes, rec = run
+    # u_k = -L(mode_k) x_fused_k: what fusion computed at step k and the plant applied next.
+    predicted = eavesdrop.plaintext_modes(_fused_messages(rec, sealed=False), lqr_gains(model))
+    truth = {k: int(modes[k]) for k in predicted}
+    result = eavesdrop.score(predicted, truth, model.n_modes)
+    assert result["steps"] > 250 and result["accuracy"] > 0.99 and not result["at_chance"], result
+
+
+def test_sealed_estimates_give_nothing(run) -> None:
+    """The same messages sealed: nothing to read, so no step is predicted."""
+    model, _, rec = run
+    obs = _fused_messages(rec, sealed=True)
+    assert all(o.body is None for o in obs)
+    assert eavesdrop.plaintext_modes(obs, lqr_gains(model)) == {}
+
+
+def _synthetic(modes: np.ndarray, size_of_mode, delay_of_mode, rng) -> list[eavesdrop.Observation]:
+    obs = []
+    for k, j in enumerate(modes):
+        t0 = 10.0 * k
+        obs.append(eavesdrop.Observation(t0, "input", "mtd/d/plant/input", "input", "plant", k, k, 0, 100, 80, None))
+        obs.append(eavesdrop.Observation(t0 + delay_of_mode(j, rng), "fused", "mtd/d/fusion/estimate", "fused",
+                                         "fusion", k, k, 0, 300, size_of_mode(j), None))
+    return obs
+
+
+@pytest.mark.parametrize(("what", "size", "delay", "leaks"), [
+    ("size", lambda j: 256 + 64 * (j % 2), lambda j, r: r.exponential(1e-3), True),
+    ("timing", lambda j: 256, lambda j, r: 1e-3 * (1 + j) + r.normal(0, 2e-4), True),
+    ("neither", lambda j: 256, lambda j, r: r.exponential(1e-3), False),
+])
+def test_traffic_classifier_finds_mode_dependent_sizes_or_timing(what, size, delay, leaks) -> None:
+    """A body size or a delay that depends on the mode is found (accuracy far above chance); when
+    neither does, the cross-validated classifier scores within chance."""
+    rng = np.random.default_rng(5)
+    N, l = 20, 4
+    modes = np.repeat(rng.integers(0, l, 60), N)
+    obs = _synthetic(modes, size, delay, rng)
+    steps, X = eavesdrop.metadata_features(obs)
+    truth = {k: int(j) for k, j in enumerate(modes)}
+    result = eavesdrop.score(eavesdrop.supervised_modes(steps, X, truth, l, N), truth, l)
+    assert result["steps"] == len(modes)
+    if leaks:
+        assert result["accuracy"] > 0.4 and not result["at_chance"], (what, result)  # size: 2 groups of modes
+    else:
+        assert result["at_chance"], (what, result)
+
+
+def test_observe_reads_headers_and_only_plaintext_bodies() -> None:
+    """observe() returns the header and sizes of any envelope, the body only when it is not sealed."""
+    env = wire.Envelope("reading", "plant", 5, 7, 0, {"y": 1.5})
+    sealed = eavesdrop.observe(seal(env, KEY), "mtd/x/plant/reading/s3", 1.0)
+    plain = eavesdrop.observe(wire.encode(env, KEY.mac), "mtd/x/plant/reading/s3", 1.0)
+    assert sealed is not None and plain is not None
+    assert (sealed.kind, sealed.step, sealed.seq, sealed.body) == ("reading", 7, 5, None)
+    assert sealed.body_size == len(msgpack.unpackb(seal(env, KEY), raw=False)["b"]["c"])
+    assert plain.body == {"y": 1.5}
+    assert eavesdrop.observe(b"\xc1garbage", "mtd/x/plant/input", 1.0) is None
+    assert [eavesdrop.stream_kind(k) for k in ("mtd/d/sensor/s1/estimate", "mtd/d/fusion/control",
+                                               "mtd/d/tampered/s5", "mtd/d/admin/readmit")] == \
+        ["estimate", "control", "tampered", "other"]
+
+
+def test_score_bound() -> None:
+    """Accuracy, chance and the 3-sigma bound: sqrt(p (1 - p) / n) with p = 1/l."""
+    truth = {k: k % 4 for k in range(400)}
+    always_zero = {k: 0 for k in truth}
+    r = eavesdrop.score(always_zero, truth, 4)
+    assert r["accuracy"] == 0.25 and r["chance"] == 0.25
+    assert r["standard_error"] == pytest.approx((0.25 * 0.75 / 400) ** 0.5)
+    assert r["at_chance"]
+    assert not eavesdrop.score(truth, truth, 4)["at_chance"]
+    assert eavesdrop.score({}, truth, 4)["steps"] == 0
