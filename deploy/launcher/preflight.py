@@ -1,0 +1,144 @@
+"""Files a deployment's services read, checked before anything starts.
+
+Inferred from each instance's command after placeholder expansion, by flag, not by service:
+
+=============  ======================================  ==================================================
+flag           must exist                              created by
+=============  ======================================  ==================================================
+``--model P``  file ``P``                              ``mtd model generate --paper --seed 0 --out P``
+``--keys D``   directory ``D``, not empty              ``mtd keys init D``
+``--tls-dir``  directory ``D``, not empty; ``ca.pem``  ``mtd keys certs D``
+               and, with ``--tls-name N``,
+               ``N.pem`` and ``N-key.pem`` in it
+=============  ======================================  ==================================================
+
+Which key files a service reads inside its key directory is the service's business (and changes), so
+only the directory is checked. Relative paths are resolved against the instance's working directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+from deploy.launcher.spec import InstanceSpec
+
+__all__ = ["Missing", "Requirement", "check", "requirements"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Requirement:
+    """One path an instance needs. ``kind``: "file" or "dir" (a non-empty directory)."""
+
+    what: str  # "model file", "key directory", "certificate directory", "certificate"
+    kind: str
+    path: Path
+    instance: str
+    fix: str
+    parent: Path | None = None  # a file inside a directory that is itself required: reported once
+
+
+@dataclasses.dataclass(frozen=True)
+class Missing:
+    """A required path that is absent (or an empty directory), who needs it and how to create it."""
+
+    what: str
+    path: Path
+    reason: str
+    needed_by: tuple[str, ...]
+    fix: str
+
+    def __str__(self) -> str:
+        return (f"  {self.what} {_show(self.path)} ({self.reason}), needed by {', '.join(self.needed_by)};"
+                f" create it with: {self.fix}")
+
+
+def _show(path: Path) -> str:
+    """``path`` relative to the current directory when it lies below it, else absolute."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def _flag_values(argv: Sequence[str], flag: str) -> list[str]:
+    """Values of ``flag`` in ``argv``, written ``--flag VALUE`` or ``--flag=VALUE``."""
+    values = []
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            values.append(argv[i + 1])
+        elif arg.startswith(flag + "="):
+            values.append(arg[len(flag) + 1:])
+    return values
+
+
+def _certs_fix(directory: Path, names: Iterable[str]) -> str:
+    command = f"mtd keys certs {_show(directory)}"
+    try:
+        from mtd.certs import default_cert_names
+    except ImportError:
+        return command
+    extra = sorted(set(names) - set(default_cert_names()))
+    if extra:
+        command += f" --names {','.join([*default_cert_names(), *extra])}"
+    return command
+
+
+def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = ()) -> list[Requirement]:
+    """What ``inst``'s command reads (pure: looks only at the argv). ``tls_names``: every
+    ``--tls-name`` of the deployment, for the certificate command's ``--names``."""
+    out = []
+    resolve = inst.cwd.joinpath
+    for value in _flag_values(inst.argv, "--model"):
+        path = resolve(value)
+        out.append(Requirement("model file", "file", path, inst.name,
+                               f"mtd model generate --paper --seed 0 --out {_show(path)}"))
+    for value in _flag_values(inst.argv, "--keys"):
+        path = resolve(value)
+        out.append(Requirement("key directory", "dir", path, inst.name, f"mtd keys init {_show(path)}"))
+    names = _flag_values(inst.argv, "--tls-name")
+    for value in _flag_values(inst.argv, "--tls-dir"):
+        path = resolve(value)
+        fix = _certs_fix(path, [*tls_names, *names])
+        out.append(Requirement("certificate directory", "dir", path, inst.name, fix))
+        files = ["ca.pem", *(f for n in names for f in (f"{n}.pem", f"{n}-key.pem"))]
+        out.extend(Requirement("certificate", "file", path / f, inst.name, fix, parent=path) for f in files)
+    return out
+
+
+def _problem(req: Requirement) -> str | None:
+    if req.kind == "file":
+        return None if req.path.is_file() else "not found"
+    if not req.path.is_dir():
+        return "not found"
+    try:
+        empty = not any(os.scandir(req.path))
+    except PermissionError:
+        return "not readable"
+    return "empty" if empty else None
+
+
+def check(
+    instances: Iterable[InstanceSpec], *, problem: Callable[[Requirement], str | None] = _problem
+) -> tuple[Missing, ...]:
+    """The required paths of ``instances`` that are missing, one item per path, in command order.
+    ``problem`` tells why a requirement is not met (None: it is); tests inject their own."""
+    instances = list(instances)
+    tls_names = {n for inst in instances for n in _flag_values(inst.argv, "--tls-name")}
+    found: dict[Path, tuple[Requirement, str, list[str]]] = {}
+    for inst in instances:
+        for req in requirements(inst, tls_names=tls_names):
+            if req.parent is not None and req.parent in found:
+                continue  # the whole directory is missing: reported once
+            if req.path in found:
+                found[req.path][2].append(inst.name)
+                continue
+            reason = problem(req)
+            if reason is not None:
+                found[req.path] = (req, reason, [inst.name])
+    return tuple(
+        Missing(what=req.what, path=path, reason=reason, needed_by=tuple(dict.fromkeys(users)), fix=req.fix)
+        for path, (req, reason, users) in found.items()
+    )
