@@ -16,7 +16,7 @@ import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, Self
 
 from deploy.launcher import preflight, procfs
 from deploy.launcher.errors import DeployError, MissingFilesError
@@ -99,7 +99,7 @@ class Deployment:
         ``{"services.sensor.replicas": 3}``."""
         return cls(load_spec(path, run_dir=run_dir, overrides=overrides), local_host=local_host)
 
-    def __enter__(self) -> Deployment:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc_info: object) -> None:

@@ -271,7 +271,9 @@ class Executor:
             deadline = time.monotonic() + 10.0
             while self.running(name):
                 if time.monotonic() >= deadline:
-                    raise DeployError(f"instance {name!r} (pid {pid}) still running 10 s after {signal.Signals(sig).name}")
+                    raise DeployError(
+                        f"instance {name!r} (pid {pid}) still running 10 s after {signal.Signals(sig).name}"
+                    )
                 time.sleep(POLL_S)
         return pid
 
@@ -317,7 +319,8 @@ class Executor:
         targets = self._stop_targets(names)
         for name in targets:
             procfs.killpg(self._group(name), signal.SIGTERM)
-            procfs.killpg(self._group(name), signal.SIGCONT)  # a stopped process handles SIGTERM only once continued
+            # a stopped process handles SIGTERM only once continued
+            procfs.killpg(self._group(name), signal.SIGCONT)
             self.event(name, "signal", self._group(name), "SIGTERM (down)")
         deadline = time.monotonic() + timeout
         killed = False
@@ -373,7 +376,8 @@ class Executor:
                 if not inst.restart.should_restart(rec.returncode, rec.auto_restarts):
                     rec.supervised = False
                     if inst.restart.mode != "no":
-                        self.event(inst.name, "skip", rec.pid, f"not restarted: {inst.restart.max_restarts} restarts used")
+                        used = f"not restarted: {inst.restart.max_restarts} restarts used"
+                        self.event(inst.name, "skip", rec.pid, used)
                     continue
                 if rec.exited_at is not None and time.time() - rec.exited_at < inst.restart.backoff_s:
                     continue

@@ -47,7 +47,8 @@ class Step:
         inst = self.instance
         head = f"{self.action:<11} {inst.name}"
         if self.action in ("spawn", "keep"):
-            return f"{head}: {shlex.join(inst.argv)}\n{'':<14}ready: {inst.ready.describe()}, restart: {inst.restart.mode}"
+            checks = f"ready: {inst.ready.describe()}, restart: {inst.restart.mode}"
+            return f"{head}: {shlex.join(inst.argv)}\n{'':<14}{checks}"
         return f"{head}: host {inst.host}, not {local_host}; " + (
             f"waiting for {inst.ready.key}" if self.action == "wait-remote" else "started by its launcher"
         )

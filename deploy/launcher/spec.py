@@ -438,7 +438,7 @@ def _parse_ready(table: Mapping[str, Any], where: str, deployment: str, problems
     if not isinstance(ready_target, str) or not ready_target.strip():
         problems.add(f"{where}.ready.{ready_kind}", f"expected a non-empty string, got {ready_target!r}")
         return ready_kind, READY_MARKER
-    if ready_kind == "liveliness" and (ready_target.startswith("/") or ready_target.startswith("mtd/")):
+    if ready_kind == "liveliness" and ready_target.startswith(("/", "mtd/")):
         problems.add(
             f"{where}.ready.liveliness",
             f"the key is relative to mtd/{deployment}/ (write 'alive/<role>/<id>'), got {ready_target!r}",
@@ -449,7 +449,8 @@ def _parse_ready(table: Mapping[str, Any], where: str, deployment: str, problems
 def _parse_policy(table: Mapping[str, Any], where: str, problems: _Problems) -> RestartPolicy:
     restart_mode = table.get("restart", "no")
     if restart_mode not in _RESTART_MODES:
-        problems.add(f"{where}.restart", f"expected one of {', '.join(repr(m) for m in _RESTART_MODES)}, got {restart_mode!r}")
+        modes = ", ".join(repr(m) for m in _RESTART_MODES)
+        problems.add(f"{where}.restart", f"expected one of {modes}, got {restart_mode!r}")
         restart_mode = "no"
     max_restarts = table.get("max_restarts", DEFAULT_MAX_RESTARTS)
     if not _is_int(max_restarts) or max_restarts < 0:

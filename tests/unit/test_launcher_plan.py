@@ -77,7 +77,9 @@ def test_plan_prints_one_line_per_step_with_command_and_readiness(spec) -> None:
 def test_running_instances_are_kept_and_only_the_closure_is_planned(spec) -> None:
     """up(["sensor"]) plans sensor and its dependencies only; what already runs is kept, not spawned."""
     plan = plan_up(spec, Observation(running=frozenset({"router"})), ["sensor"], local_host="local")
-    assert actions(plan) == [[("keep", "router")], [("spawn", "scheduler")], [("spawn", "sensor.0"), ("spawn", "sensor.1")], []]
+    assert actions(plan) == [
+        [("keep", "router")], [("spawn", "scheduler")], [("spawn", "sensor.0"), ("spawn", "sensor.1")], [],
+    ]
     assert plan.to_spawn() == ["scheduler", "sensor.0", "sensor.1"]
     with pytest.raises(DeployError, match="unknown service 'nope'"):
         plan_up(spec, Observation(), ["nope"], local_host="local")

@@ -11,6 +11,7 @@ import argparse
 import logging
 import signal
 import sys
+from typing import Any
 
 from deploy.launcher.cli.check import cmd_check
 from deploy.launcher.cli.common import parse_signal
@@ -22,6 +23,8 @@ from deploy.launcher.cli.supervise import cmd_supervise
 from deploy.launcher.cli.up import cmd_up
 from deploy.launcher.errors import DeployError, DeployFileError
 from deploy.launcher.spec import LOCAL_HOST
+
+_Subparsers = Any  # argparse's subparsers action (its class is private to argparse)
 
 __all__ = ["build_parser", "main"]
 
@@ -61,7 +64,7 @@ def _common() -> argparse.ArgumentParser:
     return common
 
 
-def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], common: argparse.ArgumentParser) -> None:
+def _add_up(sub: _Subparsers, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("up", parents=[common], help="start the deployment (foreground, or -d detached)")
     p.add_argument("services", nargs="*", metavar="SERVICE", help="only these services and their dependencies")
     p.add_argument("-d", "--detach", action="store_true",
@@ -79,7 +82,7 @@ def _add_up(sub: argparse._SubParsersAction[argparse.ArgumentParser], common: ar
     p.set_defaults(func=cmd_supervise)
 
 
-def _add_others(sub: argparse._SubParsersAction[argparse.ArgumentParser], common: argparse.ArgumentParser) -> None:
+def _add_others(sub: _Subparsers, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("down", parents=[common], help="stop everything (SIGTERM, then SIGKILL after --timeout)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds between SIGTERM and SIGKILL, per level")
     p.set_defaults(func=cmd_down)

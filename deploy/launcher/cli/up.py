@@ -86,7 +86,8 @@ def _await_handshake(dep: Deployment, proc: subprocess.Popen[bytes], token: str,
 
 def _up_detached(args: argparse.Namespace, dep: Deployment) -> int:
     if dep.supervisor_pid is not None:
-        print(f"deploy: {dep.name} is already up (supervisor pid {dep.supervisor_pid}); run down first", file=sys.stderr)
+        print(f"deploy: {dep.name} is already up (supervisor pid {dep.supervisor_pid}); run down first",
+              file=sys.stderr)
         return 1
     dep.run_dir.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex
