@@ -169,7 +169,10 @@ class Deployment:
                 f"run `python -m deploy down {self.spec.source}` first"
             )
         if self._server is None:
-            self._server = SupervisorServer(socket_path(self.run_dir))
+            try:
+                self._server = SupervisorServer(socket_path(self.run_dir))
+            except OSError as exc:
+                raise DeployError(f"cannot listen on {socket_path(self.run_dir)}: {exc}") from exc
         self._state.claim_supervisor(token)
 
     def mark_failed(self, error: str) -> None:
