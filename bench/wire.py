@@ -3,14 +3,16 @@
 Printed, not asserted (these machines are noisy): for the three messages that dominate the traffic,
 
 * a plant ``reading`` (body ``{"y": float}``),
-* a sensor ``estimate`` (``zeta`` and ``gain`` float64 (5,), ``z``, ``y``, ``updated``, ``skipped``),
+* a sensor ``estimate`` (``zeta`` float64 (5,), ``z``, ``y``, ``updated``, ``skipped``),
   decoded as fusion decodes it (``expect_type`` and ``shapes``),
 * a ``fused`` message as fusion publishes it (n = 15, m = 10: ``x``, ``P`` (15, 15), ``x_kf``,
-  ``stats``, ``thresholds``, ``u`` and a few lists and bools, about 2.6 KB),
+  ``stats``, ``thresholds`` and a few lists and bools, about 2.5 KB),
 
 the cost of ``encode`` and ``decode``, and of ``ReplayGuard.check`` with a full duplicate window,
 for ``mtd.wire`` and for the frozen copy of the first implementation that the property tests check it
-against (``REFERENCE`` in ``tests/property/test_wire_props.py``; importing it needs the test extra,
+against; then what the services actually call, ``mtd.seal.seal`` and ``mtd.seal.open_sealed`` (the
+same envelope with its body sealed: padding, synthetic nonce, ChaCha20-Poly1305), beside ``encode``
+and ``decode`` of the same message ( ``REFERENCE`` in ``tests/property/test_wire_props.py``; importing it needs the test extra,
 hypothesis), measured in the same run, calls of the two alternating, best of several repeats. The bench
 also checks that both encoders give the same bytes.
 
@@ -32,7 +34,7 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mtd import wire  # noqa: E402
+from mtd import seal, wire  # noqa: E402
 from tests.property.test_wire_props import REFERENCE  # noqa: E402
 
 KEY = bytes(range(32))
@@ -44,7 +46,6 @@ def messages() -> list[tuple[str, str, dict[str, Any], dict[str, Any]]]:
     n, m, r = 15, 10, 5
     estimate = {
         "zeta": rng.standard_normal(r),
-        "gain": rng.standard_normal(r),
         "z": float(rng.standard_normal()),
         "y": float(rng.standard_normal()),
         "updated": True,
@@ -62,13 +63,11 @@ def messages() -> list[tuple[str, str, dict[str, Any], dict[str, Any]]]:
         "stats": rng.standard_normal(m),
         "thresholds": rng.standard_normal(m),
         "central_alarm": False,
-        "has_u": True,
-        "u": rng.standard_normal(n),
     }
     return [
         ("reading", "plant", {"y": float(rng.standard_normal())}, {"expect_type": "reading"}),
         ("estimate", "sensor-3", estimate,
-         {"expect_type": "estimate", "shapes": {"zeta": (r,), "gain": (r,)}}),
+         {"expect_type": "estimate", "shapes": {"zeta": (r,)}}),
         ("fused", "fusion", fused, {"expect_type": "fused", "shapes": {"x": (n,), "P": (n, n)}}),
     ]
 
@@ -137,10 +136,34 @@ def main(argv: list[str] | None = None) -> int:
     new = replay_check(wire, payloads, args.calls, args.repeats)
     rows.append(("reading", len(payloads[0][1]), "replay check", old, new))
 
+    sealed_rows: list[tuple[str, int, str, float, float]] = []
+    skey = seal.SealKey(KEY, bytes(range(32, 64)))
+    for name, source, body, options in messages():
+        env = wire.Envelope(name, source, 1_700_000_000_000_000_000, 1000, 100, body)
+        payload, sealed = wire.encode(env, KEY), seal.seal(env, skey)
+        times = best_per_call(
+            {
+                "encode": lambda env=env: wire.encode(env, KEY),
+                "seal": lambda env=env: seal.seal(env, skey),
+                "decode": lambda p=payload, o=options: wire.decode(p, {source: KEY}, **o),
+                "open": lambda p=sealed, o=options: seal.open_sealed(p, {source: skey}, **o),
+            },
+            args.calls,
+            args.repeats,
+        )
+        sealed_rows.append((name, len(sealed), "seal", times["encode"], times["seal"]))
+        sealed_rows.append((name, len(sealed), "open", times["decode"], times["open"]))
+
     print(f"mtd.wire, microseconds per call (best of {args.repeats} x {args.calls} calls, BLAS 1 thread)")
     print(f"{'message':<10}{'bytes':>6}  {'operation':<13}{'reference':>10}{'now':>8}{'speed-up':>10}")
     for name, size, op, t_old, t_new in rows:
         print(f"{name:<10}{size:>6}  {op:<13}{t_old:>10.1f}{t_new:>8.1f}{t_old / t_new:>9.1f}x")
+    print()
+    print("mtd.seal (what the services call), microseconds per call, against the plain codec of the same message")
+    print(f"{'message':<10}{'bytes':>6}  {'operation':<13}{'plain':>10}{'sealed':>8}{'extra':>8}{'ratio':>8}")
+    for name, size, op, t_plain, t_sealed in sealed_rows:
+        print(f"{name:<10}{size:>6}  {op:<13}{t_plain:>10.1f}{t_sealed:>8.1f}{t_sealed - t_plain:>8.1f}"
+              f"{t_sealed / t_plain:>7.2f}x")
     return 0
 
 

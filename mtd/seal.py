@@ -130,13 +130,15 @@ def seal(env: Envelope, key: SealKey) -> bytes:
         raise TypeError("a header-only (verify) key cannot seal")
     if key.plaintext:
         return wire.encode(env, key.mac)
+    if env.version != wire.VERSION or env.type not in wire.MESSAGE_TYPES:
+        raise WireError("version" if env.version != wire.VERSION else "type",
+                        f"cannot seal version {env.version} type {env.type!r}")
     body = wire._pack(wire._to_wire(env.body, None, 0))
     plaintext = _pad(body)
     ad = associated_data(env.version, env.type, env.source, env.seq, env.step, env.epoch)
     nonce = key.nonce(ad, plaintext)
-    sealed = Envelope(env.type, env.source, env.seq, env.step, env.epoch,
-                      {"c": nonce + key._cipher.encrypt(nonce, plaintext, ad)}, env.version)
-    return wire.encode(sealed, key.mac)
+    # The envelope around it: the same header, the body {"c": bytes} already canonical.
+    return wire._tagged(env, {"c": nonce + key._cipher.encrypt(nonce, plaintext, ad)}, key.mac)
 
 
 def _sealed_part(env: Envelope) -> bytes:

@@ -467,7 +467,12 @@ def encode(env: Envelope, key: bytes) -> bytes:
         raise WireError("version", f"can only encode version {VERSION}, got {env.version}")
     if env.type not in MESSAGE_TYPES:
         raise WireError("type", f"unknown message type {env.type!r}")
-    untagged = _pack(_header(env, _to_wire(env.body, None, 0)))
+    return _tagged(env, _to_wire(env.body, None, 0), key)
+
+
+def _tagged(env: Envelope, wire_body: Any, key: bytes) -> bytes:
+    """The tagged message of ``env``'s header with a body already in wire form (canonical)."""
+    untagged = _pack(_header(env, wire_body))
     return b"".join((_MAP8, untagged[1:], _TAG_ENTRY, _tag(key, untagged)))
 
 
