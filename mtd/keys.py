@@ -26,11 +26,11 @@ stream              topics                                          grants
                                                                     scheduler V
 ``estimate/<i>``    ``sensor/<name_i>/estimate``                    sensor-i W, fusion R
 ``control``         ``fusion/control`` (the input for the plant)    fusion W, plant R
-``fused``           ``fusion/estimate``                             fusion W, observer R
-``event``           ``fusion/event``                                fusion W, observer R
+``fused``           ``fusion/estimate``                             fusion W, observer R, console R
+``event``           ``fusion/event``                                fusion W, observer R, console R
 ``switch``          ``sched/switch``, ``sched/epoch/<e>`` replies   scheduler W, plant, sensors,
                                                                     fusion R
-``admin``           ``admin/**``                                    operator W, fusion R
+``admin``           ``admin/**``                                    operator W, console W, fusion R
 ``query/<node>``    the node's queries (epochs, input history)      that node W, scheduler R, plant R
 ==================  ==============================================  =================================
 
@@ -97,7 +97,7 @@ ROOT_VERSION = 1
 FILE_VERSION = 2
 MAX_FILE_SIZE = 1 << 20
 
-ROLES = frozenset({"plant", "sensor", "fusion", "scheduler", "operator", "observer", "attacker"})
+ROLES = frozenset({"plant", "sensor", "fusion", "scheduler", "operator", "observer", "console", "attacker"})
 #: Grant kinds: what the holder may do with the stream.
 ACCESS = frozenset({"write", "read", "readwrite", "verify"})
 #: Roles that compute the mode schedule, so hold the schedule secret.
@@ -229,6 +229,8 @@ def grants(node: str, *, n_sensors: int, attacked: Collection[int] = (),
         return {"admin": "write"}
     if mine == "observer":
         return {"fused": "read", "event": "read"}
+    if mine == "console":  # an observer that also sends the operator's commands on their behalf
+        return {"fused": "read", "event": "read", "admin": "write"}
     # attacker: exactly the transducers it compromised
     bad = [i for i in attacked if not 0 <= i < m]
     if bad:
@@ -265,6 +267,7 @@ def allowed(node: str, stream: str, access: str) -> bool:
         "scheduler": {"switch": "write", "input": "verify"},
         "operator": {"admin": "write"},
         "observer": {"fused": "read", "event": "read"},
+        "console": {"fused": "read", "event": "read", "admin": "write"},
     }
     return not arg and fixed.get(mine, {}).get(kind) == access
 
@@ -396,13 +399,14 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str], *, attacked: Collect
 
 
 def default_nodes(n_sensors: int, *, attacker: bool = False) -> list[str]:
-    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, sensor-0...
+    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, console, sensor-0...
 
     With ``attacker`` the list ends with ``"attacker"`` (the scenario's compromised transducers).
     """
     if isinstance(n_sensors, bool) or not isinstance(n_sensors, int) or n_sensors < 1:
         raise ValueError(f"n_sensors must be an int >= 1, got {n_sensors!r}")
-    nodes = ["plant", "fusion", "scheduler", "operator", "observer"] + [f"sensor-{i}" for i in range(n_sensors)]
+    nodes = ["plant", "fusion", "scheduler", "operator", "observer", "console"] + [
+        f"sensor-{i}" for i in range(n_sensors)]
     return nodes + (["attacker"] if attacker else [])
 
 

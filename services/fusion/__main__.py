@@ -152,7 +152,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                          f"for a deployment of {model.m} sensors")
     sensor_keys = {i: chain.ring(f"estimate/{i}", f"sensor-{i}") for i in range(model.m)}
     plant_keys = chain.ring("input", "plant")
-    operator_keys = chain.ring("admin", "operator")
+    # The operator's commands come from the operator's tool or from the console acting on its behalf.
+    operator_keys = {who: chain.key("admin") for who in ("operator", "console")}
     fused_key, control_key, event_key = (chain.key(s, "write") for s in ("fused", "control", "event"))
     shapes = {i: {"zeta": (reduced[i].dim,)} for i in range(model.m)}
     N, p, m = model.epoch_length, model.p, model.m
@@ -162,7 +163,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     estimates: dict[int, dict[int, tuple[np.ndarray, float, float, bool]]] = {}
     inputs: dict[int, np.ndarray | None] = {}
     first_seen: dict[int, float] = {}
-    readmit_requests: list[tuple[int, int]] = []
+    readmit_requests: list[tuple[int, int, str]] = []
     late = 0
     deadline_misses = 0
     next_k = 0
@@ -284,15 +285,18 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if key != topics.readmit:
                 receiver.reject("admin_key", key, "unknown admin command")
                 return
-            env = receiver.accept(payload, operator_keys, expect_type="admin", stream="admin/readmit",
-                                  source="operator")
+            env = receiver.accept(payload, operator_keys, expect_type="admin", stream="admin/readmit")
             if env is None:
                 return
-            s = env.body.get("sensor")
+            s, who = env.body.get("sensor"), env.body.get("operator", "")
             if not isinstance(s, int) or isinstance(s, bool) or not 0 <= s < m:
                 receiver.reject("field", "admin/readmit", f"bad sensor {s!r}")
                 return
-            readmit_requests.append((env.step, s))
+            if not isinstance(who, str) or len(who) > 64:
+                receiver.reject("field", "admin/readmit", "operator must be a str of at most 64 characters")
+                return
+            # Who asked: the sending node (operator tool or console) and the person it names, if any.
+            readmit_requests.append((env.step, s, f"{env.source}:{who}" if who else env.source))
 
     def pump(timeout: float) -> None:
         item = inbox.get(timeout)
@@ -346,6 +350,9 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                    "statistic": body.get("statistic"), "threshold": body.get("threshold")}
             if body.get("evidence"):
                 row["detail"] = json.dumps(body["evidence"], separators=(",", ":"))
+            elif body.get("requested_by"):
+                row["detail"] = json.dumps({"requested_by": body["requested_by"], "requested_at": body.get("requested_at")},
+                                           separators=(",", ":"))
             return row
 
         def fetch_inputs(k: int) -> None:
@@ -364,8 +371,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             pump(wait_s())
             readmitted = [{"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
                            "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
-                           "threshold": _num(ev.threshold), "requested_at": k_req}
-                          for k_req, s in readmit_requests for ev in defender.readmit(next_k, s)]
+                           "threshold": _num(ev.threshold), "requested_at": k_req, "requested_by": who}
+                          for k_req, s, who in readmit_requests for ev in defender.readmit(next_k, s)]
             readmit_requests.clear()
             if readmitted:
                 pending_events[:] = [audit_row(next_k, body) for body in readmitted]

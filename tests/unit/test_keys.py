@@ -50,7 +50,8 @@ def test_new_root_is_random() -> None:
 
 def test_default_nodes() -> None:
     """The standard deployment lists the five service nodes, the sensors, and the attacker if asked."""
-    assert keys.default_nodes(2) == ["plant", "fusion", "scheduler", "operator", "observer", "sensor-0", "sensor-1"]
+    assert keys.default_nodes(2) == ["plant", "fusion", "scheduler", "operator", "observer", "console", "sensor-0",
+                                     "sensor-1"]
     assert keys.default_nodes(1, attacker=True)[-1] == "attacker"
     with pytest.raises(ValueError, match="n_sensors"):
         keys.default_nodes(0)
@@ -74,6 +75,7 @@ ROWS = {
                   "query/sensor-0": "read", "query/sensor-1": "read", "query/sensor-2": "read"},
     "operator": {"admin": "write"},
     "observer": {"fused": "read", "event": "read"},
+    "console": {"fused": "read", "event": "read", "admin": "write"},
     "sensor-1": {"transducer/1": "read", "input": "read", "estimate/1": "write", "switch": "read",
                  "query/sensor-1": "write"},
     "attacker": {"transducer/1": "readwrite", "transducer/2": "readwrite"},
