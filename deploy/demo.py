@@ -174,7 +174,8 @@ def eavesdropper_lines(run_dir: Path) -> list[str]:
             out.append(f"  {name}: nothing to infer from")
             continue
         verdict = "at chance" if r["at_chance"] else "ABOVE CHANCE: the schedule leaks"
-        out.append(f"  {name}: mode right at {r['accuracy']:.1%} of {r['steps']} steps (chance {r['chance']:.1%}, "
+        out.append(f"  {name}: mode right at {r['accuracy']:.1%} of {r['steps']} {r.get('unit', 'step')}s "
+                   f"(chance {r['chance']:.1%}, "
                    f"3-sigma bound {r['bound']:.1%}): {verdict}")
     return out
 

@@ -9,13 +9,13 @@ truth and chance (1/l) by :func:`score`:
   fused estimate ``x`` and the input ``u`` computed from it are readable, the mode of the step is the
   ``j`` that best explains ``u = -L(j) x`` with the public per-mode feedback gains. On the wire before
   sealing this recovered 964 of 964 steps. Only plaintext bodies feed it; sealed ones give it nothing.
-- :func:`metadata_features` and :func:`supervised_modes`: traffic analysis. Per step, the sizes, counts
-  and arrival delays (from the step's ``plant/input``) of every stream; a Gaussian naive-Bayes
-  classifier per mode is *trained with the true modes* (a generous attacker: a real one has no
-  labels), cross-validated over interleaved groups of epochs so that every step is scored by a
-  classifier that never saw it, pooling the evidence of every step of the current epoch seen so far
-  (the epoch boundaries are public). If sizes or timing
-  depended on the mode, this would find it.
+- :func:`metadata_features` and :func:`supervised_loglik`: traffic analysis. Per step, the body
+  sizes, counts and arrival delays (after the step's first message) of every stream; a Gaussian
+  naive-Bayes classifier per mode is *trained with the true modes* (a generous attacker: a real one
+  has no labels), cross-validated over interleaved groups of epochs so that every step is scored by
+  a classifier that never saw it. Scored twice: per step from that step's traffic alone
+  (:func:`per_step_modes`), and per epoch from all its steps together (:func:`per_epoch_modes`, the
+  epoch boundaries being public). If sizes or timing depended on the mode, this would find it.
 - with a leaked key that opens ``switch`` (the oracle case), the modes themselves; the service does
   this, the score is the same function.
 
@@ -37,7 +37,7 @@ import msgpack
 import numpy as np
 
 __all__ = ["Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
-           "supervised_modes", "score", "KINDS"]
+           "supervised_loglik", "per_step_modes", "per_epoch_modes", "score", "KINDS"]
 
 #: Stream kinds in feature order (the key expressions of DESIGN section 4).
 KINDS = ("input", "reading", "tampered", "estimate", "control", "fused", "event", "switch", "other")
@@ -182,36 +182,45 @@ def _naive_bayes(Xt: np.ndarray, yt: np.ndarray, Xs: np.ndarray, n_modes: int) -
     return loglik
 
 
-def supervised_modes(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int], n_modes: int,
-                     epoch_length: int, *, folds: int = 5) -> dict[int, int]:
-    """Step -> predicted mode for every step with a known mode, by cross-validated naive Bayes.
+def supervised_loglik(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int], n_modes: int,
+                      epoch_length: int, *, folds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-validated naive-Bayes log-likelihoods of every mode at every step with a known mode.
 
-    The epochs are split into ``folds`` interleaved groups; the steps of each group are predicted by
-    a classifier trained on the other groups *with their true modes*, so every step is scored and
-    none is predicted by a classifier that saw it. Each step's prediction pools the log-likelihoods of
-    the steps of its epoch seen so far (causal within the epoch, whose boundaries are public).
+    The epochs are split into ``folds`` interleaved groups; the steps of each group are scored by a
+    classifier trained on the other groups *with their true modes*, so no step is scored by a
+    classifier that saw it. Returns ``(steps, loglik)`` with loglik of shape (len(steps), l).
     """
     known = np.array([int(k) in truth for k in steps], dtype=bool)
     steps, X = steps[known], X[known]
+    loglik = np.zeros((len(steps), n_modes))
     if len(steps) < 2 * folds:
-        return {}
+        return steps[:0], loglik[:0]
     y = np.array([truth[int(k)] for k in steps])
-    epochs = steps // epoch_length
-    group = epochs % folds
-    out: dict[int, int] = {}
+    group = (steps // epoch_length) % folds
+    scored = np.zeros(len(steps), dtype=bool)
     for f in range(folds):
         test = group == f
         if not test.any() or test.all():
             continue
-        loglik = _naive_bayes(X[~test], y[~test], X[test], n_modes)
-        pooled, current = np.zeros(n_modes), None
-        for row, k in enumerate(steps[test]):
-            e = int(k) // epoch_length
-            if e != current:
-                pooled, current = np.zeros(n_modes), e
-            pooled = pooled + loglik[row]
-            out[int(k)] = int(np.argmax(pooled))
-    return out
+        loglik[test] = _naive_bayes(X[~test], y[~test], X[test], n_modes)
+        scored |= test
+    return steps[scored], loglik[scored]
+
+
+def per_step_modes(steps: np.ndarray, loglik: np.ndarray) -> dict[int, int]:
+    """Step -> the most likely mode from that step's traffic alone (predictions nearly independent, so
+    the per-step standard error of :func:`score` applies)."""
+    return {int(k): int(np.argmax(row)) for k, row in zip(steps, loglik)}
+
+
+def per_epoch_modes(steps: np.ndarray, loglik: np.ndarray, epoch_length: int) -> dict[int, int]:
+    """Epoch -> the most likely mode from all of its steps' traffic (the stronger attacker: the epoch
+    boundaries are public and the mode is constant over an epoch; score it per epoch)."""
+    sums: dict[int, np.ndarray] = {}
+    for k, row in zip(steps, loglik):
+        e = int(k) // epoch_length
+        sums[e] = sums.get(e, 0.0) + row
+    return {e: int(np.argmax(v)) for e, v in sums.items()}
 
 
 def score(predicted: Mapping[int, int], truth: Mapping[int, int], n_modes: int) -> dict[str, Any]:

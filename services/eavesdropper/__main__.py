@@ -10,9 +10,10 @@ sealed). At exit (SIGINT/SIGTERM) it runs every inference of ``mtd.eavesdrop`` o
 
 - ``plaintext``: the mode from readable estimates and inputs (u = -L(j) x with the public feedback
   gains ``mtd.control.lqr_gains``): the attack that read 100 % of the modes before sealing;
-- ``traffic``: a naive-Bayes classifier on per-step sizes, counts and arrival delays of every stream,
-  trained *with the true modes* (more than a real attacker has), cross-validated over groups of
-  epochs so every step is scored, pooling each epoch's evidence;
+- ``traffic`` and ``traffic_epoch``: a naive-Bayes classifier on per-step body sizes, counts and
+  arrival delays of every stream, trained *with the true modes* (more than a real attacker has),
+  cross-validated over groups of epochs; scored per step from each step's traffic alone, and per
+  epoch from all of its steps;
 - ``leaked_key`` (only with ``--leaked-keys``, the oracle case): the modes decrypted from the
   switching commands with a leaked file that opens the ``switch`` stream.
 
@@ -95,8 +96,11 @@ def analyse(model: Any, obs: list[eavesdrop.Observation], truth: dict[int, int],
     if model.B is not None:
         out["plaintext"] = eavesdrop.score(eavesdrop.plaintext_modes(obs, lqr_gains(model)), truth, l)
     steps, X = eavesdrop.metadata_features(obs)
-    out["traffic"] = eavesdrop.score(eavesdrop.supervised_modes(steps, X, truth, l, N, folds=folds),
-                                     truth, l)
+    scored, loglik = eavesdrop.supervised_loglik(steps, X, truth, l, N, folds=folds)
+    out["traffic"] = eavesdrop.score(eavesdrop.per_step_modes(scored, loglik), truth, l)
+    epoch_truth = {k // N: mode for k, mode in truth.items()}
+    out["traffic_epoch"] = eavesdrop.score(eavesdrop.per_epoch_modes(scored, loglik, N), epoch_truth, l)
+    out["traffic_epoch"]["unit"] = "epoch"
     if leaked_modes is not None:
         predicted = {k: leaked_modes[k // N] for k in truth if k // N in leaked_modes}
         out["leaked_key"] = eavesdrop.score(predicted, truth, l)
@@ -148,7 +152,8 @@ def run(cfg: EavesdropperConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int
             continue
         log_event(logger, "eavesdropper.result", inference=name, steps=r["steps"], accuracy=r["accuracy"],
                   chance=r["chance"], bound=r["bound"], at_chance=r["at_chance"])
-        print(f"eavesdropper: {name}: mode right at {r['accuracy']:.1%} of {r['steps']} steps "
+        unit = r.get("unit", "step")
+        print(f"eavesdropper: {name}: mode right at {r['accuracy']:.1%} of {r['steps']} {unit}s "
               f"(chance {r['chance']:.1%}, 3-sigma bound {r['bound']:.1%}): "
               f"{'at chance' if r['at_chance'] else 'ABOVE CHANCE: the schedule leaks'}", flush=True)
     if cfg.summary is not None:

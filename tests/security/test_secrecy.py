@@ -167,8 +167,9 @@ def test_a_keyless_listener_learns_nothing_and_a_leaked_key_is_the_oracle(reaper
     assert cli["plaintext_numbers_found"] == [] and cli["numbers_checked"] > 500, cli
     assert no_key["plaintext"] == 0 and no_key["sealed"] == no_key["messages_overheard"]
     assert no_key["inference"]["plaintext"]["steps"] == 0
-    traffic = no_key["inference"]["traffic"]
+    traffic, per_epoch = no_key["inference"]["traffic"], no_key["inference"]["traffic_epoch"]
     assert traffic["steps"] >= 1000 and traffic["at_chance"], traffic
+    assert per_epoch["steps"] >= 30 and per_epoch["at_chance"], per_epoch
     for kind in ("reading", "tampered", "input", "estimate", "control", "switch"):  # fixed-shape bodies
         for key, sizes in no_key["body_sizes"][kind].items():
             assert len(sizes) == 1, (kind, key, sizes)

@@ -76,12 +76,15 @@ def test_traffic_classifier_finds_mode_dependent_sizes_or_timing(what, size, del
     obs = _synthetic(modes, size, delay, rng)
     steps, X = eavesdrop.metadata_features(obs)
     truth = {k: int(j) for k, j in enumerate(modes)}
-    result = eavesdrop.score(eavesdrop.supervised_modes(steps, X, truth, l, N), truth, l)
-    assert result["steps"] == len(modes)
-    if leaks:
-        assert result["accuracy"] > 0.4 and not result["at_chance"], (what, result)  # size: 2 groups of modes
+    scored, loglik = eavesdrop.supervised_loglik(steps, X, truth, l, N)
+    result = eavesdrop.score(eavesdrop.per_step_modes(scored, loglik), truth, l)
+    epochs = eavesdrop.score(eavesdrop.per_epoch_modes(scored, loglik, N), {k // N: j for k, j in truth.items()}, l)
+    assert result["steps"] == len(modes) and epochs["steps"] == 60
+    if leaks:  # the size leak tells 2 groups of modes apart: at best half right
+        assert result["accuracy"] > 0.4 and not result["at_chance"], (what, result)
+        assert epochs["accuracy"] > 0.4 and not epochs["at_chance"], (what, epochs)
     else:
-        assert result["at_chance"], (what, result)
+        assert result["at_chance"] and epochs["at_chance"], (what, result, epochs)
 
 
 def test_observe_reads_headers_and_only_plaintext_bodies() -> None:
