@@ -179,13 +179,16 @@ class Attacker:
         return np.asarray(readings, dtype=float) + self.policy.injection(k)
 
 
-POLICIES = ("guess", "oracle", "bias", "ramp", "replay")
+POLICIES = ("guess", "oracle", "bias", "ramp", "replay", "fdi")
 
 
 def make_policy(name: str, model: Model, sensors, *, kappa: float = 2.0, start: int = 0,
                 rng: np.random.Generator, leaked_schedule: Callable[[int], int] | None = None,
-                record: int = 30):
+                record: int = 30, belief=None):
     pub = PublicKnowledge.of(model)
+    if name == "fdi":   # stealthy a = H(j') c for a believed mode j' (mtd/fdi.py)
+        from .fdi import FdiAttack
+        return FdiAttack(pub, sensors, belief=belief, kappa=kappa, start=start, rng=rng)
     if name == "guess":
         return guess_attack(pub, sensors, kappa=kappa, start=start, rng=rng)
     if name == "oracle":

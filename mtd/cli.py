@@ -50,20 +50,77 @@ def cmd_model_generate(args) -> int:
     return 0
 
 
+def _matrix_arg(text: str | None):
+    """A number, a comma-separated diagonal, or a .npy file."""
+    import numpy as np
+
+    if text is None:
+        return None
+    if text.endswith(".npy"):
+        return np.load(text, allow_pickle=False)
+    return np.array([float(v) for v in text.split(",")])
+
+
+def cmd_model_grid(args) -> int:
+    from .grid import GridSpec, build
+    from .model import save_model_atomic
+
+    spec = GridSpec(measurements=args.measurements, group=args.group, sigma_flow=args.sigma_flow,
+                    sigma_injection=args.sigma_injection, sigma_drift=args.sigma_drift,
+                    sigma_prior=args.sigma_prior, epoch_length=args.epoch_length)
+    eta = None
+    if args.perturbations:
+        import numpy as np
+
+        eta = np.loadtxt(args.perturbations, delimiter=",", ndmin=2)
+    dfacts = [d for d in args.dfacts.split(",") if d.strip()] if args.dfacts else None
+    model, meta = build(args.case, dfacts=dfacts, n_dfacts=args.n_dfacts, size=args.size, modes=args.modes,
+                        perturbations=eta, seed=args.seed, spec=spec)
+    save_model_atomic(model, Path(args.out), meta)
+    names = meta["grid_branch_names"][meta["grid_dfacts"]]
+    print(f"wrote {args.out}: {args.case}, l={model.n_modes} modes, n={model.n} bus angles, m={model.m} meters "
+          f"in {len(meta['units'])} units, N={model.epoch_length}; D-FACTS on {len(names)} branches "
+          f"({meta['grid_dfacts_rule']}): {', '.join(names)}")
+    return 0
+
+
+def cmd_model_import(args) -> int:
+    from .model import save_model_atomic
+    from .statespace import load_modes, model_from_statespace
+
+    modes = load_modes(args.modes)
+    model, meta = model_from_statespace(modes, Q=_matrix_arg(args.Q), R=_matrix_arg(args.R),
+                                        x0=_matrix_arg(args.x0), P0=_matrix_arg(args.P0),
+                                        epoch_length=args.epoch_length, dt=args.dt, method=args.method)
+    save_model_atomic(model, Path(args.out), meta)
+    print(f"wrote {args.out}: l={model.n_modes} modes, n={model.n}, m={model.m}, p={model.p}, "
+          f"N={model.epoch_length}" + (f", discretised with dt={args.dt:g} ({args.method})" if args.dt else ""))
+    return 0
+
+
 def cmd_design_check(args) -> int:
     from .design import design_report
-    from .model import load_model
+    from .grid import units_of
+    from .model import load_metadata, load_model
 
     model = load_model(args.model)
-    checks = design_report(model)
-    ok = all(c.ok for c in checks)
+    meta = load_metadata(args.model)
+    checks = design_report(model, metadata=meta, units=units_of(meta, model.m))
+    ok = all(c.ok for c in checks if c.applies)
     if args.json:
         print(json.dumps({"ok": ok, "checks": [c.as_dict() for c in checks]}, indent=2, default=_json_default))
     else:
         for c in checks:
+            if not c.applies:
+                print(f"[ N/A] {c.name}\n         does not apply: {c.note}")
+                continue
             print(f"[{'PASS' if c.ok else 'FAIL'}] {c.name}  ({c.method})")
             for key, val in c.evidence.items():
-                if key == "sensors":
+                if key == "per_attack":
+                    for r in val:
+                        print(f"         state {r['state']}: units {r['units']}, exposure min "
+                              f"{min(r['exposure'], default=0):.3f}, exposed units per mode {r['exposed_units']}")
+                elif key == "sensors":
                     for s in val:
                         print(f"         sensor {s['sensor']}: reduced dim {s['reduced_dim']}, {s['method']}, "
                               f"PBH margin {s['pbh_margin']:.2e}, equal across modes: {s['equal_across_modes']}")
@@ -77,7 +134,7 @@ def cmd_design_check(args) -> int:
                     print(f"         {key}: min {min(val):.3g}, max {max(val):.3g}")
                 else:
                     print(f"         {key}: {val}")
-        print("all checks hold" if ok else "some checks FAIL")
+        print("all applicable checks hold" if ok else "some checks FAIL")
     return 0 if ok else 1
 
 
@@ -160,6 +217,48 @@ def cmd_experiment_identify(args) -> int:
     return 0
 
 
+def cmd_experiment_grid(args) -> int:
+    from .experiment import print_progress
+    from .experiment_grid import GridSettings, grid_figure, prepare, run_grid, sweep_settings
+
+    out = Path(args.out)
+    results = {}
+    fmt = lambda d: "-" if d is None else f"{d:g}"
+    for case in args.case:
+        st = GridSettings(case=case, size=args.size, n_dfacts=args.n_dfacts, modes=args.modes, kappa=args.kappa,
+                          runs=args.runs, horizon=args.horizon, seed=args.seed, budget_ms=args.budget_ms, q=args.q,
+                          workers=args.workers)
+        runs = [st] + (sweep_settings(st, args.sweep_size, args.sweep_dfacts) if case == args.case[0] else [])
+        for i, s in enumerate(runs):
+            p = prepare(s)
+            tag = f"{case}" if i == 0 else f"{case}_size{s.size:g}_dfacts{s.n_dfacts}"
+            print(f"{tag}: n={p['switching'].n}, m={p['switching'].m} meters in {len(p['units'])} units, "
+                  f"q={p['q']} (bank cost per step {p['q_costs_ms']} ms, budget {s.budget_ms} ms), "
+                  f"attacked units {p['target']['units']}, exposed {p['target']['exposed_units']}", file=sys.stderr)
+            summary = run_grid(s, progress=print_progress, prepared=p)
+            results[tag] = summary
+            _write_json(out / f"{tag}.json", summary)
+            print(f"{tag} (runs {s.runs}, horizon {summary['settings']['horizon']}, N {summary['settings']['epoch_length']}, "
+                  f"q {summary['settings']['q']}):")
+            print(f"  {'stream':22s} {'det<=N':>6s} {'paper med/p90':>13s} {'excl med/p90':>13s} "
+                  f"{'ident exposed med/p90':>21s} {'never':>5s} {'honest':>6s} {'BDD':>5s} {'err deg':>7s}")
+            for name, e in summary["streams"].items():
+                dp, de, ie = e["detect_paper"], e["detect_exclusion"], e["identify_exposed_units"]
+                print(f"  {name:22s} {e['detected_first_epoch']:6.2f} {fmt(dp['median']):>6s}/{fmt(dp['p90']):<6s} "
+                      f"{fmt(de['median']):>6s}/{fmt(de['p90']):<6s} {fmt(ie['median']):>10s}/{fmt(ie['p90']):<10s} "
+                      f"{ie['never']:5d} {e['runs_with_honest_flag_exclusion'] + e['runs_with_honest_quarantine_paper']:6d} "
+                      f"{e['bdd_snapshot_rate_first_epoch']:5.3f} {e['err_kf_deg_rms']:7.3f}")
+            print(f"  cost per step: exclusion bank {summary['cost_ms_per_step']}; {summary['elapsed_s']:.0f}s")
+    for key, vals in (("size", args.sweep_size), ("n_dfacts", args.sweep_dfacts)):
+        base = args.case[0]
+        pts = [results[base]] + [results[t] for t in results if t.startswith(base + "_") and
+                                 (f"_size{args.size:g}_" not in t if key == "size" else "dfactsNone" not in t)]
+        if vals and len(pts) > 1:
+            pts.sort(key=lambda s: (s["settings"][key] if s["settings"][key] is not None else len(s["settings"]["dfacts"])))
+            grid_figure(pts, out / f"{base}_sweep_{key}.png", key)
+    return 0
+
+
 def cmd_bench(args) -> int:
     from bench.core import main as bench_main
 
@@ -211,6 +310,36 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     g.add_argument("--out", required=True, help="output .npz file")
     g.set_defaults(func=cmd_model_generate)
+    g = model.add_parser("grid", help="DC state-estimation model of an IEEE case with D-FACTS modes (docs/grid.md)")
+    g.add_argument("case", help="case14, case30, case57 or case118 (pandapower package data)")
+    g.add_argument("--dfacts", help="comma-separated D-FACTS branches (line3, trafo1 or bus pairs 4-5); default: "
+                                    "a BFS spanning forest of the lines from the slack")
+    g.add_argument("--n-dfacts", type=int, help="take the first N lines of the default placement")
+    g.add_argument("--size", type=float, default=0.2, help="relative reactance perturbation (default 0.2)")
+    g.add_argument("--modes", type=int, default=4, help="number of modes l, random +-size sign patterns "
+                                                        "(default 4; 0: the static grid, one nominal mode)")
+    g.add_argument("--perturbations", help="CSV file, one row per mode, one column per D-FACTS branch: eta")
+    g.add_argument("--measurements", default="flows+injections", choices=["flows+injections", "flows", "injections"])
+    g.add_argument("--group", default="bus", choices=["bus", "none"],
+                   help="trust units: one per bus (its injection and the flows metered there) or one per meter")
+    g.add_argument("--sigma-flow", type=float, default=0.01, help="flow meter std, p.u. (default 0.01)")
+    g.add_argument("--sigma-injection", type=float, default=0.01, help="injection meter std, p.u. (default 0.01)")
+    g.add_argument("--sigma-drift", type=float, default=1e-3, help="angle random-walk std per step, rad")
+    g.add_argument("--sigma-prior", type=float, default=0.1, help="prior std of the angles, rad")
+    g.add_argument("--epoch-length", type=int, help="steps per mode (default 2n)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the sign patterns")
+    g.add_argument("--out", required=True)
+    g.set_defaults(func=cmd_model_grid)
+    g = model.add_parser("import", help="model file from python-control StateSpace modes")
+    g.add_argument("modes", help="file.py:NAME or module:NAME holding a list of StateSpace modes (or (A,B,C[,D]))")
+    g.add_argument("--dt", type=float, help="sampling time for continuous modes (control.c2d)")
+    g.add_argument("--method", default="zoh", help="c2d method (default zoh)")
+    for opt, dflt in (("--Q", "1"), ("--R", "1"), ("--P0", "1"), ("--x0", None)):
+        g.add_argument(opt, default=dflt, help="number (x I), comma-separated diagonal, or .npy file"
+                                               + (" (default 0)" if dflt is None else f" (default {dflt})"))
+    g.add_argument("--epoch-length", type=int, help="steps per epoch (default 2n)")
+    g.add_argument("--out", required=True)
+    g.set_defaults(func=cmd_model_import)
 
     design = sub.add_parser("design", help="design-recommendation checks").add_subparsers(dest="sub", required=True)
     d = design.add_parser("check", help="check recommendations 1-5, fusion's assumptions and Theorem det; "
@@ -252,6 +381,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--out", required=True)
     e.set_defaults(func=cmd_experiment_identify)
+
+    e = ex.add_parser("grid", help="stealthy FDI on IEEE grids with and without D-FACTS switching (docs/grid.md)")
+    e.add_argument("--case", nargs="+", default=["case14"], help="cases (default case14)")
+    e.add_argument("--size", type=float, default=0.2, help="reactance perturbation size (default 0.2)")
+    e.add_argument("--n-dfacts", type=int, help="first N lines of the default D-FACTS placement (default all)")
+    e.add_argument("--modes", type=int, default=4)
+    e.add_argument("--kappa", type=float, default=30.0, help="attack size: RMS of a_s / sigma_s (default 30)")
+    e.add_argument("--runs", type=int, default=100)
+    e.add_argument("--horizon", type=int, help="steps per run (default 3N)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--budget-ms", type=float, default=15.0, help="exclusion bank CPU per step that q must fit")
+    e.add_argument("--q", type=int, help="exclusion bound in units (default: the largest within the budget)")
+    e.add_argument("--sweep-size", type=float, nargs="*", default=[], help="also run these sizes (first case)")
+    e.add_argument("--sweep-dfacts", type=int, nargs="*", default=[], help="also run these D-FACTS counts (first case)")
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--out", required=True)
+    e.set_defaults(func=cmd_experiment_grid)
 
     b = sub.add_parser("bench", help="per-step cost of the centralized filter and the defender pipeline")
     b.add_argument("--steps", type=int, default=300)

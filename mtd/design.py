@@ -29,6 +29,10 @@ class Check:
     ok: bool
     method: str                 # "exact" or "tolerance (...)"
     evidence: dict[str, Any] = field(default_factory=dict)
+    #: False when the check decides nothing for this model (e.g. spectral checks on a static plant);
+    #: ``note`` says why and what replaces it. Overall pass/fail counts only checks that apply.
+    applies: bool = True
+    note: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -179,11 +183,39 @@ def check_theorem_det(model: Model, rtol: float = SPECTRAL_RTOL) -> Check:
                  {"pairs_checked": pairs, "stealthy": stealthy})
 
 
-def design_report(model: Model, schedule: Schedule | None = None) -> list[Check]:
-    """All checks of ``mtd design check``, in order."""
+#: What replaces each dynamic check on a static plant (every A(j) = I, e.g. a DC power grid).
+STATIC_NOTES = {
+    "1.": "all eigenvalues are 1 in every mode; exposure comes from col H(j) changing, see the subspace checks",
+    "2.": "with A = I a wrong H is exposed in one snapshot; N sets how long a mode is kept, not exposure",
+    "each sensor's": "A = I leaves every subspace invariant, so each reduced filter is exact anyway",
+    "Theorem": "one scalar reading of a constant state is always explainable; identification is cross-sensor "
+               "(rank of [H(j), E_K']), see the single-state attack check",
+}
+
+
+def design_report(model: Model, schedule: Schedule | None = None, metadata: dict[str, Any] | None = None,
+                  units: list[tuple[int, ...]] | None = None) -> list[Check]:
+    """All checks of ``mtd design check``, in order.
+
+    For a static plant (every A(j) = I) the spectral checks and Theorem "theorem:det" are reported as
+    not applicable (with what replaces them) and the subspace checks of :func:`mtd.fdi.static_checks`
+    follow; ``metadata`` (model-file ``meta_*``) and ``units`` (sensor groups) feed them.
+    """
+    from .fdi import is_static, static_checks
+
     eq, joint = check_sensor_subspaces(model)
-    return [check_disjoint_spectra(model), check_epoch_length(model), check_guess_probability(model, schedule),
-            check_observable(model), check_invertible(model), eq, joint, check_theorem_det(model)]
+    static = is_static(model)
+    theorem = check_theorem_det(model) if not static else Check(
+        'Theorem "theorem:det": no stealthy wrong guess for any (sensor, true, guessed)', False, "exact")
+    checks = [check_disjoint_spectra(model), check_epoch_length(model), check_guess_probability(model, schedule),
+              check_observable(model), check_invertible(model), eq, joint, theorem]
+    if static:
+        for c in checks:
+            for prefix, note in STATIC_NOTES.items():
+                if c.name.startswith(prefix):
+                    c.applies, c.note = False, note
+        checks += static_checks(model, metadata, units)
+    return checks
 
 
 # --- deterministic identification ("Moving Target Approach for Identification") -----------------

@@ -154,13 +154,27 @@ class Model:
                      epoch_length=epoch_length, B=self.B, sensor_names=self.sensor_names)
 
 
-def save_model(model: Model, path: str | Path) -> None:
-    """Write ``model`` as an ``.npz`` model file (``format = "mtd-model/1"``)."""
+#: Prefix of the optional metadata keys (what a model was built from); readers of mtd-model/1 that do
+#: not know them ignore them, so a file with metadata stays a valid mtd-model/1 file.
+META_PREFIX = "meta_"
+
+
+def save_model(model: Model, path: str | Path, metadata: dict[str, Any] | None = None) -> None:
+    """Write ``model`` as an ``.npz`` model file (``format = "mtd-model/1"``).
+
+    ``metadata`` (optional): name -> array-like of numbers or strings, stored as ``meta_<name>``
+    (no pickled objects: the file is read with ``allow_pickle=False``).
+    """
     arrays: dict[str, Any] = dict(format=np.array(FORMAT), A=model.A, C=model.C, Q=model.Q, R=model.R,
                                   x0=model.x0, P0=model.P0, epoch_length=np.array(model.epoch_length),
                                   sensor_names=np.array(model.sensor_names))
     if model.B is not None:
         arrays["B"] = model.B
+    for key, value in (metadata or {}).items():
+        arr = np.asarray(value)
+        if not key.isidentifier() or arr.dtype == object:
+            raise ModelError(f"metadata {key!r} must have an identifier name and a numeric or string value")
+        arrays[META_PREFIX + key] = arr
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
 
@@ -184,6 +198,29 @@ def load_model(path: str | Path) -> Model:
     return Model(A=content["A"], C=content["C"], Q=content["Q"], R=content["R"], x0=content["x0"],
                  P0=content["P0"], epoch_length=int(content["epoch_length"]), B=content.get("B"),
                  sensor_names=tuple(str(s) for s in names) if names is not None else ())
+
+
+def load_metadata(path: str | Path) -> dict[str, np.ndarray]:
+    """The optional ``meta_*`` arrays of a model file, keyed without the prefix (empty if none)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k[len(META_PREFIX):]: data[k] for k in data.files if k.startswith(META_PREFIX)}
+    except FileNotFoundError:
+        raise ModelError(f"model file not found: {path}") from None
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"{path} is not a readable .npz model file: {exc}") from None
+
+
+def save_model_atomic(model: Model, path: str | Path, metadata: dict[str, Any] | None = None) -> None:
+    """:func:`save_model` to a temporary file beside ``path``, then rename: a failure writes nothing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        save_model(model, tmp, metadata)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # --- the paper's numerical example ("Numerical Example") -------------------------------------------

@@ -14,6 +14,7 @@ numbers stay of the size of the noise. ``feedback=False`` is the literal open lo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,7 @@ class AttackSpec:
     sensors: tuple[int, ...] = (5, 6, 7, 8, 9)
     kappa: float = 2.0
     start: int = 0
+    belief: Any = None          # fdi: believed mode index, matrix or "guess"
 
 
 @dataclass
@@ -107,7 +109,8 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
         attacked = tuple(attack.sensors)
         policy = make_policy(attack.policy, model, attacked, kappa=attack.kappa, start=attack.start,
                              rng=np.random.default_rng(attack_ss),
-                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]))
+                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]),
+                             belief=attack.belief)
         attacker = Attacker(policy)
     n, m = model.n, model.m
     rec = Recording(modes=np.asarray(modes), x=np.zeros((T, n)), x_fused=np.zeros((T, n)), x_kf=np.zeros((T, n)),
