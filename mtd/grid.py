@@ -29,6 +29,7 @@ Errors::
 
 from __future__ import annotations
 
+import functools
 import logging
 import warnings
 from collections import deque
@@ -81,8 +82,9 @@ class GridCase:
                                 f"has reactance {br.x:g} p.u.; the DC model needs a positive one")
 
 
+@functools.lru_cache(maxsize=len(CASES))
 def load_case(name: str) -> GridCase:
-    """One of :data:`CASES` from pandapower's package data (no network)."""
+    """One of :data:`CASES` from pandapower's package data (no network); cached per process."""
     if name not in CASES:
         raise GridError(f"unknown case {name!r}; choose from {', '.join(CASES)}")
     with warnings.catch_warnings():
@@ -115,6 +117,7 @@ def load_case(name: str) -> GridCase:
     bus_names = tuple(str(b) for b in net.bus.name.values)
     theta = np.radians(net.res_bus.va_degree.values.astype(float))
     theta = theta - theta[slack]
+    theta.setflags(write=False)
     return GridCase(name, bus_names, slack, tuple(branches), theta)
 
 
