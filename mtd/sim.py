@@ -30,6 +30,9 @@ class AttackSpec:
     sensors: tuple[int, ...] = (5, 6, 7, 8, 9)
     kappa: float = 2.0
     start: int = 0
+    #: adaptive policy only: posterior needed before it injects in an epoch, and how its bank treats u
+    threshold: float = 0.0
+    input_model: str = "closed_loop"
 
 
 @dataclass
@@ -56,6 +59,10 @@ class Recording:
     y: np.ndarray | None = None         # (T, m) readings the sensors saw (after the attack)
     d: np.ndarray | None = None         # (T, m) what the attacker changed (tampered - true reading)
     u: np.ndarray | None = None         # (T, p) input applied at each step (zeros without feedback)
+    #: adaptive attacker only (evaluation, never an input of anything): its most probable mode at each
+    #: step and that mode's posterior probability; -1 / NaN for other policies
+    believed_mode: np.ndarray | None = None
+    believed_prob: np.ndarray | None = None
 
     @property
     def err_fused(self) -> np.ndarray:
@@ -107,7 +114,9 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
         attacked = tuple(attack.sensors)
         policy = make_policy(attack.policy, model, attacked, kappa=attack.kappa, start=attack.start,
                              rng=np.random.default_rng(attack_ss),
-                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]))
+                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]),
+                             feedback_gains=defender.L, threshold=attack.threshold,
+                             input_model=attack.input_model)
         attacker = Attacker(policy)
     n, m = model.n, model.m
     rec = Recording(modes=np.asarray(modes), x=np.zeros((T, n)), x_fused=np.zeros((T, n)), x_kf=np.zeros((T, n)),
@@ -115,7 +124,8 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
                     thresholds=np.zeros((T, m)), alarms=np.zeros((T, m), bool), central_stat=np.zeros(T),
                     central_threshold=np.zeros(T), central_alarm=np.zeros(T, bool),
                     quarantined=np.zeros((T, m), bool), degraded=np.zeros(T, bool), attacked=attacked,
-                    y=np.zeros((T, m)), d=np.zeros((T, m)), u=np.zeros((T, max(model.p, 0))))
+                    y=np.zeros((T, m)), d=np.zeros((T, m)), u=np.zeros((T, max(model.p, 0))),
+                    believed_mode=np.full(T, -1), believed_prob=np.full(T, np.nan))
     u_prev = None
     for k in range(T):
         mode = int(modes[k])
@@ -127,6 +137,9 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
             y = y.copy()
             y[list(attacked)] = attacker.tamper(k, y[list(attacked)])
             rec.d[k] = y - true_y
+            believed = getattr(attacker.policy, "believed", {}).get(k)
+            if believed is not None:
+                rec.believed_mode[k], rec.believed_prob[k] = believed
         rec.y[k] = y
         estimates = {}
         for s, f in enumerate(sensors):
