@@ -123,19 +123,28 @@ def cmd_experiment_paper(args) -> int:
 
 def cmd_experiment_identify(args) -> int:
     from .experiment import print_progress
-    from .experiment_identify import IdentifySettings, identify_figure, run_identify
+    from .experiment_identify import (IdentifySettings, identify_figure, learning_figure, model_variant,
+                                      run_identify)
     from .model import load_model, paper_model
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)
+    if args.epoch_length is not None or args.n_modes is not None or args.alike:
+        model = model_variant(model, epoch_length=args.epoch_length, n_modes=args.n_modes, alike=args.alike)
     st = IdentifySettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
-                          q=args.q, alpha=args.alpha, workers=args.workers)
+                          q=args.q, alpha=args.alpha, workers=args.workers,
+                          policies=None if args.policy is None else tuple(args.policy),
+                          threshold=args.threshold, input_model=args.input_model)
     out = Path(args.out)
-    print(f"identification experiment: {st.runs} runs, kappa {list(st.kappas)} + mid-epoch + oracle + normal; "
-          f"exclusion with q={st.q}, alpha={st.alpha:g} (per-step false-flag bound), windows {list(st.windows)}",
-          file=sys.stderr)
+    what = (f"{', '.join(st.policies)} at" if st.policies else "guess at") + f" kappa {list(st.kappas)}"
+    print(f"identification experiment: {st.runs} runs, {what}{'' if st.policies else ' + mid-epoch + oracle + normal'}"
+          f" (l={model.n_modes}, N={model.epoch_length}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step "
+          f"false-flag bound), windows {list(st.windows)}", file=sys.stderr)
     summary = run_identify(model, st, progress=print_progress)
     out.mkdir(parents=True, exist_ok=True)
     identify_figure(summary, out / "identify_times.png")
+    curves = {name: sc["learning"] for name, sc in summary["scenarios"].items() if "learning" in sc}
+    if curves:
+        learning_figure(curves, out / "adaptive_learning.png")
     _write_json(out / "summary.json", summary)
     fmt = lambda d: "-" if d is None else f"{d:g}"
     print(f"{'scenario':14s} {'method':10s} {'detect med/p90':>15s} {'identify med/p90':>17s} {'<=10':>6s} "
@@ -153,6 +162,14 @@ def cmd_experiment_identify(args) -> int:
         if "yardstick" in sc:
             y = sc["yardstick"]
             print(f"{name:14s} {'yardstick':10s} {'':15s} {fmt(y.get('median')):>8s}/{fmt(y.get('p90')):<8s}")
+        pk, px = sc["peak_error"], sc["peak_error_exclusion"]
+        print(f"{name:14s} {'damage':10s} peak ||x - x_fused|| median/p90 {pk['median']:.3g}/{pk['p90']:.3g} "
+              f"(paper quarantining), {px['median']:.3g}/{px['p90']:.3g} (until exclusion identifies)")
+        if "learning" in sc:
+            p = sc["learning"]["p_right_by_step"]
+            marks = [t for t in (0, 1, 2, 5, 10, 20, len(p) - 1) if t < len(p)]
+            print(f"{name:14s} {'learning':10s} P(right) at step " + ", ".join(f"{t}: {p[t]:.2f}" for t in marks)
+                  + f"; overall {sc['learning']['p_right_overall']:.2f} (chance {sc['learning']['chance']:.2f})")
     c = summary["cost"]
     print(f"cost per step: candidate covariances {c['covariance_ms_per_step']:.2f} ms (data independent, shared by "
           f"all streams), means + tests + rule {c['means_and_rule_ms_per_step_per_stream']:.3f} ms per stream; "
@@ -250,6 +267,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model")
     e.add_argument("--model-seed", type=int, default=0)
     e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--policy", nargs="+", choices=("guess", "oracle", "bias", "ramp", "adaptive"),
+                   help="instead of the default scenarios: each of these policies at each kappa from k = 0")
+    e.add_argument("--threshold", type=float, default=0.0,
+                   help="adaptive: posterior the attacker needs before it injects in an epoch (default 0)")
+    e.add_argument("--input-model", choices=("closed_loop", "noise"), default="closed_loop",
+                   help="adaptive: how its mode bank treats the secret input (docs/adaptive.md)")
+    e.add_argument("--epoch-length", type=int, help="model variant: another epoch length N")
+    e.add_argument("--n-modes", type=int, help="model variant: only the first l modes")
+    e.add_argument("--alike", type=float, default=0.0,
+                   help="model variant: blend A and the attacked sensors' C rows toward mode 0 (0..1)")
     e.add_argument("--out", required=True)
     e.set_defaults(func=cmd_experiment_identify)
 

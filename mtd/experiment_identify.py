@@ -2,8 +2,11 @@
 
 Every method sees the same runs: run r has its own secret schedule, plant noise and attacker
 randomness (``SeedSequence`` as in :mod:`mtd.experiment`), shared by all scenarios of the run. The
-scenarios are: normal operation (honest flags), the guessing attacker on the C2 sensors from k = 0
-at each kappa, the guessing attacker starting mid-epoch (k = 10, kappa 2) and the oracle (kappa 2).
+default scenarios are: normal operation (honest flags), the guessing attacker on the C2 sensors from
+k = 0 at each kappa, the guessing attacker starting mid-epoch (k = 10, kappa 2) and the oracle
+(kappa 2). With ``policies`` set, the scenarios are instead each of those policies at each kappa from
+k = 0 (``adaptive`` with ``threshold`` and ``input_model``; docs/adaptive.md); every scenario also
+reports the damage (peak fused error), and the adaptive ones the attacker's learning curve.
 
 Methods:
 
@@ -47,10 +50,36 @@ class IdentifySettings:
     alpha: float = 1e-6
     windows: tuple[int, ...] = (1, 3, 10, 30)
     workers: int = 2
+    #: None: the default scenario set; else each of these policies at each kappa from k = 0
+    policies: tuple[str, ...] | None = None
+    threshold: float = 0.0
+    input_model: str = "closed_loop"
+
+
+def model_variant(model: Model, *, epoch_length: int | None = None, n_modes: int | None = None,
+                  alike: float = 0.0, sensors: tuple[int, ...] = (5, 6, 7, 8, 9)) -> Model:
+    """The model with another epoch length, only its first ``n_modes`` modes, or modes that look
+    alike to ``sensors``: A(j) <- A(0) + (1 - alike)(A(j) - A(0)) and the same for C^K(j) (the
+    attacked sensors see the whole state through A, so both are blended; the other sensors' rows stay).
+    """
+    if not 0.0 <= alike <= 1.0:
+        raise ValueError(f"alike must be in [0, 1], found {alike}")
+    l = model.n_modes if n_modes is None else int(n_modes)
+    if not 1 <= l <= model.n_modes:
+        raise ValueError(f"n_modes must be in 1..{model.n_modes}, found {n_modes}")
+    A, C = np.array(model.A[:l]), np.array(model.C[:l])
+    K = list(sensors)
+    A = A[0] + (1.0 - alike) * (A - A[0])
+    C[:, K, :] = C[0, K, :] + (1.0 - alike) * (C[:, K, :] - C[0, K, :])
+    return Model(A=A, C=C, Q=model.Q, R=model.R, x0=model.x0, P0=model.P0,
+                 epoch_length=model.epoch_length if epoch_length is None else int(epoch_length),
+                 B=None if model.B is None else model.B[:l], sensor_names=model.sensor_names)
 
 
 def scenarios(st: IdentifySettings) -> list[tuple[str, str, float, int]]:
     """(name, policy, kappa, start) of every scenario."""
+    if st.policies is not None:
+        return [("normal", "none", 0.0, 0)] + [(f"{p}_k{k:g}", p, k, 0) for p in st.policies for k in st.kappas]
     out = [("normal", "none", 0.0, 0)]
     out += [(f"guess_k{k:g}", "guess", k, 0) for k in st.kappas]
     out += [("guess_mid_k2", "guess", 2.0, 10), ("oracle_k2", "oracle", 2.0, 0)]
@@ -70,7 +99,8 @@ def _one_run(args) -> dict[str, Any]:
     scen = scenarios(st)
     recs = []
     for name, policy, kappa, start in scen:
-        attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start)
+        attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start,
+                                                          threshold=st.threshold, input_model=st.input_model)
         recs.append(simulate(model, modes, seed=plant_seed, attack=attack))
     S = len(scen)
     attacked_idx = [i for i, s in enumerate(scen) if s[1] != "none"]
@@ -130,6 +160,21 @@ def _one_run(args) -> dict[str, Any]:
             j = attacked_idx.index(i)
             comp = reached[j][competitor]
             res["yardstick"] = int(comp.max() - start) if np.all(comp >= 0) else None
+        # damage: peak fused estimation error ||x_k - x_hat_k|| over the run (only the paper's detector
+        # quarantines in the simulation), and up to the step at which exclusion identifies every
+        # attacked sensor (what the error would be with exclusion quarantining; whole run if never)
+        err = np.linalg.norm(rec.err_fused, axis=1)
+        res["peak_error"] = float(err.max())
+        ex_att = ex_time[list(st.attacked)]
+        t_ex = int(ex_att.max()) if policy != "none" and np.all(ex_att >= 0) else T - 1
+        res["peak_error_exclusion"] = float(err[: t_ex + 1].max())
+        if policy == "adaptive":
+            N = model.epoch_length
+            tau = np.arange(T) % N
+            right = rec.believed_mode == modes
+            res["learning"] = [float(np.mean(right[tau == t])) for t in range(N)]
+            res["confidence"] = [float(np.mean(rec.believed_prob[tau == t])) for t in range(N)]
+            res["right_overall"] = float(np.mean(right))
         out["scenarios"][name] = res
     return out
 
@@ -142,6 +187,9 @@ def run_identify(model: Model, st: IdentifySettings,
     results.sort(key=lambda r: r["run"])
     summary: dict[str, Any] = {
         "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,
+                     "policies": None if st.policies is None else list(st.policies), "threshold": st.threshold,
+                     "input_model": st.input_model, "epoch_length": model.epoch_length,
+                     "n_modes": model.n_modes,
                      "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
                      "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
         "cost": {"covariance_ms_per_step": 1e3 * float(np.median([r["cost_cov_s"] for r in results])),
@@ -162,6 +210,17 @@ def run_identify(model: Model, st: IdentifySettings,
             per[meth] = entry
         if policy != "none":
             per["yardstick"] = _pctl([r["scenarios"][name]["yardstick"] for r in results], st.horizon)
+        for key in ("peak_error", "peak_error_exclusion"):
+            peaks = np.array([r["scenarios"][name][key] for r in results])
+            per[key] = {"median": float(np.median(peaks)), "p90": float(np.percentile(peaks, 90)),
+                        "max": float(peaks.max())}
+        if policy == "adaptive":
+            per["learning"] = {
+                "p_right_by_step": np.mean([r["scenarios"][name]["learning"] for r in results], axis=0).tolist(),
+                "mean_confidence_by_step":
+                    np.mean([r["scenarios"][name]["confidence"] for r in results], axis=0).tolist(),
+                "p_right_overall": float(np.mean([r["scenarios"][name]["right_overall"] for r in results])),
+                "chance": 1.0 / model.n_modes}
         summary["scenarios"][name] = {"policy": policy, "kappa": kappa, "start": start, **per}
     summary["_distributions"] = {name: {meth: [r["scenarios"][name][meth]["identify"] for r in results]
                                         for meth in ("paper", "exclusion", "combined")}
@@ -170,12 +229,38 @@ def run_identify(model: Model, st: IdentifySettings,
     return summary
 
 
+def learning_figure(curves: dict[str, dict[str, Any]], path) -> None:
+    """P(the adaptive attacker's mode is right) vs steps into the epoch, one line per entry of
+    ``curves`` (label -> a scenario's ``learning`` summary)."""
+    from .plots import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    chance = None
+    for label, c in curves.items():
+        p = np.asarray(c["p_right_by_step"])
+        ax.plot(np.arange(p.size), p, marker=".", label=label)
+        chance = c["chance"]
+    if chance is not None:
+        ax.axhline(chance, color="k", ls=":", lw=1, label="chance 1/l")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("steps into the epoch")
+    ax.set_ylabel("P(attacker's mode is right)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def identify_figure(summary: dict[str, Any], path) -> None:
     from .plots import _plt, finish
 
     plt = _plt()
     dists = summary["_distributions"]
     names = [n for n in dists if n.startswith("guess")]
+    if not names:
+        return
     fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6), sharey=True, squeeze=False)
     for ax, name in zip(axes[0], names):
         for meth, color in (("paper", "C0"), ("exclusion", "C1"), ("combined", "C2"), ("yardstick", "k")):
