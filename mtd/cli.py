@@ -133,11 +133,11 @@ def cmd_experiment_identify(args) -> int:
     st = IdentifySettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
                           q=args.q, alpha=args.alpha, workers=args.workers,
                           policies=None if args.policy is None else tuple(args.policy),
-                          threshold=args.threshold, input_model=args.input_model)
+                          threshold=args.threshold, input_model=args.input_model, feedback=not args.no_feedback)
     out = Path(args.out)
     what = (f"{', '.join(st.policies)} at" if st.policies else "guess at") + f" kappa {list(st.kappas)}"
     print(f"identification experiment: {st.runs} runs, {what}{'' if st.policies else ' + mid-epoch + oracle + normal'}"
-          f" (l={model.n_modes}, N={model.epoch_length}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step "
+          f" (l={model.n_modes}, N={model.epoch_length}, feedback {'off' if args.no_feedback else 'on'}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step "
           f"false-flag bound), windows {list(st.windows)}", file=sys.stderr)
     summary = run_identify(model, st, progress=print_progress)
     out.mkdir(parents=True, exist_ok=True)
@@ -273,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adaptive: posterior the attacker needs before it injects in an epoch (default 0)")
     e.add_argument("--input-model", choices=("closed_loop", "noise"), default="closed_loop",
                    help="adaptive: how its mode bank treats the secret input (docs/adaptive.md)")
+    e.add_argument("--no-feedback", action="store_true",
+                   help="the paper's literal u = 0 (open loop: the state grows like 1.1^k, keep --horizon short)")
     e.add_argument("--epoch-length", type=int, help="model variant: another epoch length N")
     e.add_argument("--n-modes", type=int, help="model variant: only the first l modes")
     e.add_argument("--alike", type=float, default=0.0,

@@ -54,6 +54,8 @@ class IdentifySettings:
     policies: tuple[str, ...] | None = None
     threshold: float = 0.0
     input_model: str = "closed_loop"
+    #: the stabilizing feedback (False: the paper's literal u = 0, for short horizons only)
+    feedback: bool = True
 
 
 def model_variant(model: Model, *, epoch_length: int | None = None, n_modes: int | None = None,
@@ -101,7 +103,7 @@ def _one_run(args) -> dict[str, Any]:
     for name, policy, kappa, start in scen:
         attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start,
                                                           threshold=st.threshold, input_model=st.input_model)
-        recs.append(simulate(model, modes, seed=plant_seed, attack=attack))
+        recs.append(simulate(model, modes, seed=plant_seed, attack=attack, feedback=st.feedback))
     S = len(scen)
     attacked_idx = [i for i, s in enumerate(scen) if s[1] != "none"]
     # Streams: the data of every scenario, then the attack signal alone for each attacked scenario.
@@ -188,7 +190,7 @@ def run_identify(model: Model, st: IdentifySettings,
     summary: dict[str, Any] = {
         "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,
                      "policies": None if st.policies is None else list(st.policies), "threshold": st.threshold,
-                     "input_model": st.input_model, "epoch_length": model.epoch_length,
+                     "input_model": st.input_model, "feedback": st.feedback, "epoch_length": model.epoch_length,
                      "n_modes": model.n_modes,
                      "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
                      "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
