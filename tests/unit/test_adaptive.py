@@ -173,3 +173,16 @@ def test_bank_steps_through_gaps_and_not_back(paper):
         bank.observe(44, np.zeros(len(K)))
     with pytest.raises(ValueError, match="input model"):
         ModeBank(PublicKnowledge.of(paper), K, input_model="psychic")
+
+
+def test_model_variants(paper):
+    """n_modes keeps the first modes; alike = 1 makes A and the attacked rows of C equal to mode 0's
+    and leaves the other sensors' rows alone; the epoch length is replaced."""
+    v = model_variant(paper, n_modes=3, alike=1.0, epoch_length=60)
+    assert v.n_modes == 3 and v.epoch_length == 60 and v.B.shape[0] == 3
+    for j in range(3):
+        np.testing.assert_array_equal(v.A[j], paper.A[0])
+        np.testing.assert_array_equal(v.C[j][list(K)], paper.C[0][list(K)])
+        np.testing.assert_array_equal(v.C[j][:5], paper.C[j][:5])
+    with pytest.raises(ValueError, match="alike"):
+        model_variant(paper, alike=1.5)
