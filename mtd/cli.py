@@ -133,12 +133,16 @@ def cmd_experiment_identify(args) -> int:
     st = IdentifySettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
                           q=args.q, alpha=args.alpha, workers=args.workers,
                           policies=None if args.policy is None else tuple(args.policy),
-                          threshold=args.threshold, input_model=args.input_model, feedback=not args.no_feedback)
+                          threshold=args.threshold, input_model=args.input_model,
+                          feedback=not args.no_feedback)
     out = Path(args.out)
     what = (f"{', '.join(st.policies)} at" if st.policies else "guess at") + f" kappa {list(st.kappas)}"
-    print(f"identification experiment: {st.runs} runs, {what}{'' if st.policies else ' + mid-epoch + oracle + normal'}"
-          f" (l={model.n_modes}, N={model.epoch_length}, feedback {'off' if args.no_feedback else 'on'}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step "
-          f"false-flag bound), windows {list(st.windows)}", file=sys.stderr)
+    extra = "" if st.policies else " + mid-epoch + oracle + normal"
+    loop = "off" if args.no_feedback else "on"
+    print(f"identification experiment: {st.runs} runs, {what}{extra} "
+          f"(l={model.n_modes}, N={model.epoch_length}, "
+          f"feedback {loop}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step false-flag bound), "
+          f"windows {list(st.windows)}", file=sys.stderr)
     summary = run_identify(model, st, progress=print_progress)
     out.mkdir(parents=True, exist_ok=True)
     identify_figure(summary, out / "identify_times.png")
@@ -168,8 +172,10 @@ def cmd_experiment_identify(args) -> int:
         if "learning" in sc:
             p = sc["learning"]["p_right_by_step"]
             marks = [t for t in (0, 1, 2, 5, 10, 20, len(p) - 1) if t < len(p)]
-            print(f"{name:14s} {'learning':10s} P(right) at step " + ", ".join(f"{t}: {p[t]:.2f}" for t in marks)
-                  + f"; overall {sc['learning']['p_right_overall']:.2f} (chance {sc['learning']['chance']:.2f})")
+            lc = sc["learning"]
+            at = ", ".join(f"{t}: {p[t]:.2f}" for t in marks)
+            print(f"{name:14s} {'learning':10s} P(right) at step " + at
+                  + f"; overall {lc['p_right_overall']:.2f} (chance {lc['chance']:.2f})")
     c = summary["cost"]
     print(f"cost per step: candidate covariances {c['covariance_ms_per_step']:.2f} ms (data independent, shared by "
           f"all streams), means + tests + rule {c['means_and_rule_ms_per_step_per_stream']:.3f} ms per stream; "
@@ -274,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--input-model", choices=("closed_loop", "noise"), default="closed_loop",
                    help="adaptive: how its mode bank treats the secret input (docs/adaptive.md)")
     e.add_argument("--no-feedback", action="store_true",
-                   help="the paper's literal u = 0 (open loop: the state grows like 1.1^k, keep --horizon short)")
+                   help="the paper's literal u = 0 (open loop, state grows like 1.1^k: short --horizon)")
     e.add_argument("--epoch-length", type=int, help="model variant: another epoch length N")
     e.add_argument("--n-modes", type=int, help="model variant: only the first l modes")
     e.add_argument("--alike", type=float, default=0.0,

@@ -81,7 +81,8 @@ def model_variant(model: Model, *, epoch_length: int | None = None, n_modes: int
 def scenarios(st: IdentifySettings) -> list[tuple[str, str, float, int]]:
     """(name, policy, kappa, start) of every scenario."""
     if st.policies is not None:
-        return [("normal", "none", 0.0, 0)] + [(f"{p}_k{k:g}", p, k, 0) for p in st.policies for k in st.kappas]
+        attacks = [(f"{p}_k{k:g}", p, k, 0) for p in st.policies for k in st.kappas]
+        return [("normal", "none", 0.0, 0), *attacks]
     out = [("normal", "none", 0.0, 0)]
     out += [(f"guess_k{k:g}", "guess", k, 0) for k in st.kappas]
     out += [("guess_mid_k2", "guess", 2.0, 10), ("oracle_k2", "oracle", 2.0, 0)]
@@ -189,8 +190,10 @@ def run_identify(model: Model, st: IdentifySettings,
     results.sort(key=lambda r: r["run"])
     summary: dict[str, Any] = {
         "settings": {"runs": st.runs, "horizon": st.horizon, "kappas": list(st.kappas), "seed": st.seed,
-                     "policies": None if st.policies is None else list(st.policies), "threshold": st.threshold,
-                     "input_model": st.input_model, "feedback": st.feedback, "epoch_length": model.epoch_length,
+                     "policies": None if st.policies is None else list(st.policies),
+                     "threshold": st.threshold,
+                     "input_model": st.input_model, "feedback": st.feedback,
+                     "epoch_length": model.epoch_length,
                      "n_modes": model.n_modes,
                      "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
                      "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
@@ -217,11 +220,11 @@ def run_identify(model: Model, st: IdentifySettings,
             per[key] = {"median": float(np.median(peaks)), "p90": float(np.percentile(peaks, 90)),
                         "max": float(peaks.max())}
         if policy == "adaptive":
+            runs_of = [r["scenarios"][name] for r in results]
             per["learning"] = {
-                "p_right_by_step": np.mean([r["scenarios"][name]["learning"] for r in results], axis=0).tolist(),
-                "mean_confidence_by_step":
-                    np.mean([r["scenarios"][name]["confidence"] for r in results], axis=0).tolist(),
-                "p_right_overall": float(np.mean([r["scenarios"][name]["right_overall"] for r in results])),
+                "p_right_by_step": np.mean([x["learning"] for x in runs_of], axis=0).tolist(),
+                "mean_confidence_by_step": np.mean([x["confidence"] for x in runs_of], axis=0).tolist(),
+                "p_right_overall": float(np.mean([x["right_overall"] for x in runs_of])),
                 "chance": 1.0 / model.n_modes}
         summary["scenarios"][name] = {"policy": policy, "kappa": kappa, "start": start, **per}
     summary["_distributions"] = {name: {meth: [r["scenarios"][name][meth]["identify"] for r in results]
