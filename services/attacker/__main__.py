@@ -8,7 +8,8 @@ nothing else. It holds ``attacker.key``, which grants exactly the transducer key
 (``mtd keys init --attacker 5-9``): it opens their true readings on ``plant/reading/<s>`` and writes
 what they report on ``tampered/<s>`` (type ``tampered``, source ``transducer-<s>``), which the
 compromised sensor reads instead. It cannot open any other stream (inputs, estimates, the schedule).
-The paper's additive policies never look at the readings (``mtd.attacks.Attacker``).
+The paper's additive policies never look at the readings (``mtd.attacks.Attacker``); ``--policy
+adaptive`` (docs/adaptive.md) learns the mode from them with a bank of one filter per mode.
 
 Per step k it waits until it has the readings of *all* compromised sensors, calls
 ``Attacker(policy).tamper(k, readings)`` once for them together, and publishes them. Its generator is
@@ -36,7 +37,8 @@ import zenoh  # noqa: E402
 from mtd import wire  # noqa: E402
 from mtd.keys import MissingKey  # noqa: E402
 from mtd.seal import SealKey, open_sealed, seal, switch_mode  # noqa: E402
-from mtd.attacks import POLICIES, Attacker, make_policy  # noqa: E402
+from mtd.attacks import INPUT_MODELS, POLICIES, Attacker, make_policy  # noqa: E402
+from mtd.control import lqr_gains  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
 from mtd.schedule import Schedule  # noqa: E402
@@ -63,6 +65,9 @@ class AttackerConfig:
     start: int
     seed: int
     leaked_keys: Path | None
+    threshold: float
+    input_model: str
+    feedback: bool
     node_id: str
     deployment: str
     log_level: str
@@ -75,7 +80,8 @@ class AttackerConfig:
         if a.policy == "oracle" and not a.leaked_keys:
             raise SystemExit("--policy oracle needs --leaked-keys (a leaked key file that opens the schedule)")
         return cls(Path(a.model), Path(a.keys), a.policy, sensors, a.kappa, a.start, a.seed,
-                   Path(a.leaked_keys) if a.leaked_keys else None, a.id, a.deployment, a.log_level)
+                   Path(a.leaked_keys) if a.leaked_keys else None, a.threshold, a.input_model, a.feedback,
+                   a.id, a.deployment, a.log_level)
 
 
 def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
@@ -107,9 +113,13 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
 
     attacker: Attacker | None = None
 
+    # The public feedback design (the adaptive policy's bank models the closed loop with it).
+    gains = lqr_gains(model) if cfg.feedback and model.B is not None else None
+
     def make_attacker() -> Attacker:
         return Attacker(make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
-                                    rng=np.random.default_rng(attack_ss), leaked_schedule=leaked))
+                                    rng=np.random.default_rng(attack_ss), leaked_schedule=leaked,
+                                    feedback_gains=gains, threshold=cfg.threshold, input_model=cfg.input_model))
     chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
     try:
         reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
@@ -209,6 +219,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="run seed, as mtd.sim.simulate(seed=...) (default 0)")
     p.add_argument("--leaked-keys", help="a leaked key file for --policy oracle: the scheduler's (schedule "
                                          "secret) or any that opens the switch stream, e.g. a sensor's")
+    p.add_argument("--threshold", type=float, default=0.0,
+                   help="adaptive: inject in an epoch only once the posterior of its best mode reaches this (default 0)")
+    p.add_argument("--input-model", choices=INPUT_MODELS, default="closed_loop",
+                   help="adaptive: how its mode bank treats the secret input (default closed_loop: the public "
+                        "feedback law)")
+    p.add_argument("--feedback", action=argparse.BooleanOptionalAction, default=True,
+                   help="whether the deployment runs the (public) feedback design (default on)")
     p.add_argument("--id", default="attacker", help="liveliness id (default attacker)")
     add_common_args(p)
     return p

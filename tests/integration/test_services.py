@@ -155,9 +155,10 @@ def compare(records: list[dict], rec, modes: np.ndarray, steps: int) -> None:
 
 
 @pytest.mark.time_limit(150)
-@pytest.mark.parametrize("policy", ["guess", "oracle"])
+@pytest.mark.parametrize("policy", ["guess", "oracle", "adaptive"])
 def test_lockstep_run_equals_in_process_simulation(reaper, world, router_endpoint, policy):
-    """A lockstep distributed run under attack gives the simulation's estimates and quarantine decisions."""
+    """A lockstep distributed run under attack gives the simulation's estimates and quarantine decisions
+    (the adaptive attacker too: it learns from the true readings it opens with its transducer keys)."""
     steps = 300
     dep = Deployment(reaper, world, router_endpoint)
     record = start_lockstep(dep, steps, policy=policy)
