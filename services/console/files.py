@@ -99,7 +99,15 @@ class AuditReader:
         return [dict(zip(_COLUMNS, r)) for r in rows]
 
     def newest(self, limit: int = 100) -> list[dict[str, Any]]:
-        return self._query(f"SELECT {', '.join(_COLUMNS)} FROM audit ORDER BY id DESC LIMIT ?", (int(limit),))
+        """The newest ``limit`` rows, and the newest ``limit`` rows that are not centralized alarms
+        (one per step while the attack is on: they would push the quarantines and readmissions out),
+        merged, newest first."""
+        cols = ", ".join(_COLUMNS)
+        rows = self._query(f"SELECT {cols} FROM audit ORDER BY id DESC LIMIT ?", (int(limit),))
+        rows += self._query(f"SELECT {cols} FROM audit WHERE NOT (action = 'alarm' AND sensor IS NULL) "
+                            "ORDER BY id DESC LIMIT ?", (int(limit),))
+        unique = {r["id"]: r for r in rows}
+        return [unique[i] for i in sorted(unique, reverse=True)]
 
     def all(self) -> list[dict[str, Any]]:
         return self._query(f"SELECT {', '.join(_COLUMNS)} FROM audit ORDER BY id")

@@ -431,9 +431,19 @@ class ConsoleState:
         self.error.add([k, sig(ef), sig(ek), sig(er)])
 
     def set_audit(self, rows: Iterable[Mapping[str, Any]]) -> None:
-        """The audit log, newest first (at most ``MAX_AUDIT`` rows are kept)."""
-        out = []
+        """The audit log, newest first: the newest ``MAX_AUDIT`` rows, and also the newest ``MAX_AUDIT``
+        that are not centralized alarms (one per step during an attack; they would push the quarantines
+        and readmissions off the page)."""
+        out: list[dict[str, Any]] = []
+        n_all = n_other = 0
         for r in rows:
+            central = r.get("action") == "alarm" and r.get("sensor") is None
+            if n_all >= MAX_AUDIT and (central or n_other >= MAX_AUDIT):
+                if n_other >= MAX_AUDIT:
+                    break
+                continue
+            n_all += 1
+            n_other += not central
             detail = r.get("detail")
             parsed: Any = None
             if isinstance(detail, str) and detail:
@@ -445,8 +455,6 @@ class ConsoleState:
                         "sensor": r.get("sensor"), "action": r.get("action"), "reason": r.get("reason"),
                         "statistic": sig(r.get("statistic")), "threshold": sig(r.get("threshold")),
                         "detail": clean(parsed)})
-            if len(out) >= MAX_AUDIT:
-                break
         self.audit = out
 
     # ---- output ------------------------------------------------------------------------------

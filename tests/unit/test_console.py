@@ -337,3 +337,31 @@ def test_hub_wait_returns_on_publish_and_on_close():
     hub.close()
     t.join(2)
     assert got == [1, 1] and not t.is_alive()
+
+
+def test_audit_view_keeps_quarantines_behind_a_flood_of_centralized_alarms():
+    """Newest first; past MAX_AUDIT rows the centralized alarms stop but quarantines and readmissions stay."""
+    from services.console.state import MAX_AUDIT
+
+    rows = [{"id": 1000 - i, "step": 1000 - i, "sensor": None, "action": "alarm", "reason": "central"}
+            for i in range(3 * MAX_AUDIT)]
+    rows.append({"id": 5, "step": 5, "sensor": 7, "action": "quarantine", "reason": "chi2"})
+    s = ConsoleState(NAMES)
+    s.set_audit(rows)
+    ids = [r["id"] for r in s.audit]
+    assert ids == sorted(ids, reverse=True) and len(ids) == MAX_AUDIT + 1 and ids[-1] == 5
+
+
+def test_router_acl_lets_the_console_put_admin_commands_only():
+    """Under mTLS the console's certificate may publish admin/** and nothing else; its name is a default certificate."""
+    from mtd.certs import default_cert_names
+    from services.router.__main__ import deployment_acl
+
+    acl = deployment_acl("demo", {"sensors-a": ["s0"]})
+    subject = next(s for s in acl["subjects"] if s["id"] == "console")
+    assert subject["cert_common_names"] == ["console"]
+    own = next(p for p in acl["policies"] if p["id"] == "console/own")
+    rules = [r for r in acl["rules"] if r["id"] in own["rules"]]
+    assert rules == [{"id": "console/put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                      "key_exprs": ["mtd/demo/admin/**"]}]
+    assert "console" in default_cert_names()

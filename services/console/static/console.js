@@ -51,7 +51,12 @@
     return td;
   }
 
+  // Rebuilds a table body only when its rows changed (a table redrawn at every push would lose the
+  // reader's text selection, and is work for nothing).
   function setRows(tbody, rows, build) {
+    const sig = JSON.stringify(rows);
+    if (tbody.dataset.sig === sig) return;
+    tbody.dataset.sig = sig;
     tbody.replaceChildren(...rows.map((r) => { const tr = document.createElement("tr"); build(tr, r); return tr; }));
   }
 
@@ -255,8 +260,12 @@
     return i === null || i === undefined ? "all" : (state.names[i] || String(i));
   }
 
+  const isCentral = (e) => e.action === "alarm" && (e.sensor === null || e.sensor === undefined);
+
   function renderEvents() {
-    setRows($("events").tBodies[0], (state.events || []).slice(0, 20), (tr, e) => {
+    const all = state.events || [];
+    const shown = $("show-central").checked ? all : all.filter((e) => !isCentral(e));
+    setRows($("events").tBodies[0], shown.slice(0, 20), (tr, e) => {
       cell(tr, e.step);
       cell(tr, sensorName(e.sensor));
       cell(tr, e.action);
@@ -275,7 +284,11 @@
   }
 
   function renderAudit() {
-    setRows($("audit").tBodies[0], state.audit || [], (tr, a) => {
+    const all = state.audit || [];
+    const showCentral = $("show-central").checked;
+    const shown = showCentral ? all : all.filter((a) => !isCentral(a));
+    text($("central-count"), showCentral ? 0 : all.length - shown.length);
+    setRows($("audit").tBodies[0], shown, (tr, a) => {
       tr.dataset.action = a.action;
       tr.dataset.sensor = a.sensor === null ? "" : String(a.sensor);
       cell(tr, a.id);
@@ -440,6 +453,7 @@
   }
 
   $("confirm-ok").addEventListener("click", confirmReadmit);
+  $("show-central").addEventListener("change", () => { if (state) { renderEvents(); renderAudit(); } });
   $("confirm-cancel").addEventListener("click", () => $("confirm").close());
 
   // ---- live and replay -------------------------------------------------------------------------
