@@ -23,7 +23,9 @@ demo: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/mtd experiment paper --kappa 2 0.5 1 5 --out runs/paper
 
+# Debian's headless Chromium for the console's browser test first (tolerant: without it that test skips).
 test: $(STAMP)
+	-@sh tools/install_chromium.sh
 	$(BIN)/python -m pytest -q
 
 # Fault-injection suite only (tests/faults): prints the results table, writes runs/faults/results.json.
