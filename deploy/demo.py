@@ -4,7 +4,8 @@
    (``mtd keys init``; each service reads only its own);
 2. starts ``deploy/paper.toml`` through the launcher (router, scheduler, fusion, ten sensors in two
    processes, a guessing attacker on the five C2 sensors, the plant at 25 Hz with feedback on);
-3. shows a live one-line status from the recordings (step, quarantined sensors, fused error,
+3. prints the live console's address (``console: http://127.0.0.1:8765/?token=...``: open it in a
+   browser on this host) and shows a live one-line status from the recordings (step, quarantined sensors, fused error,
    deadline misses) until the plant has run its steps;
 4. takes everything down (no process left behind) and writes ``summary.json`` and the figures with
    ``mtd report``.
@@ -118,6 +119,7 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
     status = Status(run_dir)
     try:
         dep.up()
+        print_console_url(dep)
         print("all services ready; plant running in real time (Ctrl-C stops early)", flush=True)
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
@@ -159,6 +161,22 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
     for line in eavesdropper_lines(run_dir):
         print(line)
     return 0
+
+
+def console_url_line(log_text: str) -> str | None:
+    """The console's ``console: http://127.0.0.1:PORT/?token=...`` line in its log, if it printed one."""
+    for line in log_text.splitlines():
+        if line.startswith("console: http://"):
+            return line.strip()
+    return None
+
+
+def print_console_url(dep: Deployment) -> None:
+    """Print the live console's address (with its token) on a line of its own, if the deploy file has one."""
+    if "console" not in dep.spec.services:
+        return
+    line = console_url_line(dep.logs("console"))
+    print(line or "console: no address in its log (see runs/<scenario>/console.log)", flush=True)
 
 
 def eavesdropper_lines(run_dir: Path) -> list[str]:

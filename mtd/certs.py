@@ -94,9 +94,9 @@ def _check_name(name: str) -> str:
 
 def default_cert_names(sensor_processes: Sequence[str] = ("sensors-a", "sensors-b")) -> list[str]:
     """Node names of the standard deployment: router, plant, fusion, scheduler(s), sensor processes,
-    attacker, operator, and the two security test attackers (noise, eavesdropper)."""
+    attacker, operator, console, and the two security test attackers (noise, eavesdropper)."""
     return ["router", "plant", "fusion", "scheduler", "scheduler-b", *sensor_processes, "attacker",
-            "operator", "noise", "eavesdropper"]
+            "operator", "console", "noise", "eavesdropper"]
 
 
 def _new_key() -> ec.EllipticCurvePrivateKey:

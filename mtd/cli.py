@@ -218,6 +218,10 @@ def cmd_report(args) -> int:
     paths = report_run(Path(args.run_dir))
     for p in paths:
         print(p)
+    if args.serve:
+        from services.console.replay import serve_run
+
+        return serve_run(Path(args.run_dir), port=args.port)
     return 0
 
 
@@ -299,8 +303,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("deploy", help="compose-like launcher: up, down, ps, logs, stop|start|restart|kill "
                                   "(see mtd deploy --help)", add_help=False)
 
-    r = sub.add_parser("report", help="redraw the figures of a recorded run")
+    r = sub.add_parser("report", help="redraw the figures of a recorded run (and --serve it in the console page)")
     r.add_argument("run_dir")
+    r.add_argument("--serve", action="store_true",
+                   help="then serve the console's page over the run on 127.0.0.1 with a time slider (until Ctrl-C); "
+                        "prints its address with the token")
+    r.add_argument("--port", type=int, default=8766, help="with --serve: TCP port on 127.0.0.1 (0: any; default 8766)")
     r.set_defaults(func=cmd_report)
     return p
 

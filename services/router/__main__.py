@@ -58,6 +58,7 @@ def deployment_acl(
     fusions: Sequence[str] = ("fusion",),
     attackers: Sequence[str] = ("attacker",),
     operators: Sequence[str] = ("operator",),
+    consoles: Sequence[str] = ("console",),
     observers: Sequence[str] = ("noise", "eavesdropper"),
 ) -> dict[str, Any]:
     """The router's ``access_control`` object for one deployment, subjects by certificate common name.
@@ -74,6 +75,7 @@ def deployment_acl(
     sensor process  ``sensor/<name>/estimate`` of its own sensors only
     attacker        ``tampered/**`` (its role: the compromised transducer wires)
     operator        ``admin/**``
+    console         ``admin/**`` (the operator's commands, sealed on the operator's behalf)
     observers       nothing (subscribe and query only)
     ==============  ===========================================================================
 
@@ -119,6 +121,7 @@ def deployment_acl(
         grant(f"sensors:{process}", [process], [f"sensor/{name}/estimate" for name in names])
     grant("attacker", attackers, ["tampered/**"])
     grant("operator", operators, ["admin/**"])
+    grant("console", consoles, ["admin/**"])
     grant("observer", observers, [])
     policies.insert(0, {"id": "everyone", "rules": ["listen", "deliver"], "subjects": every_subject})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
