@@ -362,6 +362,7 @@ def _handler_class() -> type[BaseHTTPRequestHandler]:
                         self.wfile.flush()
                         since = {name: (pts[-1][0] if pts else (since or {}).get(name))
                                  for name, pts in snap["series"].items()}
+                        since["audit"] = snap.get("audit_version")
                     new_version, new_snap = hub.wait(version, KEEPALIVE_S)
                     if new_version == version:
                         self.wfile.write(b": keep-alive\n\n")

@@ -251,6 +251,7 @@ class ConsoleState:
                                        "rejected": {}, "records": 0, "record_step": None, "final": False}
         self.events: deque[dict[str, Any]] = deque(maxlen=MAX_EVENTS)
         self.audit: list[dict[str, Any]] = []
+        self.audit_version = 0                                   # +1 whenever the audit view changes
         self.console: dict[str, Any] = {}
         self._rate = _Rate()
         self._estimates: dict[int, tuple[Any, Any, Any]] = {}   # k -> (x, x_kf, x_resilient) awaiting truth
@@ -455,7 +456,8 @@ class ConsoleState:
                         "sensor": r.get("sensor"), "action": r.get("action"), "reason": r.get("reason"),
                         "statistic": sig(r.get("statistic")), "threshold": sig(r.get("threshold")),
                         "detail": clean(parsed)})
-        self.audit = out
+        if out != self.audit:
+            self.audit, self.audit_version = out, self.audit_version + 1
 
     # ---- output ------------------------------------------------------------------------------
 
@@ -472,7 +474,8 @@ class ConsoleState:
 
     def snapshot(self) -> dict[str, Any]:
         """The state and the whole window of every chart, copied: safe to hand to another thread."""
-        return {"state": self.view(), "series": {name: list(sr.points) for name, sr in self.series().items()}}
+        return {"state": self.view(), "series": {name: list(sr.points) for name, sr in self.series().items()},
+                "audit_version": self.audit_version}
 
     def series(self) -> dict[str, Series]:
         return {"chi2": self.chi2, "central": self.central, "error": self.error}
@@ -480,7 +483,9 @@ class ConsoleState:
 
 def frame_since(snapshot: Mapping[str, Any], since: Mapping[str, int | None] | None) -> dict[str, Any]:
     """The frame one page gets from ``snapshot``: the chart points after the steps it already has
-    (``since``: chart name -> last step, ``None``: it has nothing and gets everything, ``reset``)."""
+    (``since``: chart name -> last step, ``None``: it has nothing and gets everything, ``reset``).
+    The audit rows are left out (the page keeps the ones it has) when ``since["audit"]`` is the
+    snapshot's ``audit_version``: they change rarely and are the biggest part of the state."""
     series: dict[str, list[Any]] = {}
     for name, points in snapshot["series"].items():
         last = None if since is None else since.get(name)
@@ -491,4 +496,7 @@ def frame_since(snapshot: Mapping[str, Any], since: Mapping[str, int | None] | N
         while i > 0 and points[i - 1][0] > last:
             i -= 1
         series[name] = points[i:]
-    return {"state": snapshot["state"], "series": clean(series), "reset": since is None}
+    state = snapshot["state"]
+    if since is not None and since.get("audit") == snapshot.get("audit_version"):
+        state = {k: v for k, v in state.items() if k != "audit"}
+    return {"state": state, "series": clean(series), "reset": since is None}

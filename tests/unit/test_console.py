@@ -166,6 +166,11 @@ def test_the_stream_sends_new_points_only_and_a_stalled_page_never_blocks_publis
     backend.hub.publish(state.snapshot())
     second = _read_event(f)
     assert not second["reset"] and [p[0] for p in second["series"]["chi2"]] == [5]
+    assert "audit" in first["state"] and "audit" not in second["state"]   # unchanged audit rows are not resent
+    state.set_audit([{"id": 1, "step": 5, "sensor": 2, "action": "quarantine", "reason": "chi2"}])
+    backend.hub.publish(state.snapshot())
+    third = _read_event(f)
+    assert [a["id"] for a in third["state"]["audit"]] == [1] and third["series"]["chi2"] == []
     # A page that stops reading: the publisher never waits for it.
     stalled = socket.create_connection(("127.0.0.1", server.port), timeout=5)
     stalled.sendall(f"GET /api/stream HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"

@@ -85,6 +85,7 @@
       }
       if (arr.length > WINDOW) arr.splice(0, arr.length - WINDOW);
     }
+    if (!("audit" in frame.state)) frame.state.audit = state ? state.audit : [];  // unchanged: not resent
     state = frame.state;
     lastFrameAt = Date.now();
     if (!drawPending) {
