@@ -370,3 +370,47 @@ def test_router_acl_lets_the_console_put_admin_commands_only():
     assert rules == [{"id": "console/put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
                       "key_exprs": ["mtd/demo/admin/**"]}]
     assert "console" in default_cert_names()
+
+
+def test_audit_reader_is_read_only_and_waits_for_the_log(tmp_path):
+    """No log yet gives no rows (and creates none); rows come newest first; a write through the reader fails."""
+    from services.console.files import AuditReader
+
+    path = tmp_path / "audit.sqlite"
+    reader = AuditReader(path)
+    assert reader.newest() == [] and not path.exists()
+    log = AuditLog(path)
+    log.append(step=3, sensor=1, action="quarantine", reason="chi2", statistic=50.0, threshold=40.0)
+    log.append(step=4, sensor=None, action="alarm", reason="central")
+    assert [(r["step"], r["action"]) for r in reader.newest()] == [(4, "alarm"), (3, "quarantine")]
+    with pytest.raises(sqlite3.OperationalError, match="readonly"):
+        reader._open().execute("INSERT INTO audit (step, time, action, reason) VALUES (1, 0, 'x', 'y')")
+    reader.close()
+    log.close()
+
+
+def test_jsonl_tail_keeps_a_torn_line_for_later_and_rereads_a_replaced_file(tmp_path):
+    """A line without its newline yet waits for the next call; a new file at the same path is read from its start."""
+    from services.console.files import JsonlTail
+
+    path = tmp_path / "f.jsonl"
+    tail = JsonlTail(path)
+    assert tail.read_new() == []
+    path.write_text('{"k": 0}\n{"k": 1')
+    assert tail.read_new() == [{"k": 0}]
+    with open(path, "a") as fh:
+        fh.write('}\n')
+    assert tail.read_new() == [{"k": 1}]
+    path.unlink()
+    path.write_text('{"k": 7}\n')
+    assert tail.read_new() == [{"k": 7}]
+    tail.close()
+
+
+def test_the_demo_finds_the_console_line_in_its_log():
+    """deploy.demo prints the console's address line from the console's log, token included."""
+    from deploy.demo import console_url_line
+
+    log = "time=... msg=console.up port=8765\nconsole: http://127.0.0.1:8765/?token=abc_-1\nMTD-READY\n"
+    assert console_url_line(log) == "console: http://127.0.0.1:8765/?token=abc_-1"
+    assert console_url_line("MTD-READY\n") is None
