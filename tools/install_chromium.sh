@@ -1,6 +1,6 @@
 #!/bin/sh
 # Install Debian's headless Chromium and its WebDriver (packages `chromium` and `chromium-driver`)
-# for the console's browser test (tests/integration/test_console_browser.py).
+# for the console's browser test (tests/integration/test_console_live.py).
 #
 #   tools/install_chromium.sh     # idempotent: does nothing when both are on PATH
 #
