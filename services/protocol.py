@@ -119,6 +119,17 @@ class Keychain:
         """``env`` sealed and tagged with this node's write key of ``stream``."""
         return seal.seal(env, self.key(stream, "write"))
 
+    def sealed_query(self, node: str, seq: int, step: int, epoch: int) -> bytes:
+        """The payload of a query by ``node`` about ``step`` (epoch ``epoch``): an empty ``query``
+        envelope sealed with the node's query key, which the scheduler and the plant require."""
+        return self.seal(f"query/{node}", wire.Envelope("query", node, seq, step, epoch, {}))
+
+    def query_key(self, source: str) -> SealKey | None:
+        """The key ``source``'s queries are sealed with, if this node answers them (else None): a
+        key lookup for :meth:`Receiver.accept` on the queries the scheduler and the plant answer."""
+        stream = f"query/{source}"
+        return self.key(stream) if self.holds(stream) else None
+
     def holds(self, stream: str, use: str = "read") -> bool:
         try:
             self.key(stream, use)
@@ -325,7 +336,7 @@ class Receiver:
     def accept(
         self,
         payload: bytes,
-        keys: Mapping[str, SealKey],
+        keys: Mapping[str, SealKey] | Callable[[str], SealKey | None],
         *,
         expect_type: str,
         stream: str,

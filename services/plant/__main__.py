@@ -50,7 +50,7 @@ from mtd import wire  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
 from mtd.plant import Plant  # noqa: E402
-from mtd.seal import SealKey, seal  # noqa: E402
+from mtd.seal import seal  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -118,11 +118,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     def sign_query(e: int) -> bytes:
         # The plant's queries for a missing epoch are sealed with its query key: they are how a
         # restarted scheduler learns the epoch of a plant that halted because the commands ran out.
-        return chain.seal("query/plant", wire.Envelope("query", NODE, seq.next(), e * N, e, {}))
-
-    def query_key(source: str) -> SealKey | None:
-        stream = f"query/{source}"
-        return chain.key(stream) if chain.holds(stream) else None
+        return chain.sealed_query(NODE, seq.next(), e * N, e)
 
     book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
                     logger=logger, sign_query=sign_query)
@@ -181,7 +177,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             if query.payload is None:
                 receiver.reject("unauthenticated", "plant/history", "query without a sealed envelope")
             else:
-                asker = receiver.accept(query.payload.to_bytes(), query_key, expect_type="query",
+                asker = receiver.accept(query.payload.to_bytes(), chain.query_key, expect_type="query",
                                         stream="plant/history")
             if asker is None:
                 first, last = 0, -1

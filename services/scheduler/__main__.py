@@ -39,7 +39,7 @@ import zenoh  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
 from mtd.schedule import Schedule  # noqa: E402
-from mtd.seal import SealKey, seal_switch  # noqa: E402
+from mtd.seal import seal_switch  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
     add_common_args,
@@ -98,10 +98,6 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                                    key=switch_key)
         return cache[e]
 
-    def query_key(source: str) -> SealKey | None:
-        stream = f"query/{source}"
-        return chain.key(stream) if chain.holds(stream) else None
-
     topics = Topics(cfg.deployment)
     current = 0
     published = -1
@@ -118,7 +114,7 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         if query.payload is None:
             receiver.reject("unauthenticated", "sched/epoch", "query without a sealed envelope")
             return None
-        env = receiver.accept(query.payload.to_bytes(), query_key, expect_type="query", stream="sched/epoch")
+        env = receiver.accept(query.payload.to_bytes(), chain.query_key, expect_type="query", stream="sched/epoch")
         if env is None:
             return None
         if env.epoch != e:

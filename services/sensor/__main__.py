@@ -116,8 +116,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     receiver = Receiver(logger)
 
     def sealed_query(step: int) -> bytes:
-        env = wire.Envelope("query", asker, query_seq.next(), step, step // model.epoch_length, {})
-        return chain.seal(f"query/{asker}", env)
+        return chain.sealed_query(asker, query_seq.next(), step, step // model.epoch_length)
 
     book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
                     logger=logger, sign_query=lambda e: sealed_query(e * model.epoch_length))
