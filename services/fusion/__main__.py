@@ -80,7 +80,7 @@ from services.protocol import (  # noqa: E402
     parse_skipped,
     query_inputs,
 )
-from services.fusion.journal import LedgerJournal  # noqa: E402
+from mtd.journal import LedgerJournal  # noqa: E402
 from services.recording import AuditLog, JsonlRecorder  # noqa: E402
 
 NODE = "fusion"

@@ -69,7 +69,7 @@ from services.protocol import (  # noqa: E402
 )
 
 #: Skipped steps reported in each estimate: ranges that end within this many steps before it. Fusion
-#: keeps at least this much ledger history (services/fusion/journal.py) to replay from.
+#: keeps at least this much ledger history (mtd/journal.py) to replay from.
 SKIP_REPORT_HORIZON = 512
 
 

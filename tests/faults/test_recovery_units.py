@@ -12,7 +12,7 @@ from mtd.filters import CrossCovarianceLedger, reduce_all
 from mtd.model import paper_model
 from services import checkpoint
 from services.checkpoint import SkipRanges
-from services.fusion.journal import LedgerJournal
+from mtd.journal import LedgerJournal
 from services.recording import AuditLog
 
 pytestmark = pytest.mark.faults
