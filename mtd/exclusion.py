@@ -51,14 +51,37 @@ class ExclusionConfig:
     q: int = 5                                  # bound on the number of compromised sensors
     windows: tuple[int, ...] = (1, 3, 10, 30)
     alpha: float = 1e-6                         # per-step false-rejection budget of one candidate's test
+    #: window-limited GLR for a bias of unknown direction in the whitened innovations (0: off)
+    glr_window: int = 0
+    #: share of alpha given to the GLR (the windowed chi-square tests get the rest)
+    glr_share: float = 0.5
 
     def __post_init__(self) -> None:
         if self.q < 0:
             raise ValueError(f"q must be >= 0, found {self.q}")
-        if not self.windows or min(self.windows) < 1:
+        if not self.windows and self.glr_window < 1:
+            raise ValueError("windows must be positive integers (or a GLR window given)")
+        if self.windows and min(self.windows) < 1:
             raise ValueError("windows must be positive integers")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must be a probability in (0, 1), found {self.alpha}")
+        if self.glr_window < 0:
+            raise ValueError(f"glr_window must be >= 0, found {self.glr_window}")
+        if self.glr_window and self.windows and not 0.0 < self.glr_share < 1.0:
+            raise ValueError(f"glr_share must be in (0, 1) when both tests run, found {self.glr_share}")
+
+    @property
+    def alpha_chi2(self) -> float:
+        """Budget of the windowed chi-square tests (all windows together)."""
+        if not self.windows:
+            return 0.0
+        return self.alpha * (1.0 - self.glr_share) if self.glr_window else self.alpha
+
+    @property
+    def alpha_glr(self) -> float:
+        if not self.glr_window:
+            return 0.0
+        return self.alpha * self.glr_share if self.windows else self.alpha
 
 
 def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
@@ -68,6 +91,25 @@ def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
 
 def count_candidates(m: int, q: int) -> int:
     return sum(comb(m, k) for k in range(min(q, m) + 1))
+
+
+class CovarianceShare:
+    """Lets banks that run the same candidates on the same mode sequence in lockstep (the variants of
+    one in-process run) compute each step's covariances once: the first bank to advance from a given
+    posterior (by identity) stores the result, the others reuse it. Only the newest few are kept."""
+
+    def __init__(self, keep: int = 4):
+        self.keep = keep
+        self._store: dict[tuple, tuple] = {}
+
+    def get(self, key: tuple, base: object) -> tuple | None:
+        hit = self._store.get(key)
+        return hit[1] if hit is not None and hit[0] is base else None
+
+    def put(self, key: tuple, base: object, value: tuple) -> None:
+        self._store[key] = (base, value)
+        while len(self._store) > self.keep:
+            self._store.pop(next(iter(self._store)))
 
 
 class ExclusionBank:
@@ -86,8 +128,10 @@ class ExclusionBank:
     """
 
     def __init__(self, model: Model, config: ExclusionConfig = ExclusionConfig(),
-                 candidates: list[tuple[int, ...]] | None = None, batch: int = 1):
+                 candidates: list[tuple[int, ...]] | None = None, batch: int = 1,
+                 share: CovarianceShare | None = None):
         self.model, self.config, self.batch = model, config, batch
+        self.share = share
         m, n = model.m, model.n
         self.candidates = candidates if candidates is not None else candidate_sets(m, config.q)
         N = len(self.candidates)
@@ -120,13 +164,24 @@ class ExclusionBank:
         self.R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
         self.dof = retained.sum(axis=1)                          # (N,)
         self.eye = np.eye(n)
-        W = max(config.windows)
+        W = max(config.windows, default=1)
         self._sq = np.zeros((W, batch, N))
         self._count = 0
         self._pos = 0
-        a_w = config.alpha / len(config.windows)
+        a_w = config.alpha_chi2 / max(len(config.windows), 1)
         self._gamma = {w: np.array([[chi2_threshold(a_w, int(d) * j) if d > 0 else np.inf for d in self.dof]
                                     for j in range(1, w + 1)]) for w in config.windows}
+        # Window-limited GLR (Lai 2000): one test per change time j in the last glr_window steps, each
+        # chi-square with dof_c degrees of freedom under H0; union bound over the glr_window start times.
+        Wg = config.glr_window
+        self._glr_gamma = np.array([chi2_threshold(config.alpha_glr / Wg, int(d)) if d > 0 else np.inf
+                                    for d in self.dof]) if Wg else None
+        self._eps = np.zeros((Wg, N, m, batch)) if Wg else None
+        self._glr_count = self._glr_pos = 0
+        self._Wh: np.ndarray | None = None
+        self.last_glr: np.ndarray | None = None
+        self.last_glr_start: np.ndarray | None = None
+        self.full = np.array([np.allclose(Pi[c], np.eye(n), atol=1e-9) for c in range(N)])  # observes all of x
         self.P: np.ndarray | None = None
         self.x: np.ndarray | None = None
         self._K: np.ndarray | None = None
@@ -147,6 +202,13 @@ class ExclusionBank:
         :meth:`undo_covariance` takes it back if the step then goes differently.
         """
         self._P_before = self.P
+        if self.share is not None:
+            key = (id(self.P), mode, prev_mode, bool(self.config.glr_window), tuple(self.candidates))
+            hit = self.share.get(key, self.P)
+            if hit is not None:
+                self.P, self._K, self._Sinv, self._Cm, self._Wh = hit
+                self._mode, self._prev = mode, prev_mode
+                return
         if self.P is None:
             P_pred = self.P0
         else:
@@ -158,7 +220,13 @@ class ExclusionBank:
         S = C @ PCt + self.R
         S = 0.5 * (S + S.transpose(0, 2, 1))
         # Only r^T S^-1 r enters the tests, so S^-1 replaces a square root (one batched inverse).
-        Sinv = np.linalg.inv(S)
+        if self.config.glr_window:
+            # S = L L^T ; whitened innovation eps = L^-1 r (white N(0, I) for the true explanation)
+            Wh = np.linalg.inv(np.linalg.cholesky(S))
+            self._Wh = Wh
+            Sinv = Wh.transpose(0, 2, 1) @ Wh
+        else:
+            Sinv = np.linalg.inv(S)
         Sinv = 0.5 * (Sinv + Sinv.transpose(0, 2, 1))
         K = PCt @ Sinv
         # P = P^- - K S K^T = P^- - K (P^- C^T)^T (optimal gain; symmetrized; a test checks it against
@@ -167,6 +235,8 @@ class ExclusionBank:
         self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
+        if self.share is not None:
+            self.share.put(key, self._P_before, (self.P, K, Sinv, C, self._Wh if self.config.glr_window else None))
 
     def undo_covariance(self) -> None:
         """Revert the last :meth:`advance_covariance` (before any :meth:`update_means` of that step)."""
@@ -195,6 +265,9 @@ class ExclusionBank:
         self.P = self.x = None
         self._sq[:] = 0.0
         self._count = self._pos = 0
+        if self._eps is not None:
+            self._eps[:] = 0.0
+        self._glr_count = self._glr_pos = 0
         self.identified[:] = False
         self.holdoff = holdoff
 
@@ -227,7 +300,34 @@ class ExclusionBank:
         sq = (r * (self._Sinv @ r)).sum(axis=1).T                       # (B, N)
         self.x = x_pred + self._K @ r
         self.last_sq = sq
-        return self._windows(sq)
+        # last_ratio: max over this candidate's tests of statistic / threshold (accepted iff <= 1)
+        self.last_ratio = np.zeros(sq.shape)
+        accepted = self._windows(sq) if self.config.windows else np.ones(sq.shape, dtype=bool)
+        if self.config.glr_window:
+            accepted &= self._glr(self._Wh @ r)
+        return accepted
+
+    def _glr(self, eps: np.ndarray) -> np.ndarray:
+        """Window-limited GLR for a bias of unknown direction theta in the whitened innovations
+        ("A generalized change detection problem", Nikiforov 1995; Lai 2000, window-limited form).
+
+        H1(j): eps_i = theta + noise for j <= i <= k. The MLE is theta_hat = mean of eps over j..k and
+        g_j = ||sum_{i=j}^k eps_i||^2 / (k - j + 1), chi-square with dof_c under H0 for every j;
+        statistic max_j g_j over the last ``glr_window`` start times against chi2.isf(alpha_glr / W, dof_c).
+        """
+        W = self._eps.shape[0]
+        self._eps[self._glr_pos] = eps
+        self._glr_pos = (self._glr_pos + 1) % W
+        self._glr_count = min(self._glr_count + 1, W)
+        J = self._glr_count
+        idx = [(self._glr_pos - 1 - i) % W for i in range(J)]              # newest first
+        cs = np.cumsum(self._eps[idx], axis=0)                               # (J, N, m, B)
+        g = np.einsum("jnmb,jnmb->jbn", cs, cs) / np.arange(1, J + 1)[:, None, None]
+        j = g.argmax(axis=0)                                                  # (B, N)
+        stat = np.take_along_axis(g, j[None], axis=0)[0]
+        self.last_glr, self.last_glr_start = stat, j
+        self.last_ratio = np.maximum(self.last_ratio, stat / self._glr_gamma[None, :])
+        return stat <= self._glr_gamma[None, :]
 
     def _windows(self, sq: np.ndarray) -> np.ndarray:
         W = self._sq.shape[0]
@@ -241,7 +341,9 @@ class ExclusionBank:
             idx = [(self._pos - 1 - i) % W for i in range(j)]
             stat = self._sq[idx].sum(axis=0)
             self.last_stats[w] = stat
-            accepted &= stat <= self._gamma[w][j - 1][None, :]
+            gamma = self._gamma[w][j - 1][None, :]
+            accepted &= stat <= gamma
+            self.last_ratio = np.maximum(self.last_ratio, stat / gamma)
         return accepted
 
     def identify(self, accepted: np.ndarray) -> np.ndarray:

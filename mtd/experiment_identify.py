@@ -46,6 +46,8 @@ class IdentifySettings:
     q: int = 5
     alpha: float = 1e-6
     windows: tuple[int, ...] = (1, 3, 10, 30)
+    glr_window: int = 0
+    glr_share: float = 0.5
     workers: int = 2
 
 
@@ -76,7 +78,8 @@ def _one_run(args) -> dict[str, Any]:
     attacked_idx = [i for i, s in enumerate(scen) if s[1] != "none"]
     # Streams: the data of every scenario, then the attack signal alone for each attacked scenario.
     B = S + len(attacked_idx)
-    cfg = ExclusionConfig(q=st.q, windows=st.windows, alpha=st.alpha)
+    cfg = ExclusionConfig(q=st.q, windows=st.windows, alpha=st.alpha, glr_window=st.glr_window,
+                          glr_share=st.glr_share)
     bank = ExclusionBank(model, cfg, batch=B)
     prior = np.concatenate([np.ones(S), np.zeros(len(attacked_idx))])
     competitor = ~np.all(bank.member[:, list(st.attacked)], axis=1)          # K' not containing all of K
