@@ -15,10 +15,12 @@ import numpy as np
 
 from .control import lqr_gains
 from .detect import CentralDetector, SensorDetectors
-from .exclusion import ExclusionBank, ExclusionConfig
+from .exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
 from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
 from .fusion import EPS_REL, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
+from .resilient import (DefenderEvent, ResilientConfig, enclosing_ball, lasso_decoder, median_decoder,
+                        precision_margin, safe_input)
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,12 @@ class DefenderConfig:
     feedback: bool = False
     #: identification by exclusion beside the per-sensor detectors (None: off)
     exclusion: ExclusionConfig | None = None
+    #: resilient estimate and safe control between alarm and identification (needs ``exclusion``;
+    #: None: the MVUB fusion is published and used for feedback throughout, as before)
+    resilient: ResilientConfig | None = ResilientConfig()
+    #: no decision is taken while float64 rounding of an innovation exceeds this many noise standard
+    #: deviations (see :func:`mtd.resilient.precision_margin`); None: never checked
+    precision_tol: float | None = 1e-9
 
     def __post_init__(self) -> None:
         for name in ("alpha", "central_alpha"):
@@ -43,6 +51,8 @@ class DefenderConfig:
                 raise ValueError(f"{name} must be a false-alarm probability in (0, 1), found {a}")
         if self.window < 1 or self.central_window < 1:
             raise ValueError("detector windows must be >= 1")
+        if self.precision_tol is not None and not 0.0 < self.precision_tol < 1.0:
+            raise ValueError(f"precision_tol must be in (0, 1) or None, found {self.precision_tol}")
 
 
 @dataclass
@@ -64,6 +74,24 @@ class StepResult:
     degraded: bool
     events: list[QuarantineEvent] = field(default_factory=list)
     u: np.ndarray | None = None
+    #: the estimate to publish: the resilient one while ``resilient``, else ``x_fused``
+    x_resilient: np.ndarray | None = None
+    #: True from the step the current explanation is rejected until it is accepted again for a while
+    resilient: bool = False
+    #: where ``x_resilient`` comes from: "fusion", "centre", "likely", "lasso", "median", "prediction"
+    resilient_source: str = "fusion"
+    #: rho = max over the accepted explanations of ||x_resilient - x_hat_c|| (NaN when not resilient)
+    resilient_radius: float = float("nan")
+    #: accepted explanations that contain the quarantined set (up to 16) and how many there are
+    accepted: tuple[tuple[int, ...], ...] = ()
+    n_accepted: int = 0
+    #: the safe control policy acting at this step (None: nominal feedback)
+    safe: str | None = None
+    #: rounding of an innovation in noise standard deviations; True: no decision at this step
+    precision_margin: float = 0.0
+    precision_lost: bool = False
+    #: audited mode changes (resilient on/off, safe on/off, precision lost/ok)
+    notices: list[DefenderEvent] = field(default_factory=list)
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,7 +112,7 @@ class Defender:
     """Fusion-side state: ledger, detectors, quarantine, centralized baseline, feedback."""
 
     def __init__(self, model: Model, config: DefenderConfig = DefenderConfig(),
-                 reduced: list[ReducedModel] | None = None):
+                 reduced: list[ReducedModel] | None = None, share: CovarianceShare | None = None):
         self.model = model
         self.config = config
         self.reduced = reduced if reduced is not None else reduce_all(model)
@@ -94,11 +122,24 @@ class Defender:
         self.central_detector = CentralDetector(config.central_window, config.central_alpha)
         self.quarantine = Quarantine(model.m, strikes=config.strikes, readmit_after=config.readmit_after)
         self.L = lqr_gains(model) if config.feedback else None
-        self.exclusion = ExclusionBank(model, config.exclusion) if config.exclusion is not None else None
+        self.exclusion = (ExclusionBank(model, config.exclusion, share=share)
+                          if config.exclusion is not None else None)
         self._prepared: tuple[int, int | None] | None = None
         self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
+        # Resilient estimate / safe control / precision state (issue 10)
+        self.resilient_config = config.resilient if self.exclusion is not None else None
+        self._cand_index = ({c: i for i, c in enumerate(self.exclusion.candidates)}
+                            if self.exclusion is not None else {})
+        self._accepted: np.ndarray | None = None       # (N,) accepted at the last complete bank step
+        self._accepted_fresh = False                    # ... and that step is this one
+        self._res_active = False
+        self._res_clean = 0
+        self._res_alive = np.zeros(len(self._cand_index), dtype=bool)
+        self._safe_active = False
+        self._precision_lost = False
+        self._noise_sd = np.sqrt(np.diag(model.R))
 
     def _layout(self, used: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """Ledger rows, T_o blocks and lost subspace of a fused sensor set (cached: sets change rarely)."""
@@ -163,35 +204,159 @@ class Defender:
         for s, (_, zs) in estimates.items():
             received[s] = True
             z[s] = zs
+        prediction = prediction_pub = None
+        if self.last is not None:
+            prev = prev_mode if prev_mode is not None else mode
+            prediction = m.A[prev] @ self.last.x_fused
+            x_pub = self.last.x_resilient if self.last.x_resilient is not None else self.last.x_fused
+            prediction_pub = m.A[prev] @ x_pub
+            if u_prev is not None and m.B is not None:
+                prediction = prediction + m.B[prev] @ u_prev
+                prediction_pub = prediction_pub + m.B[prev] @ u_prev
+        notices: list[DefenderEvent] = []
+        margin, lost = self._precision(k, mode, readings, prediction, notices)
         alarms, stats, thr = self.detectors.update(np.nan_to_num(z), received)
-        events = self.quarantine.update(k, alarms, stats, thr, received)
+        # Past what float64 resolves against the noise the statistics say nothing: no quarantine on them.
+        events = self.quarantine.update(k, alarms & ~lost, stats, thr, received)
         if self.exclusion is not None:
-            events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received)
+            events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received, decide=not lost)
         upd = np.ones(m.m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
         plan = self._plan(mode, prev_mode, upd, used)
         # Commit the ledger: P_{k|k} of every local filter pair (data independent).
         self.ledger.P, self.ledger.gains = plan.P, plan.gains
-        prediction = None
-        if self.last is not None:
-            prev = prev_mode if prev_mode is not None else mode
-            prediction = m.A[prev] @ self.last.x_fused
-            if u_prev is not None and m.B is not None:
-                prediction = prediction + m.B[prev] @ u_prev
         # With nothing fused the gain is empty and the estimate is the prediction (0 at k = 0), degraded.
         fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
         kf = self.central.apply(plan.central, np.nan_to_num(readings), u_prev)
         c_alarm, c_stat, c_thr = self.central_detector.update(kf.z)
-        u = None
-        if self.L is not None:
-            # u_k = -L(mode_k) x_hat_k
-            u = -self.L[mode] @ fused.x
+        quarantined = tuple(int(s) for s in np.flatnonzero(self.quarantine.quarantined))
         res = StepResult(k, fused.x, fused.P, kf.x, kf.P, z, stats, thr, alarms, c_stat, c_thr, bool(c_alarm),
-                         used, tuple(int(s) for s in np.flatnonzero(self.quarantine.quarantined)),
-                         fused.degraded, events, u)
+                         used, quarantined, fused.degraded, events, None, x_resilient=fused.x,
+                         precision_margin=margin, precision_lost=lost, notices=notices)
+        spread = None
+        if self.resilient_config is not None:
+            spread = self._resilient(res, fused, estimates, used, prediction_pub, lost, notices)
+        if self.L is not None:
+            # u_k = -L(mode_k) x_hat_k on the published (resilient while on) estimate
+            res.u = -self.L[mode] @ res.x_resilient
+            self._safe_control(res, mode, spread, notices)
         self.last = res
         return res
+
+    def _precision(self, k: int, mode: int, readings: np.ndarray, prediction: np.ndarray | None,
+                   notices: list[DefenderEvent]) -> tuple[float, bool]:
+        """Is float64 still resolving the noise at these magnitudes? Event on each change."""
+        tol = self.config.precision_tol
+        if tol is None:
+            return 0.0, False
+        x_ref = prediction if prediction is not None else self.model.x0
+        margin = precision_margin(np.asarray(readings, float), self.model.C[mode], x_ref, self._noise_sd)
+        lost = bool(margin > tol)
+        if lost != self._precision_lost:
+            notices.append(DefenderEvent(k, "precision_lost" if lost else "precision_ok",
+                                         {"margin": margin, "tolerance": tol,
+                                          "max_abs_reading": float(np.nanmax(np.abs(readings)))}))
+            self._precision_lost = lost
+        return margin, lost
+
+    def _resilient(self, res: StepResult, fused, estimates, used, prediction_pub, lost: bool,
+                   notices: list[DefenderEvent]) -> np.ndarray | None:
+        """Switch the resilient estimate on/off and compute it (see :mod:`mtd.resilient`).
+
+        On when the current explanation (the quarantined set as candidate attacked set) is rejected;
+        off after it has been accepted ``release`` steps in a row. Frozen while precision is lost, while
+        the bank decides nothing after a restart, and on steps without a complete set of readings.
+        Returns the accepted explanations' estimates minus x_resilient (for the safe policy)."""
+        cfg, bank = self.resilient_config, self.exclusion
+        acc = self._accepted
+        qmask = self.quarantine.quarantined
+        k = res.k
+        if acc is None:
+            return None
+        contains = np.all(bank.member | ~qmask[None, :], axis=1)          # K' contains the quarantined set
+        A = np.flatnonzero(acc & contains)
+        res.n_accepted = int(A.size)
+        res.accepted = tuple(bank.candidates[c] for c in A[:16])
+        fresh = self._accepted_fresh
+        if fresh and not lost and bank.holdoff == 0:
+            idx = self._cand_index.get(res.quarantined)
+            current_ok = idx is not None and bool(acc[idx])
+            if not self._res_active and not current_ok:
+                self._res_active, self._res_clean = True, 0
+                self._res_alive = acc.copy()
+                notices.append(DefenderEvent(k, "resilient_on", {"method": cfg.method, "accepted":
+                                             [list(c) for c in res.accepted], "n_accepted": res.n_accepted,
+                                             "quarantined": list(res.quarantined)}))
+            elif self._res_active:
+                # An explanation rejected once while the estimate is on stays out until it is off: the
+                # true one is rejected at some step of a T-step activation with probability <= T alpha.
+                self._res_alive &= acc
+                self._res_clean = self._res_clean + 1 if current_ok else 0
+                if self._res_clean >= cfg.release:
+                    self._res_active = False
+                    notices.append(DefenderEvent(k, "resilient_off", {"accepted": [list(c) for c in res.accepted],
+                                                                      "n_accepted": res.n_accepted,
+                                                                      "quarantined": list(res.quarantined)}))
+        res.resilient = self._res_active
+        if not self._res_active:
+            return None
+        alive = np.flatnonzero(self._res_alive & acc & contains & bank.full)
+        # Nothing accepted throughout (the true set rejected once by chance, or more than q attacked):
+        # the explanations accepted now.
+        full = alive if alive.size else A[bank.full[A]]
+        X = bank.x[full, :, 0]
+        fallback = prediction_pub if prediction_pub is not None else self.model.x0
+        if cfg.method == "centre":
+            if X.shape[0]:
+                x, _ = enclosing_ball(X, cfg.ball_iterations)
+                source = "centre"
+            else:
+                x, source = fallback, "prediction"
+        elif cfg.method == "likely":
+            if X.shape[0]:
+                x, source = X[int(np.argmin(bank.last_ratio[0, full]))], "likely"
+            else:
+                x, source = fallback, "prediction"
+        else:
+            active = [s for s in used if s in estimates]
+            T_blocks = [self.reduced[s].T_o for s in active]
+            zetas = [np.asarray(estimates[s][0], float) for s in active]
+            covs = [self.ledger.block(s, s) for s in active]
+            if not active:
+                x, source = fallback, "prediction"
+            else:
+                x = median_decoder(T_blocks, zetas, covs, fallback)
+                if cfg.method == "lasso":
+                    x = lasso_decoder(T_blocks, zetas, covs, x, cfg.lasso_level)
+                source = cfg.method
+        res.x_resilient, res.resilient_source = np.asarray(x, float), source
+        if X.shape[0]:
+            spread = X - res.x_resilient
+            res.resilient_radius = float(np.sqrt((spread ** 2).sum(axis=1).max()))
+            return spread
+        return None
+
+    def _safe_control(self, res: StepResult, mode: int, spread: np.ndarray | None,
+                      notices: list[DefenderEvent]) -> None:
+        """Apply the safe policy while the accepted explanations disagree by more than the radius."""
+        cfg = self.resilient_config
+        engaged = False
+        if cfg is not None and res.resilient and cfg.safe_policy != "none" and spread is not None:
+            radius = cfg.safe_radius
+            if radius is None:
+                tr = float(np.trace(res.P_fused))
+                radius = 3.0 * np.sqrt(tr) if np.isfinite(tr) else np.inf
+            rho = res.resilient_radius
+            if rho > radius:
+                engaged = True
+                res.u = safe_input(cfg.safe_policy, res.u, self.L[mode], res.x_resilient, spread, rho, radius)
+                res.safe = cfg.safe_policy
+        if engaged != self._safe_active:
+            notices.append(DefenderEvent(res.k, "safe_on" if engaged else "safe_off",
+                                         {"policy": cfg.safe_policy if cfg else None,
+                                          "rho": res.resilient_radius}))
+            self._safe_active = engaged
 
     def prepare(self, next_mode: int, mode: int) -> None:
         """Compute the next step's data-independent part now, off the critical path: call after
@@ -212,10 +377,12 @@ class Defender:
         self._next = _Plan((next_mode, mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
                            self.central.gain(next_mode, mode, np.array(used, dtype=int)))
 
-    def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received) -> list[QuarantineEvent]:
+    def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received, decide: bool = True
+                        ) -> list[QuarantineEvent]:
         bank = self.exclusion
         u = None if u_prev is None else np.asarray(u_prev, float)[None]
         prepared, self._prepared = self._prepared, None
+        self._accepted_fresh = False
         if prepared is not None and (prepared != (mode, prev_mode) or not received.all()):
             bank.undo_covariance()
             prepared = None
@@ -225,6 +392,9 @@ class Defender:
         if prepared is None:
             bank.advance_covariance(mode, prev_mode)
         accepted = bank.update_means(np.asarray(readings, float)[None], u)
+        self._accepted, self._accepted_fresh = accepted[0], True
+        if not decide:
+            return []
         new = bank.identify(accepted)
         events: list[QuarantineEvent] = []
         if new.any():
@@ -244,9 +414,13 @@ class Defender:
         last = None
         if self.last is not None:
             last = {"k": self.last.k, "x_fused": self.last.x_fused.copy()}
+            if self.last.x_resilient is not None:
+                last["x_resilient"] = self.last.x_resilient.copy()
         return {"ledger": self.ledger.state(), "detectors": self.detectors.state(),
                 "central": self.central.state(), "central_detector": self.central_detector.state(),
-                "quarantine": self.quarantine.state(), "last": last}
+                "quarantine": self.quarantine.state(), "last": last,
+                "resilient": {"active": self._res_active, "clean": self._res_clean, "safe": self._safe_active,
+                              "precision_lost": self._precision_lost}}
 
     def restore(self, state: dict) -> None:
         self.ledger.restore(state["ledger"])
@@ -262,8 +436,15 @@ class Defender:
             self.last = StepResult(int(last["k"]), np.array(last["x_fused"], dtype=float), np.full((n, n), np.nan),
                                    np.full(n, np.nan), np.full((n, n), np.nan), nan, nan, nan,
                                    np.zeros(self.model.m, bool), np.nan, np.nan, False, (), (), False)
+            if last.get("x_resilient") is not None:
+                self.last.x_resilient = np.array(last["x_resilient"], dtype=float)
         self._prepared = None
         self._next = None
+        r = state.get("resilient") or {}
+        self._res_active, self._res_clean = bool(r.get("active", False)), int(r.get("clean", 0))
+        self._safe_active, self._precision_lost = bool(r.get("safe", False)), bool(r.get("precision_lost", False))
+        self._accepted = None
+        self._res_alive = np.ones(len(self._cand_index), dtype=bool)
         if self.exclusion is not None:
             # The candidate filters are not checkpointed (~1 MB per step): they restart from the last
             # fused estimate with an inflated prior and decide nothing for two epochs.

@@ -19,6 +19,7 @@ import numpy as np
 
 from .attacks import Attacker, make_policy
 from .defender import Defender, DefenderConfig
+from .exclusion import CovarianceShare
 from .filters import ReducedFilter, reduce_all
 from .model import Model
 from .plant import Plant
@@ -56,6 +57,17 @@ class Recording:
     y: np.ndarray | None = None         # (T, m) readings the sensors saw (after the attack)
     d: np.ndarray | None = None         # (T, m) what the attacker changed (tampered - true reading)
     u: np.ndarray | None = None         # (T, p) input applied at each step (zeros without feedback)
+    x_resilient: np.ndarray | None = None   # (T, n) the published estimate (resilient while on)
+    resilient: np.ndarray | None = None     # (T,) resilient estimate on
+    resilient_radius: np.ndarray | None = None  # (T,) rho (NaN when off)
+    safe: np.ndarray | None = None          # (T,) safe policy acting
+    precision_lost: np.ndarray | None = None    # (T,)
+    notices: list = field(default_factory=list)
+
+    @property
+    def err_published(self) -> np.ndarray:
+        """Error of the estimate the defender publishes (and feeds back)."""
+        return self.x - (self.x_resilient if self.x_resilient is not None else self.x_fused)
 
     @property
     def err_fused(self) -> np.ndarray:
@@ -84,55 +96,78 @@ class Recording:
 
 
 def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
-             config: DefenderConfig | None = None, feedback: bool = True, reduced=None) -> Recording:
+             config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+             share: CovarianceShare | None = None) -> Recording:
     """One run of ``len(modes)`` steps.
 
     Random streams (all from ``seed``): the plant's noise, and the attacker's own generator (its
     direction and guesses), independent so that the same plant noise can be replayed with different
     attacks.
     """
-    T = len(modes)
-    cfg = config or DefenderConfig()
-    if feedback != cfg.feedback:
-        cfg = DefenderConfig(**{**cfg.__dict__, "feedback": feedback})
-    seq = np.random.SeedSequence(seed)
-    plant_ss, attack_ss = seq.spawn(2)
-    plant = Plant(model, np.random.default_rng(plant_ss))
-    reduced = reduced if reduced is not None else reduce_all(model)
-    sensors = [ReducedFilter(rm) for rm in reduced]
-    defender = Defender(model, cfg, reduced)
-    attacker = None
-    attacked: tuple[int, ...] = ()
-    if attack is not None:
-        attacked = tuple(attack.sensors)
-        policy = make_policy(attack.policy, model, attacked, kappa=attack.kappa, start=attack.start,
-                             rng=np.random.default_rng(attack_ss),
-                             leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]))
-        attacker = Attacker(policy)
-    n, m = model.n, model.m
-    rec = Recording(modes=np.asarray(modes), x=np.zeros((T, n)), x_fused=np.zeros((T, n)), x_kf=np.zeros((T, n)),
-                    tr_fused=np.zeros(T), tr_kf=np.zeros(T), z=np.zeros((T, m)), stats=np.zeros((T, m)),
-                    thresholds=np.zeros((T, m)), alarms=np.zeros((T, m), bool), central_stat=np.zeros(T),
-                    central_threshold=np.zeros(T), central_alarm=np.zeros(T, bool),
-                    quarantined=np.zeros((T, m), bool), degraded=np.zeros(T, bool), attacked=attacked,
-                    y=np.zeros((T, m)), d=np.zeros((T, m)), u=np.zeros((T, max(model.p, 0))))
-    u_prev = None
-    for k in range(T):
+    sim = Simulation(model, modes, seed=seed, attack=attack, config=config, feedback=feedback, reduced=reduced,
+                     share=share)
+    for k in range(len(modes)):
+        sim.step(k)
+    return sim.rec
+
+
+class Simulation:
+    """:func:`simulate` one step at a time, so several runs on the same mode sequence can go in
+    lockstep and share the exclusion bank's data-independent covariances (``share``)."""
+
+    def __init__(self, model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
+                 config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+                 share: CovarianceShare | None = None):
+        T = len(modes)
+        cfg = config or DefenderConfig()
+        if feedback != cfg.feedback:
+            cfg = DefenderConfig(**{**cfg.__dict__, "feedback": feedback})
+        seq = np.random.SeedSequence(seed)
+        plant_ss, attack_ss = seq.spawn(2)
+        self.model, self.modes = model, np.asarray(modes)
+        self.plant = Plant(model, np.random.default_rng(plant_ss))
+        reduced = reduced if reduced is not None else reduce_all(model)
+        self.sensors = [ReducedFilter(rm) for rm in reduced]
+        self.defender = Defender(model, cfg, reduced, share=share)
+        self.attacker = None
+        attacked: tuple[int, ...] = ()
+        if attack is not None:
+            attacked = tuple(attack.sensors)
+            policy = make_policy(attack.policy, model, attacked, kappa=attack.kappa, start=attack.start,
+                                 rng=np.random.default_rng(attack_ss),
+                                 leaked_schedule=lambda e: int(modes[min(e * model.epoch_length, T - 1)]))
+            self.attacker = Attacker(policy)
+        self.attacked = attacked
+        n, m = model.n, model.m
+        self.rec = Recording(modes=np.asarray(modes), x=np.zeros((T, n)), x_fused=np.zeros((T, n)),
+                             x_kf=np.zeros((T, n)), tr_fused=np.zeros(T), tr_kf=np.zeros(T), z=np.zeros((T, m)),
+                             stats=np.zeros((T, m)), thresholds=np.zeros((T, m)), alarms=np.zeros((T, m), bool),
+                             central_stat=np.zeros(T), central_threshold=np.zeros(T),
+                             central_alarm=np.zeros(T, bool), quarantined=np.zeros((T, m), bool),
+                             degraded=np.zeros(T, bool), attacked=attacked, y=np.zeros((T, m)), d=np.zeros((T, m)),
+                             u=np.zeros((T, max(model.p, 0))), x_resilient=np.zeros((T, n)),
+                             resilient=np.zeros(T, bool), resilient_radius=np.full(T, np.nan),
+                             safe=np.zeros(T, bool), precision_lost=np.zeros(T, bool))
+        self.u_prev: np.ndarray | None = None
+
+    def step(self, k: int) -> None:
+        modes, rec, plant, attacked = self.modes, self.rec, self.plant, self.attacked
         mode = int(modes[k])
         prev = int(modes[k - 1]) if k else None
+        u_prev = self.u_prev
         y = plant.read(mode)
         rec.x[k] = plant.x
-        if attacker is not None:
+        if self.attacker is not None:
             true_y = y
             y = y.copy()
-            y[list(attacked)] = attacker.tamper(k, y[list(attacked)])
+            y[list(attacked)] = self.attacker.tamper(k, y[list(attacked)])
             rec.d[k] = y - true_y
         rec.y[k] = y
         estimates = {}
-        for s, f in enumerate(sensors):
+        for s, f in enumerate(self.sensors):
             est = f.step(y[s], mode, prev, u_prev)
             estimates[s] = (est.zeta, est.z)
-        res = defender.step(k, mode, prev, u_prev, estimates, y)
+        res = self.defender.step(k, mode, prev, u_prev, estimates, y)
         rec.x_fused[k], rec.x_kf[k] = res.x_fused, res.x_kf
         rec.tr_fused[k], rec.tr_kf[k] = np.trace(res.P_fused), np.trace(res.P_kf)
         rec.z[k], rec.stats[k], rec.thresholds[k], rec.alarms[k] = res.z, res.stats, res.thresholds, res.alarms
@@ -142,8 +177,11 @@ def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec |
         rec.quarantined[k, list(res.quarantined)] = True
         rec.degraded[k] = res.degraded
         rec.events.extend(res.events)
+        rec.x_resilient[k] = res.x_resilient
+        rec.resilient[k], rec.resilient_radius[k] = res.resilient, res.resilient_radius
+        rec.safe[k], rec.precision_lost[k] = res.safe is not None, res.precision_lost
+        rec.notices.extend(res.notices)
         plant.advance(mode, res.u)
         if res.u is not None:
             rec.u[k] = res.u
-        u_prev = res.u
-    return rec
+        self.u_prev = res.u
