@@ -160,6 +160,51 @@ def cmd_experiment_identify(args) -> int:
     return 0
 
 
+def cmd_experiment_resilient(args) -> int:
+    from .experiment import print_progress
+    from .experiment_resilient import METHODS, ResilientSettings, run_resilient
+    from .model import load_model, paper_model
+
+    model = load_model(args.model) if args.model else paper_model(args.model_seed)
+    kw = {}
+    if args.variants:
+        kw["variants"] = tuple(args.variants)
+    if args.normal_variants:
+        kw["normal_variants"] = tuple(args.normal_variants)
+    if args.extra_variants is not None:
+        kw["extra_variants"] = tuple(args.extra_variants)
+    st = ResilientSettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
+                           glr_window=args.glr_window, alpha=args.alpha, workers=args.workers, policy=args.policy,
+                           **kw)
+    out = Path(args.out)
+    print(f"resilient experiment: {st.runs} runs, horizon {st.horizon}, feedback on, {st.policy} attacker at kappa "
+          f"{list(st.kappas)} (+ {[e[0] for e in st.extra_scenarios]}), variants {list(st.variants)}; "
+          f"methods available {list(METHODS)}", file=sys.stderr)
+    summary = run_resilient(model, st, progress=print_progress)
+    summary["model"] = args.model or f"paper_model(seed={args.model_seed})"
+    _write_json(out / "summary.json", summary)
+    fmt = lambda d: "-" if d is None else f"{d:g}"
+    c = summary["clean"]
+    print(f"clean ({c['baseline']}): median ||e|| {c['median_error']:.3f}, median ||x|| {c['median_state_norm']:.3f}, "
+          f"MSE {c['mse']:.3f}")
+    print(f"{'scenario':14s} {'variant':15s} {'ident med/p90':>13s} {'never':>5s} {'honest':>6s} "
+          f"{'peak err med/p90 (x clean)':>27s} {'peak |x| med/p90 (x clean)':>27s} {'act/run':>7s} {'MSE ratio':>9s}")
+    for name, sc in summary["scenarios"].items():
+        for v, e in sc.items():
+            if not isinstance(e, dict):
+                continue
+            if "identify_steps" in e:
+                i, pe, ps = e["identify_steps"], e["peak_error"], e["peak_state"]
+                print(f"{name:14s} {v:15s} {fmt(i.get('median')):>6s}/{fmt(i.get('p90')):<6s} {i['never']:5d} "
+                      f"{e['honest_flags']:6d} {pe['median_over_clean']:12.2f}/{pe['p90_over_clean']:<12.2f}  "
+                      f"{ps['median_over_clean']:12.2f}/{ps['p90_over_clean']:<12.2f}  {e['activations_per_run']:7.2f}")
+            else:
+                print(f"{name:14s} {v:15s} {'':13s} {'':5s} {e['honest_flags']:6d} {'':27s} {'':27s} "
+                      f"{e['activations_per_run']:7.3f} {e['mse_ratio_to_baseline']:9.4f}")
+    print(f"{summary['elapsed_s']:.0f}s; wrote {out / 'summary.json'}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from bench.core import main as bench_main
 
@@ -252,6 +297,26 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--out", required=True)
     e.set_defaults(func=cmd_experiment_identify)
+
+    e = ex.add_parser("resilient", help="plant safety between alarm and identification: resilient estimate, safe "
+                                        "control and the sequential test against today's fusion (issue 10)")
+    e.add_argument("--runs", type=int, default=200, help="Monte Carlo runs (default 200)")
+    e.add_argument("--horizon", type=int, default=120, help="steps per run (default 120)")
+    e.add_argument("--kappa", type=float, nargs="+", default=[2.0, 5.0], help="attack scales (default 2 5)")
+    e.add_argument("--policy", default="guess", help="attack policy of the main scenarios (default guess)")
+    e.add_argument("--variants", nargs="+", help="variants of the main scenarios: paper, today, a method "
+                                                 "(centre, likely, lasso, median) or method_policy "
+                                                 "(policy: limit, zero, agreed)")
+    e.add_argument("--normal-variants", nargs="+", help="variants in normal operation")
+    e.add_argument("--extra-variants", nargs="*", help="variants at kappa 1, mid-epoch start and oracle")
+    e.add_argument("--glr-window", type=int, default=30, help="GLR window of the sequential test (0: off)")
+    e.add_argument("--alpha", type=float, default=1e-6, help="per-step false-flag bound (default 1e-6)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--model")
+    e.add_argument("--model-seed", type=int, default=0)
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--out", required=True)
+    e.set_defaults(func=cmd_experiment_resilient)
 
     b = sub.add_parser("bench", help="per-step cost of the centralized filter and the defender pipeline")
     b.add_argument("--steps", type=int, default=300)

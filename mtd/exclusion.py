@@ -101,12 +101,16 @@ class CovarianceShare:
     def __init__(self, keep: int = 4):
         self.keep = keep
         self._store: dict[tuple, tuple] = {}
+        self._pinned: dict[tuple, tuple] = {}
 
     def get(self, key: tuple, base: object) -> tuple | None:
-        hit = self._store.get(key)
+        hit = self._pinned.get(key) or self._store.get(key)
         return hit[1] if hit is not None and hit[0] is base else None
 
-    def put(self, key: tuple, base: object, value: tuple) -> None:
+    def put(self, key: tuple, base: object, value: tuple, pinned: bool = False) -> None:
+        if pinned:
+            self._pinned[key] = (base, value)
+            return
         self._store[key] = (base, value)
         while len(self._store) > self.keep:
             self._store.pop(next(iter(self._store)))
@@ -135,34 +139,14 @@ class ExclusionBank:
         m, n = model.m, model.n
         self.candidates = candidates if candidates is not None else candidate_sets(m, config.q)
         N = len(self.candidates)
-        self.member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
-        for c, K in enumerate(self.candidates):
-            self.member[c, list(K)] = True
-        retained = ~self.member
-        self._retained = retained.astype(float)
-        subs = subspaces(model.A, model.C)
-        Pi = np.zeros((N, n, n))
-        self._Pi = Pi
-        for c in range(N):
-            blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
-            if blocks:
-                U, sv, _ = np.linalg.svd(np.hstack(blocks), full_matrices=False)
-                V = U[:, sv > 1e-9 * sv[0]]
-                Pi[c] = V @ V.T
-        # Projected model of each candidate: A_c = Pi A Pi, Q_c = Pi Q Pi, P0_c = Pi P0 Pi, B_c = Pi B.
-        self.A = np.ascontiguousarray(np.einsum("cij,ljk,ckm->lcim", Pi, model.A, Pi))
-        self.At = np.ascontiguousarray(self.A.transpose(0, 1, 3, 2))
-        self.Q = Pi @ model.Q @ Pi
-        self.P0 = Pi @ model.P0 @ Pi
-        self.x0 = Pi @ model.x0
-        self.B = None if model.B is None else np.einsum("cij,ljp->lcip", Pi, model.B)
-        # Retained rows of C; excluded rows are zero with unit, uncorrelated noise, so their
-        # innovation is exactly 0 and adds nothing to the statistic (dof counts retained rows only).
-        self.C = np.where(retained[None, :, :, None], model.C[:, None, :, :], 0.0)
-        self.Ct = np.ascontiguousarray(self.C.transpose(0, 1, 3, 2))
-        keep = retained[:, :, None] & retained[:, None, :]
-        self.R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
-        self.dof = retained.sum(axis=1)                          # (N,)
+        key = ("static", id(model), tuple(self.candidates))
+        static = share.get(key, model) if share is not None else None
+        if static is None:
+            static = self._static(model, self.candidates)
+            if share is not None:
+                share.put(key, model, static, pinned=True)
+        (self.member, self._retained, self._Pi, self.A, self.At, self.Q, self.P0, self.x0, self.B, self.C, self.Ct,
+         self.R, self.dof, self.full) = static
         self.eye = np.eye(n)
         W = max(config.windows, default=1)
         self._sq = np.zeros((W, batch, N))
@@ -181,7 +165,6 @@ class ExclusionBank:
         self._Wh: np.ndarray | None = None
         self.last_glr: np.ndarray | None = None
         self.last_glr_start: np.ndarray | None = None
-        self.full = np.array([np.allclose(Pi[c], np.eye(n), atol=1e-9) for c in range(N)])  # observes all of x
         self.P: np.ndarray | None = None
         self.x: np.ndarray | None = None
         self._K: np.ndarray | None = None
@@ -189,6 +172,41 @@ class ExclusionBank:
         self._Cm: np.ndarray | None = None
         self.identified = np.zeros((batch, m), dtype=bool)
         self.holdoff = 0
+
+    @staticmethod
+    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple:
+        """The per-candidate projected models (data and stream independent; shared through a
+        :class:`CovarianceShare` by banks of the same model and candidates)."""
+        m, n = model.m, model.n
+        N = len(candidates)
+        member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
+        for c, K in enumerate(candidates):
+            member[c, list(K)] = True
+        retained = ~member
+        subs = subspaces(model.A, model.C)
+        Pi = np.zeros((N, n, n))
+        for c in range(N):
+            blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
+            if blocks:
+                U, sv, _ = np.linalg.svd(np.hstack(blocks), full_matrices=False)
+                V = U[:, sv > 1e-9 * sv[0]]
+                Pi[c] = V @ V.T
+        # Projected model of each candidate: A_c = Pi A Pi, Q_c = Pi Q Pi, P0_c = Pi P0 Pi, B_c = Pi B.
+        A = np.ascontiguousarray(Pi[None] @ model.A[:, None] @ Pi[None])            # (l, N, n, n)
+        At = np.ascontiguousarray(A.transpose(0, 1, 3, 2))
+        Q = Pi @ model.Q @ Pi
+        P0 = Pi @ model.P0 @ Pi
+        x0 = Pi @ model.x0
+        B = None if model.B is None else Pi[None] @ model.B[:, None]
+        # Retained rows of C; excluded rows are zero with unit, uncorrelated noise, so their
+        # innovation is exactly 0 and adds nothing to the statistic (dof counts retained rows only).
+        C = np.where(retained[None, :, :, None], model.C[:, None, :, :], 0.0)
+        Ct = np.ascontiguousarray(C.transpose(0, 1, 3, 2))
+        keep = retained[:, :, None] & retained[:, None, :]
+        R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
+        dof = retained.sum(axis=1)                          # (N,)
+        full = np.abs(Pi - np.eye(n)[None]).max(axis=(1, 2)) <= 1e-9   # (N,) observes all of x
+        return (member, retained.astype(float), Pi, A, At, Q, P0, x0, B, C, Ct, R, dof, full)
 
     @property
     def n_candidates(self) -> int:
@@ -322,7 +340,7 @@ class ExclusionBank:
         J = self._glr_count
         idx = [(self._glr_pos - 1 - i) % W for i in range(J)]              # newest first
         cs = np.cumsum(self._eps[idx], axis=0)                               # (J, N, m, B)
-        g = np.einsum("jnmb,jnmb->jbn", cs, cs) / np.arange(1, J + 1)[:, None, None]
+        g = (cs * cs).sum(axis=2).transpose(0, 2, 1) / np.arange(1, J + 1)[:, None, None]   # (J, B, N)
         j = g.argmax(axis=0)                                                  # (B, N)
         stat = np.take_along_axis(g, j[None], axis=0)[0]
         self.last_glr, self.last_glr_start = stat, j
