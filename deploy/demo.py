@@ -147,16 +147,30 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
         dep.down()
         status.close()
     paths = report_run(run_dir)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    print(f"attacked {summary['attacked']}  identified {summary['identified']}  honest quarantined "
-          f"{summary['honest_quarantined']}")
-    print(f"first alarm at step {summary['detect_step']}, all attacked quarantined by step {summary['identify_step']}")
-    print(f"MSE fusion {summary['mse_fusion']:.3f} (after identification "
-          f"{summary.get('mse_fusion_after_identification', float('nan')):.3f})  MSE KF {summary['mse_kf']:.3f}  "
-          f"steps {summary['steps']}  "
-          f"deadline misses {summary['deadline_misses']}  rejected {summary['rejected_messages']}")
+    print_summary(json.loads((run_dir / "summary.json").read_text()))
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
+
+
+def _num(v, spec: str = ".3f") -> str:
+    """A number of the summary, or "-" where it is null (e.g. nothing identified in a clean run)."""
+    return "-" if v is None else format(v, spec)
+
+
+def print_summary(summary: dict, out=None) -> None:
+    """The end-of-run lines of every scenario (a clean run has no identification: its fields are null)."""
+    out = out if out is not None else sys.stdout
+    g = summary.get
+    print(f"attacked {g('attacked')}  identified {g('identified')}  honest quarantined "
+          f"{g('honest_quarantined')}  identified by {g('identified_by', {})}", file=out)
+    print(f"first alarm at step {_num(g('detect_step'), 'd')}, all attacked quarantined by step "
+          f"{_num(g('identify_step'), 'd')}", file=out)
+    print(f"MSE fusion {_num(g('mse_fusion'))} (after identification {_num(g('mse_fusion_after_identification'))})"
+          f"  MSE KF {_num(g('mse_kf'))}  steps {g('steps')}  deadline misses {g('deadline_misses')}  "
+          f"rejected {g('rejected_messages')}", file=out)
+    print(f"peak fused error {_num(g('peak_fused_error'))} (median after identification "
+          f"{_num(g('median_fused_error_after_identification'))})  peak state norm {_num(g('peak_state_norm'))}",
+          file=out)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -59,6 +59,14 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
             st > th for st, th in zip(rec["stats"], rec["thresholds"]) if st is not None and th is not None)
         if detect is None and alarm:
             detect = k
+    # The published estimate: the resilient one where fusion recorded it, else the MVUB fusion.
+    pub = lambda rec: rec.get("x_resilient") if rec.get("x_resilient") is not None else rec["x_fused"]
+    err_p = np.array([np.linalg.norm(np.subtract(truth[k]["x"], pub(fused[k]))) for k in steps])
+    identified_by: dict[str, str] = {}
+    for k in steps:
+        for ev in fused[k].get("events", []):
+            if len(ev) >= 4 and ev[2] == "quarantine":
+                identified_by.setdefault(str(ev[1]), str(ev[3]))
     identified = sorted(first_q)
     identify_step = max(first_q[s] for s in attacked) if attacked and all(s in first_q for s in attacked) else None
     last = fused[max(fused)] if fused else {}
@@ -74,6 +82,12 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
         "mse_kf": float(np.mean(err_k ** 2)) if steps else None,
         "mse_fusion_after_identification": (float(np.mean(err_f[steps.index(identify_step) + 1:] ** 2))
                                             if identify_step is not None and identify_step + 1 < len(steps) else None),
+        "peak_fused_error": float(err_p.max()) if steps else None,
+        "peak_state_norm": float(max(np.linalg.norm(truth[k]["x"]) for k in truth)) if truth else None,
+        "median_fused_error_after_identification": (float(np.median(err_p[steps.index(identify_step) + 1:]))
+                                                    if identify_step is not None and identify_step + 1 < len(steps)
+                                                    else None),
+        "identified_by": identified_by,
         "deadline_misses": int(sum(1 for k in fused if fused[k].get("deadline_miss"))),
         "steps_without_fused_estimate": int(len(set(truth) - set(fused))),
         "degraded_steps": int(sum(1 for k in fused if fused[k].get("degraded"))),

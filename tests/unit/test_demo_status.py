@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from deploy.demo import JsonlTail, Status
 
@@ -38,3 +39,56 @@ def test_status_reports_the_error_at_the_newest_step_both_recorded(tmp_path):
     assert status.misses == 1
     assert "step     2" in status.line() and "deadline misses 1" in status.line()
     status.close()
+
+
+def _recording(tmp_path, attacked, quarantine_at):
+    """A synthetic run folder: plant truth, fusion records with quarantine events, run.json."""
+    m = 4
+    with open(tmp_path / "plant.jsonl", "w") as f:
+        for k in range(6):
+            f.write(json.dumps({"k": k, "x": [float(k), 1.0]}) + "\n")
+    with open(tmp_path / "fusion.jsonl", "w") as f:
+        f.write(json.dumps({"header": True}) + "\n")
+        q: list[int] = []
+        for k in range(6):
+            events = []
+            for s, (when, reason) in quarantine_at.items():
+                if when == k:
+                    q.append(s)
+                    events.append([k, s, "quarantine", reason])
+            f.write(json.dumps({"k": k, "x_fused": [float(k) + (3.0 if k < 3 and attacked else 0.5), 1.0],
+                                "x_kf": [float(k), 1.0], "quarantined": sorted(q), "degraded": False,
+                                "stats": [1.0, None, 2.0, 1.0], "thresholds": [41.7] * m,
+                                "central_alarm": bool(attacked) and k == 0, "events": events,
+                                "rejected": {}}) + "\n")
+    (tmp_path / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": 0}))
+
+
+
+@pytest.mark.parametrize("scenario", ["paper", "oracle", "clean"])
+def test_every_scenario_prints_its_summary(tmp_path, scenario):
+    """The end-of-run lines print for every scenario the README offers, with nulls shown as '-'
+    (a clean run identifies nothing), and summary.json carries the peak / median fields."""
+    import io
+
+    from deploy.demo import SCENARIOS, print_summary
+    from mtd.report import load_run, summarize
+
+    attacked = SCENARIOS[scenario]
+    quarantine_at = {} if scenario != "paper" else {s: (2, "exclusion" if s < 8 else "chi2") for s in attacked}
+    _recording(tmp_path, attacked, quarantine_at)
+    summary = summarize(load_run(tmp_path))
+    json.dumps(summary)                                  # what report_run writes
+    out = io.StringIO()
+    print_summary(summary, out)
+    text = out.getvalue()
+    assert "peak fused error" in text and "Traceback" not in text
+    assert summary["peak_state_norm"] == pytest.approx(np.hypot(5.0, 1.0))
+    if scenario == "paper":
+        assert summary["identified_by"] == {"5": "exclusion", "6": "exclusion", "7": "exclusion", "8": "chi2",
+                                            "9": "chi2"}
+        assert summary["peak_fused_error"] == pytest.approx(3.0)
+        assert summary["median_fused_error_after_identification"] == pytest.approx(0.5)
+    else:
+        assert summary["identify_step"] is None and summary["median_fused_error_after_identification"] is None
+        assert "after identification -" in text
