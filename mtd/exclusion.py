@@ -52,7 +52,7 @@ class ExclusionConfig:
     windows: tuple[int, ...] = (1, 3, 10, 30)
     alpha: float = 1e-6                         # per-step false-rejection budget of one candidate's test
     #: window-limited GLR for a bias of unknown direction in the whitened innovations (0: off)
-    glr_window: int = 0
+    glr_window: int = 30
     #: share of alpha given to the GLR (the windowed chi-square tests get the rest)
     glr_share: float = 0.5
 

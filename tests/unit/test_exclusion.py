@@ -88,7 +88,7 @@ def test_config_validation():
     with pytest.raises(ValueError, match="alpha"):
         ExclusionConfig(alpha=0.0)
     with pytest.raises(ValueError, match="windows"):
-        ExclusionConfig(windows=())
+        ExclusionConfig(windows=(), glr_window=0)   # no test left at all
 
 
 def test_defender_option_quarantines_by_exclusion_with_evidence(paper):
