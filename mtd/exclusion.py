@@ -15,6 +15,14 @@ retained sensors of K are honest, so their innovations are white with the covari
 computes, whatever the attacker does. The bound is per step and system-wide (all honest sensors
 together); over T steps it is at most T * alpha.
 
+**Sequential test (issue 10).** Beside the windowed chi-square, a window-limited GLR (Lai 2000;
+Nikiforov 1995) tests each candidate for a bias theta of unknown direction in its whitened innovations
+z_k = L_k^-1 r_k (S_k = L_k L_k^T) that started at some j in the last W steps: g_j = ||sum_{i=j}^k z_i||^2
+/ (k - j + 1) is chi-square with dof_c degrees of freedom under H0 for every j (the z_i of the true
+explanation are white N(0, I)), so max_j g_j against chi2.isf(alpha_glr / W, dof_c) rejects with
+probability <= alpha_glr per step (union bound over the W start times). alpha is split between the
+two tests (``glr_share``), so the false-flag bound above is unchanged.
+
 **Why the moving target matters.** The complement explanation (the honest sensors are the attacked
 ones) is consistent with the data as long as the attacked sensors' readings are consistent with the
 true dynamics on their own; a guessing attacker is not (its bias follows the wrong mode), so the
@@ -387,7 +395,13 @@ class ExclusionBank:
 
     def describe(self) -> str:
         c = self.config
+        tests = []
+        if c.windows:
+            tests.append(f"sum of ||z||^2 over windows {list(c.windows)} below chi2.isf({c.alpha_chi2:.3g}/"
+                         f"{len(c.windows)}, dof)")
+        if c.glr_window:
+            tests.append(f"window-limited GLR max_j ||sum_(i>=j) z_i||^2/(k-j+1) over the last {c.glr_window} "
+                         f"start times below chi2.isf({c.alpha_glr:.3g}/{c.glr_window}, dof)")
         return (f"identification by exclusion: {self.n_candidates} candidate sets |K'| <= {c.q}; each accepted "
-                f"while its retained filter's sum of ||z||^2 over windows {list(c.windows)} stays below "
-                f"chi2.isf(alpha/{len(c.windows)}, dof) with alpha = {c.alpha:.3g}; per-step system-wide "
-                f"false-flag probability <= {c.alpha:.3g}")
+                f"while its retained filter's whitened innovations z pass: {'; '.join(tests)}; per-step "
+                f"system-wide false-flag probability <= {c.alpha:.3g}")
