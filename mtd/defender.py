@@ -273,6 +273,11 @@ class Defender:
         qmask = self.quarantine.quarantined
         k = res.k
         if acc is None:
+            # No complete bank step yet (missing readings from the start, or just restored): while on,
+            # coast on the prediction of the last published estimate.
+            if self._res_active:
+                res.resilient, res.resilient_source = True, "prediction"
+                res.x_resilient = prediction_pub if prediction_pub is not None else self.model.x0
             return None
         contains = np.all(bank.member | ~qmask[None, :], axis=1)          # K' contains the quarantined set
         A = np.flatnonzero(acc & contains)
