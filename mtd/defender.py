@@ -42,7 +42,7 @@ class DefenderConfig:
     resilient: ResilientConfig | None = ResilientConfig()
     #: no decision is taken while float64 rounding of an innovation exceeds this many noise standard
     #: deviations (see :func:`mtd.resilient.precision_margin`); None: never checked
-    precision_tol: float | None = 1e-9
+    precision_tol: float | None = 1e-7
 
     def __post_init__(self) -> None:
         for name in ("alpha", "central_alpha"):
@@ -251,7 +251,13 @@ class Defender:
         if tol is None:
             return 0.0, False
         x_ref = prediction if prediction is not None else self.model.x0
-        margin = precision_margin(np.asarray(readings, float), self.model.C[mode], x_ref, self._noise_sd)
+        # Only readings that still enter a decision: a quarantined sensor's (an attacker's, growing
+        # without bound) is zeroed in every candidate the rule looks at and in the per-sensor windows.
+        active = ~self.quarantine.quarantined
+        if not active.any():
+            return 0.0, self._precision_lost
+        margin = precision_margin(np.asarray(readings, float)[active], self.model.C[mode][active], x_ref,
+                                  self._noise_sd[active])
         lost = bool(margin > tol)
         if lost != self._precision_lost:
             notices.append(DefenderEvent(k, "precision_lost" if lost else "precision_ok",

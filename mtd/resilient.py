@@ -6,7 +6,7 @@ the current explanation (the quarantined set) is rejected until it is accepted a
 publishes, instead of the MVUB fusion of all active sensors, an estimate built from the *accepted*
 explanations only.
 
-**The centre (default).** x_r = centre of the smallest ball enclosing {x_hat_c : c in A}, A the accepted
+**The centre.** x_r = centre of the smallest ball enclosing {x_hat_c : c in A}, A the accepted
 candidates that contain the quarantined set and observe the whole state; rho = max_{c in A}
 ||x_r - x_hat_c|| is published with it. If the true attacked set K is in A (it is, with probability
 >= 1 - alpha per step, whatever the attack, when |K| <= q and its retained sensors observe the whole
@@ -29,8 +29,11 @@ published, and the safe policy acts when it exceeds a configured radius.
   - mu_s)||^2 + lambda ||W_s^-1/2 mu_s||_2 with W_s each local filter's covariance (group l1 per
   sensor, not their full-covariance l1). Eliminating mu gives a Huber M-estimate in the whitened
   residual norm, solved here by iteratively reweighted least squares.
-* ``likely``: the accepted explanation whose tests are farthest from their thresholds (smallest
-  max statistic / threshold).
+* ``likely`` (the default, measured best): the accepted explanation whose tests are farthest from
+  their thresholds (smallest max statistic / threshold). The bound above holds for it too, with rho
+  computed around it (any x_r: ||x_r - x_hat_K|| <= rho when K is accepted); the centre minimizes the
+  worst case, the most likely explanation measured far smaller errors, because the explanations far
+  from the truth are the ones the tests barely accept.
 
 **Safe control** (when rho > radius): ``none`` (feedback on x_r), ``limit`` (the input scaled by
 radius / rho), ``zero`` (u = 0) or ``agreed`` (feedback only along the directions in which every
@@ -52,7 +55,8 @@ SAFE_POLICIES = ("none", "limit", "zero", "agreed")
 class ResilientConfig:
     """Resilient estimate and safe control (used when identification by exclusion is on)."""
 
-    method: str = "centre"
+    #: "likely" measured best (docs/identification.md); "centre" is the minimax choice for the bound
+    method: str = "likely"
     #: steps the current explanation must stay accepted before the resilient estimate is switched off
     release: int = 5
     #: safe control policy when the accepted explanations disagree by more than the radius
@@ -199,6 +203,11 @@ UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2
 
 def precision_margin(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> float:
     """max_s u (|y_s| + |C^s| |x_hat|) / sigma_s: the rounding of one reading's innovation, in noise
-    standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of this size."""
+    standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of this size.
+
+    The defender's default tolerance 1e-7 leaves a factor 1e4 for the filters' accumulated rounding
+    (their error dynamics are stable) and keeps the rounding of z below 1e-3: a chi-square statistic
+    near its threshold then moves by less than 0.1. It is reached at readings of about 1e9 noise
+    standard deviations; the leaked-secret demo flagged an honest sensor at about 1e16."""
     scale = np.abs(np.nan_to_num(y)) + np.abs(C) @ np.abs(np.nan_to_num(x_hat))
     return float(np.max(UNIT_ROUNDOFF * scale / noise_sd))

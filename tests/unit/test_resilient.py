@@ -216,7 +216,7 @@ def test_true_explanation_cannot_be_driven_and_bounds_the_published_error(paper)
             checked += 1
     assert checked >= 5
     on = [e for e in sims[0].rec.notices if e.kind == "resilient_on"]
-    assert on and on[0].detail["accepted"] and on[0].detail["method"] == "centre"
+    assert on and on[0].detail["accepted"] and on[0].detail["method"] == "likely"
 
 
 def test_clean_run_publishes_the_fusion_and_never_switches(paper):
@@ -265,9 +265,27 @@ def _huge_reading_steps(model, tol):
 def test_no_decision_past_float64_precision(small_model):
     """Readings of 1e14 with unit noise: precision is flagged with a notice and nobody is quarantined;
     without the guard the same data quarantine sensors (so the check is what prevents it)."""
-    guarded = _huge_reading_steps(small_model, 1e-9)
+    guarded = _huge_reading_steps(small_model, 1e-7)
     assert [r.precision_lost for r in guarded] == [False] * 8 + [True] * 4
     assert [n.kind for r in guarded for n in r.notices] == ["precision_lost"]
     assert all(not r.events for r in guarded) and guarded[-1].quarantined == ()
     unguarded = _huge_reading_steps(small_model, None)
     assert unguarded[-1].quarantined != ()
+
+
+def test_quarantined_readings_do_not_stop_decisions(small_model):
+    """A quarantined sensor's reading at 1e14 (an attacker growing without bound) does not flag the
+    precision: only readings that still enter a decision count."""
+    reduced = reduce_all(small_model)
+    d = Defender(small_model, DefenderConfig(), reduced)
+    d.quarantine.quarantine(0, 2, "operator")
+    filters = [ReducedFilter(rm) for rm in reduced]
+    plant = Plant(small_model, np.random.default_rng(0))
+    modes = _modes(small_model, 4, 0)
+    for k in range(4):
+        mode, prev = int(modes[k]), int(modes[k - 1]) if k else None
+        y = plant.read(mode)
+        y[2] = 1e14
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(y[s], mode, prev)]}
+        assert not d.step(k, mode, prev, None, est, y).precision_lost
+        plant.advance(mode, None)
