@@ -15,6 +15,14 @@ retained sensors of K are honest, so their innovations are white with the covari
 computes, whatever the attacker does. The bound is per step and system-wide (all honest sensors
 together); over T steps it is at most T * alpha.
 
+**Sequential test (issue 10).** Beside the windowed chi-square, a window-limited GLR (Lai 2000;
+Nikiforov 1995) tests each candidate for a bias theta of unknown direction in its whitened innovations
+z_k = L_k^-1 r_k (S_k = L_k L_k^T) that started at some j in the last W steps: g_j = ||sum_{i=j}^k z_i||^2
+/ (k - j + 1) is chi-square with dof_c degrees of freedom under H0 for every j (the z_i of the true
+explanation are white N(0, I)), so max_j g_j against chi2.isf(alpha_glr / W, dof_c) rejects with
+probability <= alpha_glr per step (union bound over the W start times). alpha is split between the
+two tests (``glr_share``), so the false-flag bound above is unchanged.
+
 **Why the moving target matters.** The complement explanation (the honest sensors are the attacked
 ones) is consistent with the data as long as the attacked sensors' readings are consistent with the
 true dynamics on their own; a guessing attacker is not (its bias follows the wrong mode), so the
@@ -51,14 +59,37 @@ class ExclusionConfig:
     q: int = 5                                  # bound on the number of compromised sensors
     windows: tuple[int, ...] = (1, 3, 10, 30)
     alpha: float = 1e-6                         # per-step false-rejection budget of one candidate's test
+    #: window-limited GLR for a bias of unknown direction in the whitened innovations (0: off)
+    glr_window: int = 30
+    #: share of alpha given to the GLR (the windowed chi-square tests get the rest)
+    glr_share: float = 0.5
 
     def __post_init__(self) -> None:
         if self.q < 0:
             raise ValueError(f"q must be >= 0, found {self.q}")
-        if not self.windows or min(self.windows) < 1:
+        if not self.windows and self.glr_window < 1:
+            raise ValueError("windows must be positive integers (or a GLR window given)")
+        if self.windows and min(self.windows) < 1:
             raise ValueError("windows must be positive integers")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must be a probability in (0, 1), found {self.alpha}")
+        if self.glr_window < 0:
+            raise ValueError(f"glr_window must be >= 0, found {self.glr_window}")
+        if self.glr_window and self.windows and not 0.0 < self.glr_share < 1.0:
+            raise ValueError(f"glr_share must be in (0, 1) when both tests run, found {self.glr_share}")
+
+    @property
+    def alpha_chi2(self) -> float:
+        """Budget of the windowed chi-square tests (all windows together)."""
+        if not self.windows:
+            return 0.0
+        return self.alpha * (1.0 - self.glr_share) if self.glr_window else self.alpha
+
+    @property
+    def alpha_glr(self) -> float:
+        if not self.glr_window:
+            return 0.0
+        return self.alpha * self.glr_share if self.windows else self.alpha
 
 
 def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
@@ -68,6 +99,29 @@ def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
 
 def count_candidates(m: int, q: int) -> int:
     return sum(comb(m, k) for k in range(min(q, m) + 1))
+
+
+class CovarianceShare:
+    """Lets banks that run the same candidates on the same mode sequence in lockstep (the variants of
+    one in-process run) compute each step's covariances once: the first bank to advance from a given
+    posterior (by identity) stores the result, the others reuse it. Only the newest few are kept."""
+
+    def __init__(self, keep: int = 4):
+        self.keep = keep
+        self._store: dict[tuple, tuple] = {}
+        self._pinned: dict[tuple, tuple] = {}
+
+    def get(self, key: tuple, base: object) -> tuple | None:
+        hit = self._pinned.get(key) or self._store.get(key)
+        return hit[1] if hit is not None and hit[0] is base else None
+
+    def put(self, key: tuple, base: object, value: tuple, pinned: bool = False) -> None:
+        if pinned:
+            self._pinned[key] = (base, value)
+            return
+        self._store[key] = (base, value)
+        while len(self._store) > self.keep:
+            self._store.pop(next(iter(self._store)))
 
 
 class ExclusionBank:
@@ -86,47 +140,39 @@ class ExclusionBank:
     """
 
     def __init__(self, model: Model, config: ExclusionConfig = ExclusionConfig(),
-                 candidates: list[tuple[int, ...]] | None = None, batch: int = 1):
+                 candidates: list[tuple[int, ...]] | None = None, batch: int = 1,
+                 share: CovarianceShare | None = None):
         self.model, self.config, self.batch = model, config, batch
+        self.share = share
         m, n = model.m, model.n
         self.candidates = candidates if candidates is not None else candidate_sets(m, config.q)
         N = len(self.candidates)
-        self.member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
-        for c, K in enumerate(self.candidates):
-            self.member[c, list(K)] = True
-        retained = ~self.member
-        self._retained = retained.astype(float)
-        subs = subspaces(model.A, model.C)
-        Pi = np.zeros((N, n, n))
-        self._Pi = Pi
-        for c in range(N):
-            blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
-            if blocks:
-                U, sv, _ = np.linalg.svd(np.hstack(blocks), full_matrices=False)
-                V = U[:, sv > 1e-9 * sv[0]]
-                Pi[c] = V @ V.T
-        # Projected model of each candidate: A_c = Pi A Pi, Q_c = Pi Q Pi, P0_c = Pi P0 Pi, B_c = Pi B.
-        self.A = np.ascontiguousarray(np.einsum("cij,ljk,ckm->lcim", Pi, model.A, Pi))
-        self.At = np.ascontiguousarray(self.A.transpose(0, 1, 3, 2))
-        self.Q = Pi @ model.Q @ Pi
-        self.P0 = Pi @ model.P0 @ Pi
-        self.x0 = Pi @ model.x0
-        self.B = None if model.B is None else np.einsum("cij,ljp->lcip", Pi, model.B)
-        # Retained rows of C; excluded rows are zero with unit, uncorrelated noise, so their
-        # innovation is exactly 0 and adds nothing to the statistic (dof counts retained rows only).
-        self.C = np.where(retained[None, :, :, None], model.C[:, None, :, :], 0.0)
-        self.Ct = np.ascontiguousarray(self.C.transpose(0, 1, 3, 2))
-        keep = retained[:, :, None] & retained[:, None, :]
-        self.R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
-        self.dof = retained.sum(axis=1)                          # (N,)
+        key = ("static", id(model), tuple(self.candidates))
+        static = share.get(key, model) if share is not None else None
+        if static is None:
+            static = self._static(model, self.candidates)
+            if share is not None:
+                share.put(key, model, static, pinned=True)
+        (self.member, self._retained, self._Pi, self.A, self.At, self.Q, self.P0, self.x0, self.B, self.C, self.Ct,
+         self.R, self.dof, self.full) = static
         self.eye = np.eye(n)
-        W = max(config.windows)
+        W = max(config.windows, default=1)
         self._sq = np.zeros((W, batch, N))
         self._count = 0
         self._pos = 0
-        a_w = config.alpha / len(config.windows)
+        a_w = config.alpha_chi2 / max(len(config.windows), 1)
         self._gamma = {w: np.array([[chi2_threshold(a_w, int(d) * j) if d > 0 else np.inf for d in self.dof]
                                     for j in range(1, w + 1)]) for w in config.windows}
+        # Window-limited GLR (Lai 2000): one test per change time j in the last glr_window steps, each
+        # chi-square with dof_c degrees of freedom under H0; union bound over the glr_window start times.
+        Wg = config.glr_window
+        self._glr_gamma = np.array([chi2_threshold(config.alpha_glr / Wg, int(d)) if d > 0 else np.inf
+                                    for d in self.dof]) if Wg else None
+        self._eps = np.zeros((Wg, N, m, batch)) if Wg else None
+        self._glr_count = self._glr_pos = 0
+        self._Wh: np.ndarray | None = None
+        self.last_glr: np.ndarray | None = None
+        self.last_glr_start: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.x: np.ndarray | None = None
         self._K: np.ndarray | None = None
@@ -134,6 +180,41 @@ class ExclusionBank:
         self._Cm: np.ndarray | None = None
         self.identified = np.zeros((batch, m), dtype=bool)
         self.holdoff = 0
+
+    @staticmethod
+    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple:
+        """The per-candidate projected models (data and stream independent; shared through a
+        :class:`CovarianceShare` by banks of the same model and candidates)."""
+        m, n = model.m, model.n
+        N = len(candidates)
+        member = np.zeros((N, m), dtype=bool)               # member[c, s]: s in K'_c
+        for c, K in enumerate(candidates):
+            member[c, list(K)] = True
+        retained = ~member
+        subs = subspaces(model.A, model.C)
+        Pi = np.zeros((N, n, n))
+        for c in range(N):
+            blocks = [subs[s].T_o for s in np.flatnonzero(retained[c])]
+            if blocks:
+                U, sv, _ = np.linalg.svd(np.hstack(blocks), full_matrices=False)
+                V = U[:, sv > 1e-9 * sv[0]]
+                Pi[c] = V @ V.T
+        # Projected model of each candidate: A_c = Pi A Pi, Q_c = Pi Q Pi, P0_c = Pi P0 Pi, B_c = Pi B.
+        A = np.ascontiguousarray(Pi[None] @ model.A[:, None] @ Pi[None])            # (l, N, n, n)
+        At = np.ascontiguousarray(A.transpose(0, 1, 3, 2))
+        Q = Pi @ model.Q @ Pi
+        P0 = Pi @ model.P0 @ Pi
+        x0 = Pi @ model.x0
+        B = None if model.B is None else Pi[None] @ model.B[:, None]
+        # Retained rows of C; excluded rows are zero with unit, uncorrelated noise, so their
+        # innovation is exactly 0 and adds nothing to the statistic (dof counts retained rows only).
+        C = np.where(retained[None, :, :, None], model.C[:, None, :, :], 0.0)
+        Ct = np.ascontiguousarray(C.transpose(0, 1, 3, 2))
+        keep = retained[:, :, None] & retained[:, None, :]
+        R = np.where(keep, model.R[None], 0.0) + np.where(~retained, 1.0, 0.0)[:, :, None] * np.eye(m)
+        dof = retained.sum(axis=1)                          # (N,)
+        full = np.abs(Pi - np.eye(n)[None]).max(axis=(1, 2)) <= 1e-9   # (N,) observes all of x
+        return (member, retained.astype(float), Pi, A, At, Q, P0, x0, B, C, Ct, R, dof, full)
 
     @property
     def n_candidates(self) -> int:
@@ -147,6 +228,13 @@ class ExclusionBank:
         :meth:`undo_covariance` takes it back if the step then goes differently.
         """
         self._P_before = self.P
+        if self.share is not None:
+            key = (id(self.P), mode, prev_mode, bool(self.config.glr_window), tuple(self.candidates))
+            hit = self.share.get(key, self.P)
+            if hit is not None:
+                self.P, self._K, self._Sinv, self._Cm, self._Wh = hit
+                self._mode, self._prev = mode, prev_mode
+                return
         if self.P is None:
             P_pred = self.P0
         else:
@@ -158,7 +246,13 @@ class ExclusionBank:
         S = C @ PCt + self.R
         S = 0.5 * (S + S.transpose(0, 2, 1))
         # Only r^T S^-1 r enters the tests, so S^-1 replaces a square root (one batched inverse).
-        Sinv = np.linalg.inv(S)
+        if self.config.glr_window:
+            # S = L L^T ; whitened innovation eps = L^-1 r (white N(0, I) for the true explanation)
+            Wh = np.linalg.inv(np.linalg.cholesky(S))
+            self._Wh = Wh
+            Sinv = Wh.transpose(0, 2, 1) @ Wh
+        else:
+            Sinv = np.linalg.inv(S)
         Sinv = 0.5 * (Sinv + Sinv.transpose(0, 2, 1))
         K = PCt @ Sinv
         # P = P^- - K S K^T = P^- - K (P^- C^T)^T (optimal gain; symmetrized; a test checks it against
@@ -167,6 +261,8 @@ class ExclusionBank:
         self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
+        if self.share is not None:
+            self.share.put(key, self._P_before, (self.P, K, Sinv, C, self._Wh if self.config.glr_window else None))
 
     def undo_covariance(self) -> None:
         """Revert the last :meth:`advance_covariance` (before any :meth:`update_means` of that step)."""
@@ -195,6 +291,9 @@ class ExclusionBank:
         self.P = self.x = None
         self._sq[:] = 0.0
         self._count = self._pos = 0
+        if self._eps is not None:
+            self._eps[:] = 0.0
+        self._glr_count = self._glr_pos = 0
         self.identified[:] = False
         self.holdoff = holdoff
 
@@ -227,7 +326,34 @@ class ExclusionBank:
         sq = (r * (self._Sinv @ r)).sum(axis=1).T                       # (B, N)
         self.x = x_pred + self._K @ r
         self.last_sq = sq
-        return self._windows(sq)
+        # last_ratio: max over this candidate's tests of statistic / threshold (accepted iff <= 1)
+        self.last_ratio = np.zeros(sq.shape)
+        accepted = self._windows(sq) if self.config.windows else np.ones(sq.shape, dtype=bool)
+        if self.config.glr_window:
+            accepted &= self._glr(self._Wh @ r)
+        return accepted
+
+    def _glr(self, eps: np.ndarray) -> np.ndarray:
+        """Window-limited GLR for a bias of unknown direction theta in the whitened innovations
+        ("A generalized change detection problem", Nikiforov 1995; Lai 2000, window-limited form).
+
+        H1(j): eps_i = theta + noise for j <= i <= k. The MLE is theta_hat = mean of eps over j..k and
+        g_j = ||sum_{i=j}^k eps_i||^2 / (k - j + 1), chi-square with dof_c under H0 for every j;
+        statistic max_j g_j over the last ``glr_window`` start times against chi2.isf(alpha_glr / W, dof_c).
+        """
+        W = self._eps.shape[0]
+        self._eps[self._glr_pos] = eps
+        self._glr_pos = (self._glr_pos + 1) % W
+        self._glr_count = min(self._glr_count + 1, W)
+        J = self._glr_count
+        idx = [(self._glr_pos - 1 - i) % W for i in range(J)]              # newest first
+        cs = np.cumsum(self._eps[idx], axis=0)                               # (J, N, m, B)
+        g = (cs * cs).sum(axis=2).transpose(0, 2, 1) / np.arange(1, J + 1)[:, None, None]   # (J, B, N)
+        j = g.argmax(axis=0)                                                  # (B, N)
+        stat = np.take_along_axis(g, j[None], axis=0)[0]
+        self.last_glr, self.last_glr_start = stat, j
+        self.last_ratio = np.maximum(self.last_ratio, stat / self._glr_gamma[None, :])
+        return stat <= self._glr_gamma[None, :]
 
     def _windows(self, sq: np.ndarray) -> np.ndarray:
         W = self._sq.shape[0]
@@ -241,7 +367,9 @@ class ExclusionBank:
             idx = [(self._pos - 1 - i) % W for i in range(j)]
             stat = self._sq[idx].sum(axis=0)
             self.last_stats[w] = stat
-            accepted &= stat <= self._gamma[w][j - 1][None, :]
+            gamma = self._gamma[w][j - 1][None, :]
+            accepted &= stat <= gamma
+            self.last_ratio = np.maximum(self.last_ratio, stat / gamma)
         return accepted
 
     def identify(self, accepted: np.ndarray) -> np.ndarray:
@@ -267,7 +395,13 @@ class ExclusionBank:
 
     def describe(self) -> str:
         c = self.config
+        tests = []
+        if c.windows:
+            tests.append(f"sum of ||z||^2 over windows {list(c.windows)} below chi2.isf({c.alpha_chi2:.3g}/"
+                         f"{len(c.windows)}, dof)")
+        if c.glr_window:
+            tests.append(f"window-limited GLR max_j ||sum_(i>=j) z_i||^2/(k-j+1) over the last {c.glr_window} "
+                         f"start times below chi2.isf({c.alpha_glr:.3g}/{c.glr_window}, dof)")
         return (f"identification by exclusion: {self.n_candidates} candidate sets |K'| <= {c.q}; each accepted "
-                f"while its retained filter's sum of ||z||^2 over windows {list(c.windows)} stays below "
-                f"chi2.isf(alpha/{len(c.windows)}, dof) with alpha = {c.alpha:.3g}; per-step system-wide "
-                f"false-flag probability <= {c.alpha:.3g}")
+                f"while its retained filter's whitened innovations z pass: {'; '.join(tests)}; per-step "
+                f"system-wide false-flag probability <= {c.alpha:.3g}")
