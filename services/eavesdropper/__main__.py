@@ -37,6 +37,7 @@ from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
+import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from mtd import eavesdrop, wire  # noqa: E402
@@ -65,6 +66,7 @@ class EavesdropperConfig:
     model: Path
     truth: Path | None
     summary: Path | None
+    dump: Path | None
     leaked_keys: Path | None
     folds: int
     node_id: str
@@ -76,7 +78,7 @@ class EavesdropperConfig:
         if not 2 <= a.folds <= 50:
             raise SystemExit("--folds must be in [2, 50]")
         return cls(Path(a.model), Path(a.truth) if a.truth else None, Path(a.summary) if a.summary else None,
-                   Path(a.leaked_keys) if a.leaked_keys else None, a.folds, a.id, a.deployment,
+                   Path(a.dump) if a.dump else None, Path(a.leaked_keys) if a.leaked_keys else None, a.folds, a.id, a.deployment,
                    a.log_level)
 
 
@@ -143,6 +145,10 @@ def run(cfg: EavesdropperConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int
     if cfg.truth is not None and cfg.truth.exists():
         truth = {int(r["k"]): int(r["mode"]) for r in read_jsonl(cfg.truth) if "k" in r and "mode" in r}
     result = analyse(model, obs, truth, leaked_modes if switch_key is not None else None, cfg.folds)
+    if cfg.dump is not None:  # the traffic features and the truth, to test the verdict offline
+        steps, X = eavesdrop.metadata_features(obs)
+        np.savez(cfg.dump, steps=steps, X=X, kinds=np.array(eavesdrop.KINDS),
+                 truth_steps=np.array(sorted(truth), dtype=int), truth_modes=np.array([truth[k] for k in sorted(truth)]))
     summary = {"messages": len(obs), "sealed": sealed, "plaintext": plain, "unparsed": unparsed,
                "truncated": len(obs) >= MAX_OBSERVATIONS, "modes": model.n_modes, "truth_steps": len(truth),
                "bytes_by_kind": _bytes_by_kind(obs), "inference": result}
@@ -191,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", help="the plant's ground-truth recording (JSONL with k, mode), read at exit for scoring")
     p.add_argument("--summary", help="write the observations' statistics and the scores to this JSON file at exit")
     p.add_argument("--leaked-keys", help="a leaked node key file that opens the switch stream (the oracle case)")
+    p.add_argument("--dump", help="write the per-step traffic features and the truth to this .npz at exit")
     p.add_argument("--folds", type=int, default=5,
                    help="cross-validation folds (groups of epochs) of the traffic classifier, which trains on the "
                         "other folds with the true modes (default 5)")

@@ -44,6 +44,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
@@ -51,6 +52,7 @@ import zenoh  # noqa: E402
 from mtd import wire  # noqa: E402
 from mtd.defender import Defender, DefenderConfig  # noqa: E402
 from mtd.exclusion import ExclusionConfig  # noqa: E402
+from mtd.resilient import ResilientConfig  # noqa: E402
 from mtd.filters import reduce_all  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
 from mtd.model import load_model  # noqa: E402
@@ -92,6 +94,34 @@ def _num(x: float) -> float | None:
     return x if np.isfinite(x) else None
 
 
+def _plain(value: Any) -> Any:
+    """A notice's detail as wire values: numpy scalars and arrays to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _num(value)
+    return value if value is None or isinstance(value, str) else str(value)
+
+
+#: Accepted explanations sent in the fused estimate, at most (a fixed-size array, so that the body's
+#: size does not follow how many are accepted).
+ACCEPTED_SENT = 16
+
+
+def _accepted_array(accepted: tuple[tuple[int, ...], ...], q: int) -> np.ndarray:
+    """(ACCEPTED_SENT, q) int64: each accepted explanation's sensors, padded with -1."""
+    out = np.full((ACCEPTED_SENT, max(q, 1)), -1, dtype=np.int64)
+    for row, expl in enumerate(accepted[:ACCEPTED_SENT]):
+        out[row, :len(expl)] = expl
+    return out
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     model: Path
@@ -114,10 +144,14 @@ class FusionConfig:
         if a.deadline_ms <= 0:
             raise SystemExit("--deadline-ms must be > 0")
         try:
-            excl = (ExclusionConfig(q=a.exclusion_q, alpha=a.exclusion_alpha) if a.exclusion else None)
+            excl = (ExclusionConfig(q=a.exclusion_q, alpha=a.exclusion_alpha, glr_window=a.glr_window)
+                    if a.exclusion else None)
+            resilient = (None if a.resilient == "off" else
+                         ResilientConfig(method=a.resilient, safe_policy=a.safe_policy, safe_radius=a.safe_radius))
             dcfg = DefenderConfig(window=a.window, alpha=a.alpha, central_window=a.central_window,
                                   central_alpha=a.central_alpha, strikes=a.strikes,
-                                  readmit_after=a.readmit_after, feedback=a.feedback, exclusion=excl)
+                                  readmit_after=a.readmit_after, feedback=a.feedback, exclusion=excl,
+                                  resilient=resilient)
         except ValueError as exc:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
@@ -133,6 +167,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     chain = Keychain(keys)
     reduced = reduce_all(model)
     defender = Defender(model, cfg.defender, reduced)
+    excl_q = cfg.defender.exclusion.q if cfg.defender.exclusion is not None else 0
     log_event(logger, "fusion.detector", describe=defender.detectors.describe())
     log_event(logger, "fusion.detector", describe=defender.central_detector.describe(model.m))
     names = model.sensor_names
@@ -413,9 +448,17 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 P, P_ok = finite_or_zero(res.P_fused)
                 stats, _ = finite_or_zero(res.stats)
                 thr, _ = finite_or_zero(res.thresholds)
+                x_pub = res.x_resilient if res.x_resilient is not None else res.x_fused
                 body = {"x": res.x_fused, "P": P, "P_finite": P_ok, "x_kf": res.x_kf,
                         "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
-                        "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm)}
+                        "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
+                        "central_stat": _num(res.central_stat), "central_threshold": _num(res.central_threshold),
+                        # The estimate the attacked set cannot drive (docs/identification.md), what the
+                        # feedback acts on: x itself outside the window between alarm and identification.
+                        "x_resilient": finite_or_zero(x_pub)[0], "resilient": bool(res.resilient),
+                        "resilient_source": res.resilient_source, "resilient_radius": _num(res.resilient_radius),
+                        "n_accepted": int(res.n_accepted), "accepted": _accepted_array(res.accepted, excl_q),
+                        "safe": res.safe or "", "precision_lost": bool(res.precision_lost)}
                 events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
                            "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
                            **({"evidence": ev.evidence} if ev.evidence else {})}
@@ -423,6 +466,11 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 if res.central_alarm:
                     events.append({"step": k, "sensor": None, "action": "alarm", "reason": "central",
                                    "statistic": float(res.central_stat), "threshold": float(res.central_threshold)})
+                # The defender's own mode changes: resilient estimate on/off (with the accepted
+                # explanations), safe control on/off, float64 precision lost/back.
+                events += [{"step": nt.step, "sensor": None, "action": nt.kind, "reason": "defender",
+                            "statistic": None, "threshold": None, "evidence": _plain(nt.detail)}
+                           for nt in res.notices]
                 last_u = res.u
                 first_seen.pop(k, None)
                 next_k = k + 1
@@ -448,6 +496,10 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
                     "stats": res.stats, "thresholds": res.thresholds, "central_stat": float(res.central_stat),
                     "central_alarm": bool(res.central_alarm), "u": res.u, "deadline_miss": not complete,
+                    "x_resilient": x_pub, "resilient": bool(res.resilient), "resilient_source": res.resilient_source,
+                    "resilient_radius": _num(res.resilient_radius), "n_accepted": int(res.n_accepted),
+                    "safe": res.safe, "precision_lost": bool(res.precision_lost),
+                    "notices": [[nt.step, nt.kind] for nt in res.notices],
                     "missing": missing, "input_missing": input_missing,
                     "skipped": [int(s) for s in np.flatnonzero(~mask)], "unsynced": sorted(unsynced),
                     "late_from": list(late_from), "corrections": list(corrections), "replayed": replayed,
@@ -499,6 +551,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--exclusion-q", type=int, default=5, help="bound on the number of compromised sensors (default 5)")
     g.add_argument("--exclusion-alpha", type=float, default=1e-6,
                    help="per-step false-rejection budget = system-wide false-flag bound per step (default 1e-6)")
+    g.add_argument("--glr-window", type=int, default=30,
+                   help="window of the sequential GLR test beside the windowed chi-square (0: off; default 30)")
+    g.add_argument("--resilient", choices=("likely", "centre", "lasso", "median", "off"), default="likely",
+                   help="with --exclusion: the estimate published and fed back between alarm and identification "
+                        "(default likely; docs/identification.md)")
+    g.add_argument("--safe-policy", choices=("none", "limit", "zero", "agreed"), default="none",
+                   help="control when the accepted explanations disagree by more than --safe-radius (default none)")
+    g.add_argument("--safe-radius", type=float, default=None,
+                   help="radius of that disagreement, state units (default 3 sqrt(tr P) of the fused estimate)")
     p.add_argument("--record", help="per-step JSONL record")
     p.add_argument("--audit", help="SQLite audit log (WAL, append-only)")
     p.add_argument("--steps", type=int, default=0, help="stop after this many steps, 0 = until signalled (default 0)")
