@@ -37,7 +37,7 @@ import msgpack
 import numpy as np
 
 __all__ = ["Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
-           "supervised_loglik", "per_step_modes", "per_epoch_modes", "score", "KINDS"]
+           "supervised_loglik", "per_step_modes", "per_epoch_modes", "permutation_pvalue", "score", "KINDS"]
 
 #: Stream kinds in feature order (the key expressions of DESIGN section 4).
 KINDS = ("input", "reading", "tampered", "estimate", "control", "fused", "event", "switch", "other")
@@ -221,6 +221,39 @@ def per_epoch_modes(steps: np.ndarray, loglik: np.ndarray, epoch_length: int) ->
         e = int(k) // epoch_length
         sums[e] = sums.get(e, 0.0) + row
     return {e: int(np.argmax(v)) for e, v in sums.items()}
+
+
+def permutation_pvalue(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int], n_modes: int,
+                       epoch_length: int, *, folds: int = 5, n_perm: int = 200, seed: int = 0) -> dict[str, Any]:
+    """How often the traffic classifier does as well on epochs whose modes were shuffled among them.
+
+    The standard error of :func:`score` assumes independent steps; traffic features that drift over a
+    run (machine load, growing buffers) make the steps of one epoch alike whatever its mode, so a
+    per-step score can pass its 3-sigma bound by chance far more often than 0.1 %. Shuffling the
+    modes among whole epochs keeps every such correlation and destroys only the link to the mode:
+    the p-value is the share of ``n_perm`` shuffles (plus the observed one) scoring at least as well,
+    per step and per epoch.
+    """
+    epochs = sorted({int(k) // epoch_length for k in truth})
+    epoch_mode = {e: truth[next(k for k in truth if k // epoch_length == e)] for e in epochs}
+
+    def accuracy(mapping: Mapping[int, int]) -> tuple[float, float]:
+        t = {k: mapping[k // epoch_length] for k in truth}
+        scored, loglik = supervised_loglik(steps, X, t, n_modes, epoch_length, folds=folds)
+        st = score(per_step_modes(scored, loglik), t, n_modes)["accuracy"] or 0.0
+        ep = score(per_epoch_modes(scored, loglik, epoch_length), mapping, n_modes)["accuracy"] or 0.0
+        return st, ep
+
+    observed = accuracy(epoch_mode)
+    rng = np.random.default_rng(seed)
+    labels = np.array([epoch_mode[e] for e in epochs])
+    at_least = np.zeros(2)
+    for _ in range(n_perm):
+        perm = dict(zip(epochs, (int(v) for v in rng.permutation(labels))))
+        at_least += np.array(accuracy(perm)) >= np.array(observed)
+    p = (1 + at_least) / (1 + n_perm)
+    return {"permutations": n_perm, "accuracy_step": observed[0], "accuracy_epoch": observed[1],
+            "p_step": float(p[0]), "p_epoch": float(p[1])}
 
 
 def score(predicted: Mapping[int, int], truth: Mapping[int, int], n_modes: int) -> dict[str, Any]:

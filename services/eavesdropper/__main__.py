@@ -103,9 +103,15 @@ def analyse(model: Any, obs: list[eavesdrop.Observation], truth: dict[int, int],
     epoch_truth = {k // N: mode for k, mode in truth.items()}
     out["traffic_epoch"] = eavesdrop.score(eavesdrop.per_epoch_modes(scored, loglik, N), epoch_truth, l)
     out["traffic_epoch"]["unit"] = "epoch"
+    # The same classifier against whole epochs' modes shuffled among them: a p-value that keeps every
+    # correlation of the traffic over time (the 3-sigma bounds above assume independent samples).
+    permutation = eavesdrop.permutation_pvalue(steps, X, truth, l, N, folds=folds) if truth else None
     if leaked_modes is not None:
         predicted = {k: leaked_modes[k // N] for k in truth if k // N in leaked_modes}
         out["leaked_key"] = eavesdrop.score(predicted, truth, l)
+    if permutation is not None:
+        out["traffic"]["p_value"] = permutation["p_step"]
+        out["traffic_epoch"]["p_value"] = permutation["p_epoch"]
     return out
 
 
@@ -160,7 +166,8 @@ def run(cfg: EavesdropperConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int
                   chance=r["chance"], bound=r["bound"], at_chance=r["at_chance"])
         unit = r.get("unit", "step")
         print(f"eavesdropper: {name}: mode right at {r['accuracy']:.1%} of {r['steps']} {unit}s "
-              f"(chance {r['chance']:.1%}, 3-sigma bound {r['bound']:.1%}): "
+              f"(chance {r['chance']:.1%}, 3-sigma bound {r['bound']:.1%}"
+              + (f", permutation p = {r['p_value']:.3f}" if "p_value" in r else "") + "): "
               f"{'at chance' if r['at_chance'] else 'ABOVE CHANCE: the schedule leaks'}", flush=True)
     if cfg.summary is not None:
         tmp = cfg.summary.with_name(cfg.summary.name + ".tmp")

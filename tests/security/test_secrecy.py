@@ -170,6 +170,7 @@ def test_a_keyless_listener_learns_nothing_and_a_leaked_key_is_the_oracle(reaper
     traffic, per_epoch = no_key["inference"]["traffic"], no_key["inference"]["traffic_epoch"]
     assert traffic["steps"] >= 1000 and traffic["at_chance"], traffic
     assert per_epoch["steps"] >= 30 and per_epoch["at_chance"], per_epoch
+    assert traffic["p_value"] > 1e-3 and per_epoch["p_value"] > 1e-3, (traffic, per_epoch)  # epoch-block shuffles
     for kind in ("reading", "tampered", "input", "estimate", "control", "switch"):  # fixed-shape bodies
         for key, sizes in no_key["body_sizes"][kind].items():
             assert len(sizes) == 1, (kind, key, sizes)

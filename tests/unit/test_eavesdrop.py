@@ -112,3 +112,22 @@ def test_score_bound() -> None:
     assert r["at_chance"]
     assert not eavesdrop.score(truth, truth, 4)["at_chance"]
     assert eavesdrop.score({}, truth, 4)["steps"] == 0
+
+
+def test_permutation_pvalue_separates_a_leak_from_drift() -> None:
+    """Traffic that drifts over the run (alike within an epoch, unrelated to the mode) gives no small
+    p-value; a mode-dependent delay gives the smallest the shuffles can."""
+    rng = np.random.default_rng(11)
+    N, l = 10, 4
+    modes = np.repeat(rng.integers(0, l, 40), N)
+    drift = np.repeat(rng.normal(0, 1e-3, 40), N)  # one offset per epoch, mode-blind
+    obs_drift = _synthetic(modes, lambda j: 256, lambda j, r: 2e-3, rng)
+    obs_drift = [o if o.kind != "fused" else eavesdrop.Observation(o.t + 5e-3 + drift[o.step], *list(o.__dict__.values())[1:])
+                 for o in obs_drift]
+    truth = {k: int(j) for k, j in enumerate(modes)}
+    steps, X = eavesdrop.metadata_features(obs_drift)
+    assert eavesdrop.permutation_pvalue(steps, X, truth, l, N, n_perm=50)["p_epoch"] > 0.01
+    obs_leak = _synthetic(modes, lambda j: 256, lambda j, r: 1e-3 * (1 + j) + r.normal(0, 2e-4), rng)
+    steps, X = eavesdrop.metadata_features(obs_leak)
+    r = eavesdrop.permutation_pvalue(steps, X, truth, l, N, n_perm=50)
+    assert r["p_step"] == r["p_epoch"] == pytest.approx(1 / 51)
