@@ -196,13 +196,18 @@ def _floats(values: Any, m: int) -> list[float | None]:
     return [sig(v) for v in values]
 
 
-def _explanations(value: Any) -> list[list[int]] | None:
+def _explanations(value: Any, n: Any = None) -> list[list[int]] | None:
+    """Explanations as sensor lists: from a list of lists (events), or from the fused estimate's
+    fixed-size array (rows padded with -1, the first ``n_accepted`` rows used)."""
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        rows = value[: n if isinstance(n, int) else len(value)]
+        return [[int(s) for s in row if s >= 0] for row in rows]
     if not isinstance(value, (list, tuple)):
         return None
     out = []
     for c in value:
         if isinstance(c, (list, tuple, np.ndarray)):
-            out.append(_ints(c))
+            out.append([s for s in _ints(c) if s >= 0])
     return out
 
 
@@ -314,7 +319,7 @@ class ConsoleState:
 
     def _fused_extras(self, k: int, body: Mapping[str, Any]) -> None:
         acc = body.get("explanations", body.get("accepted"))
-        expl = _explanations(acc)
+        expl = _explanations(acc, body.get("n_accepted"))
         if expl is not None:
             n = body.get("n_accepted")
             self.explanations = {"step": k, "accepted": expl[:16],

@@ -414,3 +414,17 @@ def test_the_demo_finds_the_console_line_in_its_log():
     log = "time=... msg=console.up port=8765\nconsole: http://127.0.0.1:8765/?token=abc_-1\nMTD-READY\n"
     assert console_url_line(log) == "console: http://127.0.0.1:8765/?token=abc_-1"
     assert console_url_line("MTD-READY\n") is None
+
+
+def test_explanations_from_the_fused_estimates_fixed_size_array() -> None:
+    """The fused estimate sends the accepted explanations as a (16, q) array padded with -1; only the
+    first n_accepted rows count, without the padding."""
+    import numpy as np
+
+    from services.console.state import _explanations
+
+    arr = np.full((16, 5), -1, dtype=np.int64)
+    arr[0, :5] = [5, 6, 7, 8, 9]
+    arr[1, :4] = [5, 6, 7, 8]
+    assert _explanations(arr, 2) == [[5, 6, 7, 8, 9], [5, 6, 7, 8]]
+    assert _explanations([[5, 6, -1], [9]]) == [[5, 6], [9]]
