@@ -128,7 +128,7 @@ def cmd_experiment_identify(args) -> int:
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)
     st = IdentifySettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
-                          q=args.q, alpha=args.alpha, workers=args.workers)
+                          q=args.q, alpha=args.alpha, workers=args.workers, glr_window=args.glr_window)
     out = Path(args.out)
     print(f"identification experiment: {st.runs} runs, kappa {list(st.kappas)} + mid-epoch + oracle + normal; "
           f"exclusion with q={st.q}, alpha={st.alpha:g} (per-step false-flag bound), windows {list(st.windows)}",
@@ -291,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--q", type=int, default=5, help="bound on the number of compromised sensors (default 5)")
     e.add_argument("--alpha", type=float, default=1e-6,
                    help="per-step false-rejection budget of a candidate's test = system-wide false-flag bound")
+    e.add_argument("--glr-window", type=int, default=0,
+                   help="add the window-limited GLR of this window to the exclusion tests (default 0: off, "
+                        "the windowed chi-square of issue 5 alone)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--model")
     e.add_argument("--model-seed", type=int, default=0)

@@ -9,7 +9,7 @@ in lockstep and share the exclusion bank's data-independent covariances
 Variants (:data:`VARIANTS`):
 
 * ``paper``: the paper's per-sensor detector only; feedback on the MVUB fusion (the demo until now);
-* ``today``: plus identification by exclusion (windowed chi-square, issue 5); feedback on the fusion;
+* ``today``: plus identification by exclusion (windowed chi-square only, issue 5); feedback on the fusion;
 * ``centre`` / ``likely`` / ``lasso`` / ``median``: exclusion with the sequential (GLR) test added, and
   the resilient estimate of that method published and fed back while the current explanation is
   rejected (:mod:`mtd.resilient`); ``lasso`` and ``median`` are the literature's decoders;
@@ -47,7 +47,7 @@ def variant_config(name: str, glr_window: int = 30, alpha: float = 1e-6) -> Defe
     if name == "paper":
         return DefenderConfig(feedback=True)
     if name == "today":
-        return DefenderConfig(feedback=True, exclusion=ExclusionConfig(alpha=alpha), resilient=None)
+        return DefenderConfig(feedback=True, exclusion=ExclusionConfig(alpha=alpha, glr_window=0), resilient=None)
     method, _, policy = name.partition("_")
     ex = ExclusionConfig(alpha=alpha, glr_window=glr_window)
     return DefenderConfig(feedback=True, exclusion=ex,
