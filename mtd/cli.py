@@ -191,7 +191,7 @@ def cmd_experiment_identify(args) -> int:
                           q=args.q, alpha=args.alpha, workers=args.workers,
                           policies=None if args.policy is None else tuple(args.policy),
                           threshold=args.threshold, input_model=args.input_model,
-                          feedback=not args.no_feedback)
+                          feedback=not args.no_feedback, glr_window=args.glr_window)
     out = Path(args.out)
     what = (f"{', '.join(st.policies)} at" if st.policies else "guess at") + f" kappa {list(st.kappas)}"
     extra = "" if st.policies else " + mid-epoch + oracle + normal"
@@ -468,6 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--q", type=int, default=5, help="bound on the number of compromised sensors (default 5)")
     e.add_argument("--alpha", type=float, default=1e-6,
                    help="per-step false-rejection budget of a candidate's test = system-wide false-flag bound")
+    e.add_argument("--glr-window", type=int, default=0,
+                   help="add the window-limited GLR of this window to the exclusion tests (default 0: off, "
+                        "the windowed chi-square of issue 5 alone)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--model")
     e.add_argument("--model-seed", type=int, default=0)
