@@ -86,9 +86,18 @@ def _certs_fix(directory: Path, names: Iterable[str]) -> str:
     return command
 
 
-def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = ()) -> list[Requirement]:
+def _attacked(argv: Sequence[str]) -> str | None:
+    """The ``--sensors`` of a transducer attacker's command (it needs ``attacker.key`` for them)."""
+    if "services.attacker" not in argv:
+        return None
+    sensors = _flag_values(argv, "--sensors")
+    return sensors[0] if sensors else None
+
+
+def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = (), attacked: str | None = None) -> list[Requirement]:
     """What ``inst``'s command reads (pure: looks only at the argv). ``tls_names``: every
-    ``--tls-name`` of the deployment, for the certificate command's ``--names``."""
+    ``--tls-name`` of the deployment, for the certificate command's ``--names``; ``attacked``: the
+    sensors of the deployment's transducer attacker, for the key command's ``--attacker``."""
     out = []
     resolve = inst.cwd.joinpath
     for value in _flag_values(inst.argv, "--model"):
@@ -97,7 +106,11 @@ def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = ()) -> list[R
                                f"mtd model generate --paper --seed 0 --out {_show(path)}"))
     for value in _flag_values(inst.argv, "--keys"):
         path = resolve(value)
-        out.append(Requirement("key directory", "dir", path, inst.name, f"mtd keys init {_show(path)}"))
+        fix = f"mtd keys init {_show(path)}" + (f" --attacker {attacked}" if attacked else "")
+        out.append(Requirement("key directory", "dir", path, inst.name, fix))
+        if _attacked(inst.argv) is not None:  # the compromise is written by the key command, on request
+            out.append(Requirement("attacker key file", "file", path / "attacker.key", inst.name,
+                                   f"mtd keys init {_show(path)} --force --attacker {attacked}", parent=path))
     names = _flag_values(inst.argv, "--tls-name")
     for value in _flag_values(inst.argv, "--tls-dir"):
         path = resolve(value)
@@ -127,9 +140,10 @@ def check(
     ``problem`` tells why a requirement is not met (None: it is); tests inject their own."""
     instances = list(instances)
     tls_names = {n for inst in instances for n in _flag_values(inst.argv, "--tls-name")}
+    attacked = next((a for inst in instances if (a := _attacked(inst.argv)) is not None), None)
     found: dict[Path, tuple[Requirement, str, list[str]]] = {}
     for inst in instances:
-        for req in requirements(inst, tls_names=tls_names):
+        for req in requirements(inst, tls_names=tls_names, attacked=attacked):
             if req.parent is not None and req.parent in found:
                 continue  # the whole directory is missing: reported once
             if req.path in found:

@@ -126,3 +126,26 @@ def test_cli_up_names_missing_files_and_exits_1(
     assert not (tmp_path / "run" / "supervisor.log").exists()
     state = tmp_path / "run" / "state.json"
     assert not state.exists() or json.loads(state.read_text())["supervisor"] is None
+
+
+def test_a_transducer_attacker_needs_its_key_file_and_the_hint_says_how(tmp_path: Path) -> None:
+    """With a transducer attacker in the deploy file, the key command named carries its sensors, and a
+    key directory made without them is reported for the missing attacker.key."""
+    text = f'''[deployment]
+name = "t"
+run_dir = "{tmp_path / 'run'}"
+workdir = "{tmp_path}"
+[services.attacker]
+command = ["{{python}}", "-m", "services.attacker", "--keys", "{{run_dir}}/keys", "--sensors", "5-9"]
+[services.plant]
+command = ["{{python}}", "-m", "services.plant", "--keys", "{{run_dir}}/keys"]
+'''
+    spec = parse_spec(tomllib.loads(text), source="d.toml", python="/py")
+    instances = [inst for svc in spec.services.values() for inst in svc.instances]
+    (missing,) = check(instances)
+    assert missing.fix.endswith("--attacker 5-9"), missing
+    keys = tmp_path / "run" / "keys"
+    keys.mkdir(parents=True)
+    (keys / "plant.key").write_text("{}")
+    (missing,) = check(instances)
+    assert missing.path == keys / "attacker.key" and "--attacker 5-9" in missing.fix, missing
