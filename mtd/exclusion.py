@@ -170,6 +170,7 @@ class ExclusionBank:
                                     for d in self.dof]) if Wg else None
         self._eps = np.zeros((Wg, N, m, batch)) if Wg else None
         self._glr_count = self._glr_pos = 0
+        self._glr_len = np.full(Wg, -1) if Wg else None          # terms in each running sum (-1: unused)
         self._Wh: np.ndarray | None = None
         self.last_glr: np.ndarray | None = None
         self.last_glr_start: np.ndarray | None = None
@@ -293,6 +294,7 @@ class ExclusionBank:
         self._count = self._pos = 0
         if self._eps is not None:
             self._eps[:] = 0.0
+            self._glr_len[:] = -1
         self._glr_count = self._glr_pos = 0
         self.identified[:] = False
         self.holdoff = holdoff
@@ -341,17 +343,23 @@ class ExclusionBank:
         g_j = ||sum_{i=j}^k eps_i||^2 / (k - j + 1), chi-square with dof_c under H0 for every j;
         statistic max_j g_j over the last ``glr_window`` start times against chi2.isf(alpha_glr / W, dof_c).
         """
-        W = self._eps.shape[0]
-        self._eps[self._glr_pos] = eps
-        self._glr_pos = (self._glr_pos + 1) % W
+        # Running sums: slot i holds sum_{i' >= j_i} eps_i' for the change time j_i it was opened at;
+        # the slot of the oldest change time is reopened for the newest (k itself).
+        S, n_terms = self._eps, self._glr_len
+        W = S.shape[0]
+        pos = self._glr_pos
+        S[pos] = 0.0
+        n_terms[pos] = 0
+        S += eps[None]
+        n_terms[n_terms >= 0] += 1
+        self._glr_pos = (pos + 1) % W
         self._glr_count = min(self._glr_count + 1, W)
-        J = self._glr_count
-        idx = [(self._glr_pos - 1 - i) % W for i in range(J)]              # newest first
-        cs = np.cumsum(self._eps[idx], axis=0)                               # (J, N, m, B)
-        g = (cs * cs).sum(axis=2).transpose(0, 2, 1) / np.arange(1, J + 1)[:, None, None]   # (J, B, N)
+        live = np.flatnonzero(n_terms > 0)
+        g = (S[live] ** 2).sum(axis=2).transpose(0, 2, 1) / n_terms[live][:, None, None]   # (J, B, N)
         j = g.argmax(axis=0)                                                  # (B, N)
         stat = np.take_along_axis(g, j[None], axis=0)[0]
-        self.last_glr, self.last_glr_start = stat, j
+        # change time of the maximizing slot, as steps back from k
+        self.last_glr, self.last_glr_start = stat, n_terms[live][j] - 1
         self.last_ratio = np.maximum(self.last_ratio, stat / self._glr_gamma[None, :])
         return stat <= self._glr_gamma[None, :]
 
