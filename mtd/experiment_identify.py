@@ -96,11 +96,16 @@ def _first(mask: np.ndarray) -> int | None:
     return int(hit[0]) if hit.size else None
 
 
+def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarray, int]:
+    """Run ``run``'s mode sequence (its own schedule secret) and plant seed: the same for every
+    scenario and variant of an experiment, so they are compared on the same runs."""
+    sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
+    return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
+
+
 def _one_run(args) -> dict[str, Any]:
     model, st, run = args
-    sched = Schedule(run_secret(st.seed, run), model.n_modes, model.epoch_length, model.n)
-    modes = sched.modes(st.horizon)
-    plant_seed = int(np.random.SeedSequence([st.seed, run]).generate_state(1)[0])
+    modes, plant_seed = run_modes(model, st.seed, run, st.horizon)
     scen = scenarios(st)
     recs = []
     for name, policy, kappa, start in scen:

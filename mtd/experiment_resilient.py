@@ -34,11 +34,11 @@ import numpy as np
 
 from .defender import DefenderConfig
 from .exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
-from .experiment import _pctl, run_jobs, run_secret
+from .experiment import _pctl, run_jobs
+from .experiment_identify import _first, run_modes
 from .filters import reduce_all
 from .model import Model
 from .resilient import ResilientConfig
-from .schedule import Schedule
 from .sim import AttackSpec, Simulation
 
 
@@ -89,16 +89,9 @@ def scenarios(st: ResilientSettings) -> list[tuple[str, str, float, int, tuple[s
     return out
 
 
-def _first(mask: np.ndarray) -> int | None:
-    hit = np.flatnonzero(mask)
-    return int(hit[0]) if hit.size else None
-
-
 def _one_run(args) -> dict[str, Any]:
     model, st, run = args
-    sched = Schedule(run_secret(st.seed, run), model.n_modes, model.epoch_length, model.n)
-    modes = sched.modes(st.horizon)
-    plant_seed = int(np.random.SeedSequence([st.seed, run]).generate_state(1)[0])
+    modes, plant_seed = run_modes(model, st.seed, run, st.horizon)
     reduced = reduce_all(model)
     share = CovarianceShare()
     sims: dict[tuple[str, str], Simulation] = {}
