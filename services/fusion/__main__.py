@@ -303,6 +303,16 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 return
             z, y = env.body.get("z"), env.body.get("y")
             updated = env.body.get("updated", True)
+            since = env.body.get("since", 0)
+            if not isinstance(since, int) or isinstance(since, bool) or since < 0:
+                receiver.reject("field", f"sensor/{names[s]}", "since must be an int >= 0")
+                return
+            if since > 0 and s not in unsynced:
+                # The sensor's filter restarted from the prior (a restart without checkpoint, or it
+                # diverged): its cross-covariances with the others are unknown, so it is not fused again.
+                unsynced.add(s)
+                log_event(logger, "fusion.unsynced", level=logging.ERROR, sensor=s, step=env.step, since=since,
+                          why="the sensor restarted from its prior")
             try:
                 if not isinstance(z, float) or not isinstance(y, float) or not isinstance(updated, bool):
                     raise wire.WireError("field", "z and y must be floats, updated a bool")

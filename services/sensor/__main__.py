@@ -71,6 +71,10 @@ from services.protocol import (  # noqa: E402
 #: Skipped steps reported in each estimate: ranges that end within this many steps before it. Fusion
 #: keeps at least this much ledger history (mtd/journal.py) to replay from.
 SKIP_REPORT_HORIZON = 512
+#: A sensor without a checkpoint whose first reading is beyond this step joined a run under way: it
+#: starts there from the prior (and fusion stops fusing it) instead of predicting through every step
+#: it missed. Below it, it skips the few missed steps as it would any lost reading.
+RESYNC_AFTER = 50
 
 
 @dataclass(frozen=True)
@@ -129,6 +133,11 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     skips = {i: SkipRanges() for i in cfg.ids}
     skipped_total = {i: 0 for i in cfg.ids}
     resumed_from: dict[int, int] = {}
+    # since[i]: the step from which sensor i's filter has run from the model's prior. 0 normally; a
+    # sensor that joins a run under way without a checkpoint, or whose filter diverged, restarts
+    # from the prior at the current step, and says so: fusion then stops fusing it (its cross-
+    # covariances with the others are unknown) instead of replaying hundreds of predict-only steps.
+    since = {i: 0 for i in cfg.ids}
     if cfg.checkpoint is not None:
         state = checkpoint.load(cfg.checkpoint)
         if state is not None:
@@ -140,7 +149,9 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 next_k[i] = int(st["next_k"])
                 skips[i] = SkipRanges(st["skipped"])
                 skipped_total[i] = int(st.get("skipped_total", 0))
+                since[i] = int(st.get("since", 0))
                 resumed_from[i] = next_k[i]
+    fresh = set(cfg.ids) - set(resumed_from)   # filters that start from the prior in this process
     readings: dict[int, dict[int, float]] = {i: {} for i in cfg.ids}
     newest_reading = {i: -1 for i in cfg.ids}        # highest step of a reading seen, per sensor
     inputs: dict[int, np.ndarray | None] = {}
@@ -185,6 +196,12 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                 receiver.reject("field", f"reading/{names[i]}", "y must be a float")
                 return
             newest_reading[i] = max(newest_reading[i], env.step)
+            if i in fresh:
+                fresh.discard(i)
+                if env.step > RESYNC_AFTER:
+                    next_k[i] = since[i] = env.step
+                    log_event(logger, "sensor.resync", level=logging.WARNING, sensor=i, step=env.step,
+                              why="joined a run under way without a checkpoint: starting from the prior")
             if env.step >= next_k[i]:
                 readings[i][env.step] = y
 
@@ -226,7 +243,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
             return
         checkpoint.save(cfg.checkpoint, {"version": 1, "sensors": {
             str(i): {"next_k": next_k[i], "filter": filters[i].state(), "skipped": skips[i].ranges,
-                     "skipped_total": skipped_total[i]} for i in cfg.ids}})
+                     "skipped_total": skipped_total[i], "since": since[i]} for i in cfg.ids}})
 
     with zenoh.open(zconf) as session:
         subs = [inbox.subscribe(session, topics.switch, "switch"), inbox.subscribe(session, topics.input, "input")]
@@ -275,7 +292,17 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                         skipped_total[i] += 1
                         body = {"zeta": zeta, "z": 0.0, "y": 0.0, "updated": False}
                         log_event(logger, "sensor.skip", level=logging.DEBUG, sensor=i, step=k)
+                    if not (np.all(np.isfinite(body["zeta"])) and np.isfinite(body["z"]) and np.isfinite(body["y"])):
+                        # The filter diverged (numbers past float64): restart it from the prior at
+                        # the next step rather than die on the wire's refusal of NaN/Inf.
+                        filters[i] = ReducedFilter(reduced[i])
+                        next_k[i] = since[i] = k + 1
+                        log_event(logger, "sensor.diverged", level=logging.ERROR, sensor=i, step=k,
+                                  why="non-finite estimate: restarting from the prior")
+                        progress = True
+                        continue
                     body["skipped"] = skips[i].report(k, SKIP_REPORT_HORIZON)
+                    body["since"] = since[i]
                     env = wire.Envelope("estimate", f"sensor-{i}", seq[i].next(), k, k // N, body)
                     next_k[i] = k + 1
                     progress = True

@@ -373,3 +373,39 @@ def test_sigusr1_dumps_stacks_and_the_service_goes_on(reaper, world, router_endp
     wait_for(lambda: "most recent call first" in dep.log("router"), 5, what="stack dump in the log")
     assert proc.poll() is None
     assert dep.stop_all() == {"router": 0}
+
+
+@pytest.mark.time_limit(120)
+def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_not_fused_again(reaper, world, router_endpoint):
+    """A sensor process killed mid-run and started again without a checkpoint starts from the prior at the
+    step it joins (it used to predict through every step it missed until its numbers overflowed and it
+    crash-looped); fusion stops fusing those sensors and goes on."""
+    dep = Deployment(reaper, world, router_endpoint)
+    m, k = str(world["model"]), str(world["keys"])
+    record = world["dir"] / "fused.jsonl"
+    dep.start("router", "router")
+    dep.start("scheduler", "scheduler", "--model", m, "--keys", k)
+    dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "realtime", "--deadline-ms", "40",
+              "--record", str(record))
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4", "--realtime")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--realtime")
+    dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", "400",
+              "--mode", "realtime", "--rate", "40")
+
+    def steps() -> int:
+        return len([r for r in read_jsonl(record) if "k" in r]) if record.exists() else 0
+
+    wait_for(lambda: steps() > 80, 40, interval=0.2, what="80 steps")
+    os.killpg(dep.procs["sensors-a"].pid, signal.SIGKILL)
+    dep.procs["sensors-a"].wait(timeout=10)
+    del dep.procs["sensors-a"]
+    dep.start("sensors-a2", "sensor", "--model", m, "--keys", k, "--ids", "0-4", "--realtime")
+    joined = steps()
+    wait_for(lambda: steps() > joined + 60, 40, interval=0.2, what="60 more steps after the restart")
+    assert dep.procs["sensors-a2"].poll() is None and dep.procs["fusion"].poll() is None
+    assert "msg=sensor.resync" in dep.log("sensors-a2") and "service crashed" not in dep.log("sensors-a2")
+    codes = dep.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    records = [r for r in read_jsonl(record) if "k" in r]
+    assert records[-1]["unsynced"] == [0, 1, 2, 3, 4]
+    assert set(records[-1]["used"]) == {5, 6, 7, 8, 9}
