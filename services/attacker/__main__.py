@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from mtd import wire  # noqa: E402
-from mtd.keys import MissingKey  # noqa: E402
+from mtd.keys import KeyFileError, MissingKey  # noqa: E402
 from mtd.seal import SealKey, open_sealed, seal, switch_mode  # noqa: E402
 from mtd.attacks import INPUT_MODELS, POLICIES, Attacker, make_policy  # noqa: E402
 from mtd.control import lqr_gains  # noqa: E402
@@ -120,12 +120,12 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         return Attacker(make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
                                     rng=np.random.default_rng(attack_ss), leaked_schedule=leaked,
                                     feedback_gains=gains, threshold=cfg.threshold, input_model=cfg.input_model))
-    chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
     try:
+        chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
         reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
         tamper_keys = {s: chain.key(f"transducer/{s}", "write") for s in cfg.sensors}
-    except MissingKey as err:
-        raise SystemExit(f"{cfg.keys / 'attacker.key'}: {err}; make it with mtd keys init --attacker "
+    except (MissingKey, KeyFileError) as err:
+        raise SystemExit(f"{err}; the attacker's key file is made with: mtd keys init {cfg.keys} --attacker "
                          f"{','.join(map(str, cfg.sensors))}") from err
     receiver = Receiver(logger)
     topics = Topics(cfg.deployment)
