@@ -125,6 +125,7 @@ class Defender:
         self.exclusion = (ExclusionBank(model, config.exclusion, share=share)
                           if config.exclusion is not None else None)
         self._prepared: tuple[int, int | None] | None = None
+        self._bank_restarted: str | None = None   # why the exclusion bank restarted, for the next notice
         self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
@@ -220,6 +221,9 @@ class Defender:
         events = self.quarantine.update(k, alarms & ~lost, stats, thr, received)
         if self.exclusion is not None:
             events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received, decide=not lost)
+            if self._bank_restarted is not None:
+                notices.append(DefenderEvent(k, "exclusion_restart", {"why": self._bank_restarted}))
+                self._bank_restarted = None
         upd = np.ones(m.m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
@@ -380,8 +384,11 @@ class Defender:
         with or without this call (only faster).
         """
         if self.exclusion is not None and self._prepared is None:
-            self.exclusion.advance_covariance(next_mode, mode)
-            self._prepared = (next_mode, mode)
+            try:
+                self.exclusion.advance_covariance(next_mode, mode)
+                self._prepared = (next_mode, mode)
+            except np.linalg.LinAlgError:
+                self._restart_exclusion("a candidate covariance stopped being positive definite")
         used = tuple(int(s) for s in np.flatnonzero(~self.quarantine.quarantined))
         updated = np.ones(self.model.m, dtype=bool)
         P, gains = self._ledger_next(next_mode, mode, updated)
@@ -401,7 +408,11 @@ class Defender:
             bank.skip_step(mode, prev_mode, u)
             return []
         if prepared is None:
-            bank.advance_covariance(mode, prev_mode)
+            try:
+                bank.advance_covariance(mode, prev_mode)
+            except np.linalg.LinAlgError:
+                self._restart_exclusion("a candidate covariance stopped being positive definite")
+                return []
         accepted = bank.update_means(np.asarray(readings, float)[None], u)
         self._accepted, self._accepted_fresh = accepted[0], True
         if not decide:
@@ -461,6 +472,15 @@ class Defender:
             # fused estimate with an inflated prior and decide nothing for two epochs.
             x = self.last.x_fused if self.last is not None else self.model.x0
             self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
+
+    def _restart_exclusion(self, why: str) -> None:
+        """Start the candidate filters afresh from the last fused estimate, as after a fusion restart,
+        when their numbers fail (e.g. predicted for long with no complete step: every sensor gone);
+        the next step's notices say so (``exclusion_restart``). Nothing is decided meanwhile."""
+        x = self.last.x_fused if self.last is not None else self.model.x0
+        self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
+        self._prepared = None
+        self._bank_restarted = why
 
     def readmit(self, k: int, sensor: int) -> list[QuarantineEvent]:
         return self.quarantine.readmit(k, sensor)
