@@ -119,10 +119,12 @@ class Keychain:
         """``env`` sealed and tagged with this node's write key of ``stream``."""
         return seal.seal(env, self.key(stream, "write"))
 
-    def sealed_query(self, node: str, seq: int, step: int, epoch: int) -> bytes:
-        """The payload of a query by ``node`` about ``step`` (epoch ``epoch``): an empty ``query``
-        envelope sealed with the node's query key, which the scheduler and the plant require."""
-        return self.seal(f"query/{node}", wire.Envelope("query", node, seq, step, epoch, {}))
+    def sealed_query(self, node: str, seq: int, step: int, epoch: int, *, reached: bool = False) -> bytes:
+        """The payload of a query by ``node`` about ``step`` (epoch ``epoch``): a ``query`` envelope
+        sealed with the node's query key, which the scheduler and the plant require. ``reached``: the
+        node is at that epoch (only the plant's such queries move the scheduler's clock; asking ahead,
+        as ``ModeBook.prime`` does, must not, or a late joiner would never hear the current epoch)."""
+        return self.seal(f"query/{node}", wire.Envelope("query", node, seq, step, epoch, {"reached": reached}))
 
     def query_key(self, source: str) -> SealKey | None:
         """The key ``source``'s queries are sealed with, if this node answers them (else None): a
@@ -446,7 +448,7 @@ class ModeBook:
     """
 
     def __init__(self, keys: Keychain, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
-                 logger: logging.Logger, sign_query: Callable[[int], bytes] | None = None) -> None:
+                 logger: logging.Logger, sign_query: Callable[[int, bool], bytes] | None = None) -> None:
         self._keyring = keys.ring("switch", "scheduler")
         self.receiver = receiver
         self.N = epoch_length
@@ -520,7 +522,7 @@ class ModeBook:
         stream = "sched/epoch"
         # Every query is sealed with the node's query key (the scheduler answers nothing else); the
         # plant's queries for an epoch it has reached also move the scheduler's clock.
-        payload = self._sign_query(epoch) if self._sign_query is not None else None
+        payload = self._sign_query(epoch, epoch <= self.current) if self._sign_query is not None else None
         for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
             sample = reply.ok
             if sample is None:

@@ -28,6 +28,7 @@ pin_blas()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
+import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -112,6 +113,7 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         return switch_key is None or (k // N in overheard and cfg.start // N in overheard)
 
     attacker: Attacker | None = None
+    waiting_note = [time.monotonic() + 2.0]
 
     # The public feedback design (the adaptive policy's bank models the closed loop with it).
     gains = lqr_gains(model) if cfg.feedback and model.B is not None else None
@@ -179,6 +181,11 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     next_k = min(later)
                 k = next_k
                 if not knows(k):
+                    now = time.monotonic()
+                    if now >= waiting_note[0]:  # say what it waits for, every 2 s at most
+                        waiting_note[0] = now + 2.0
+                        log_event(logger, "attacker.waiting", level=logging.WARNING, step=k,
+                                  overheard=sorted(overheard)[:8], pending=sorted(pending)[:8])
                     break
                 if attacker is None:
                     attacker = make_attacker()

@@ -179,7 +179,7 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         return chain.sealed_query(NODE, seq.next(), step, step // model.epoch_length)
 
     book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger, sign_query=lambda e: sealed_query(e * model.epoch_length))
+                    logger=logger, sign_query=lambda e, _reached: sealed_query(e * model.epoch_length))
     missing_keys = [i for i in range(model.m) if not chain.holds(f"estimate/{i}")]
     if missing_keys:
         raise SystemExit(f"fusion.key holds no key for the estimates of sensors {missing_keys}: run mtd keys init "

@@ -77,6 +77,7 @@ from services.recording import JsonlRecorder  # noqa: E402
 NODE = "plant"
 HISTORY = 4096      # steps of published inputs kept for plant/history/input queries
 STALL_S = 0.5       # waiting this long for a switching command is reported as schedule_exhausted
+MATCH_WAIT_S = 3.0  # at start, wait at most this long for every stream to have a subscriber
 
 
 @dataclass(frozen=True)
@@ -115,10 +116,10 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
 
     chain = Keychain(keys)
 
-    def sign_query(e: int) -> bytes:
+    def sign_query(e: int, reached: bool) -> bytes:
         # The plant's queries for a missing epoch are sealed with its query key: they are how a
         # restarted scheduler learns the epoch of a plant that halted because the commands ran out.
-        return chain.sealed_query(NODE, seq.next(), e * N, e)
+        return chain.sealed_query(NODE, seq.next(), e * N, e, reached=reached)
 
     book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
                     logger=logger, sign_query=sign_query)
@@ -216,6 +217,17 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         log_event(logger, "plant.up", mode=cfg.mode, steps=cfg.steps, seed=cfg.seed, n=model.n, m=model.m)
         if missing_epochs := book.prime(session, topics, 0):  # the first commands, before the clock runs
             log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
+        # A put from a fresh session is dropped until the router has told it of the subscribers: wait
+        # (at most MATCH_WAIT_S) until the input and every reading have one, or step 0 may be lost,
+        # which stalls a lockstep run for good (seen: a run whose attacker never got step 0).
+        waited = time.monotonic()
+        while (not shutdown.is_set() and time.monotonic() - waited < MATCH_WAIT_S
+               and not all(pub.matching_status.matching for pub in (pub_input, *pub_reading))):
+            pump(0.02)
+        if not all(pub.matching_status.matching for pub in (pub_input, *pub_reading)):
+            log_event(logger, "plant.unmatched", level=logging.WARNING, waited_s=MATCH_WAIT_S,
+                      readings=[name for pub, name in zip(pub_reading, model.sensor_names)
+                                if not pub.matching_status.matching])
         announce_ready()
         u_prev: np.ndarray | None = None
         k = 0

@@ -108,7 +108,7 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                               header_only=True)
         return None if env is None else env.step // N
 
-    def query_source(query: zenoh.Query, e: int) -> str | None:
+    def query_source(query: zenoh.Query, e: int) -> tuple[str, bool] | None:
         """The node that sent a query for epoch ``e``, if the query carries its sealed ``query`` envelope
         for that epoch (fresh: a replayed query is refused); None (counted) otherwise."""
         if query.payload is None:
@@ -120,7 +120,7 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         if env.epoch != e:
             receiver.reject("field", "sched/epoch", f"query envelope for epoch {env.epoch} on sched/epoch/{e}")
             return None
-        return env.source
+        return env.source, env.body.get("reached") is True
 
     with zenoh.open(zconf) as session:
         # Commands must arrive: BLOCK (they are few and small, so blocking costs nothing).
@@ -172,8 +172,9 @@ def run(cfg: SchedulerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                     e = -1
                 # Only authenticated queries are answered; only the plant's move `current` (a stalled
                 # plant sends no inputs, only queries); the others are answered within the window.
-                source = query_source(query, e) if e >= 0 else None
-                if source == "plant":
+                asked = query_source(query, e) if e >= 0 else None
+                source = asked[0] if asked is not None else None
+                if asked == ("plant", True):  # the plant is at epoch e (not asking ahead)
                     current = max(current, e)
                 if source is not None and 0 <= e <= current + cfg.lead:
                     query.reply(query.key_expr, command(e))

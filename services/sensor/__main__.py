@@ -123,7 +123,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
         return chain.sealed_query(asker, query_seq.next(), step, step // model.epoch_length)
 
     book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger, sign_query=lambda e: sealed_query(e * model.epoch_length))
+                    logger=logger, sign_query=lambda e, _reached: sealed_query(e * model.epoch_length))
     plant_keys = chain.ring("input", "plant")
     estimate_keys = {i: chain.key(f"estimate/{i}", "write") for i in cfg.ids}
     transducer_keys = {i: ({transducer_id(names[i]): chain.key(f"transducer/{i}")} if i in cfg.tampered

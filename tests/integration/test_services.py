@@ -333,8 +333,8 @@ def test_only_the_plant_moves_the_schedulers_clock(reaper, world, router_endpoin
             return [switch_epoch(r.ok.payload.to_bytes(), keys_dir)
                     for r in session.get(topics.epoch(e), timeout=1.0, payload=payload) if r.ok is not None]
 
-        def query(node: str, e: int, key: SealKey) -> bytes:
-            return seal(wire.Envelope("query", node, time.time_ns(), e * N, e, {}), key)
+        def query(node: str, e: int, key: SealKey, reached: bool = True) -> bytes:
+            return seal(wire.Envelope("query", node, time.time_ns(), e * N, e, {"reached": reached}), key)
 
         def plant_input(step: int, key: SealKey) -> bytes:
             body = {"has_u": False, "u": np.zeros(model.p)}
@@ -349,7 +349,11 @@ def test_only_the_plant_moves_the_schedulers_clock(reaper, world, router_endpoin
         assert ask(40, query("fusion", 40, fusion_query)) == []  # ... within the window only
         time.sleep(0.5)
         assert max(announced) == 2, announced
-        # The plant's own sealed query for epoch 30 is answered and moves the clock to 30.
+        # The plant asking ahead (prime) is answered within the window and moves nothing.
+        assert ask(2, query("plant", 2, plant_query, reached=False)) == [2]
+        time.sleep(0.5)
+        assert max(announced) == 2, announced
+        # The plant's own sealed query for epoch 30, which it has reached, moves the clock to 30.
         assert ask(30, query("plant", 30, plant_query)) == [30]
         wait_for(lambda: 32 in announced, 5, what="epochs up to 30 + lead announced")
         # A verified input moves it too.
