@@ -203,9 +203,9 @@ def pct(values: Sequence[float] | np.ndarray, q: float) -> float:
 def summary_ms(values_ns: Sequence[float] | np.ndarray) -> dict[str, float]:
     arr = np.asarray(values_ns, float) / 1e6
     if not arr.size:
-        return {"p50": math.nan, "p99": math.nan, "mean": math.nan, "max": math.nan, "n": 0}
-    return {"p50": pct(arr, 50), "p99": pct(arr, 99), "mean": float(arr.mean()), "max": float(arr.max()),
-            "n": int(arr.size)}
+        return {"p50": math.nan, "p99": math.nan, "p99.9": math.nan, "mean": math.nan, "max": math.nan, "n": 0}
+    return {"p50": pct(arr, 50), "p99": pct(arr, 99), "p99.9": pct(arr, 99.9), "mean": float(arr.mean()),
+            "max": float(arr.max()), "n": int(arr.size)}
 
 
 # ---- observer -------------------------------------------------------------------------------------
@@ -580,9 +580,9 @@ def plan_from(args: argparse.Namespace) -> Plan:
     if args.smoke:
         return Plan(100, args.lock_steps or 50, None, (), (), 0, None, (), 0, args.deadline_frac)
     if args.quick:
-        return Plan(2000, args.lock_steps or 300, args.rt_steps or 1000, (200, 400, 800), (50, 25, 10), 3.0, 40, (20, 10, 5, 2), 4.0,
+        return Plan(2000, args.lock_steps or 300, args.rt_steps or 1000, (200, 400, 800), (50, 25, 10), 3.0, 40, (100, 50, 20, 10, 5, 2), 4.0,
                     args.deadline_frac)
-    return Plan(2000, args.lock_steps or 1000, args.rt_steps or 10_000, (200, 400, 800), (50, 25, 10), 5.0, 100, (20, 10, 5, 2), 8.0,
+    return Plan(2000, args.lock_steps or 1000, args.rt_steps or 10_000, (200, 400, 800), (50, 25, 10), 5.0, 100, (100, 50, 20, 10, 5, 2), 8.0,
                 args.deadline_frac)
 
 
@@ -703,6 +703,83 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+# ---- goals (issue 11) --------------------------------------------------------------------------------
+
+#: The goals of issue 11, each judged from figures measured in the same run.
+RT10_P99_TARGET_MS = 5.0          # 10 sensors at 100 Hz: p99 first reading seen -> fused estimate seen
+LOCKSTEP_COMPUTE_FACTOR = 1.5     # lockstep mean step <= skeleton mean step + 1.5 x in-process compute
+SENSORS100_RATE_TARGET_HZ = 100.0
+SENSORS100_P99_TARGET_MS = 10.0
+
+
+def _goal(value: float | int | None, target: float | int, met: bool, **extra: Any) -> dict[str, Any]:
+    if isinstance(value, float) and not math.isfinite(value):
+        value = None
+    return {"value": value, "target": target, "met": bool(met and value is not None), **extra}
+
+
+def goals(r: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The ``goals`` map: one entry per goal of issue 11, ``{"value", "target", "met"}``.
+
+    A goal whose figure was not measured in this run (a ``--smoke`` run, or 100 sensors never tried at
+    100 Hz because lockstep could not reach it) has value None and is not met: nothing is carried over
+    from another run. Unexplained misses are the deadline misses with no stall of the sleeping probe
+    inside their step's window (``stall_figures``).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    rt = r.get("realtime10")
+    if rt is not None:
+        p99 = rt["latency_ms"]["p99"]
+        out["rt100_p99_ms"] = _goal(p99, RT10_P99_TARGET_MS, p99 < RT10_P99_TARGET_MS,
+                                    p999=rt["latency_ms"].get("p99.9"), max=rt["latency_ms"].get("max"))
+        st = rt.get("stalls") or {}
+        misses = int(rt["deadline_misses"])
+        explained = int(st.get("misses_with_stall", 0))
+        # misses_checked excludes misses whose step has no reading seen; those count as unexplained
+        unexplained = misses - explained
+        out["rt100_unexplained_misses"] = _goal(unexplained, 0, unexplained == 0, misses=misses,
+                                                explained=explained, probe_max_ms=st.get("max_ms"))
+    else:
+        out["rt100_p99_ms"] = _goal(None, RT10_P99_TARGET_MS, False)
+        out["rt100_unexplained_misses"] = _goal(None, 0, False)
+    light, lock, skel = r.get("lockstep10_light"), r.get("lockstep10"), r.get("skeleton10")
+    if light and lock and skel:
+        bound = skel["step_ms"]["mean"] + LOCKSTEP_COMPUTE_FACTOR * lock["compute_ms"]
+        ratio = light["step_ms"] / bound
+        out["lockstep_vs_skeleton"] = _goal(ratio, 1.0, ratio <= 1.0, step_ms=light["step_ms"], bound_ms=bound,
+                                            skeleton_ms=skel["step_ms"]["mean"], compute_ms=lock["compute_ms"])
+    else:
+        out["lockstep_vs_skeleton"] = _goal(None, 1.0, False)
+    tries = r.get("realtime100") or []
+    best = r.get("max_rate100_hz")
+    out["sensors100_rt_hz"] = _goal(best, SENSORS100_RATE_TARGET_HZ,
+                                    best is not None and best >= SENSORS100_RATE_TARGET_HZ,
+                                    lockstep_steps_per_s=(r.get("lockstep100") or {}).get("steps_per_s"))
+    at100 = [f for f in tries if f["rate_hz"] == SENSORS100_RATE_TARGET_HZ]
+    if at100:
+        f = at100[0]
+        p99 = f["latency_ms"]["p99"]
+        st = f.get("stalls") or {}
+        unexplained = int(f["deadline_misses"]) - int(st.get("misses_with_stall", 0))
+        out["sensors100_p99_ms"] = _goal(p99, SENSORS100_P99_TARGET_MS,
+                                         p99 < SENSORS100_P99_TARGET_MS and unexplained == 0,
+                                         unexplained_misses=unexplained)
+    else:
+        out["sensors100_p99_ms"] = _goal(None, SENSORS100_P99_TARGET_MS, False,
+                                         why="100 sensors not run at 100 Hz (lockstep slower than 90 Hz)"
+                                         if r.get("lockstep100") else "100 sensors not run")
+    return out
+
+
+def print_goals(g: dict[str, dict[str, Any]]) -> None:
+    print()
+    print(f"{'goal (issue 11)':<30} {'value':>10} {'target':>10}  met")
+    for name, e in g.items():
+        v = e["value"]
+        vs = "-" if v is None else (format(v, ".3g") if isinstance(v, float) else str(v))
+        print(f"{name:<30} {vs:>10} {e['target']!s:>10}  {'yes' if e['met'] else 'NO'}")
+
+
 def _f(x: Any, fmt: str = ".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
@@ -820,8 +897,10 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    result["goals"] = goals(result)
     out.write_text(json.dumps(result, indent=1, allow_nan=True) + "\n")
     print_table(result)
+    print_goals(result["goals"])
     print(f"\nwritten: {out}")
     return 0
 

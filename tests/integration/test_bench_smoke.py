@@ -51,6 +51,12 @@ def test_smoke_mode_writes_positive_finite_figures(reaper, tmp_path: Path):
     assert math.isfinite(skel["work_on_path_ms"]), skel
     batched = result["skeleton10_batched"]
     assert batched["steps"] == 40 and _positive_finite(batched["step_ms"]["mean"]), batched
+    g = result["goals"]
+    assert set(g) == {"rt100_p99_ms", "rt100_unexplained_misses", "lockstep_vs_skeleton", "sensors100_rt_hz",
+                      "sensors100_p99_ms"}, g
+    assert g["rt100_p99_ms"] == {"value": None, "target": 5.0, "met": False}   # not run in smoke mode
+    assert _positive_finite(g["lockstep_vs_skeleton"]["value"]), g
+    assert "goal (issue 11)" in text
     # Every process the benchmark started is gone (it stops them by pid in a finally).
     for name in ("router", "pong-channel", "pong-inbox", "lock10.fusion", "lock10.plant", "skeleton.plant",
                  "skeleton.sensors-5-9", "skeleton-batched.fusion"):
