@@ -40,7 +40,9 @@ from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 from . import wire
-from .wire import Envelope, WireError
+from .wire import Envelope, MacKey, WireError
+from .wire import codec as _codec
+from .wire.envelope import trusted_envelope
 
 __all__ = ["PAD_BLOCK", "SealKey", "seal", "open_sealed", "verify_header", "associated_data", "padded_size"]
 
@@ -72,10 +74,13 @@ class SealKey:
     plaintext: bool = False
     _cipher: Any = field(init=False, repr=False, default=None)
     _nonce_mac: Any = field(init=False, repr=False, default=None)
+    #: the MAC key prepared once (tags of every message under this stream key)
+    mac_key: MacKey = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.mac, bytes) or len(self.mac) < 16:
             raise TypeError("mac must be bytes of at least 16 bytes")
+        object.__setattr__(self, "mac_key", MacKey(self.mac))
         if self.aead is not None:
             if not isinstance(self.aead, bytes) or len(self.aead) != 32:
                 raise TypeError("aead must be 32 bytes")
@@ -129,16 +134,16 @@ def seal(env: Envelope, key: SealKey) -> bytes:
     if key.aead is None:
         raise TypeError("a header-only (verify) key cannot seal")
     if key.plaintext:
-        return wire.encode(env, key.mac)
+        return wire.encode(env, key.mac_key)
     if env.version != wire.VERSION or env.type not in wire.MESSAGE_TYPES:
         raise WireError("version" if env.version != wire.VERSION else "type",
                         f"cannot seal version {env.version} type {env.type!r}")
-    body = wire._pack(wire._to_wire(env.body, None, 0))
+    body = _codec.pack(_codec.to_wire(env.body, None, 0))
     plaintext = _pad(body)
     ad = associated_data(env.version, env.type, env.source, env.seq, env.step, env.epoch)
     nonce = key.nonce(ad, plaintext)
     # The envelope around it: the same header, the body {"c": bytes} already canonical.
-    return wire._tagged(env, {"c": nonce + key._cipher.encrypt(nonce, plaintext, ad)}, key.mac)
+    return _codec.tagged(env, {"c": nonce + key._cipher.encrypt(nonce, plaintext, ad)}, key.mac_key)
 
 
 def _sealed_part(env: Envelope) -> bytes:
@@ -167,12 +172,12 @@ def verify_header(
     return env
 
 
-def _mac_lookup(keys: Mapping[str, SealKey] | Callable[[str], SealKey | None]) -> Callable[[str], bytes | None]:
+def _mac_lookup(keys: Mapping[str, SealKey] | Callable[[str], SealKey | None]) -> Callable[[str], MacKey | None]:
     get = keys.get if isinstance(keys, Mapping) else keys
 
-    def mac(source: str) -> bytes | None:
+    def mac(source: str) -> MacKey | None:
         key = get(source)
-        return None if key is None else key.mac
+        return None if key is None else key.mac_key
 
     return mac
 
@@ -216,7 +221,7 @@ def open_sealed(
     if key.aead is None:
         raise TypeError(f"the key for {env.source!r} is header-only; use verify_header")
     if key.plaintext:
-        wire._finish_body([env.body], [], shapes)  # the shape checks only: decode converted the rest
+        _codec.finish_body([env.body], [], shapes)  # the shape checks only: decode converted the rest
         return env
     c = _sealed_part(env)
     ad = associated_data(env.version, env.type, env.source, env.seq, env.step, env.epoch)
@@ -231,11 +236,11 @@ def open_sealed(
         raise WireError("malformed", f"sealed body is not msgpack: {type(exc).__name__}") from exc
     if type(body) is not dict:
         raise WireError("field", "sealed body must be a map")
-    root, later = wire._plain_body(body)
-    if wire._pack(body) != raw:
+    root, later = _codec.plain_body(body)
+    if _codec.pack(body) != raw:
         raise WireError("malformed", "sealed body not in canonical msgpack form")
-    decoded = wire._finish_body(root, later, shapes)
-    return wire._trusted_envelope(env.type, env.source, env.seq, env.step, env.epoch, decoded)
+    decoded = _codec.finish_body(root, later, shapes)
+    return trusted_envelope(env.type, env.source, env.seq, env.step, env.epoch, decoded)
 
 
 # --------------------------------------------------------------------------- switching commands

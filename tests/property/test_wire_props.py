@@ -644,9 +644,14 @@ def test_replay_guard_agrees_with_reference(ops: list[tuple[str, str, int, bool,
 @SETTINGS
 @given(st.binary(min_size=16, max_size=200), st.binary(max_size=600))
 def test_tag_is_hmac_sha256(key: bytes, message: bytes) -> None:
-    """The cached-pad HMAC equals hmac.new(key, message, sha256) for keys shorter and longer than a
-    block."""
-    assert wire._tag(key, message) == hmac.new(key, message, hashlib.sha256).digest()
+    """A tag, under raw bytes or a prepared MacKey (used once or twice), equals hmac.new(key, message,
+    sha256) for keys shorter and longer than a block, and verify accepts exactly it."""
+    ref = hmac.new(key, message, hashlib.sha256).digest()
+    prepared = wire.MacKey(key)
+    assert wire.tags.tag(key, message) == ref
+    assert wire.tags.tag(prepared, message) == ref and wire.tags.tag(prepared, message + b"x") != ref
+    assert wire.tags.tag(prepared, message) == ref  # the prototype is copied, never consumed
+    assert wire.tags.verify(prepared, message, ref) and not wire.tags.verify(key, message, bytes(32))
 
 
 @SETTINGS
@@ -663,7 +668,7 @@ def test_tag_is_hmac_sha256(key: bytes, message: bytes) -> None:
 def test_finite_check_agrees_with_numpy(bits: list[int]) -> None:
     """The byte scan for NaN/Inf agrees with np.isfinite on any float64 bit patterns."""
     data = np.array(bits, dtype="<u8").tobytes()
-    assert wire._finite_f8(data) == bool(np.isfinite(np.frombuffer(data, dtype="<f8")).all())
+    assert wire.codec._finite_f8(data) == bool(np.isfinite(np.frombuffer(data, dtype="<f8")).all())
 
 
 # ============================================================================= frozen reference

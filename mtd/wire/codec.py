@@ -1,218 +1,21 @@
-"""Messages on the wire: msgpack envelopes, HMAC tags, sealed switching commands, replay windows.
-
-Every message is one msgpack map with the keys, in this order::
-
-    {"v": version, "t": type, "src": source, "seq": seq, "k": step, "e": epoch, "b": body, "tag": tag}
-
-The body is a map with string keys; numpy arrays (and numpy scalars) anywhere in it travel as
-``{"__nd__": 1, "data": <little-endian bytes>, "dtype": "<f8", "shape": [..]}``. The encoding is
-canonical (header keys in the order above, every other map's keys sorted, msgpack's shortest form for
-each value, ``use_bin_type=True``), so one :class:`Envelope` always gives the same bytes and
-:func:`decode` refuses any other spelling of the same content. ``tag`` is HMAC-SHA-256 (32 bytes) of
-the canonical encoding of the map without ``tag``.
-
-:func:`decode` is the only door from the network into the library: it rejects anything it cannot fully
-vouch for and raises nothing but :class:`WireError`, whose ``reason`` is one of :data:`REASONS` so that
-receivers can count rejections (:class:`RejectCounter`). The checks run in this order, and the first
-that fails gives the reason: size, msgpack, version (a missing ``v`` is a header error), header
-fields, type, source key, canonical form (header key order; the body's key order and value types,
-depth first; then the whole map against its re-encoding), tag, then the body (arrays and non-finite
-floats, depth first, then ``shapes``), so no array is decoded from a message whose tag has not been
-verified.
-
-Every body on the wire is sealed (:mod:`mtd.seal`): the services send ``{"c": nonce || ciphertext}``
-bodies through this codec, and open them after :func:`decode` has checked the tag; see ``docs/wire.md``.
-
-Speed (numbers in ``docs/wire.md``, "Cost"): a message is the 7-entry untagged map with its map
-header raised to 8 entries and the tag entry appended, so :func:`encode` packs once and :func:`decode`
-computes the tag over a slice of the payload once it is known canonical; the HMAC state of each key
-is cached; the walks over a body dispatch on exact types and spell out an error's path only when
-there is an error; the walk before the tag check notes the arrays and non-finite floats that the
-conversion after it handles, in place. ``tests/property/test_wire_props.py`` checks all this against a
-frozen copy of the first implementation: the same bytes, verdicts and reasons for any input.
-
-Exceptions
-----------
-::
-
-    ValueError
-    └── WireError        .reason in REASONS; every rejection by decode, ReplayGuard, mtd.seal
-"""
+"""The canonical msgpack encoding of an envelope, its tag, and :func:`decode`, the only door in."""
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import math
-import threading
-from collections import Counter, deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
 import numpy as np
 
-__all__ = [
-    "VERSION",
-    "MESSAGE_TYPES",
-    "REASONS",
-    "TAG_SIZE",
-    "WireError",
-    "Envelope",
-    "encode",
-    "decode",
-    "ReplayGuard",
-    "RejectCounter",
-]
+from .envelope import (DTYPES, HEADER_KEYS, INT64_MAX, INT64_MIN, MAX_DEPTH, MAX_NDIM, MAX_SOURCE_LEN, MESSAGE_TYPES,
+                       ND_KEY, ND_KEYS, TAG_SIZE, UINT64_MAX, VERSION, Envelope, WireError, _check_header_int,
+                       _check_utf8, trusted_envelope)
+from . import tags as _tags
+from .tags import MacKey, as_mac_key
 
-VERSION = 1
-MESSAGE_TYPES = frozenset(
-    {"reading", "tampered", "input", "estimate", "control", "fused", "event", "switch", "admin", "query"}
-)
-REASONS = frozenset(
-    {
-        "oversize",
-        "malformed",
-        "version",
-        "type",
-        "field",
-        "shape",
-        "nonfinite",
-        "tag",
-        "unknown_source",
-        "replay",
-        "duplicate",
-        "epoch_old",
-        "epoch_future",
-        "decrypt",
-    }
-)
-TAG_SIZE = 32
-MAX_SOURCE_LEN = 64
-MAX_DEPTH = 16
-MAX_NDIM = 32
-DUPLICATE_WINDOW = 64
-
-HEADER_KEYS = ("v", "t", "src", "seq", "k", "e", "b", "tag")
-ND_KEY = "__nd__"
-ND_KEYS = (ND_KEY, "data", "dtype", "shape")  # sorted, as the canonical encoding writes them
-# numpy dtype.str of the allowed dtypes, all little-endian (or byte-sized).
-DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("?"), "|u1": np.dtype("u1")}
-
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-UINT64_MAX = 2**64 - 1
-
-
-
-class WireError(ValueError):
-    """A message was rejected; ``reason`` says why in one word from :data:`REASONS`.
-
-    Parameters
-    ----------
-    reason : str
-        One of :data:`REASONS`.
-    detail : str, optional
-        What exactly was wrong, for logs.
-    """
-
-    def __init__(self, reason: str, detail: str = "") -> None:
-        if reason not in REASONS:
-            raise ValueError(f"unknown WireError reason {reason!r}")
-        self.reason = reason
-        self.detail = detail
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-
-
-def _is_int(x: object) -> bool:
-    """True for a Python int that is not a bool."""
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _check_utf8(text: str, where: str) -> str:
-    if text.isascii():  # O(1) for the usual ASCII text, which is always valid UTF-8
-        return text
-    try:
-        text.encode("utf-8")
-    except UnicodeEncodeError as exc:
-        raise WireError("field", f"{where}: string is not valid UTF-8 ({exc.reason})") from exc
-    return text
-
-
-def _check_header_int(name: str, value: object) -> int:
-    if type(value) is int and 0 <= value <= INT64_MAX:  # the common case, without the isinstance calls
-        return value
-    if not _is_int(value):
-        raise WireError("field", f"{name} must be an int, got {type(value).__name__}")
-    assert isinstance(value, int)
-    if not 0 <= value <= INT64_MAX:
-        raise WireError("field", f"{name} must be in [0, 2**63 - 1], got {value}")
-    return value
-
-
-@dataclass(frozen=True)
-class Envelope:
-    """One message: header fields and a body.
-
-    Parameters
-    ----------
-    type : str
-        One of :data:`MESSAGE_TYPES`.
-    source : str
-        Node id of the sender; selects the key that verifies the tag.
-    seq : int
-        Per-source sequence number, strictly increasing across everything the source sends
-        (including across restarts of the sender); ``0 <= seq < 2**63``.
-    step : int
-        Time step k the message refers to, ``>= 0``.
-    epoch : int
-        Schedule epoch the message refers to, ``>= 0``.
-    body : Mapping[str, Any]
-        String keys; values None, bool, int, finite float, str, bytes, lists/tuples, nested mappings,
-        numpy arrays or scalars of dtype float64, int64, bool or uint8. Tuples come back as lists and
-        numpy scalars as 0-d arrays.
-    version : int, optional
-        Wire format version; only :data:`VERSION` can be encoded.
-
-    Raises
-    ------
-    WireError
-        ``reason="field"`` if a header field has the wrong type or range.
-    """
-
-    type: str
-    source: str
-    seq: int
-    step: int
-    epoch: int
-    body: Mapping[str, Any] = field(repr=False)
-    version: int = VERSION
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.type, str):
-            raise WireError("field", f"type must be a str, got {type(self.type).__name__}")
-        if not isinstance(self.source, str) or not 0 < len(self.source) <= MAX_SOURCE_LEN:
-            raise WireError("field", f"source must be a str of 1..{MAX_SOURCE_LEN} characters")
-        _check_utf8(self.source, "source")
-        _check_utf8(self.type, "type")
-        _check_header_int("seq", self.seq)
-        _check_header_int("step", self.step)
-        _check_header_int("epoch", self.epoch)
-        if not _is_int(self.version):
-            raise WireError("field", "version must be an int")
-        if type(self.body) is not dict and not isinstance(self.body, Mapping):
-            raise WireError("field", f"body must be a mapping, got {type(self.body).__name__}")
-
-
-def _trusted_envelope(msg_type: str, source: str, seq: int, step: int, epoch: int, body: Any) -> Envelope:
-    """An :class:`Envelope` from fields that :func:`decode` has already checked, skipping
-    ``__post_init__`` (the dataclass is frozen, so the fields go straight into the instance dict)."""
-    env = object.__new__(Envelope)
-    env.__dict__.update(
-        type=msg_type, source=source, seq=seq, step=step, epoch=epoch, body=body, version=VERSION
-    )
-    return env
-
+__all__ = ["encode", "decode", "tagged", "pack", "to_wire", "plain_body", "finish_body"]
 
 # --------------------------------------------------------------------------- locations
 #
@@ -246,48 +49,13 @@ def _finite_f8(data: bytes) -> bool:
     return bool(np.isfinite(np.frombuffer(data, dtype="<f8")).all())
 
 
-# --------------------------------------------------------------------------- HMAC
-#
-# HMAC-SHA-256 (RFC 2104) is SHA-256(key ^ opad || SHA-256(key ^ ipad || msg)). The two padded-key
-# states depend on the key only, so they are computed once per key and copied per message: that halves
-# the cost of a tag for messages of a few hundred bytes. Equal to hmac.new(key, msg, "sha256").
-
-_HMAC_BLOCK = 64
-_HMAC_CACHE_MAX = 256  # keys; a receiver verifies a handful of sources
-_hmac_states: dict[bytes, tuple[Any, Any]] = {}
-_IPAD = bytes(x ^ 0x36 for x in range(256))
-_OPAD = bytes(x ^ 0x5C for x in range(256))
-
-
-def _hmac_pads(key: bytes) -> tuple[Any, Any]:
-    states = _hmac_states.get(key)
-    if states is None:
-        block = hashlib.sha256(key).digest() if len(key) > _HMAC_BLOCK else key
-        block = block.ljust(_HMAC_BLOCK, b"\x00")
-        states = (hashlib.sha256(block.translate(_IPAD)), hashlib.sha256(block.translate(_OPAD)))
-        if len(_hmac_states) >= _HMAC_CACHE_MAX:
-            _hmac_states.clear()
-        _hmac_states[key] = states
-    return states
-
-
-def _tag(key: bytes, untagged: bytes) -> bytes:
-    inner_state, outer_state = _hmac_pads(key)
-    inner = inner_state.copy()
-    inner.update(untagged)
-    outer = outer_state.copy()
-    outer.update(inner.digest())
-    return outer.digest()
-
-
-# --------------------------------------------------------------------------- canonical encoding
 
 
 _Packer = msgpack.Packer
 _isfinite = math.isfinite
 
 
-def _pack(obj: Any) -> bytes:
+def pack(obj: Any) -> bytes:
     """Msgpack with the options the canonical encoding uses (maps keep the order they are given)."""
     # A Packer per call, not a shared one: a Packer has a buffer and is not thread-safe, and building
     # one is cheaper than msgpack.packb's keyword handling.
@@ -326,7 +94,7 @@ def _array_to_wire(a: np.ndarray, at: _Location) -> dict[str, Any]:
 _PASS_THROUGH = frozenset({type(None), bool, bytes})
 
 
-def _to_wire(obj: Any, at: _Location, depth: int) -> Any:
+def to_wire(obj: Any, at: _Location, depth: int) -> Any:
     """Turn a body value into plain msgpack objects in canonical form, checking it on the way.
 
     The exact builtin types (and ndarray) are dispatched on ``type(obj)``; anything else (subclasses,
@@ -394,8 +162,8 @@ def _is_plain_leaf(value: Any, t: type) -> bool:
 
 def _list_to_wire(obj: list[Any] | tuple[Any, ...], at: _Location, depth: int) -> list[Any]:
     if depth >= MAX_DEPTH:  # the items are too deep: let _to_wire say so
-        return [_to_wire(x, (at, i), depth + 1) for i, x in enumerate(obj)]
-    return [x if _is_plain_leaf(x, type(x)) else _to_wire(x, (at, i), depth + 1) for i, x in enumerate(obj)]
+        return [to_wire(x, (at, i), depth + 1) for i, x in enumerate(obj)]
+    return [x if _is_plain_leaf(x, type(x)) else to_wire(x, (at, i), depth + 1) for i, x in enumerate(obj)]
 
 
 def _map_to_wire(obj: Mapping[Any, Any], at: _Location, depth: int) -> dict[str, Any]:
@@ -411,11 +179,11 @@ def _map_to_wire(obj: Mapping[Any, Any], at: _Location, depth: int) -> dict[str,
     if ND_KEY in obj:
         raise WireError("field", f"{_where(at)}: key {ND_KEY!r} is reserved for arrays")
     if depth >= MAX_DEPTH:  # the children are too deep: let _to_wire say so
-        return {key: _to_wire(obj[key], (at, key), depth + 1) for key in sorted(obj)}
+        return {key: to_wire(obj[key], (at, key), depth + 1) for key in sorted(obj)}
     out = {}
     for key in sorted(obj):
         value = obj[key]
-        out[key] = value if _is_plain_leaf(value, type(value)) else _to_wire(value, (at, key), depth + 1)
+        out[key] = value if _is_plain_leaf(value, type(value)) else to_wire(value, (at, key), depth + 1)
     return out
 
 
@@ -431,21 +199,16 @@ def _header(env: Envelope, body: Any) -> dict[str, Any]:
     }
 
 
-def _check_key(key: object, name: str) -> bytes:
-    if not isinstance(key, bytes) or len(key) < 16:
-        raise TypeError(f"{name} must be bytes of at least 16 bytes")
-    return key
-
-
-def encode(env: Envelope, key: bytes) -> bytes:
+def encode(env: Envelope, key: bytes | MacKey) -> bytes:
     """Encode and tag a message.
 
     Parameters
     ----------
     env : Envelope
         The message; ``env.version`` must be :data:`VERSION` and ``env.type`` in :data:`MESSAGE_TYPES`.
-    key : bytes
-        The sender's MAC key (at least 16 bytes; :func:`mtd.keys.mac_key` gives 32).
+    key : bytes or MacKey
+        The sender's MAC key (at least 16 bytes; :func:`mtd.keys.mac_key` gives 32); a
+        :class:`mtd.wire.tags.MacKey` saves the key schedule per message.
 
     Returns
     -------
@@ -462,19 +225,18 @@ def encode(env: Envelope, key: bytes) -> bytes:
     The map is packed once, without the tag; the message is those bytes with the map header raised
     from 7 to 8 entries and the tag entry appended, which is exactly how msgpack packs the 8-entry map.
     """
-    _check_key(key, "key")
+    as_mac_key(key)
     if env.version != VERSION:
         raise WireError("version", f"can only encode version {VERSION}, got {env.version}")
     if env.type not in MESSAGE_TYPES:
         raise WireError("type", f"unknown message type {env.type!r}")
-    return _tagged(env, _to_wire(env.body, None, 0), key)
+    return tagged(env, to_wire(env.body, None, 0), key)
 
 
-def _tagged(env: Envelope, wire_body: Any, key: bytes) -> bytes:
+def tagged(env: Envelope, wire_body: Any, key: bytes | MacKey) -> bytes:
     """The tagged message of ``env``'s header with a body already in wire form (canonical)."""
-    untagged = _pack(_header(env, wire_body))
-    return b"".join((_MAP8, untagged[1:], _TAG_ENTRY, _tag(key, untagged)))
-
+    untagged = pack(_header(env, wire_body))
+    return b"".join((_MAP8, untagged[1:], _TAG_ENTRY, _tags.tag(key, untagged)))
 
 # --------------------------------------------------------------------------- decoding
 
@@ -606,11 +368,12 @@ def _array_from_wire(obj: dict[str, Any], at: _Location) -> np.ndarray:
     return array
 
 
-def _lookup_key(keys: Mapping[str, bytes] | Callable[[str], bytes | None], source: str) -> bytes:
+def _lookup_key(keys: Mapping[str, bytes | MacKey] | Callable[[str], bytes | MacKey | None],
+                source: str) -> bytes | MacKey:
     key = keys.get(source) if type(keys) is dict or isinstance(keys, Mapping) else keys(source)
     if key is None:
         raise WireError("unknown_source", f"no key for source {source!r}")
-    return _check_key(key, f"key for {source!r}")
+    return as_mac_key(key, f"key for {source!r}")
 
 
 _HEADER_KEY_SET = frozenset(HEADER_KEYS)
@@ -619,7 +382,7 @@ _unpackb = msgpack.unpackb
 
 def decode(
     payload: bytes,
-    keys: Mapping[str, bytes] | Callable[[str], bytes | None],
+    keys: Mapping[str, bytes | MacKey] | Callable[[str], bytes | MacKey | None],
     *,
     expect_type: str | None = None,
     shapes: Mapping[str, tuple[int, ...]] | None = None,
@@ -631,7 +394,7 @@ def decode(
     ----------
     payload : bytes
         The received bytes.
-    keys : Mapping[str, bytes] or Callable[[str], bytes or None]
+    keys : Mapping[str, bytes or MacKey] or Callable[[str], bytes or MacKey or None]
         MAC key of each source this receiver accepts (e.g. :meth:`mtd.keys.NodeKeys.keyring`).
     expect_type : str, optional
         If given, any other message type is rejected with ``"type"``.
@@ -651,7 +414,7 @@ def decode(
     WireError
         For every defect of the payload, and for nothing else; ``reason`` says which check failed.
     TypeError
-        If the keyring gives a key that is not bytes of at least 16 bytes (a caller's bug).
+        If the keyring gives a key that is neither a MacKey nor bytes of at least 16 bytes (a caller's bug).
     """
     if type(payload) is not bytes:
         if not isinstance(payload, (bytes, bytearray, memoryview)):
@@ -707,21 +470,21 @@ def decode(
     # Canonical form: only one spelling of each message is valid, so byte-identity means identity.
     if not keys_in_order:
         raise WireError("malformed", "header keys not in canonical order")
-    root, later = _plain_body(body)
-    if _pack(obj) != payload:
+    root, later = plain_body(body)
+    if pack(obj) != payload:
         raise WireError("malformed", "not in canonical msgpack form")
 
     if len(tag) != TAG_SIZE:
         raise WireError("tag", f"tag must be {TAG_SIZE} bytes, got {len(tag)}")
     # The payload is canonical, so the bytes the tag covers are in it: the 7-entry map is the payload
     # with the map header one entry shorter and without the tag entry (see encode).
-    if not hmac.compare_digest(_tag(key, _MAP7 + payload[1:-_TAG_SUFFIX]), tag):
+    if not _tags.verify(key, _MAP7 + payload[1:-_TAG_SUFFIX], tag):
         raise WireError("tag", f"bad tag for source {source!r}")
 
-    return _trusted_envelope(msg_type, source, seq, step, epoch, _finish_body(root, later, shapes))
+    return trusted_envelope(msg_type, source, seq, step, epoch, finish_body(root, later, shapes))
 
 
-def _plain_body(body: dict[str, Any]) -> tuple[list[Any], list[_Deferred]]:
+def plain_body(body: dict[str, Any]) -> tuple[list[Any], list[_Deferred]]:
     """The checks of a parsed body that need no key (value types, canonical key order), depth first;
     returns the body in a one-element list and what :func:`_finish_body` has to convert."""
     # The body is held in a one-element list so that a body that is itself an array map can be
@@ -736,7 +499,7 @@ def _plain_body(body: dict[str, Any]) -> tuple[list[Any], list[_Deferred]]:
     return root, later
 
 
-def _finish_body(root: list[Any], later: list[_Deferred], shapes: Mapping[str, tuple[int, ...]] | None) -> Any:
+def finish_body(root: list[Any], later: list[_Deferred], shapes: Mapping[str, tuple[int, ...]] | None) -> Any:
     """Arrays and non-finite floats of an authenticated body (in place, depth first), then ``shapes``."""
     # The body conversion, in place (the parsed containers are ours). A valid array map becomes its
     # array directly; anything else, or an array numpy refuses or holding NaN/Inf, goes through
@@ -761,139 +524,3 @@ def _finish_body(root: list[Any], later: list[_Deferred], shapes: Mapping[str, t
     if type(decoded) is not dict:  # the body was an array map
         raise WireError("field", f"body must be a mapping, got {type(decoded).__name__}")
     return decoded
-
-
-# --------------------------------------------------------------------------- replay and counters
-
-
-@dataclass
-class _SourceState:
-    highest: int | None = None
-    # The last DUPLICATE_WINDOW accepted digests, oldest first, and the same digests as a set for an
-    # O(1) membership test. Digests are only added when not already present, so they are distinct.
-    recent: deque[bytes] = field(default_factory=lambda: deque(maxlen=DUPLICATE_WINDOW))
-    recent_set: set[bytes] = field(default_factory=set)
-
-    def remember(self, digest: bytes) -> None:
-        if len(self.recent) == DUPLICATE_WINDOW:
-            self.recent_set.discard(self.recent[0])  # the deque drops it on the append
-        self.recent.append(digest)
-        self.recent_set.add(digest)
-
-
-class ReplayGuard:
-    """Per-source replay window for a receiver.
-
-    Keeps, per source, the highest accepted ``seq`` (and, separately, the highest accepted switching
-    epoch) and the SHA-256 digests of the last :data:`DUPLICATE_WINDOW` accepted payloads, so that an
-    identical copy of an accepted message (a standby scheduler's command, a redelivery) is told apart
-    from a replay. Thread-safe. Call it only with messages that :func:`decode` accepted.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._seq: dict[str, _SourceState] = {}
-        self._epoch: dict[str, _SourceState] = {}
-
-    def check(self, env: Envelope, payload: bytes) -> None:
-        """Accept and record ``env`` if its ``seq`` is newer than all accepted from its source.
-
-        Parameters
-        ----------
-        env : Envelope
-            The decoded message.
-        payload : bytes
-            The bytes it was decoded from.
-
-        Raises
-        ------
-        WireError
-            ``"duplicate"`` for a byte-identical copy of a recently accepted message (drop it
-            silently); ``"replay"`` for any other message whose ``seq`` is not newer.
-        """
-        digest = hashlib.sha256(payload).digest()
-        with self._lock:
-            state = self._seq.get(env.source)
-            if state is None:  # not setdefault: that would build a state (deque and set) every time
-                state = self._seq[env.source] = _SourceState()
-            if digest in state.recent_set:
-                raise WireError("duplicate", f"copy of accepted seq from {env.source!r}")
-            if state.highest is not None and env.seq <= state.highest:
-                raise WireError("replay", f"seq {env.seq} from {env.source!r} not above {state.highest}")
-            state.highest = env.seq
-            state.remember(digest)
-
-    def check_epoch(
-        self,
-        source: str,
-        epoch: int,
-        current_epoch: int,
-        max_ahead: int,
-        *,
-        payload: bytes | None = None,
-    ) -> None:
-        """Accept and record a switching command for ``epoch`` from ``source``.
-
-        Parameters
-        ----------
-        source : str
-            Sender of the command.
-        epoch : int
-            Epoch the command is for.
-        current_epoch : int
-            The receiver's current epoch.
-        max_ahead : int
-            How many epochs ahead of ``current_epoch`` a command may be announced.
-        payload : bytes, optional
-            The command's bytes; with them an identical copy of an accepted command is reported as
-            ``"duplicate"`` instead of ``"epoch_old"``.
-
-        Raises
-        ------
-        WireError
-            ``"duplicate"``; ``"epoch_old"`` if ``epoch`` is not newer than the last accepted from
-            ``source`` or older than ``current_epoch`` (so a restarted receiver does not take a
-            replayed old command); ``"epoch_future"`` if ``epoch > current_epoch + max_ahead``.
-        """
-        digest = hashlib.sha256(payload).digest() if payload is not None else None
-        with self._lock:
-            state = self._epoch.get(source)
-            if state is None:
-                state = self._epoch[source] = _SourceState()
-            if digest is not None and digest in state.recent_set:
-                raise WireError("duplicate", f"copy of accepted command for epoch {epoch}")
-            if state.highest is not None and epoch <= state.highest:
-                raise WireError("epoch_old", f"epoch {epoch} not above last accepted {state.highest}")
-            if epoch < current_epoch:
-                raise WireError("epoch_old", f"epoch {epoch} is before current epoch {current_epoch}")
-            if epoch > current_epoch + max_ahead:
-                raise WireError(
-                    "epoch_future", f"epoch {epoch} more than {max_ahead} ahead of current {current_epoch}"
-                )
-            state.highest = epoch
-            if digest is not None:
-                state.remember(digest)
-
-
-class RejectCounter:
-    """Thread-safe count of rejected messages by reason."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._counts: Counter[str] = Counter()
-
-    def add(self, reason: str) -> None:
-        """Count one rejection for ``reason`` (usually a :attr:`WireError.reason`)."""
-        with self._lock:
-            self._counts[reason] += 1
-
-    def as_dict(self) -> dict[str, int]:
-        """Snapshot of the counts, reasons sorted."""
-        with self._lock:
-            return dict(sorted(self._counts.items()))
-
-    @property
-    def total(self) -> int:
-        """Number of rejections counted so far."""
-        with self._lock:
-            return sum(self._counts.values())
