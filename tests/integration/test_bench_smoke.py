@@ -81,3 +81,35 @@ def _processes_mentioning(*needles: str) -> list[int]:
         if any(needle in cmdline for needle in needles):
             found.append(int(entry.name))
     return found
+
+
+@pytest.mark.time_limit(300)
+def test_soak_short_run_watches_every_process_and_leaves_none(reaper, tmp_path: Path):
+    """`python -m bench.soak` for a few seconds: every service of the paper deployment (eavesdropper and
+    console left out, as documented) is sampled, the RSS growth figure and the miss split are there
+    and consistent, the figure is written, and nothing is left running."""
+    out, work = tmp_path / "soak.json", tmp_path / "work"
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+    with open(tmp_path / "soak.log", "wb") as log:
+        proc = reaper.spawn([PYTHON, "-m", "bench.soak", "--minutes", "0.2", "--rate", "25", "--sample-s", "1",
+                             "--out", str(out), "--work", str(work)],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=env)
+        wait_for(lambda: proc.poll() is not None, 280, interval=0.5, what="the short soak finishing")
+    text = (tmp_path / "soak.log").read_text(errors="replace")
+    assert proc.returncode == 0, text[-3000:]
+    r = json.loads(out.read_text())
+    assert r["steps"] == 300 and r["left_out"] == ["eavesdropper", "console"]
+    assert set(r["processes"]) == {"router", "scheduler", "fusion", "sensors_c1", "sensors_c2", "attacker", "plant"}
+    for name, p in r["processes"].items():
+        assert _positive_finite(p["rss_mib_max"]) and p["rss_mib_first"] <= p["rss_mib_max"], (name, p)
+        assert len(p["pids"]) >= 1
+    assert r["fused_steps"] >= 250, r["fused_steps"]
+    assert r["misses_explained"] + r["misses_unexplained"] == r["deadline_misses"]
+    assert 0 <= r["misses_explained"] <= r["deadline_misses"]
+    assert r["files"]["fusion.jsonl"]["bytes_last"] > 0
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    assert "RSS growth under 1 % per 10 min" in text
+    deploy_file = (work / "soak.toml").read_text()
+    assert "eavesdropper" not in deploy_file and '"--rate", "25"' in deploy_file
+    leftovers = [pid for pid in _processes_mentioning(str(work / "run")) if pid_running(pid)]
+    assert leftovers == [], leftovers
