@@ -140,6 +140,15 @@ def instance_pids(state_file: Path) -> dict[str, int]:
             if isinstance(rec, dict) and rec.get("pid") and rec.get("exited_at") is None}
 
 
+def plant_exit(state_file: Path) -> int | None:
+    """The plant's exit code once the launcher saw it exit, else None."""
+    try:
+        rec = json.loads(state_file.read_text()).get("instances", {}).get("plant", {})
+    except (OSError, ValueError):
+        return None
+    return rec.get("returncode") if rec.get("exited_at") is not None else None
+
+
 @dataclass
 class Samples:
     t: list[float] = field(default_factory=list)                       # seconds since the plant's start
@@ -288,8 +297,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 while not _STOP.is_set():
                     now = time.monotonic()
                     if now >= next_sample:
-                        sample(samples, now - t0, instance_pids(state_file), files)
+                        pids = instance_pids(state_file)
+                        sample(samples, now - t0, pids, files)
                         next_sample += args.sample_s
+                        exited = plant_exit(state_file)
+                        if exited is not None:
+                            result["plant_exit_code"] = exited
+                            if exited != 0:
+                                print(f"  {now - t0:6.0f} s: the plant exited with code {exited}; see "
+                                      f"{run_dir / 'plant.log'}", flush=True)
+                            break
                     done = plant_steps(files["plant.jsonl"]) if now - last_print >= 30 else None
                     if done is not None:
                         last_print = now
@@ -314,6 +331,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             probe.wait(10)
         except subprocess.TimeoutExpired:
             probe.kill()
+    result["plant_steps"] = plant_steps(files["plant.jsonl"])
     result.update(judge(samples, first, run_dir, probe_out, deadline_ms, args.warmup_min * 60.0))
     return result
 
@@ -398,6 +416,8 @@ def print_table(r: dict[str, Any]) -> None:
         rate = f["bytes_per_min"]
         print(f"{name:<14} {f['bytes_last'] / 2**20:8.1f} MiB at the end, "
               f"{'-' if rate is None else f'{rate / 2**20:.2f} MiB/min'}")
+    if r.get("plant_exit_code"):
+        print(f"THE PLANT EXITED with code {r['plant_exit_code']} after {r['plant_steps']} of {r['steps']} steps")
     if any(r.get("restarts", {}).values()):
         print("restarts:", {k: v for k, v in r["restarts"].items() if v})
 
