@@ -140,6 +140,14 @@ class Defender:
         self._res_alive = np.zeros(len(self._cand_index), dtype=bool)
         self._safe_active = False
         self._precision_lost = False
+        #: last step whose magnitudes float64 could not resolve against the noise (None: never)
+        self._lost_at: int | None = None
+        # Steps a statistic remembers: the longest window of any test that decides (per-sensor chi-square,
+        # the exclusion bank's windows, its GLR, and an epoch for tests that look back to the epoch start).
+        horizons = [config.window]
+        if config.exclusion is not None:
+            horizons += [*config.exclusion.windows, config.exclusion.glr_window, model.epoch_length]
+        self._taint_horizon = max(horizons)
         self._noise_sd = np.sqrt(np.diag(model.R))
 
     def _layout(self, used: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -217,10 +225,14 @@ class Defender:
         notices: list[DefenderEvent] = []
         margin, lost = self._precision(k, mode, readings, prediction, notices)
         alarms, stats, thr = self.detectors.update(np.nan_to_num(z), received)
-        # Past what float64 resolves against the noise the statistics say nothing: no quarantine on them.
-        events = self.quarantine.update(k, alarms & ~lost, stats, thr, received)
+        # Past what float64 resolves against the noise the statistics say nothing: no quarantine on them,
+        # and none on a window that still holds a sample of such a step (the taint horizon after it).
+        if lost:
+            self._lost_at = k
+        blind = self._lost_at is not None and k - self._lost_at < self._taint_horizon
+        events = self.quarantine.update(k, alarms & ~blind, stats, thr, received)
         if self.exclusion is not None:
-            events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received, decide=not lost)
+            events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received, decide=not blind)
             if self._bank_restarted is not None:
                 notices.append(DefenderEvent(k, "exclusion_restart", {"why": self._bank_restarted}))
                 self._bank_restarted = None
@@ -442,7 +454,7 @@ class Defender:
                 "central": self.central.state(), "central_detector": self.central_detector.state(),
                 "quarantine": self.quarantine.state(), "last": last,
                 "resilient": {"active": self._res_active, "clean": self._res_clean, "safe": self._safe_active,
-                              "precision_lost": self._precision_lost}}
+                              "precision_lost": self._precision_lost, "lost_at": self._lost_at}}
 
     def restore(self, state: dict) -> None:
         self.ledger.restore(state["ledger"])
@@ -465,6 +477,7 @@ class Defender:
         r = state.get("resilient") or {}
         self._res_active, self._res_clean = bool(r.get("active", False)), int(r.get("clean", 0))
         self._safe_active, self._precision_lost = bool(r.get("safe", False)), bool(r.get("precision_lost", False))
+        self._lost_at = None if r.get("lost_at") is None else int(r["lost_at"])
         self._accepted = None
         self._res_alive = np.ones(len(self._cand_index), dtype=bool)
         if self.exclusion is not None:

@@ -289,3 +289,37 @@ def test_quarantined_readings_do_not_stop_decisions(small_model):
         est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(y[s], mode, prev)]}
         assert not d.step(k, mode, prev, None, est, y).precision_lost
         plant.advance(mode, None)
+
+
+def test_no_decision_on_a_window_that_holds_a_lost_precision_step(small_model):
+    """When precision comes back, the detectors' windows still hold residues of the lost steps (an
+    honest sensor's, huge only because float64 lost the noise): nothing is decided until every window
+    has moved past them. Seen in a soak: honest sensors 0 and 1 were quarantined on the step the guard
+    said precision_ok, on windows filled while it was lost."""
+    reduced = reduce_all(small_model)
+    modes = _modes(small_model, 30, 0)
+    lost_steps = range(8, 11)
+
+    def run(guard_windows: bool):
+        d = Defender(small_model, DefenderConfig(), reduced)
+        d._precision = lambda k, *a: (0.0, k in lost_steps)
+        if not guard_windows:
+            d._taint_horizon = 1          # only the lost steps themselves are blind
+        fs = [ReducedFilter(rm) for rm in reduced]
+        p = Plant(small_model, np.random.default_rng(0))
+        out = []
+        for k in range(30):
+            mode, prev = int(modes[k]), int(modes[k - 1]) if k else None
+            y = p.read(mode)
+            est = {s: (e.zeta, e.z) for s, f in enumerate(fs) for e in [f.step(y[s], mode, prev)]}
+            if k in lost_steps:
+                est[0] = (est[0][0], 1e8)  # what a residue looks like when rounding swamps the noise
+            out.append(d.step(k, mode, prev, None, est, y))
+            p.advance(mode, None)
+        return out
+
+    guarded = run(True)
+    assert all(not r.events for r in guarded) and guarded[-1].quarantined == ()
+    assert guarded[11].alarms[0]            # the window still holds the lost residues: an alarm, not obeyed
+    unguarded = run(False)
+    assert 0 in unguarded[-1].quarantined   # what the horizon prevents
