@@ -20,6 +20,8 @@ kind           applied                                              healed (afte
 ``latency``    Toxiproxy latency + jitter toxics on its link        remove the toxics
 ``partition``  Toxiproxy ``timeout: 0`` toxics (blackhole)          remove them (closes the link)
 ``netns``      ``ip link set <veth> down`` (namespace partition)    ``ip link set <veth> up``
+``mesh``       the veth pair between two hosts' namespaces down     both ends up again
+               (target ``"a:b"``; :class:`MeshInjector`)
 =============  ===================================================  ==================================
 """
 
@@ -37,13 +39,14 @@ from typing import Any
 from mtd.report import read_jsonl
 
 __all__ = [
-    "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector",
+    "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector", "MeshInjector",
     "run_timeline", "load_history", "check_no_honest_quarantine", "check_audit_exactly_once",
     "check_modes_agree", "check_estimates_continue", "check_recovery", "check_quarantine_intact",
-    "check_clock_not_stalled", "check_schedule_events", "figures", "FAULT_KINDS",
+    "check_clock_not_stalled", "check_schedule_events", "check_rerouted", "check_fused_again", "figures",
+    "FAULT_KINDS",
 ]
 
-FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns")
+FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns", "mesh")
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,35 @@ class NetnsInjector:
 
     def heal(self, fault: Fault) -> list[Action]:
         actions = [Action("run", (["ip", "link", "set", self.veth, "up"],))]
+        for a in actions:
+            self.executor(a)
+        return actions
+
+
+class MeshInjector:
+    """Partition between two hosts of a namespace mesh (``deploy.netns.NetnsMesh``): the target
+    ``"a:b"`` names the hosts; both ends of their veth pair go down, then up again. Their routers lose
+    each other after the lease; the others' links stay up, so the router mesh may route around it."""
+
+    def __init__(self, mesh: Any, executor: Executor | None = None) -> None:
+        self.mesh = mesh
+        self.executor = executor or mesh.executor
+
+    @staticmethod
+    def hosts(fault: Fault) -> tuple[str, str]:
+        a, sep, b = fault.target.partition(":")
+        if not sep or not a or not b:
+            raise ValueError(f"a mesh fault's target is 'hostA:hostB', got {fault.target!r}")
+        return a, b
+
+    def apply(self, fault: Fault) -> list[Action]:
+        actions = self.mesh.partition_actions(*self.hosts(fault))
+        for a in actions:
+            self.executor(a)
+        return actions
+
+    def heal(self, fault: Fault) -> list[Action]:
+        actions = self.mesh.heal_actions(*self.hosts(fault))
         for a in actions:
             self.executor(a)
         return actions
@@ -409,6 +441,43 @@ def check_schedule_events(history: History, *, expect_exhausted: bool) -> Check:
         detail = f"no switching command ran out ({len(ex)} schedule_exhausted events)"
     return Check("schedule exhaustion " + ("raised" if expect_exhausted else "never happens"), ok, detail,
                  {"schedule_stall_s": round(stall, 3)})
+
+
+def check_rerouted(history: History, t_from: float, t_to: float) -> Check:
+    """While a link is down from ``t_from`` to ``t_to``, fusion gets back to full strength (a fresh record
+    using every honest sensor) and stays there until ``t_to``: the data found another path. Figures:
+    ``reroute_s`` (from the fault to the first full-strength record after the last one short of an honest
+    sensor; 0 if none was short), ``steps_short`` (fresh records short of an honest sensor)."""
+    full = honest(history)
+    during = sorted((r for r in _fresh(history) if t_from < r["t"] <= t_to), key=lambda r: r["t"])
+    short = [r for r in during if not full <= set(r["used"])]
+    after = [r for r in during if not short or r["t"] > short[-1]["t"]]
+    if not during or not after:
+        return Check("rerouted during the partition", False,
+                     f"fusion was short of an honest sensor until the link came back ({len(short)} of "
+                     f"{len(during)} records during the {t_to - t_from:.1f} s partition)",
+                     {"reroute_s": None, "steps_short": len(short)})
+    secs = after[0]["t"] - t_from if short else 0.0
+    return Check("rerouted during the partition", True,
+                 f"every honest sensor fused again {secs:.2f} s after the link went down and until it came back "
+                 f"({len(short)} of {len(during)} records short before that)",
+                 {"reroute_s": round(secs, 3), "steps_short": len(short)})
+
+
+def check_fused_again(history: History, t_back: float, *, within_s: float) -> Check:
+    """After ``t_back`` (a healed link, a restarted router), the first fresh fused estimate that uses
+    a sensor comes within ``within_s`` seconds. Figures: ``fused_again_s`` and ``fused_again_steps``
+    (plant steps from ``t_back`` to it)."""
+    first = next((r for r in _fresh(history) if r["t"] >= t_back and r["used"]), None)
+    k_back = next((r["k"] for r in history.plant if r.get("t", 0) >= t_back), None)
+    if first is None:
+        return Check("fused again", False, "no fresh fused estimate with a sensor after the fault ended",
+                     {"fused_again_s": None, "fused_again_steps": None})
+    secs = first["t"] - t_back
+    steps = first["k"] - k_back if k_back is not None else None
+    return Check("fused again", secs <= within_s,
+                 f"first fused estimate {secs:.2f} s / {steps} steps after the fault ended (limit {within_s:g} s)",
+                 {"fused_again_s": round(secs, 3), "fused_again_steps": steps})
 
 
 def figures(history: History, t_from: float | None = None) -> dict[str, Any]:

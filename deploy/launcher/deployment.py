@@ -73,15 +73,21 @@ class Deployment:
     """
 
     def __init__(self, spec: DeploySpec, *, local_host: str = LOCAL_HOST) -> None:
+        preflight.check_host(spec, local_host)  # UnknownHostError before anything is touched
         self.spec = spec
         self.local_host = local_host
         self.run_dir = spec.run_dir
-        self.state_path = self.run_dir / "state.json"
+        # The launchers of a file with [hosts] may share one run folder (namespaces on one machine):
+        # each keeps its own state file and socket there.
+        self.host_key: str | None = local_host if local_host in spec.hosts else None
+        self.state_path = self.run_dir / ("state.json" if self.host_key is None else f"state.{local_host}.json")
+        self.router = spec.router_of(local_host)
         self.events: list[LaunchEvent] = []
-        self._state = RunState(
-            self.state_path, {"deployment": spec.name, "source": spec.source, "router": spec.router}
-        )
-        self._probes = Probes(spec.router)
+        header = {"deployment": spec.name, "source": spec.source, "router": self.router}
+        if self.host_key is not None:
+            header["host"] = local_host
+        self._state = RunState(self.state_path, header)
+        self._probes = Probes(self.router)
         self._executor = Executor(spec, self._state, self._probes, local_host=local_host, events=self.events)
         self._server: SupervisorServer | None = None
 
@@ -145,6 +151,22 @@ class Deployment:
     def log_path(self, instance: str) -> Path:
         return self._executor.log_path(instance)
 
+    @property
+    def socket_path(self) -> Path:
+        """The supervisor's socket (one per host when the file declares hosts)."""
+        return socket_path(self.run_dir, self.host_key)
+
+    @property
+    def supervisor_log(self) -> Path:
+        """Where ``up -d`` writes the detached supervisor's output."""
+        return self.run_dir / ("supervisor.log" if self.host_key is None else f"supervisor.{self.host_key}.log")
+
+    @property
+    def netns(self) -> str | None:
+        """The network namespace this host's launcher must run in (``[hosts.<name>] netns``)."""
+        host = self.spec.hosts.get(self.local_host)
+        return host.netns if host is not None else None
+
     def pid_path(self, instance: str) -> Path:
         return self._executor.pid_path(instance)
 
@@ -170,9 +192,9 @@ class Deployment:
             )
         if self._server is None:
             try:
-                self._server = SupervisorServer(socket_path(self.run_dir))
+                self._server = SupervisorServer(self.socket_path)
             except OSError as exc:
-                raise DeployError(f"cannot listen on {socket_path(self.run_dir)}: {exc}") from exc
+                raise DeployError(f"cannot listen on {self.socket_path}: {exc}") from exc
         self._state.claim_supervisor(token)
 
     def mark_failed(self, error: str) -> None:
@@ -468,5 +490,5 @@ class Deployment:
         def alive() -> bool:
             return sup is not None and procfs.is_running(*sup)
 
-        client = SupervisorClient(socket_path(self.run_dir), alive, deployment=self.name)
+        client = SupervisorClient(self.socket_path, alive, deployment=self.name)
         return client.request(op, wait_s=wait_s, instance=instance, timeout=timeout, stop_timeout=stop_timeout)

@@ -6,6 +6,8 @@ Exceptions::
     ├── DeployFileError (+ ValueError)    the deploy file is invalid; names the service and field
     ├── MissingFilesError                 files the services need (model, keys, certificates) are
     │                                     missing; names each and the command that creates it
+    ├── UnknownHostError (+ ValueError)   ``--host`` names no host of the file (or a file with
+    │                                     [hosts] tables was given none); lists the hosts
     └── NotReadyError (+ TimeoutError)    an instance exited or timed out before it was ready;
                                           carries the last log lines
 """
@@ -15,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["TAIL_LINES", "DeployError", "DeployFileError", "MissingFilesError", "NotReadyError"]
+__all__ = ["TAIL_LINES", "DeployError", "DeployFileError", "MissingFilesError", "NotReadyError", "UnknownHostError"]
 
 TAIL_LINES = 20
 
@@ -48,6 +50,22 @@ class MissingFilesError(DeployError):
         self.missing = list(missing)
         lines = [str(item) for item in self.missing]
         super().__init__(f"{source}: nothing started, files the services need are missing:\n" + "\n".join(lines))
+
+
+class UnknownHostError(DeployError, ValueError):
+    """The launcher was told to be a host the deploy file does not know (``--host``)."""
+
+    def __init__(self, source: str, host: str, hosts: Sequence[str], declared: bool) -> None:
+        self.source, self.host, self.hosts = source, host, list(hosts)
+        listing = ", ".join(self.hosts) or "none"
+        if declared and host == "local":
+            message = (f"{source} places its services on hosts {listing}: say which one this launcher is, "
+                       f"with --host NAME (e.g. --host {self.hosts[0]})")
+        elif declared:
+            message = f"{source}: unknown host {host!r}; its hosts are {listing} ([hosts.<name>] tables)"
+        else:
+            message = f"{source}: no service is placed on host {host!r}; the services' host labels are {listing}"
+        super().__init__(message)
 
 
 class NotReadyError(DeployError, TimeoutError):

@@ -235,7 +235,7 @@ class Executor:
     def _timed_out(self, inst: InstanceSpec, remote: bool) -> NotReadyError:
         reason = f"was not ready within {inst.ready_timeout_s:g} s ({inst.ready.describe()})"
         if inst.ready.kind == "liveliness" and self.probes.last_error:
-            reason += f"; router {self.spec.router} unreachable: {self.probes.last_error}"
+            reason += f"; router {self.probes.router} unreachable: {self.probes.last_error}"
         if remote:
             return NotReadyError(inst.name, reason + f"; it runs on host {inst.host!r}, started by its launcher")
         return self.not_ready(inst.name, reason)

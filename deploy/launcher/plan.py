@@ -9,8 +9,11 @@ Step actions of ``up``, per dependency level:
 
 - ``spawn``: start the instance, then wait until it is ready;
 - ``keep``: it already runs (started earlier by this launcher): left alone, not waited for;
-- ``wait-remote``: placed on another host, readiness by liveliness token: waited for via the router;
-- ``skip``: placed on another host with any other readiness check: not started, not waited for.
+- ``wait-remote``: placed on another host, readiness by liveliness token, and a local instance
+  depends on it: waited for via the router;
+- ``skip``: placed on another host with any other readiness check, or nothing local depends on it:
+  not started, not waited for (so the hosts of a file can be brought up one after the other, each
+  host's launcher waiting only for what its own services need).
 """
 
 from __future__ import annotations
@@ -101,9 +104,9 @@ def _refuse(spec: DeploySpec, observed: Observation) -> None:
         )
 
 
-def _action(inst: InstanceSpec, observed: Observation, local_host: str) -> str:
+def _action(inst: InstanceSpec, observed: Observation, local_host: str, needed: set[str]) -> str:
     if inst.host != local_host:
-        return "wait-remote" if inst.ready.kind == "liveliness" else "skip"
+        return "wait-remote" if inst.ready.kind == "liveliness" and inst.service in needed else "skip"
     return "keep" if inst.name in observed.running else "spawn"
 
 
@@ -123,10 +126,13 @@ def plan_up(
     when another supervisor runs the deployment, or an instance of another launcher still runs."""
     _refuse(spec, observed)
     wanted = spec.closure(services)
+    # Remote services are waited for only when a local service of the plan depends on them.
+    local = [name for name in wanted if spec.services[name].host == local_host]
+    needed = spec.closure(local) if local else set()
     levels = []
     for level in spec.levels:
         batch = [inst for svc in level if svc in wanted for inst in spec.services[svc].instances]
-        levels.append(tuple(Step(_action(inst, observed, local_host), inst) for inst in batch))
+        levels.append(tuple(Step(_action(inst, observed, local_host, needed), inst) for inst in batch))
     spawned = {s.instance.name for level in levels for s in level if s.action == "spawn"}
     return UpPlan(
         source=spec.source, local_host=local_host, levels=tuple(levels), missing=_needed(observed.missing, spawned)

@@ -23,9 +23,21 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from deploy.launcher.spec import InstanceSpec
+from deploy.launcher.errors import UnknownHostError
+from deploy.launcher.spec import LOCAL_HOST, DeploySpec, InstanceSpec
 
-__all__ = ["Missing", "Requirement", "check", "requirements"]
+__all__ = ["Missing", "Requirement", "check", "check_host", "requirements"]
+
+
+def check_host(spec: DeploySpec, host: str) -> None:
+    """``UnknownHostError`` unless ``host`` is a host of ``spec``: a ``[hosts.<name>]`` table when the
+    file declares hosts (then a launcher must say which it is), else the ``host`` label of some service
+    (``local``, the default, always passes: a file may place nothing there)."""
+    if spec.hosts:
+        if host not in spec.hosts:
+            raise UnknownHostError(spec.source, host, list(spec.hosts), declared=True)
+    elif host != LOCAL_HOST and host not in spec.host_labels():
+        raise UnknownHostError(spec.source, host, spec.host_labels(), declared=False)
 
 
 @dataclasses.dataclass(frozen=True)

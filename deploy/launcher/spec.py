@@ -4,6 +4,11 @@
 which checks every field, substitutes the placeholders of every replica and reports every problem
 at once, each named by its field path (``services.sensor.replicas: ...``). The format is described
 in ``docs/deploy.md``.
+
+A file may declare ``[hosts.<name>]`` tables (a deployment across hosts, each with its own Zenoh
+router): then every service names its host, and ``{router}`` in a service is its own host's router
+(``HostSpec.router``), ``{peers}`` the other routers its host's router connects to, ``{listen}`` that
+router's listen endpoints (both comma-separated, the form ``services.router`` takes).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ __all__ = [
     "LOCAL_HOST",
     "READY_MARKER",
     "DeploySpec",
+    "HostSpec",
     "InstanceSpec",
     "ReadyCheck",
     "RestartPolicy",
@@ -112,9 +118,27 @@ class ServiceSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class HostSpec:
+    """One host of a deployment across hosts (a ``[hosts.<name>]`` table).
+
+    ``router``: the endpoint the host's services and its launcher connect to (the host's own router);
+    ``listen``: where that router listens (default: ``router`` only); ``peers``: the routers of other
+    hosts it connects to (the router mesh); ``netns``: a network namespace the host's launcher runs
+    in (``None``: wherever it is started).
+    """
+
+    name: str
+    router: str
+    listen: tuple[str, ...]
+    peers: tuple[str, ...]
+    netns: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class DeploySpec:
     """A validated deploy file. ``levels``: service names grouped so that each level depends only on
-    earlier ones (level 0 has no dependencies)."""
+    earlier ones (level 0 has no dependencies). ``hosts``: the declared hosts (empty: placement
+    labels only, every service reaches ``router``)."""
 
     name: str
     source: str
@@ -123,10 +147,23 @@ class DeploySpec:
     router: str
     services: Mapping[str, ServiceSpec]
     levels: tuple[tuple[str, ...], ...]
+    hosts: Mapping[str, HostSpec] = dataclasses.field(default_factory=dict)
 
     @property
     def prefix(self) -> str:
         return f"mtd/{self.name}"
+
+    def router_of(self, host: str) -> str:
+        """The endpoint the services and the launcher of ``host`` connect to."""
+        return self.hosts[host].router if host in self.hosts else self.router
+
+    def host_labels(self) -> list[str]:
+        """Every host a service is placed on, in file order (declared hosts first)."""
+        labels = list(self.hosts)
+        for svc in self.services.values():
+            if svc.host not in labels:
+                labels.append(svc.host)
+        return labels
 
     def instances(self) -> list[InstanceSpec]:
         """All instances in start order (level by level, file order within a level)."""
@@ -152,7 +189,8 @@ class DeploySpec:
 # Validation helpers
 # ==================================================================================================
 
-_TOP_FIELDS = ("deployment", "env", "services")
+_TOP_FIELDS = ("deployment", "env", "hosts", "services")
+_HOST_FIELDS = ("router", "listen", "peers", "netns")
 _DEPLOYMENT_FIELDS = ("name", "run_dir", "router", "workdir")
 _SERVICE_FIELDS = (
     "command",
@@ -169,7 +207,8 @@ _SERVICE_FIELDS = (
 )
 _READY_KINDS = ("log", "liveliness", "none")
 _RESTART_MODES = ("no", "on-failure", "always")
-_PLACEHOLDERS = ("python", "replica", "deployment", "run_dir", "name", "service", "router", "workdir")
+_PLACEHOLDERS = ("python", "replica", "deployment", "run_dir", "name", "service", "router", "workdir", "host",
+                 "peers", "listen")
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]*$")
 _CHUNK_RE = re.compile(r"^[^/*$#?\s]+$")
 _ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")
@@ -307,6 +346,53 @@ def _parse_deployment(
     return _DeploymentTable(name=name, router=router, workdir=workdir, run_dir=resolved)
 
 
+def _endpoint_list(value: object, where: str, problems: _Problems) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(e, str) for e in value):
+        problems.add(where, f"expected a list of Zenoh endpoints like ['tcp/10.0.0.2:7447'], got {value!r}")
+        return ()
+    for endpoint in value:
+        if not _ENDPOINT_RE.match(endpoint) or "," in endpoint:
+            problems.add(where, f"expected a Zenoh endpoint like 'tcp/10.0.0.2:7447', got {endpoint!r}")
+    return tuple(value)
+
+
+def _parse_hosts(data: Mapping[str, Any], problems: _Problems) -> dict[str, HostSpec]:
+    """The ``[hosts.<name>]`` tables: each host's router endpoint, its router's listen endpoints and
+    peers, and an optional network namespace."""
+    raw = data.get("hosts", {})
+    if not isinstance(raw, Mapping):
+        problems.add("hosts", "expected tables [hosts.<name>] with router = \"tcp/...\"")
+        return {}
+    hosts: dict[str, HostSpec] = {}
+    for name, table in raw.items():
+        where = f"hosts.{name}"
+        if not _NAME_RE.match(name):
+            problems.add(where, "host names start with a letter and contain letters, digits, '-' or '_'")
+            continue
+        if not isinstance(table, Mapping):
+            problems.add(where, "expected a table with router = \"tcp/...\"")
+            continue
+        _unknown_fields(table, _HOST_FIELDS, where, problems)
+        router = table.get("router")
+        if not isinstance(router, str) or not _ENDPOINT_RE.match(router) or "," in router:
+            problems.add(f"{where}.router", "expected the endpoint of this host's router, like "
+                         f"'tcp/127.0.0.1:7447' (what its services connect to), got {router!r}")
+            router = DEFAULT_ROUTER
+        listen = _endpoint_list(table.get("listen", [router]), f"{where}.listen", problems)
+        peers = _endpoint_list(table.get("peers", []), f"{where}.peers", problems)
+        if set(peers) & set(listen):
+            problems.add(f"{where}.peers", f"{sorted(set(peers) & set(listen))} is this host's own listen endpoint")
+        netns = table.get("netns")
+        if netns is not None and (not isinstance(netns, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}", netns)):
+            problems.add(f"{where}.netns", f"expected a network namespace name (letters, digits, '-', '_'), got {netns!r}")
+            netns = None
+        hosts[name] = HostSpec(name=name, router=router, listen=listen or (router,), peers=peers, netns=netns)
+    namespaces = [h.netns for h in hosts.values() if h.netns]
+    for ns in sorted({n for n in namespaces if namespaces.count(n) > 1}):
+        problems.add("hosts", f"namespace {ns!r} is given to several hosts; each host needs its own")
+    return hosts
+
+
 def _parse_dependencies(services_table: Mapping[str, Any], problems: _Problems) -> dict[str, tuple[str, ...]]:
     deps: dict[str, tuple[str, ...]] = {}
     for svc_name, table in services_table.items():
@@ -355,10 +441,11 @@ def parse_spec(
     if not isinstance(services_table, Mapping) or not services_table:
         problems.add("services", "expected at least one [services.<name>] table")
         raise DeployFileError(source, problems.items)
+    hosts = _parse_hosts(data, problems)
     deps = _parse_dependencies(services_table, problems)
     levels = graph.dependency_levels(deps, problems.add)
 
-    context = _Context(table=table, python=python or sys.executable, global_env=global_env)
+    context = _Context(table=table, python=python or sys.executable, global_env=global_env, hosts=hosts)
     services: dict[str, ServiceSpec] = {}
     for svc_name, svc_table in services_table.items():
         if isinstance(svc_table, Mapping):
@@ -375,6 +462,7 @@ def parse_spec(
         router=table.router,
         services=services,
         levels=levels,
+        hosts=hosts,
     )
 
 
@@ -390,6 +478,7 @@ class _Context:
     table: _DeploymentTable
     python: str
     global_env: Mapping[str, str]
+    hosts: Mapping[str, HostSpec] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -463,7 +552,8 @@ def _parse_policy(table: Mapping[str, Any], where: str, problems: _Problems) -> 
     return RestartPolicy(mode=restart_mode, max_restarts=max_restarts, backoff_s=float(backoff_s))
 
 
-def _parse_fields(table: Mapping[str, Any], where: str, deployment: str, problems: _Problems) -> _ServiceFields:
+def _parse_fields(table: Mapping[str, Any], where: str, ctx: _Context, problems: _Problems) -> _ServiceFields:
+    deployment = ctx.table.name
     _unknown_fields(table, _SERVICE_FIELDS, where, problems)
     command = _parse_command(table, where, problems)
     replicas = table.get("replicas", 1)
@@ -480,6 +570,9 @@ def _parse_fields(table: Mapping[str, Any], where: str, deployment: str, problem
     if not isinstance(host, str) or not host:
         problems.add(f"{where}.host", f"expected a host label string, got {host!r}")
         host = LOCAL_HOST
+    elif ctx.hosts and host not in ctx.hosts:
+        problems.add(f"{where}.host", f"unknown host {host!r} (hosts: {', '.join(ctx.hosts)}); in a file with "
+                     "[hosts] tables every service names the host it runs on")
     cwd_raw = table.get("cwd", "")
     if not isinstance(cwd_raw, str):
         problems.add(f"{where}.cwd", f"expected a path string, got {cwd_raw!r}")
@@ -497,6 +590,7 @@ def _instance(
     where = f"services.{svc}"
     deployment, run_dir, workdir = ctx.table.name, ctx.table.run_dir, ctx.table.workdir
     inst_name = svc if fields.replicas == 1 else f"{svc}.{replica}"
+    host = ctx.hosts.get(fields.host)
     values: dict[str, object] = {
         "python": ctx.python,
         "replica": replica,
@@ -504,8 +598,11 @@ def _instance(
         "run_dir": str(run_dir),
         "name": inst_name,
         "service": svc,
-        "router": ctx.table.router,
+        "router": host.router if host else ctx.table.router,
         "workdir": str(workdir),
+        "host": fields.host,
+        "peers": ",".join(host.peers) if host else "",
+        "listen": ",".join(host.listen) if host else ctx.table.router,
     }
     argv = tuple(_substitute(a, values, f"{where}.command[{i}]", problems) for i, a in enumerate(fields.command))
     env = {"PYTHONUNBUFFERED": "1"}
@@ -539,7 +636,7 @@ def _parse_service(
     svc: str, table: Mapping[str, Any], depends_on: tuple[str, ...], problems: _Problems, ctx: _Context
 ) -> ServiceSpec | None:
     before = len(problems.items)
-    fields = _parse_fields(table, f"services.{svc}", ctx.table.name, problems)
+    fields = _parse_fields(table, f"services.{svc}", ctx, problems)
     if len(problems.items) > before:
         return None
     instances = []

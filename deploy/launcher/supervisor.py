@@ -46,8 +46,10 @@ _MAX_REQUEST = 64 * 1024
 _SUN_PATH_MAX = 100  # sun_path holds 108 bytes on Linux, with the terminating NUL
 
 
-def socket_path(run_dir: Path) -> Path:
-    return run_dir / SOCKET_NAME
+def socket_path(run_dir: Path, host: str | None = None) -> Path:
+    """``<run_dir>/supervisor.sock``; ``supervisor.<host>.sock`` for one host of a file with [hosts]
+    (the hosts of a test share one run folder)."""
+    return run_dir / (SOCKET_NAME if host is None else f"supervisor.{host}.sock")
 
 
 @contextlib.contextmanager

@@ -1,12 +1,21 @@
 """Zenoh router of one deployment, as a Python process.
 
     python -m services.router --listen tcp/127.0.0.1:7447 [--deployment demo] [--id router]
+    python -m services.router --listen tcp/127.0.0.1:7447,tcp/10.232.0.1:7447 --peers tcp/10.232.0.2:7447,...
 
 A session opened in ``router`` mode from Python is a full Zenoh router (routing, queries, liveliness,
 TLS and access control all work; see ``ZENOH.md``), and ``zenohd`` is not on PyPI, so this is the
 default router of every deployment. It declares the liveliness token ``mtd/<deployment>/alive/router/<id>``,
 prints ``MTD-READY`` on stdout, runs until SIGTERM or SIGINT, then closes its session and exits 0.
 Exit code 2: the session could not be opened (for example the listen port is taken).
+
+A router mesh (docs/deploy.md, "Across hosts"): each host runs its own router, every service connects
+only to its own host's router, and ``--peers`` names the routers of other hosts this one connects to
+(comma-separated, repeatable, empty for none). Zenoh routers route among themselves (link state), so
+with three hosts connected pairwise no router is the one everything goes through: a link that fails
+is routed around through the third host once the lease has expired. A router keeps retrying its peers
+(100-500 ms backoff) whether they are not up yet or went away, so the hosts can start in any order
+and a restarted router is joined again by its peers. ``--listen`` also takes a comma-separated list.
 
 Transport security (docs/security.md): ``--tls-dir DIR`` (the files of ``mtd keys certs DIR``) makes
 the router listen with its certificate ``DIR/router.pem`` and require a client certificate signed
@@ -202,10 +211,21 @@ def build_parser() -> argparse.ArgumentParser:
             "liveliness token mtd/<deployment>/alive/router/<id>, prints MTD-READY on stdout once "
             "listening, and runs until SIGTERM/SIGINT, then closes the session and exits 0."
         ),
-        epilog="Example: python -m services.router --listen tcp/127.0.0.1:7447 --deployment paper",
+        epilog=(
+            "Examples:\n"
+            "  python -m services.router --listen tcp/127.0.0.1:7447 --deployment paper\n"
+            "  one host of a router mesh (its services connect to 127.0.0.1:7447; it connects to two peers):\n"
+            "  python -m services.router --id plant --listen tcp/127.0.0.1:7447,tcp/10.232.0.1:7447 \\\n"
+            "      --peers tcp/10.232.0.2:7447,tcp/10.232.1.2:7447 --deployment mesh"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--id", default="router", help="router id in its liveliness key (default: router)")
     add_common_args(parser, connect_default=(), listen_default=(DEFAULT_ROUTER_ENDPOINT,))
+    mesh = parser.add_argument_group("router mesh")
+    mesh.add_argument("--peers", action="append", default=[], metavar="E1,E2,...",
+                      help="routers of other hosts to connect to, comma-separated (repeatable; an empty value "
+                           "adds none); the same as --connect for each, and what a deploy file's {peers} gives")
     sec = parser.add_argument_group("access control")
     sec.add_argument("--acl-sensors", action="append", default=[], metavar="NAME=s0,s1,...",
                      help="enable the deployment ACL (services.router.deployment_acl); one per sensor process: "
@@ -214,8 +234,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def split_endpoints(items: Sequence[str]) -> list[str]:
+    """``["a,b", "", "c"]`` -> ``["a", "b", "c"]`` (order kept, duplicates dropped)."""
+    out: list[str] = []
+    for item in items:
+        for endpoint in item.split(","):
+            endpoint = endpoint.strip()
+            if endpoint and endpoint not in out:
+                out.append(endpoint)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    listen = split_endpoints(args.listen)
+    connect = split_endpoints([*args.connect, *args.peers])
+    if not listen:
+        parser.error("--listen: at least one endpoint")
+    if set(listen) & set(connect):
+        parser.error(f"--peers/--connect {sorted(set(listen) & set(connect))} is also a --listen endpoint of this router")
     acl: dict[str, Any] | None = None
     if args.acl:
         with open(args.acl, encoding="utf-8") as handle:
@@ -230,8 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         return run(
             deployment=args.deployment,
             node_id=args.id,
-            listen=args.listen,
-            connect=args.connect,
+            listen=listen,
+            connect=connect,
             lease_ms=args.lease_ms,
             shutdown=shutdown,
             log_level=args.log_level,

@@ -26,7 +26,7 @@ TEXT = textwrap.dedent(
     [services.sensor]
     command = ["{python}", "-m", "services.sensor", "--id", "{replica}"]
     replicas = 2
-    depends_on = ["scheduler"]
+    depends_on = ["scheduler", "remote"]
     [services.remote]
     command = ["{python}", "-m", "services.fusion"]
     depends_on = ["router"]
@@ -50,8 +50,8 @@ def actions(plan) -> list[list[tuple[str, str]]]:
 
 
 def test_fresh_plan_spawns_local_instances_level_by_level(spec) -> None:
-    """Nothing runs: every local instance is spawned in dependency order, remote ones are waited for
-    (liveliness) or skipped (any other check)."""
+    """Nothing runs: every local instance is spawned in dependency order, remote ones a local one
+    depends on are waited for (liveliness) or skipped (any other check)."""
     plan = plan_up(spec, Observation(), local_host="local")
     assert actions(plan) == [
         [("spawn", "router")],
@@ -78,7 +78,8 @@ def test_running_instances_are_kept_and_only_the_closure_is_planned(spec) -> Non
     """up(["sensor"]) plans sensor and its dependencies only; what already runs is kept, not spawned."""
     plan = plan_up(spec, Observation(running=frozenset({"router"})), ["sensor"], local_host="local")
     assert actions(plan) == [
-        [("keep", "router")], [("spawn", "scheduler")], [("spawn", "sensor.0"), ("spawn", "sensor.1")], [],
+        [("keep", "router")], [("spawn", "scheduler"), ("wait-remote", "remote")],
+        [("spawn", "sensor.0"), ("spawn", "sensor.1")], [],
     ]
     assert plan.to_spawn() == ["scheduler", "sensor.0", "sensor.1"]
     with pytest.raises(DeployError, match="unknown service 'nope'"):

@@ -14,14 +14,14 @@ import sys
 from typing import Any
 
 from deploy.launcher.cli.check import cmd_check
-from deploy.launcher.cli.common import parse_signal
+from deploy.launcher.cli.common import enter_netns, load, parse_signal
 from deploy.launcher.cli.down import cmd_down
 from deploy.launcher.cli.instances import cmd_instances
 from deploy.launcher.cli.logs import cmd_logs
 from deploy.launcher.cli.ps import cmd_ps
 from deploy.launcher.cli.supervise import cmd_supervise
 from deploy.launcher.cli.up import cmd_up
-from deploy.launcher.errors import DeployError, DeployFileError
+from deploy.launcher.errors import DeployError, DeployFileError, UnknownHostError
 from deploy.launcher.spec import LOCAL_HOST
 
 _Subparsers = Any  # argparse's subparsers action (its class is private to argparse)
@@ -40,9 +40,14 @@ _EPILOG = (
     "  python -m deploy kill deploy/paper.toml sensor.3  crash one instance (SIGKILL)\n"
     "  python -m deploy logs deploy/paper.toml -f fusion\n"
     "  python -m deploy down deploy/paper.toml\n"
+    "Across hosts (a file with [hosts.<name>] tables, each host with its own router), one launcher per host:\n"
+    "  python -m deploy.netns up deploy/mesh.toml      create the file's network namespaces (root)\n"
+    "  python -m deploy up deploy/mesh.toml --host fusion -d\n"
+    "  python -m deploy up deploy/mesh.toml --host sensors -d ...  (each enters its host's namespace)\n"
     "SERVICE is a service name (all its replicas) or an instance name such as sensor.3.\n"
     "Exit codes: 0 ok, 1 something did not come up or failed, 2 invalid deploy file or usage."
 )
+_ZENOH_VERBS = ("up", "supervise", "start", "restart")  # open a session: run inside the host's namespace
 _INSTANCE_VERBS = (
     ("kill", "send a signal (default SIGKILL) to an instance's process group"),
     ("stop", "freeze an instance's process group (SIGSTOP)"),
@@ -56,9 +61,12 @@ def _common() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("file", metavar="FILE", help="deploy file (TOML)")
     common.add_argument("--run-dir", help="override deployment.run_dir (logs, pids, state.json)")
-    common.add_argument("--host", default=LOCAL_HOST, help="placement label of this host: only services with "
-                        "this `host` are launched here (default: local)")
-    common.add_argument("--router", help="override deployment.router (endpoint used for liveliness readiness)")
+    common.add_argument("--host", default=LOCAL_HOST, help="which host this launcher is: only services with this "
+                        "`host` are launched here. A file with [hosts.<name>] tables needs it (one of those "
+                        "names; up/start/restart then run inside the host's `netns`, if it has one, and use "
+                        "its router); without [hosts], a placement label (default: local)")
+    common.add_argument("--router", help="override the router this launcher (liveliness readiness) and its host's "
+                        "services connect to: hosts.<host>.router, or deployment.router")
     common.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a field, TOML value: --set services.sensor.replicas=3 (repeatable)")
     return common
@@ -137,8 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="deploy: %(message)s")
     try:
+        if args.command in _ZENOH_VERBS:
+            enter_netns(load(args), argv)  # returns only when already in the host's namespace (or none)
         return int(args.func(args))
-    except DeployFileError as exc:
+    except (DeployFileError, UnknownHostError) as exc:
         print(exc, file=sys.stderr)
         return 2
     except DeployError as exc:

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import sys
 import tomllib
+from pathlib import Path
 from typing import Any
 
 from deploy.launcher.deployment import Deployment
 from deploy.launcher.errors import DeployError
+from deploy.launcher.spec import load_spec
+
+_REPO_ROOT = Path(__file__).resolve().parents[3]  # deploy/launcher/cli/common.py -> the project root
 
 __all__ = ["format_ps", "load", "parse_set", "parse_signal", "passthrough"]
 
@@ -50,10 +56,42 @@ def parse_set(text: str) -> tuple[str, Any]:
 
 
 def load(args: argparse.Namespace) -> Deployment:
+    """The deployment of the common options. ``--router`` overrides the router of ``--host`` when the
+    file declares that host, else ``deployment.router``."""
     overrides = dict(parse_set(text) for text in args.set or [])
     if args.router:
-        overrides["deployment.router"] = args.router
+        spec = load_spec(args.file, run_dir=args.run_dir, overrides=overrides or None)
+        key = f"hosts.{args.host}.router" if args.host in spec.hosts else "deployment.router"
+        overrides[key] = args.router
     return Deployment.from_file(args.file, run_dir=args.run_dir, overrides=overrides or None, local_host=args.host)
+
+
+def current_netns_inode() -> int:
+    return os.stat("/proc/self/ns/net").st_ino
+
+
+def enter_netns(dep: Deployment, argv: list[str]) -> None:
+    """If the host of ``dep`` has a network namespace and this process is not in it, replace this
+    process by the same command run inside it (``ip netns exec NS python -m deploy ARGV``): the
+    launcher, its readiness session and everything it starts then live in the host's namespace. A
+    namespace that does not exist is a ``DeployError`` naming the command that creates it."""
+    ns = dep.netns
+    if ns is None:
+        return
+    try:
+        target = os.stat(f"/run/netns/{ns}").st_ino
+    except FileNotFoundError:
+        raise DeployError(
+            f"host {dep.local_host!r} runs in network namespace {ns!r}, which does not exist; "
+            f"create the namespaces of the file with: python -m deploy.netns up {dep.spec.source}"
+        ) from None
+    if target == current_netns_inode():
+        return
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(_REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execvpe("ip", ["ip", "netns", "exec", ns, sys.executable, "-m", "deploy", *argv], env)
 
 
 def passthrough(args: argparse.Namespace, dep: Deployment) -> list[str]:

@@ -64,7 +64,7 @@ def _spawn_supervisor(args: argparse.Namespace, dep: Deployment, token: str) -> 
     cmd += list(args.services)
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(_REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    with (dep.run_dir / "supervisor.log").open("ab") as log:
+    with dep.supervisor_log.open("ab") as log:
         return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True, env=env)
 
@@ -107,5 +107,5 @@ def _up_detached(args: argparse.Namespace, dep: Deployment) -> int:
     error = state.get("error") if isinstance(state, dict) and state.get("token") == token else ""
     print(f"deploy: up failed: {error or 'supervisor exited'}", file=sys.stderr)
     if not error:
-        print(tail(dep.run_dir / "supervisor.log"), file=sys.stderr)
+        print(tail(dep.supervisor_log), file=sys.stderr)
     return 1

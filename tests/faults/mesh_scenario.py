@@ -1,0 +1,130 @@
+"""The paper scenario across three hosts (deploy/mesh.toml): network namespaces joined pairwise by veth
+pairs, each host with its own router and started by its own ``python -m deploy up FILE --host NAME -d``
+(which enters the host's namespace by itself). Used by tests/faults/test_mesh.py.
+
+Cleanup, pass or fail: every launcher's supervisor and instances are registered with the reaper by pid
+(read from ``state.<host>.json``), ``down`` runs per host, then the groups are SIGKILLed, then the
+namespaces are deleted.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from deploy import faults as F
+from deploy import netns
+from deploy.demo import prepare
+from deploy.launcher import Deployment, load_spec
+from services.recording import read_jsonl
+from tests.integration.conftest import PYTHON, REPO_ROOT, ProcessReaper, wait_for
+
+MESH_FILE = REPO_ROOT / "deploy" / "mesh.toml"
+ATTACKED = (5, 6, 7, 8, 9)
+HISTORIES = REPO_ROOT / "runs" / "faults" / "histories"
+#: Bring-up order: each host waits (liveliness, through its own router) for what its services need.
+HOST_ORDER = ("fusion", "sensors", "plant")
+
+
+def state_pids(path: Path) -> list[int]:
+    """Supervisor and instance pids recorded in one launcher's state file."""
+    try:
+        data = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return []
+    pids = [rec["pid"] for rec in data.get("instances", {}).values() if rec.get("pid")]
+    sup = data.get("supervisor") or {}
+    return pids + ([sup["pid"]] if sup.get("pid") else [])
+
+
+class MeshScenario:
+    """One run of deploy/mesh.toml in three namespaces created for it."""
+
+    def __init__(self, name: str, run_dir: Path, reaper: ProcessReaper, *, sets: tuple[str, ...] = ()) -> None:
+        self.name = name
+        self.run_dir = run_dir
+        self.reaper = reaper
+        self.sets = sets
+        spec = load_spec(MESH_FILE, run_dir=run_dir)
+        self.mesh = netns.mesh_of(spec)
+        problems = netns.spec_problems(spec, self.mesh)
+        assert not problems, problems
+        self.history = F.History(attacked=ATTACKED, epoch_length=30)
+        self._down = False
+        reaper.on_cleanup(self.mesh.teardown)   # runs last of the callbacks (they run in reverse)
+        reaper.on_cleanup(self.down)
+        self.mesh.setup()
+        prepare(run_dir, ATTACKED, 0)
+        self.outputs: dict[str, str] = {}
+
+    def cli(self, verb: str, host: str, *extra: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
+        argv = [PYTHON, "-m", "deploy", verb, str(MESH_FILE), "--host", host, "--run-dir", str(self.run_dir)]
+        for text in self.sets:
+            argv += ["--set", text]
+        return subprocess.run([*argv, *extra], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+
+    def register(self) -> None:
+        for host in HOST_ORDER:
+            self.reaper.add_many(state_pids(self.run_dir / f"state.{host}.json"))
+
+    def up(self) -> dict[str, float]:
+        """Bring the hosts up one after the other; return how long each host's ``up -d`` took."""
+        took: dict[str, float] = {}
+        for host in HOST_ORDER:
+            t0 = time.monotonic()
+            try:
+                proc = self.cli("up", host, "-d", "--timeout", "60")
+            finally:
+                self.register()
+            took[host] = round(time.monotonic() - t0, 2)
+            self.outputs[f"up {host}"] = proc.stdout + proc.stderr
+            assert proc.returncode == 0, f"up --host {host} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
+        return took
+
+    def deployment(self, host: str) -> Deployment:
+        """The launcher API of one host, in this process (signals work from any namespace; ``start``
+        and ``restart`` are handed to that host's supervisor, which runs in the namespace)."""
+        return Deployment.from_file(MESH_FILE, run_dir=self.run_dir, local_host=host)
+
+    def records(self) -> list[dict[str, Any]]:
+        path = self.run_dir / "fusion.jsonl"
+        return [r for r in read_jsonl(path) if "k" in r] if path.exists() else []
+
+    def wait_identified(self, timeout: float = 60.0) -> dict[str, Any]:
+        def done() -> dict[str, Any] | None:
+            recs = self.records()
+            return recs[-1] if recs and set(ATTACKED) <= set(recs[-1]["quarantined"]) else None
+
+        return wait_for(done, timeout, interval=0.2, what="attacked sensors identified across hosts")
+
+    def wait_steps(self, steps: int, timeout: float = 30.0) -> None:
+        k0 = self.records()[-1]["k"]
+        wait_for(lambda: (r := self.records()) and r[-1]["k"] >= k0 + steps, timeout, interval=0.1,
+                 what=f"{steps} more fused steps")
+
+    def down(self) -> None:
+        if self._down:
+            return
+        self._down = True
+        self.register()
+        failures = []
+        for host in reversed(HOST_ORDER):
+            proc = self.cli("down", host, "--timeout", "5", timeout=60)
+            if proc.returncode != 0:
+                failures.append(f"down --host {host}: {proc.stderr.strip()}")
+        assert not failures, failures
+
+    def finish(self) -> F.History:
+        self.down()
+        F.load_history(self.history, self.run_dir)
+        self.history.notes["up"] = {k: v[-400:] for k, v in self.outputs.items()}
+        HISTORIES.mkdir(parents=True, exist_ok=True)
+        (HISTORIES / f"{self.name}.json").write_text(json.dumps(self.history.to_json(), indent=1, default=str))
+        return self.history
+
+    def log(self, instance: str) -> str:
+        path = self.run_dir / f"{instance}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
