@@ -10,8 +10,10 @@ namespaces are deleted.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -40,10 +42,39 @@ def state_pids(path: Path) -> list[int]:
     return pids + ([sup["pid"]] if sup.get("pid") else [])
 
 
+def copy_prepared(source: Path, run_dir: Path) -> None:
+    """The model and keys of ``source`` (a folder ``deploy.demo.prepare`` made) into a fresh ``run_dir``:
+    runs that share them share the schedule secret, hence the mode sequence."""
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    shutil.copy2(source / "model.npz", run_dir / "model.npz")
+    shutil.copytree(source / "keys", run_dir / "keys")
+
+
+def single_host_data(router: str) -> dict[str, Any]:
+    """deploy/mesh.toml on one host: the same services and commands, no [hosts], one router (the
+    fusion host's, listening on ``router`` with no peers) that every service connects to."""
+    data = tomllib.loads(MESH_FILE.read_text())
+    data.pop("hosts")
+    data["deployment"]["router"] = router
+    services = data["services"]
+    del services["router_sensors"], services["router_plant"]
+    services["router"] = services.pop("router_fusion")
+    services["router"]["command"] = ["{python}", "-m", "services.router", "--listen", "{router}",
+                                     "--deployment", "{deployment}"]
+    for svc in services.values():
+        svc.pop("host", None)
+        deps = [("router" if d.startswith("router_") else d) for d in svc.get("depends_on", [])]
+        svc["depends_on"] = list(dict.fromkeys(deps))
+    return data
+
+
 class MeshScenario:
     """One run of deploy/mesh.toml in three namespaces created for it."""
 
-    def __init__(self, name: str, run_dir: Path, reaper: ProcessReaper, *, sets: tuple[str, ...] = ()) -> None:
+    def __init__(self, name: str, run_dir: Path, reaper: ProcessReaper, *, sets: tuple[str, ...] = (),
+                 prepared: Path | None = None) -> None:
         self.name = name
         self.run_dir = run_dir
         self.reaper = reaper
@@ -57,7 +88,7 @@ class MeshScenario:
         reaper.on_cleanup(self.mesh.teardown)   # runs last of the callbacks (they run in reverse)
         reaper.on_cleanup(self.down)
         self.mesh.setup()
-        prepare(run_dir, ATTACKED, 0)
+        copy_prepared(prepared, run_dir) if prepared is not None else prepare(run_dir, ATTACKED, 0)
         self.outputs: dict[str, str] = {}
 
     def cli(self, verb: str, host: str, *extra: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:

@@ -1,0 +1,153 @@
+"""The paper scenario across three hosts on a Zenoh router mesh (deploy/mesh.toml, docs/deploy.md).
+
+Each host is a network namespace this test creates (plant and attacker; sensors; fusion and scheduler),
+joined to each other host by a veth pair; each has its own router, the routers are connected pairwise,
+and every service connects to its own host's router only. Each host is started by its own
+``python -m deploy up deploy/mesh.toml --host NAME -d``. Checked after the run, on the recorded history:
+the same identification as the same services on one host, a partition between two hosts (their veth pair
+down, then up), and one host's router killed and restarted. Skipped where namespaces cannot be made.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from deploy import faults as F
+from deploy import netns
+from deploy.demo import prepare
+from deploy.launcher import Deployment, parse_spec
+from services.recording import read_jsonl
+from tests.faults.mesh_scenario import ATTACKED, MESH_FILE, MeshScenario, copy_prepared, single_host_data
+from tests.faults.scenario import report
+from tests.integration.conftest import wait_for
+
+pytestmark = pytest.mark.faults
+
+EPOCH_S = 30 / 25  # an epoch of 30 steps at the plant's 25 Hz
+
+
+@pytest.fixture
+def need_netns() -> None:
+    ok, why = netns.available()
+    if not ok:
+        pytest.skip(f"a deployment across network namespaces is not possible here: {why}")
+
+
+def _identified_at(records: list[dict[str, Any]]) -> int | None:
+    return next((r["k"] for r in records if set(ATTACKED) <= set(r["quarantined"])), None)
+
+
+def _ever_quarantined(records: list[dict[str, Any]]) -> set[int]:
+    return {s for r in records for s in r["quarantined"]}
+
+
+def _one_host_run(tmp_path, router_endpoint, reaper, prepared) -> list[dict[str, Any]]:
+    """The services of deploy/mesh.toml on one host with one router (same model, keys and seeds)."""
+    run_dir = tmp_path / "one"
+    copy_prepared(prepared, run_dir)
+    spec = parse_spec(single_host_data(router_endpoint), source=f"{MESH_FILE} (one host)",
+                      base_dir=MESH_FILE.parent, run_dir=run_dir)
+    dep = Deployment(spec)
+    reaper.on_cleanup(dep.down)
+    try:
+        dep.up(timeout=90)
+    finally:
+        reaper.add_many([row.pid for row in dep.ps() if row.pid])
+
+    def records() -> list[dict[str, Any]]:
+        path = run_dir / "fusion.jsonl"
+        return [r for r in read_jsonl(path) if "k" in r] if path.exists() else []
+
+    wait_for(lambda: (r := records()) and set(ATTACKED) <= set(r[-1]["quarantined"]), 60, interval=0.2,
+             what="attacked sensors identified on one host")
+    k0 = records()[-1]["k"]
+    wait_for(lambda: records()[-1]["k"] >= k0 + 60, 30, interval=0.1, what="two more epochs on one host")
+    dep.down(timeout=5)
+    return records()
+
+
+@pytest.mark.time_limit(170)
+def test_paper_scenario_across_three_hosts_identifies_what_one_host_does(need_netns, tmp_path, router_endpoint,
+                                                                        reaper):
+    """Same model, keys (so the same secret schedule) and seeds, once on one host with one router and
+    once on three namespaces with a router each: both identify exactly 5-9 and never quarantine an
+    honest sensor; fused estimates of the three-host run keep using every honest sensor."""
+    prepared = tmp_path / "prepared"
+    prepare(prepared, ATTACKED, 0)
+    one = _one_host_run(tmp_path, router_endpoint, reaper, prepared)
+
+    sc = MeshScenario("mesh_paper", tmp_path / "mesh", reaper, prepared=prepared)
+    took = sc.up()
+    sc.wait_identified()
+    sc.wait_steps(60)
+    h = sc.finish()
+
+    for label, recs in (("one host", one), ("three hosts", h.fusion)):
+        assert recs, f"{label}: no fused estimate recorded"
+        assert set(recs[-1]["quarantined"]) == set(ATTACKED), f"{label}: identified {recs[-1]['quarantined']}"
+        assert _ever_quarantined(recs) == set(ATTACKED), f"{label}: quarantined at some step {_ever_quarantined(recs)}"
+    honest = set(range(10)) - set(ATTACKED)
+    after = [r for r in h.fusion if r["k"] > _identified_at(h.fusion)]
+    full = sum(1 for r in after if honest <= set(r["used"]))
+    assert full >= 0.9 * len(after), f"three hosts: only {full} of {len(after)} steps after identification fused 0-4"
+    assert F.check_modes_agree(h).ok and F.check_audit_exactly_once(h).ok
+    h.notes["identified_at"] = {"one host": _identified_at(one), "three hosts": _identified_at(h.fusion)}
+    h.notes["up_s"] = took
+    print(f"identified at step {_identified_at(one)} on one host, {_identified_at(h.fusion)} on three hosts; "
+          f"up -d per host took {took} s")
+
+
+def _mesh_injector(sc: MeshScenario) -> F.ProcessInjector:
+    """Kills and restarts through the host's launcher; a restarted instance is registered for cleanup."""
+    inj = F.ProcessInjector(sc.deployment("sensors"))
+    base = inj.executor
+
+    def execute(action: F.Action) -> Any:
+        out = base(action)
+        sc.register()
+        return out
+
+    inj.executor = execute
+    return inj
+
+
+@pytest.mark.time_limit(120)
+def test_partition_between_two_hosts_is_routed_around(need_netns, tmp_path, reaper, fault_results):
+    """The veth pair between the sensors host and the fusion host goes down for 4 s (four leases), then
+    up. The estimates' direct path is gone; the routers find the path through the plant host's router.
+    Fusion must be at full strength again before the heal and stay so; no honest quarantine."""
+    sc = MeshScenario("mesh_partition", tmp_path / "mesh", reaper)
+    sc.up()
+    sc.wait_identified()
+    sc.wait_steps(30)
+    fault = F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=4.0)
+    F.run_timeline([fault], {"mesh": F.MeshInjector(sc.mesh)}, sc.history, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
+              F.check_rerouted(h, f["injected"], f["healed"]),
+              F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
+              F.check_recovery(h, f["healed_done"])]
+    report(fault_results, "mesh: partition sensors|fusion 4 s", checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+def test_router_of_one_host_killed_and_restarted(need_netns, tmp_path, reaper, fault_results):
+    """The sensors host's router gets SIGKILL and is started again 2 s later by its host's launcher.
+    Its sensors lose their only router; the other routers lose a peer. Once it is back, the sensors
+    reconnect by themselves, the plant and fusion hosts' routers join it again, and fusion fuses within
+    one epoch; no honest quarantine."""
+    sc = MeshScenario("mesh_router_kill", tmp_path / "mesh", reaper)
+    sc.up()
+    sc.wait_identified()
+    sc.wait_steps(30)
+    fault = F.Fault("kill", "router_sensors", at_s=0.5, duration_s=2.0)
+    F.run_timeline([fault], {"kill": _mesh_injector(sc)}, sc.history, settle_s=4.0)
+    h = sc.finish()
+    f = h.faults[0]
+    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
+              F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
+              F.check_recovery(h, f["healed_done"])]
+    report(fault_results, "mesh: kill router of host sensors 2 s", checks, F.figures(h))
