@@ -5,7 +5,9 @@ dependencies, a readiness check, a restart policy and an environment. ``Deployme
 instance as a child process in its own session, in dependency order, waiting for each to be ready
 before its dependents start; it offers the fault-injection verbs tests need (``kill``,
 ``stop``/``cont``, ``restart``) and records what it did, with wall-clock times and pids, in
-``Deployment.events`` and ``<run_dir>/state.json``. Linux only (``/proc``).
+``Deployment.events`` and ``<run_dir>/state.json``. Linux only (``/proc``). A file with
+``[hosts.<name>]`` tables spreads a deployment over hosts, each with its own router (a router mesh);
+one launcher per host (``--host NAME``) starts that host's services only.
 
 The package has the shape of docker compose::
 
@@ -28,6 +30,7 @@ Exceptions::
     ├── DeployFileError (+ ValueError)    the deploy file is invalid; names the service and field
     ├── MissingFilesError                 files the services read are missing; names the command
     │                                     that creates each
+    ├── UnknownHostError (+ ValueError)   --host names no host of the file; lists the hosts
     └── NotReadyError (+ TimeoutError)    an instance exited or timed out before it was ready;
                                           carries the last log lines
 """
@@ -36,13 +39,14 @@ from __future__ import annotations
 
 from deploy.launcher.cli import main
 from deploy.launcher.deployment import Deployment, PsRow
-from deploy.launcher.errors import DeployError, DeployFileError, MissingFilesError, NotReadyError
+from deploy.launcher.errors import DeployError, DeployFileError, MissingFilesError, NotReadyError, UnknownHostError
 from deploy.launcher.executor import LaunchEvent
 from deploy.launcher.plan import DownPlan, Observation, Step, UpPlan, plan_down, plan_up
 from deploy.launcher.preflight import Missing
 from deploy.launcher.spec import (
     DEFAULT_READY_TIMEOUT_S,
     DeploySpec,
+    HostSpec,
     InstanceSpec,
     ReadyCheck,
     RestartPolicy,
@@ -58,6 +62,7 @@ __all__ = [
     "DeploySpec",
     "Deployment",
     "DownPlan",
+    "HostSpec",
     "InstanceSpec",
     "LaunchEvent",
     "Missing",
@@ -69,6 +74,7 @@ __all__ = [
     "RestartPolicy",
     "ServiceSpec",
     "Step",
+    "UnknownHostError",
     "UpPlan",
     "load_spec",
     "main",

@@ -10,6 +10,7 @@ namespaces are deleted.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -135,6 +136,21 @@ class MeshScenario:
         k0 = self.records()[-1]["k"]
         wait_for(lambda: (r := self.records()) and r[-1]["k"] >= k0 + steps, timeout, interval=0.1,
                  what=f"{steps} more fused steps")
+
+    def require_keeping_up(self, max_lag_s: float = 1.0) -> None:
+        """Fail (before any fault) if fusion's latest record is more than ``max_lag_s`` behind the plant
+        step it belongs to: real-time recovery cannot be judged on a machine that cannot keep up."""
+        plant = self.run_dir / "plant.jsonl"
+        t_plant = {r["k"]: r["t"] for r in read_jsonl(plant) if "x" in r} if plant.exists() else {}
+        last = self.records()[-1]
+        lag = last["t"] - t_plant.get(last["k"], last["t"])
+        behind = max(t_plant, default=last["k"]) - last["k"]
+        if lag > max_lag_s:
+            load = os.getloadavg()[0]
+            raise AssertionError(
+                f"before any fault, fusion's step {last['k']} came {lag:.1f} s after the plant's and it is "
+                f"{behind} steps behind (load average {load:.1f} on {os.cpu_count()} cores): this machine cannot "
+                "run the scenario in real time now, so recovery cannot be judged")
 
     def down(self) -> None:
         if self._down:
