@@ -167,6 +167,22 @@ class Deployment:
         host = self.spec.hosts.get(self.local_host)
         return host.netns if host is not None else None
 
+    def require_netns(self) -> None:
+        """``DeployError`` if this host has a namespace and this process is not in it: what it starts
+        would run in the wrong network (and its readiness probe would ask another router)."""
+        ns = self.netns
+        if ns is None:
+            return
+        try:
+            inside = os.stat(f"/run/netns/{ns}").st_ino == os.stat("/proc/self/ns/net").st_ino
+        except FileNotFoundError:
+            raise DeployError(f"host {self.local_host!r} runs in network namespace {ns!r}, which does not exist; "
+                              f"create it with: python -m deploy.netns up {self.spec.source}") from None
+        if not inside:
+            raise DeployError(f"host {self.local_host!r} runs in network namespace {ns!r} and this process is not "
+                              f"in it: use the command line (python -m deploy up {self.spec.source} --host "
+                              f"{self.local_host}), which enters it, or run under ip netns exec {ns}")
+
     def pid_path(self, instance: str) -> Path:
         return self._executor.pid_path(instance)
 
@@ -256,6 +272,8 @@ class Deployment:
         """
         plan = self.plan_up(services)
         plan.check_files()
+        if plan.to_spawn():
+            self.require_netns()
         overall = time.monotonic() + timeout if timeout is not None else None
         started: list[str] = []
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -296,6 +314,7 @@ class Deployment:
             raise DeployError(f"instance {name!r} is not in the deploy file any more")
         if inst.host != self.local_host:
             raise DeployError(f"instance {name!r} runs on host {inst.host!r}; start it with that host's launcher")
+        self.require_netns()
         records = self._state.records
         if self._executor.running(name):
             raise DeployError(f"instance {name!r} is already running (pid {records[name].pid})")

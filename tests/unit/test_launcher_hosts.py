@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from deploy import netns
-from deploy.launcher import DeployFileError, Deployment, Observation, load_spec, parse_spec, plan_up
+from deploy.launcher import DeployError, DeployFileError, Deployment, Observation, load_spec, parse_spec, plan_up
 from deploy.launcher.errors import UnknownHostError
 from services.router.__main__ import split_endpoints
 
@@ -208,3 +208,16 @@ def test_check_plans_every_host_of_the_mesh_file() -> None:
     assert "router mesh: plant connects to tcp/10.232.0.2:7447, tcp/10.232.1.2:7447" in out
     assert "deployment mesh: host fusion (router tcp/127.0.0.1:7447, netns mtdfusion)" in out
     assert "wait-remote scheduler: host fusion, not sensors; waiting for mtd/mesh/alive/scheduler/scheduler" in out
+
+
+def test_api_refuses_to_start_a_namespaced_host_from_outside_it(tmp_path) -> None:
+    """Deployment.up()/start() for a host with a netns this process is not in start nothing: they would
+    run the services in the wrong network. Host b (no netns) plans as usual."""
+    spec = _spec(tmp_path, TEXT.replace('netns = "nsa"', 'netns = "mtdnotthere"'))
+    dep = Deployment(spec, local_host="a")
+    with pytest.raises(DeployError, match="network namespace 'mtdnotthere', which does not exist"):
+        dep.up()
+    with pytest.raises(DeployError, match="which does not exist"):
+        dep.start("router_a")
+    assert not dep.state_path.exists() or all(r.pid is None for r in dep.ps())
+    Deployment(spec, local_host="b").require_netns()

@@ -81,10 +81,8 @@ def enter_netns(dep: Deployment, argv: list[str]) -> None:
     try:
         target = os.stat(f"/run/netns/{ns}").st_ino
     except FileNotFoundError:
-        raise DeployError(
-            f"host {dep.local_host!r} runs in network namespace {ns!r}, which does not exist; "
-            f"create the namespaces of the file with: python -m deploy.netns up {dep.spec.source}"
-        ) from None
+        dep.require_netns()  # raises, naming the command that creates it
+        raise
     if target == current_netns_inode():
         return
     env = dict(os.environ)
