@@ -153,3 +153,24 @@ def test_router_of_one_host_killed_and_restarted(need_netns, tmp_path, reaper, f
               F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
               F.check_recovery(h, f["healed_done"])]
     report(fault_results, "mesh: kill router of host sensors 2 s", checks, F.figures(h))
+
+
+@pytest.mark.time_limit(120)
+def test_host_cut_off_from_both_others_and_healed(need_netns, tmp_path, reaper, fault_results):
+    """Both links of the sensors host go down for 3 s (no path is left, unlike one link), then up. The
+    routers drop each other after the lease; after the heal the routers that connect to the sensors
+    host's router (plant's) and that it connects to (fusion's) reconnect by themselves, the sensors skip
+    what they missed, and fusion fuses within one epoch; no honest quarantine."""
+    sc = MeshScenario("mesh_isolate", tmp_path / "mesh", reaper)
+    sc.up()
+    sc.wait_identified()
+    sc.wait_steps(30)
+    sc.require_keeping_up()
+    faults = [F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=3.0),
+              F.Fault("mesh", "plant:sensors", at_s=0.5, duration_s=3.0)]
+    F.run_timeline(faults, {"mesh": F.MeshInjector(sc.mesh)}, sc.history, settle_s=4.0)
+    h = sc.finish()
+    t_back = max(f["healed_done"] for f in h.faults)
+    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
+              F.check_fused_again(h, t_back, within_s=EPOCH_S), F.check_recovery(h, t_back)]
+    report(fault_results, "mesh: host sensors cut off 3 s", checks, F.figures(h))
