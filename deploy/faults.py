@@ -465,19 +465,27 @@ def check_rerouted(history: History, t_from: float, t_to: float) -> Check:
 
 
 def check_fused_again(history: History, t_back: float, *, within_s: float) -> Check:
-    """After ``t_back`` (a healed link, a restarted router), the first fresh fused estimate that uses
-    a sensor comes within ``within_s`` seconds. Figures: ``fused_again_s`` and ``fused_again_steps``
-    (plant steps from ``t_back`` to it)."""
-    first = next((r for r in _fresh(history) if r["t"] >= t_back and r["used"]), None)
+    """After ``t_back`` (a healed link, a restarted router) the data path is back: the first plant step
+    taken at or after ``t_back`` that fusion fused with a sensor (whenever fusion got to it) was taken
+    within ``within_s`` seconds of ``t_back``. Judged in the plant's time, so a fusion that lags behind
+    the plant (a loaded machine) does not hide or fake a path; its lag is a figure of its own.
+
+    Figures: ``fused_again_s`` (plant time of that step minus ``t_back``), ``fused_again_steps`` (plant
+    steps from ``t_back`` to it), ``fusion_lag_s`` (how long after the plant's step fusion recorded it)."""
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
     k_back = next((r["k"] for r in history.plant if r.get("t", 0) >= t_back), None)
-    if first is None:
-        return Check("fused again", False, "no fresh fused estimate with a sensor after the fault ended",
-                     {"fused_again_s": None, "fused_again_steps": None})
-    secs = first["t"] - t_back
-    steps = first["k"] - k_back if k_back is not None else None
+    first = next((r for r in sorted(history.fusion, key=lambda r: r["k"])
+                  if k_back is not None and r["k"] >= k_back and r["used"]), None)
+    if first is None or first["k"] not in t_plant:
+        return Check("fused again", False, "no plant step after the fault ended was fused with a sensor",
+                     {"fused_again_s": None, "fused_again_steps": None, "fusion_lag_s": None})
+    secs = t_plant[first["k"]] - t_back
+    lag = first["t"] - t_plant[first["k"]]
+    steps = first["k"] - k_back
     return Check("fused again", secs <= within_s,
-                 f"first fused estimate {secs:.2f} s / {steps} steps after the fault ended (limit {within_s:g} s)",
-                 {"fused_again_s": round(secs, 3), "fused_again_steps": steps})
+                 f"the first step fused with a sensor was taken {secs:.2f} s / {steps} steps after the fault ended "
+                 f"(limit {within_s:g} s); fusion recorded it {lag:.2f} s after the plant's step",
+                 {"fused_again_s": round(secs, 3), "fused_again_steps": steps, "fusion_lag_s": round(lag, 3)})
 
 
 def figures(history: History, t_from: float | None = None) -> dict[str, Any]:

@@ -98,11 +98,17 @@ def test_rerouted_needs_full_strength_before_the_heal_and_until_it() -> None:
     assert F.check_rerouted(_history(calm), t_from=0.99, t_to=4.0).figures == {"reroute_s": 0.0, "steps_short": 0}
 
 
-def test_fused_again_measures_from_the_heal_to_the_first_estimate_with_a_sensor() -> None:
-    """Records that use no sensor do not count; the limit is inclusive; no estimate at all fails."""
+def test_fused_again_measures_in_plant_time_from_the_heal() -> None:
+    """The first plant step at or after the heal that was fused with a sensor; records without a sensor
+    do not count; the limit is inclusive; a fusion that recorded it late is still a path back, with its
+    lag as a figure; nothing fused at all fails."""
     steps = [(k * 0.04, [] if 50 <= k < 60 else FULL) for k in range(100)]
     h = _history(steps)
     check = F.check_fused_again(h, t_back=2.0, within_s=0.4)
-    assert check.ok and check.figures == {"fused_again_s": 0.4, "fused_again_steps": 10}
+    assert check.ok and check.figures == {"fused_again_s": 0.4, "fused_again_steps": 10, "fusion_lag_s": 0.0}
     assert not F.check_fused_again(h, t_back=2.0, within_s=0.39).ok
+    for r in h.fusion:
+        r["t"] += 2.5  # fusion 2.5 s behind the plant: same path, a lag
+    late = F.check_fused_again(h, t_back=2.0, within_s=0.4)
+    assert late.ok and late.figures["fusion_lag_s"] == 2.5
     assert not F.check_fused_again(_history([(k * 0.04, []) for k in range(100)]), t_back=2.0, within_s=9).ok
