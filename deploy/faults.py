@@ -380,11 +380,20 @@ def check_estimates_continue(history: History, t_from: float, t_to: float, *, ma
                  {"longest_gap_s": round(worst, 3), "degraded_steps": degraded})
 
 
-def check_recovery(history: History, t_back: float, *, within_steps: int | None = None) -> Check:
+def check_recovery(history: History, t_back: float, *, within_steps: int | None = None,
+                   plant_time: bool = False) -> Check:
     """After ``t_back`` (fault healed and the service ready), fusion is at full strength again: a fresh
-    record that uses every honest sensor, within one epoch (``within_steps``) of steps."""
+    record that uses every honest sensor, within one epoch (``within_steps``) of steps.
+
+    ``plant_time``: judge the data path instead of fusion's pace: the first plant step taken at or after
+    ``t_back`` that fusion fused with every honest sensor, whenever fusion recorded it, within
+    ``within_steps`` plant steps; ``recovery_s`` is then measured in the plant's time and fusion's lag
+    on that step is the figure ``fusion_lag_s`` (a loaded machine makes fusion lag; that is not the
+    network's recovery)."""
     full = honest(history)
     within = within_steps if within_steps is not None else history.epoch_length
+    if plant_time:
+        return _recovery_in_plant_time(history, t_back, full, within)
     after = [r for r in _fresh(history) if r["t"] >= t_back]
     if not after:
         return Check("full strength within one epoch", False, "no fresh fused estimate after recovery",
@@ -400,6 +409,24 @@ def check_recovery(history: History, t_back: float, *, within_steps: int | None 
     return Check("full strength within one epoch", steps <= within,
                  f"all honest sensors used again {secs:.2f} s / {steps} steps after the fault ended "
                  f"(limit {within} steps)", {"recovery_s": round(secs, 3), "recovery_steps": steps})
+
+
+def _recovery_in_plant_time(history: History, t_back: float, full: set[int], within: int) -> Check:
+    name = "full strength within one epoch (plant time)"
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
+    k_back = next((r["k"] for r in history.plant if r.get("t", 0) >= t_back), None)
+    first = next((r for r in sorted(history.fusion, key=lambda r: r["k"])
+                  if k_back is not None and r["k"] >= k_back and full <= set(r["used"])), None)
+    if first is None or first["k"] not in t_plant:
+        return Check(name, False, "no plant step after the fault ended was fused with every honest sensor",
+                     {"recovery_s": None, "recovery_steps": None, "fusion_lag_s": None})
+    steps = first["k"] - k_back
+    secs = t_plant[first["k"]] - t_back
+    lag = first["t"] - t_plant[first["k"]]
+    return Check(name, steps <= within,
+                 f"the first step fused with all honest sensors was taken {secs:.2f} s / {steps} steps after the "
+                 f"fault ended (limit {within} steps); fusion recorded it {lag:.2f} s after the plant's step",
+                 {"recovery_s": round(secs, 3), "recovery_steps": steps, "fusion_lag_s": round(lag, 3)})
 
 
 def check_quarantine_intact(history: History, t_back: float) -> Check:

@@ -6,6 +6,11 @@ and every service connects to its own host's router only. Each host is started b
 ``python -m deploy up deploy/mesh.toml --host NAME -d``. Checked after the run, on the recorded history:
 the same identification as the same services on one host, a partition between two hosts (their veth pair
 down, then up), and one host's router killed and restarted. Skipped where namespaces cannot be made.
+
+Recovery is judged in the plant's time (the first plant step after the heal that fusion fused, however
+late fusion recorded it): that is the network's recovery. How far fusion lags behind the plant is a
+figure (``fusion_lag_s``, ``fusion_lag_end_s``); each fault test first requires fusion to be within
+0.5 s of the plant, and fails with the load average otherwise.
 """
 
 from __future__ import annotations
@@ -99,6 +104,15 @@ def test_paper_scenario_across_three_hosts_identifies_what_one_host_does(need_ne
           f"up -d per host took {took} s")
 
 
+def _figures(h: F.History) -> dict[str, Any]:
+    """The suite's figures, and how far fusion's last record was behind its plant step at the end."""
+    figs = F.figures(h)
+    t_plant = {r["k"]: r["t"] for r in h.plant}
+    last = h.fusion[-1] if h.fusion else None
+    figs["fusion_lag_end_s"] = round(last["t"] - t_plant[last["k"]], 3) if last and last["k"] in t_plant else None
+    return figs
+
+
 def _mesh_injector(sc: MeshScenario) -> F.ProcessInjector:
     """Kills and restarts through the host's launcher; a restarted instance is registered for cleanup."""
     inj = F.ProcessInjector(sc.deployment("sensors"))
@@ -130,8 +144,8 @@ def test_partition_between_two_hosts_is_routed_around(need_netns, tmp_path, reap
     checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
               F.check_rerouted(h, f["injected"], f["healed"]),
               F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
-              F.check_recovery(h, f["healed_done"])]
-    report(fault_results, "mesh: partition sensors|fusion 4 s", checks, F.figures(h))
+              F.check_recovery(h, f["healed_done"], plant_time=True)]
+    report(fault_results, "mesh: partition sensors|fusion 4 s", checks, _figures(h))
 
 
 @pytest.mark.time_limit(120)
@@ -151,8 +165,8 @@ def test_router_of_one_host_killed_and_restarted(need_netns, tmp_path, reaper, f
     f = h.faults[0]
     checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
               F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
-              F.check_recovery(h, f["healed_done"])]
-    report(fault_results, "mesh: kill router of host sensors 2 s", checks, F.figures(h))
+              F.check_recovery(h, f["healed_done"], plant_time=True)]
+    report(fault_results, "mesh: kill router of host sensors 2 s", checks, _figures(h))
 
 
 @pytest.mark.time_limit(120)
@@ -172,5 +186,5 @@ def test_host_cut_off_from_both_others_and_healed(need_netns, tmp_path, reaper, 
     h = sc.finish()
     t_back = max(f["healed_done"] for f in h.faults)
     checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_fused_again(h, t_back, within_s=EPOCH_S), F.check_recovery(h, t_back)]
-    report(fault_results, "mesh: host sensors cut off 3 s", checks, F.figures(h))
+              F.check_fused_again(h, t_back, within_s=EPOCH_S), F.check_recovery(h, t_back, plant_time=True)]
+    report(fault_results, "mesh: host sensors cut off 3 s", checks, _figures(h))

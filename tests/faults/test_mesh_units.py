@@ -112,3 +112,17 @@ def test_fused_again_measures_in_plant_time_from_the_heal() -> None:
     late = F.check_fused_again(h, t_back=2.0, within_s=0.4)
     assert late.ok and late.figures["fusion_lag_s"] == 2.5
     assert not F.check_fused_again(_history([(k * 0.04, []) for k in range(100)]), t_back=2.0, within_s=9).ok
+
+
+def test_recovery_in_plant_time_ignores_how_late_fusion_records_it() -> None:
+    """plant_time=True: full strength is judged on the first plant step after the heal fused with every
+    honest sensor, even when fusion recorded it 2 s late (then the default, fresh-record check fails)."""
+    steps = [(k * 0.04, [0] if 50 <= k < 55 else FULL) for k in range(120)]
+    h = _history(steps)
+    for r in h.fusion:
+        if r["k"] >= 50:
+            r["t"] += 2.0
+    check = F.check_recovery(h, t_back=2.0, plant_time=True)
+    assert check.ok and check.figures == {"recovery_s": 0.2, "recovery_steps": 5, "fusion_lag_s": 2.0}
+    assert not F.check_recovery(h, t_back=2.0).ok
+    assert not F.check_recovery(h, t_back=2.0, within_steps=4, plant_time=True).ok
