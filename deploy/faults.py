@@ -471,23 +471,26 @@ def check_schedule_events(history: History, *, expect_exhausted: bool) -> Check:
 
 
 def check_rerouted(history: History, t_from: float, t_to: float) -> Check:
-    """While a link is down from ``t_from`` to ``t_to``, fusion gets back to full strength (a fresh record
-    using every honest sensor) and stays there until ``t_to``: the data found another path. Figures:
-    ``reroute_s`` (from the fault to the first full-strength record after the last one short of an honest
-    sensor; 0 if none was short), ``steps_short`` (fresh records short of an honest sensor)."""
+    """While a link is down from ``t_from`` to ``t_to``, fusion gets back to full strength (every honest
+    sensor used) and stays there until ``t_to``: the data found another path. Judged per plant step
+    taken in that window (whenever fusion recorded it), so fusion's own lag does not count. Figures:
+    ``reroute_s`` (plant time from the fault to the first full-strength step after the last one short of
+    an honest sensor; 0 if none was short), ``steps_short`` (steps short of an honest sensor)."""
     full = honest(history)
-    during = sorted((r for r in _fresh(history) if t_from < r["t"] <= t_to), key=lambda r: r["t"])
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
+    during = sorted((r for r in history.fusion if r["k"] in t_plant and t_from < t_plant[r["k"]] <= t_to),
+                    key=lambda r: r["k"])
     short = [r for r in during if not full <= set(r["used"])]
-    after = [r for r in during if not short or r["t"] > short[-1]["t"]]
+    after = [r for r in during if not short or r["k"] > short[-1]["k"]]
     if not during or not after:
         return Check("rerouted during the partition", False,
                      f"fusion was short of an honest sensor until the link came back ({len(short)} of "
-                     f"{len(during)} records during the {t_to - t_from:.1f} s partition)",
+                     f"{len(during)} steps during the {t_to - t_from:.1f} s partition)",
                      {"reroute_s": None, "steps_short": len(short)})
-    secs = after[0]["t"] - t_from if short else 0.0
+    secs = t_plant[after[0]["k"]] - t_from if short else 0.0
     return Check("rerouted during the partition", True,
-                 f"every honest sensor fused again {secs:.2f} s after the link went down and until it came back "
-                 f"({len(short)} of {len(during)} records short before that)",
+                 f"every honest sensor fused again from the step taken {secs:.2f} s after the link went down until "
+                 f"it came back ({len(short)} of {len(during)} steps short before that)",
                  {"reroute_s": round(secs, 3), "steps_short": len(short)})
 
 

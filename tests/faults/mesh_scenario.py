@@ -137,10 +137,10 @@ class MeshScenario:
         wait_for(lambda: (r := self.records()) and r[-1]["k"] >= k0 + steps, timeout, interval=0.1,
                  what=f"{steps} more fused steps")
 
-    def require_keeping_up(self, max_lag_s: float = 0.5) -> None:
+    def require_keeping_up(self, max_lag_s: float = 1.0) -> None:
         """Fail (before any fault) if fusion's latest record is more than ``max_lag_s`` behind the plant
-        step it belongs to (half the 1 s a record may lag and still count as fresh): real-time recovery
-        cannot be judged on a machine that cannot keep up."""
+        step it belongs to (the suite's freshness budget): on a machine that cannot keep up, the figures
+        that count fresh estimates (steps without a fused estimate) would count the machine, not the fault."""
         plant = self.run_dir / "plant.jsonl"
         t_plant = {r["k"]: r["t"] for r in read_jsonl(plant) if "x" in r} if plant.exists() else {}
         last = self.records()[-1]

@@ -10,7 +10,7 @@ down, then up), and one host's router killed and restarted. Skipped where namesp
 Recovery is judged in the plant's time (the first plant step after the heal that fusion fused, however
 late fusion recorded it): that is the network's recovery. How far fusion lags behind the plant is a
 figure (``fusion_lag_s``, ``fusion_lag_end_s``); each fault test first requires fusion to be within
-0.5 s of the plant, and fails with the load average otherwise.
+1 s of the plant, and fails with the load average otherwise.
 """
 
 from __future__ import annotations

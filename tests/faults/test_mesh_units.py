@@ -87,8 +87,8 @@ FULL = [0, 1, 2, 3, 4]
 
 
 def test_rerouted_needs_full_strength_before_the_heal_and_until_it() -> None:
-    """Short for 1 s after the link went down, then full until the heal: rerouted after 1.0 s. Short
-    until the heal: not rerouted. Never short: rerouted at once."""
+    """Short for 1 s after the link went down, then full until the heal: rerouted after 1.0 s (also when
+    fusion records the steps late). Short until the heal: not rerouted. Never short: rerouted at once."""
     steps = [(k * 0.04, FULL if not 25 <= k < 50 else [0]) for k in range(150)]
     check = F.check_rerouted(_history(steps), t_from=0.99, t_to=4.0)
     assert check.ok and check.figures == {"reroute_s": 1.01, "steps_short": 25}
@@ -96,6 +96,10 @@ def test_rerouted_needs_full_strength_before_the_heal_and_until_it() -> None:
     assert not F.check_rerouted(_history(never), t_from=0.99, t_to=4.0).ok
     calm = [(k * 0.04, FULL) for k in range(150)]
     assert F.check_rerouted(_history(calm), t_from=0.99, t_to=4.0).figures == {"reroute_s": 0.0, "steps_short": 0}
+    late = _history(steps)
+    for r in late.fusion:
+        r["t"] += 1.5  # fusion 1.5 s behind the plant: judged on the plant's steps all the same
+    assert F.check_rerouted(late, t_from=0.99, t_to=4.0).figures == {"reroute_s": 1.01, "steps_short": 25}
 
 
 def test_fused_again_measures_in_plant_time_from_the_heal() -> None:
