@@ -165,6 +165,20 @@ class MeshScenario:
                 failures.append(f"down --host {host}: {proc.stderr.strip()}")
         assert not failures, failures
 
+    def exit_codes(self) -> dict[str, int | None]:
+        """Exit code of every instance each host's launcher started (0: it closed its session and ended
+        on SIGTERM; a service that hung at exit would have been SIGKILLed by ``down``: -9)."""
+        codes: dict[str, int | None] = {}
+        for host in HOST_ORDER:
+            try:
+                data = json.loads((self.run_dir / f"state.{host}.json").read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                continue
+            for name, rec in data.get("instances", {}).items():
+                if rec.get("pid"):
+                    codes[name] = rec.get("returncode")
+        return codes
+
     def finish(self) -> F.History:
         self.down()
         F.load_history(self.history, self.run_dir)

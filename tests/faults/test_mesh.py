@@ -70,6 +70,8 @@ def _one_host_run(tmp_path, router_endpoint, reaper, prepared) -> list[dict[str,
     k0 = records()[-1]["k"]
     wait_for(lambda: records()[-1]["k"] >= k0 + 60, 30, interval=0.1, what="two more epochs on one host")
     dep.down(timeout=5)
+    statuses = {row.instance: row.status for row in dep.ps()}
+    assert set(statuses.values()) == {"exited(0)"}, f"one host: not every service ended cleanly: {statuses}"
     return records()
 
 
@@ -78,7 +80,8 @@ def test_paper_scenario_across_three_hosts_identifies_what_one_host_does(need_ne
                                                                         reaper):
     """Same model, keys (so the same secret schedule) and seeds, once on one host with one router and
     once on three namespaces with a router each: both identify exactly 5-9 and never quarantine an
-    honest sensor; fused estimates of the three-host run keep using every honest sensor."""
+    honest sensor; fused estimates of the three-host run keep using every honest sensor; every service
+    of both runs ends with code 0 on down (its session closed, nothing hung)."""
     prepared = tmp_path / "prepared"
     prepare(prepared, ATTACKED, 0)
     one = _one_host_run(tmp_path, router_endpoint, reaper, prepared)
@@ -88,6 +91,8 @@ def test_paper_scenario_across_three_hosts_identifies_what_one_host_does(need_ne
     sc.wait_identified()
     sc.wait_steps(60)
     h = sc.finish()
+    codes = sc.exit_codes()
+    assert len(codes) == 9 and set(codes.values()) == {0}, f"three hosts: not every service ended cleanly: {codes}"
 
     for label, recs in (("one host", one), ("three hosts", h.fusion)):
         assert recs, f"{label}: no fused estimate recorded"
