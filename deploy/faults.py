@@ -20,6 +20,8 @@ kind           applied                                              healed (afte
 ``latency``    Toxiproxy latency + jitter toxics on its link        remove the toxics
 ``partition``  Toxiproxy ``timeout: 0`` toxics (blackhole)          remove them (closes the link)
 ``netns``      ``ip link set <veth> down`` (namespace partition)    ``ip link set <veth> up``
+``mesh``       the veth pair between two hosts' namespaces down     both ends up again
+               (target ``"a:b"``; :class:`MeshInjector`)
 =============  ===================================================  ==================================
 """
 
@@ -37,13 +39,14 @@ from typing import Any
 from mtd.report import read_jsonl
 
 __all__ = [
-    "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector",
+    "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector", "MeshInjector",
     "run_timeline", "load_history", "check_no_honest_quarantine", "check_audit_exactly_once",
     "check_modes_agree", "check_estimates_continue", "check_recovery", "check_quarantine_intact",
-    "check_clock_not_stalled", "check_schedule_events", "figures", "FAULT_KINDS",
+    "check_clock_not_stalled", "check_schedule_events", "check_rerouted", "check_fused_again", "figures",
+    "FAULT_KINDS",
 ]
 
-FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns")
+FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns", "mesh")
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,35 @@ class NetnsInjector:
 
     def heal(self, fault: Fault) -> list[Action]:
         actions = [Action("run", (["ip", "link", "set", self.veth, "up"],))]
+        for a in actions:
+            self.executor(a)
+        return actions
+
+
+class MeshInjector:
+    """Partition between two hosts of a namespace mesh (``deploy.netns.NetnsMesh``): the target
+    ``"a:b"`` names the hosts; both ends of their veth pair go down, then up again. Their routers lose
+    each other after the lease; the others' links stay up, so the router mesh may route around it."""
+
+    def __init__(self, mesh: Any, executor: Executor | None = None) -> None:
+        self.mesh = mesh
+        self.executor = executor or mesh.executor
+
+    @staticmethod
+    def hosts(fault: Fault) -> tuple[str, str]:
+        a, sep, b = fault.target.partition(":")
+        if not sep or not a or not b:
+            raise ValueError(f"a mesh fault's target is 'hostA:hostB', got {fault.target!r}")
+        return a, b
+
+    def apply(self, fault: Fault) -> list[Action]:
+        actions = self.mesh.partition_actions(*self.hosts(fault))
+        for a in actions:
+            self.executor(a)
+        return actions
+
+    def heal(self, fault: Fault) -> list[Action]:
+        actions = self.mesh.heal_actions(*self.hosts(fault))
         for a in actions:
             self.executor(a)
         return actions
@@ -348,11 +380,20 @@ def check_estimates_continue(history: History, t_from: float, t_to: float, *, ma
                  {"longest_gap_s": round(worst, 3), "degraded_steps": degraded})
 
 
-def check_recovery(history: History, t_back: float, *, within_steps: int | None = None) -> Check:
+def check_recovery(history: History, t_back: float, *, within_steps: int | None = None,
+                   plant_time: bool = False) -> Check:
     """After ``t_back`` (fault healed and the service ready), fusion is at full strength again: a fresh
-    record that uses every honest sensor, within one epoch (``within_steps``) of steps."""
+    record that uses every honest sensor, within one epoch (``within_steps``) of steps.
+
+    ``plant_time``: judge the data path instead of fusion's pace: the first plant step taken at or after
+    ``t_back`` that fusion fused with every honest sensor, whenever fusion recorded it, within
+    ``within_steps`` plant steps; ``recovery_s`` is then measured in the plant's time and fusion's lag
+    on that step is the figure ``fusion_lag_s`` (a loaded machine makes fusion lag; that is not the
+    network's recovery)."""
     full = honest(history)
     within = within_steps if within_steps is not None else history.epoch_length
+    if plant_time:
+        return _recovery_in_plant_time(history, t_back, full, within)
     after = [r for r in _fresh(history) if r["t"] >= t_back]
     if not after:
         return Check("full strength within one epoch", False, "no fresh fused estimate after recovery",
@@ -368,6 +409,24 @@ def check_recovery(history: History, t_back: float, *, within_steps: int | None 
     return Check("full strength within one epoch", steps <= within,
                  f"all honest sensors used again {secs:.2f} s / {steps} steps after the fault ended "
                  f"(limit {within} steps)", {"recovery_s": round(secs, 3), "recovery_steps": steps})
+
+
+def _recovery_in_plant_time(history: History, t_back: float, full: set[int], within: int) -> Check:
+    name = "full strength within one epoch (plant time)"
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
+    k_back = next((r["k"] for r in history.plant if r.get("t", 0) >= t_back), None)
+    first = next((r for r in sorted(history.fusion, key=lambda r: r["k"])
+                  if k_back is not None and r["k"] >= k_back and full <= set(r["used"])), None)
+    if first is None or first["k"] not in t_plant:
+        return Check(name, False, "no plant step after the fault ended was fused with every honest sensor",
+                     {"recovery_s": None, "recovery_steps": None, "fusion_lag_s": None})
+    steps = first["k"] - k_back
+    secs = t_plant[first["k"]] - t_back
+    lag = first["t"] - t_plant[first["k"]]
+    return Check(name, steps <= within,
+                 f"the first step fused with all honest sensors was taken {secs:.2f} s / {steps} steps after the "
+                 f"fault ended (limit {within} steps); fusion recorded it {lag:.2f} s after the plant's step",
+                 {"recovery_s": round(secs, 3), "recovery_steps": steps, "fusion_lag_s": round(lag, 3)})
 
 
 def check_quarantine_intact(history: History, t_back: float) -> Check:
@@ -409,6 +468,54 @@ def check_schedule_events(history: History, *, expect_exhausted: bool) -> Check:
         detail = f"no switching command ran out ({len(ex)} schedule_exhausted events)"
     return Check("schedule exhaustion " + ("raised" if expect_exhausted else "never happens"), ok, detail,
                  {"schedule_stall_s": round(stall, 3)})
+
+
+def check_rerouted(history: History, t_from: float, t_to: float) -> Check:
+    """While a link is down from ``t_from`` to ``t_to``, fusion gets back to full strength (every honest
+    sensor used) and stays there until ``t_to``: the data found another path. Judged per plant step
+    taken in that window (whenever fusion recorded it), so fusion's own lag does not count. Figures:
+    ``reroute_s`` (plant time from the fault to the first full-strength step after the last one short of
+    an honest sensor; 0 if none was short), ``steps_short`` (steps short of an honest sensor)."""
+    full = honest(history)
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
+    during = sorted((r for r in history.fusion if r["k"] in t_plant and t_from < t_plant[r["k"]] <= t_to),
+                    key=lambda r: r["k"])
+    short = [r for r in during if not full <= set(r["used"])]
+    after = [r for r in during if not short or r["k"] > short[-1]["k"]]
+    if not during or not after:
+        return Check("rerouted during the partition", False,
+                     f"fusion was short of an honest sensor until the link came back ({len(short)} of "
+                     f"{len(during)} steps during the {t_to - t_from:.1f} s partition)",
+                     {"reroute_s": None, "steps_short": len(short)})
+    secs = t_plant[after[0]["k"]] - t_from if short else 0.0
+    return Check("rerouted during the partition", True,
+                 f"every honest sensor fused again from the step taken {secs:.2f} s after the link went down until "
+                 f"it came back ({len(short)} of {len(during)} steps short before that)",
+                 {"reroute_s": round(secs, 3), "steps_short": len(short)})
+
+
+def check_fused_again(history: History, t_back: float, *, within_s: float) -> Check:
+    """After ``t_back`` (a healed link, a restarted router) the data path is back: the first plant step
+    taken at or after ``t_back`` that fusion fused with a sensor (whenever fusion got to it) was taken
+    within ``within_s`` seconds of ``t_back``. Judged in the plant's time, so a fusion that lags behind
+    the plant (a loaded machine) does not hide or fake a path; its lag is a figure of its own.
+
+    Figures: ``fused_again_s`` (plant time of that step minus ``t_back``), ``fused_again_steps`` (plant
+    steps from ``t_back`` to it), ``fusion_lag_s`` (how long after the plant's step fusion recorded it)."""
+    t_plant = {r["k"]: r["t"] for r in history.plant if "t" in r}
+    k_back = next((r["k"] for r in history.plant if r.get("t", 0) >= t_back), None)
+    first = next((r for r in sorted(history.fusion, key=lambda r: r["k"])
+                  if k_back is not None and r["k"] >= k_back and r["used"]), None)
+    if first is None or first["k"] not in t_plant:
+        return Check("fused again", False, "no plant step after the fault ended was fused with a sensor",
+                     {"fused_again_s": None, "fused_again_steps": None, "fusion_lag_s": None})
+    secs = t_plant[first["k"]] - t_back
+    lag = first["t"] - t_plant[first["k"]]
+    steps = first["k"] - k_back
+    return Check("fused again", secs <= within_s,
+                 f"the first step fused with a sensor was taken {secs:.2f} s / {steps} steps after the fault ended "
+                 f"(limit {within_s:g} s); fusion recorded it {lag:.2f} s after the plant's step",
+                 {"fused_again_s": round(secs, 3), "fused_again_steps": steps, "fusion_lag_s": round(lag, 3)})
 
 
 def figures(history: History, t_from: float | None = None) -> dict[str, Any]:

@@ -73,15 +73,21 @@ class Deployment:
     """
 
     def __init__(self, spec: DeploySpec, *, local_host: str = LOCAL_HOST) -> None:
+        preflight.check_host(spec, local_host)  # UnknownHostError before anything is touched
         self.spec = spec
         self.local_host = local_host
         self.run_dir = spec.run_dir
-        self.state_path = self.run_dir / "state.json"
+        # The launchers of a file with [hosts] may share one run folder (namespaces on one machine):
+        # each keeps its own state file and socket there.
+        self.host_key: str | None = local_host if local_host in spec.hosts else None
+        self.state_path = self.run_dir / ("state.json" if self.host_key is None else f"state.{local_host}.json")
+        self.router = spec.router_of(local_host)
         self.events: list[LaunchEvent] = []
-        self._state = RunState(
-            self.state_path, {"deployment": spec.name, "source": spec.source, "router": spec.router}
-        )
-        self._probes = Probes(spec.router)
+        header = {"deployment": spec.name, "source": spec.source, "router": self.router}
+        if self.host_key is not None:
+            header["host"] = local_host
+        self._state = RunState(self.state_path, header)
+        self._probes = Probes(self.router)
         self._executor = Executor(spec, self._state, self._probes, local_host=local_host, events=self.events)
         self._server: SupervisorServer | None = None
 
@@ -145,6 +151,38 @@ class Deployment:
     def log_path(self, instance: str) -> Path:
         return self._executor.log_path(instance)
 
+    @property
+    def socket_path(self) -> Path:
+        """The supervisor's socket (one per host when the file declares hosts)."""
+        return socket_path(self.run_dir, self.host_key)
+
+    @property
+    def supervisor_log(self) -> Path:
+        """Where ``up -d`` writes the detached supervisor's output."""
+        return self.run_dir / ("supervisor.log" if self.host_key is None else f"supervisor.{self.host_key}.log")
+
+    @property
+    def netns(self) -> str | None:
+        """The network namespace this host's launcher must run in (``[hosts.<name>] netns``)."""
+        host = self.spec.hosts.get(self.local_host)
+        return host.netns if host is not None else None
+
+    def require_netns(self) -> None:
+        """``DeployError`` if this host has a namespace and this process is not in it: what it starts
+        would run in the wrong network (and its readiness probe would ask another router)."""
+        ns = self.netns
+        if ns is None:
+            return
+        try:
+            inside = os.stat(f"/run/netns/{ns}").st_ino == os.stat("/proc/self/ns/net").st_ino
+        except FileNotFoundError:
+            raise DeployError(f"host {self.local_host!r} runs in network namespace {ns!r}, which does not exist; "
+                              f"create it with: python -m deploy.netns up {self.spec.source}") from None
+        if not inside:
+            raise DeployError(f"host {self.local_host!r} runs in network namespace {ns!r} and this process is not "
+                              f"in it: use the command line (python -m deploy up {self.spec.source} --host "
+                              f"{self.local_host}), which enters it, or run under ip netns exec {ns}")
+
     def pid_path(self, instance: str) -> Path:
         return self._executor.pid_path(instance)
 
@@ -170,9 +208,9 @@ class Deployment:
             )
         if self._server is None:
             try:
-                self._server = SupervisorServer(socket_path(self.run_dir))
+                self._server = SupervisorServer(self.socket_path)
             except OSError as exc:
-                raise DeployError(f"cannot listen on {socket_path(self.run_dir)}: {exc}") from exc
+                raise DeployError(f"cannot listen on {self.socket_path}: {exc}") from exc
         self._state.claim_supervisor(token)
 
     def mark_failed(self, error: str) -> None:
@@ -234,6 +272,8 @@ class Deployment:
         """
         plan = self.plan_up(services)
         plan.check_files()
+        if plan.to_spawn():
+            self.require_netns()
         overall = time.monotonic() + timeout if timeout is not None else None
         started: list[str] = []
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -274,6 +314,7 @@ class Deployment:
             raise DeployError(f"instance {name!r} is not in the deploy file any more")
         if inst.host != self.local_host:
             raise DeployError(f"instance {name!r} runs on host {inst.host!r}; start it with that host's launcher")
+        self.require_netns()
         records = self._state.records
         if self._executor.running(name):
             raise DeployError(f"instance {name!r} is already running (pid {records[name].pid})")
@@ -468,5 +509,5 @@ class Deployment:
         def alive() -> bool:
             return sup is not None and procfs.is_running(*sup)
 
-        client = SupervisorClient(socket_path(self.run_dir), alive, deployment=self.name)
+        client = SupervisorClient(self.socket_path, alive, deployment=self.name)
         return client.request(op, wait_s=wait_s, instance=instance, timeout=timeout, stop_timeout=stop_timeout)
