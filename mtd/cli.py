@@ -119,7 +119,8 @@ def cmd_design_check(args) -> int:
                 if key == "per_attack":
                     for r in val:
                         print(f"         state {r['state']}: units {r['units']}, exposure min "
-                              f"{min(r['exposure'], default=0):.3f}, exposed units per mode {r['exposed_units']}")
+                              f"{min(r['exposure'], default=0):.3f}, exposed units per mode {r['exposed_units']}, "
+                              f"identifiable within one epoch {r['identifiable_units'] or r.get('identifiable_skipped')}")
                 elif key == "sensors":
                     for s in val:
                         print(f"         sensor {s['sensor']}: reduced dim {s['reduced_dim']}, {s['method']}, "
@@ -271,6 +272,16 @@ def cmd_experiment_grid(args) -> int:
                       f"{fmt(de['median']):>6s}/{fmt(de['p90']):<6s} {fmt(ie['median']):>10s}/{fmt(ie['p90']):<10s} "
                       f"{ie['never']:5d} {e['runs_with_honest_flag_exclusion'] + e['runs_with_honest_quarantine_paper']:6d} "
                       f"{e['bdd_snapshot_rate_first_epoch']:5.3f} {e['err_kf_deg_rms']:7.3f}")
+            print(f"  identifiable within one epoch per mode (q {summary['settings']['q']}): "
+                  f"{summary['target']['identifiable_units_per_mode']}")
+            for name, e in summary["streams"].items():
+                if e["runs_with_identifiable_unit_epoch1"] or e["runs_identifiable_grew"]:
+                    i1, ie2 = e["identify_identifiable_epoch1"], e["identify_identifiable_end"]
+                    print(f"  {name:22s} all identifiable named: epoch 1 {e['runs_all_identifiable_named_epoch1']}/"
+                          f"{e['runs_with_identifiable_unit_epoch1']} runs (med {fmt(i1['median'])}), by the end "
+                          f"{e['runs_all_identifiable_named_end']}/{e['runs']} (med {fmt(ie2['median'])}; tie broken "
+                          f"by a switch in {e['runs_identifiable_grew']}); named beyond identifiable "
+                          f"{e['runs_named_beyond_identifiable']}")
             print(f"  cost per step: exclusion bank {summary['cost_ms_per_step']}; {summary['elapsed_s']:.0f}s")
     for key, vals in (("size", args.sweep_size), ("n_dfacts", args.sweep_dfacts)):
         base = args.case[0]

@@ -14,6 +14,7 @@ through (I - Pi_j) a, Pi_j the (R^-1-weighted) projection onto col H(j).
 
 from __future__ import annotations
 
+from itertools import combinations
 from typing import Any, Sequence
 
 import numpy as np
@@ -138,16 +139,87 @@ def _residual_fraction(M: np.ndarray, a: np.ndarray) -> float:
     return float(np.linalg.norm(a - M @ coef) / np.linalg.norm(a))
 
 
+#: Candidate explanations enumerated at most (above this the exact-explanation analysis is skipped).
+MAX_EXPLANATIONS = 2000
+
+
+def unit_sets(n_units: int, q: int) -> list[tuple[int, ...]]:
+    """All unions of at most ``q`` of ``n_units`` units, as tuples of unit indices, smallest first."""
+    return [c for r in range(min(q, n_units) + 1) for c in combinations(range(n_units), r)]
+
+
+def exact_explanations(model, units: list[tuple[int, ...]], seen: Sequence[tuple[int, np.ndarray]], q: int,
+                       rtol: float = EXPOSE_RTOL) -> list[tuple[int, ...]]:
+    """Unions K' of at most ``q`` units that explain the injections *exactly* over the epochs ``seen``.
+
+    ``seen`` lists (true mode j_e, injection a_e (m,)) of the epochs so far. K' explains them when one
+    constant state shift d makes every a_e - H(j_e) d vanish outside K' (the retained meters then read like
+    honest meters at the state theta + d, in every epoch): the stacked least-squares residual
+
+        min_d sum_e || S^-1 (a_e - H(j_e) d)_{S \\ K'} ||^2,   S = diag(sigma)
+
+    is zero (relative to the attack's whitened norm, ``rtol``). Such a K' is accepted by every consistency
+    test as long as the attack stays as it is, so no test can reject it; a unit is identifiable only if
+    every exact explanation contains it (:func:`identifiable_units`). A shift that jumps between epochs is
+    not allowed here: under the random-walk state model a jump of the size the attack implies is
+    improbable, not impossible, so this is what the data can rule out with high confidence.
+    """
+    sig = np.sqrt(np.diag(model.R))
+    rows = [(model.C[j] / sig[:, None], np.asarray(a, float) / sig) for j, a in seen]
+    total = float(np.sqrt(sum(np.sum(b ** 2) for _, b in rows)))
+    sets = unit_sets(len(units), q)
+    if len(sets) > MAX_EXPLANATIONS:
+        raise ValueError(f"{len(sets)} candidate explanations (q = {q} of {len(units)} units) is over the "
+                         f"analysis limit {MAX_EXPLANATIONS}")
+    if total == 0.0:
+        return sets
+    out = []
+    for K in sets:
+        drop = np.zeros(model.m, dtype=bool)
+        for u in K:
+            drop[list(units[u])] = True
+        keep = ~drop
+        M = np.vstack([H[keep] for H, _ in rows])
+        b = np.concatenate([a[keep] for _, a in rows])
+        if not np.any(b):
+            out.append(K)
+            continue
+        coef, *_ = np.linalg.lstsq(M, b, rcond=None)
+        if np.linalg.norm(b - M @ coef) <= rtol * total:
+            out.append(K)
+    return out
+
+
+def identifiable_units(explanations: Sequence[tuple[int, ...]]) -> list[int]:
+    """Units in every exact explanation: what identification by exclusion can name at most (none when no
+    explanation of at most q units is exact: then every one of them is rejectable and the rule names
+    nothing either)."""
+    if not explanations:
+        return []
+    common = set(explanations[0])
+    for K in explanations[1:]:
+        common &= set(K)
+    return sorted(common)
+
+
 def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
-                 true_modes: Sequence[int]) -> list[dict[str, Any]]:
+                 true_modes: Sequence[int], q: int | None = None) -> list[dict[str, Any]]:
     """For each single-state attack a = H' e_i (H' = ``belief``) and each true mode j: the whitened
     fraction of a outside col H(j) (exposure; 0 = invisible) and the units that can be identified at most.
 
     a = H(j) e_i + delta_j with delta_j = (H' - H(j)) e_i: the data are explained exactly by "state shifted
     by e_i, attack delta_j on supp(delta_j)", so no test can name an attacked unit outside supp(delta_j) (its
     readings are those of an honest meter at the shifted state). The units of supp(delta_j) (a subset of the
-    attack's units) are the most an identification can name; exclusion with q >= their number does name
-    them when no other explanation of that size exists.
+    attack's units) bound what an identification can name. The bound is not tight: other exact
+    explanations may exist (on case14 the attack on bus 3 is explained exactly both by {bus2, bus3} and by
+    {bus3, bus4} in every mode), so per mode the entry also gives ``identifiable_units``, the units every
+    exact explanation of at most q units contains (:func:`exact_explanations`), and ``explanations``, how
+    many there are. q defaults to the largest number of exposed units over the modes: the smallest q for
+    which "state shifted by e_i, the meters of supp(delta_j) lie" (a subset of the attacked units) is a
+    candidate, so the false-flag bound of exclusion holds against this attack. A larger q admits more
+    exact explanations (on case14 at q = 3, {bus1, bus2, bus4} explains the bus 3 attack too), so fewer
+    units are identifiable. Those lists are empty (and ``identifiable_skipped`` says why) when the enumeration would
+    exceed :data:`MAX_EXPLANATIONS` candidates.
     """
     W = _whitened(model)
     unit_of = np.empty(model.m, dtype=int)
@@ -159,13 +231,24 @@ def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
         scale = np.max(np.abs(a))
         sens = np.flatnonzero(np.abs(a) > 1e-12 * scale)
         K = sorted(set(int(unit_of[s]) for s in sens))
-        entry: dict[str, Any] = {"state": i, "units": K, "exposure": [], "exposed_units": []}
+        entry: dict[str, Any] = {"state": i, "units": K, "exposure": [], "exposed_units": [],
+                                 "identifiable_units": [], "explanations": []}
         for j in true_modes:
             rho = _residual_fraction(W @ model.C[j], W @ a)
             delta = a - model.C[j][:, i]
             D = sorted(set(int(unit_of[s]) for s in np.flatnonzero(np.abs(delta) > 1e-9 * scale)))
             entry["exposure"].append(rho)
             entry["exposed_units"].append(D if rho > EXPOSE_RTOL else [])
+        qi = max((len(D) for D in entry["exposed_units"]), default=0) if q is None else q
+        entry["q"] = qi
+        skip = len(unit_sets(len(units), qi)) > MAX_EXPLANATIONS
+        if skip:
+            entry["identifiable_skipped"] = f"over {MAX_EXPLANATIONS} candidate explanations at q = {qi}"
+        for j, rho in zip(true_modes, entry["exposure"]):
+            if not skip:
+                ex = exact_explanations(model, units, [(j, a)], qi)
+                entry["explanations"].append(len(ex))
+                entry["identifiable_units"].append(identifiable_units(ex) if rho > EXPOSE_RTOL else [])
         rows.append(entry)
     return rows
 
@@ -211,12 +294,18 @@ def static_checks(model, meta: dict[str, Any] | None = None, units: list[tuple[i
     rows = attack_table(model, units, Hb, true_modes) if true_modes else []
     every = sum(1 for r in rows if r["exposure"] and min(r["exposure"]) > EXPOSE_RTOL)
     full = sum(1 for r in rows if r["exposure"] and all(set(D) == set(r["units"]) for D in r["exposed_units"]))
+    named = sum(1 for r in rows if r["identifiable_units"] and all(r["identifiable_units"]))
     checks.append(Check(f"single-state stealthy attacks a = H' e_i built for {who}: what switching buys",
                         every > 0, "tolerance (whitened residual fraction 1e-6)",
                         {"attacks": n, "without_switching": {"detectable": 0, "identifiable": 0},
                          "with_switching": {"detectable_in_every_mode": every,
                                             "all_attacked_units_identifiable_in_every_mode": full,
+                                            "some_unit_identifiable_within_one_epoch_in_every_mode": named,
                                             "identifiable_at_most": "the units of supp((H' - H(j)) e_i); "
-                                            "the other attacked units read like honest meters at the shifted state"},
+                                            "the other attacked units read like honest meters at the shifted state",
+                                            "identifiable_within_one_epoch": "the units every exact explanation "
+                                            "of at most q units contains (q = the attack's largest number of exposed "
+                                            "units; mtd.fdi.exact_explanations); others only at a switch that "
+                                            "breaks a tie"},
                          "true_modes": true_modes, "per_attack": rows}))
     return checks
