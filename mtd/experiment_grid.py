@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from itertools import combinations
 from typing import Any, Callable
 
 import numpy as np
@@ -30,8 +29,8 @@ from scipy.stats import chi2
 
 from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_secret
-from .fdi import attack_table
-from .grid import build, load_case, units_of
+from .fdi import attack_table, exact_explanations, identifiable_units
+from .grid import build, load_case, unit_candidates, units_of
 from .model import Model
 from .schedule import Schedule
 from .sim import AttackSpec, simulate
@@ -52,10 +51,6 @@ class GridSettings:
     q: int | None = None                 # None: the largest that fits the budget
     bdd_alpha: float = 0.05
     workers: int = 2
-
-
-def unit_candidates(units: list[tuple[int, ...]], q: int) -> list[tuple[int, ...]]:
-    return [tuple(s for u in c for s in units[u]) for r in range(q + 1) for c in combinations(range(len(units)), r)]
 
 
 def bank_cost_ms(model: Model, units, q: int, steps: int = 4) -> float:
@@ -92,6 +87,30 @@ def choose_target(model: Model, meta: dict[str, Any], units) -> dict[str, Any]:
     return best
 
 
+class Identifiable:
+    """What the data of a run can name at most, epoch by epoch (:func:`mtd.fdi.exact_explanations`): the
+    units every exact explanation of at most q units contains, given the (true mode, injection) of every
+    epoch so far. Cached by that set, which is all the answer depends on."""
+
+    def __init__(self, model: Model, units, q: int):
+        self.model, self.units, self.q = model, units, q
+        self._cache: dict[frozenset, list[int]] = {}
+
+    def __call__(self, seen: list[tuple[int, np.ndarray]]) -> list[int]:
+        key = frozenset((int(j), np.round(a, 12).tobytes()) for j, a in seen)
+        if key not in self._cache:
+            self._cache[key] = identifiable_units(exact_explanations(self.model, self.units, seen, self.q))
+        return self._cache[key]
+
+    def per_epoch(self, modes: np.ndarray, d: np.ndarray, N: int) -> list[list[int]]:
+        """Identifiable units at the end of each epoch (cumulative over the epochs so far)."""
+        seen, out = [], []
+        for e in range(0, len(modes), N):
+            seen.append((int(modes[e]), d[e]))
+            out.append(self(seen))
+        return out
+
+
 def _first(mask: np.ndarray) -> int | None:
     hit = np.flatnonzero(mask)
     return int(hit[0]) if hit.size else None
@@ -109,6 +128,7 @@ def _one_run(args) -> dict[str, Any]:
     unit_of = np.empty(switching.m, dtype=int)
     for u, ss in enumerate(units):
         unit_of[list(ss)] = u
+    can_name = {"static": Identifiable(static, units, q), "switching": Identifiable(switching, units, q)}
     for label, model, mseq, streams in (
             ("static", static, np.zeros(T, dtype=int), [("normal", None), ("fdi", 0)]),
             ("switching", switching, modes, [("normal", None), ("fdi_nominal", "nominal"), ("fdi_guess", "guess")])):
@@ -148,6 +168,14 @@ def _one_run(args) -> dict[str, Any]:
             t_att = [int(ident[i][list(units[u])].max()) for u in att_units]
             t_D = [int(ident[i][list(units[u])].max()) if u in att_units else None for u in D]
             epoch = model.epoch_length
+            # What any test can name, epoch by epoch, and when each of those units was flagged.
+            ident_ep = can_name[label].per_epoch(mseq, rec.d, epoch) if attacked else []
+            flag_unit = {u: int(ident[i][list(units[u])].max()) for u in id_units}
+
+            def all_named(want: list[int], by: int) -> int | None:
+                if not want or any(u not in flag_unit or flag_unit[u] > by for u in want):
+                    return None
+                return max(flag_unit[u] for u in want)
             det_paper = rec.first_alarm()
             det_ex = None if empty_rej[i] < 0 else int(empty_rej[i])
             out["streams"][f"{label}/{name}"] = {
@@ -157,6 +185,15 @@ def _one_run(args) -> dict[str, Any]:
                 "identify_first_unit": min(t_att) if t_att else None,
                 "identify_exposed": (max(t_D) if D and all(t is not None for t in t_D) else None),
                 "identified_units": id_units,
+                "identifiable_per_epoch": ident_ep,
+                # every unit identifiable within epoch 1 flagged within epoch 1; everything identifiable by
+                # the end flagged by the end (None: not, or nothing identifiable)
+                "identify_identifiable_epoch1": all_named(ident_ep[0], epoch - 1) if ident_ep else None,
+                "identify_identifiable_end": all_named(ident_ep[-1], T - 1) if ident_ep else None,
+                # the step each unit became identifiable (start of the epoch that broke its tie) -> flagged
+                "identifiable_lag": {str(u): [next(e for e, I in enumerate(ident_ep) if u in I) * epoch,
+                                              flag_unit.get(u)] for u in (ident_ep[-1] if ident_ep else [])},
+                "named_not_identifiable": [u for u in id_units if ident_ep and u not in ident_ep[-1]],
                 "honest_flags_exclusion": [s for s in honest if ident[i][s] >= 0],
                 "honest_quarantined_paper": [s for s in rec.honest_quarantined() if s in honest],
                 "attacked_quarantined_paper": sorted(set(int(unit_of[s]) for s in np.flatnonzero(rec.quarantined[-1]))
@@ -204,7 +241,11 @@ def run_grid(st: GridSettings, progress: Callable[[int, int, float], None] | Non
         "target": {"state": target["state"], "bus": str(meta["grid_bus_names"][meta["grid_state_buses"][target["state"]]]),
                    "units": [str(meta["units"][u]) for u in target["units"]],
                    "exposed_units_per_mode": [[str(meta["units"][u]) for u in D] for D in target["exposed_units"]],
-                   "exposure_per_mode": target["exposure"]},
+                   "exposure_per_mode": target["exposure"],
+                   # at this run's q, one epoch in mode j (a = H' e_i; the policy's scale does not matter)
+                   "identifiable_units_per_mode": [
+                       [str(meta["units"][u]) for u in Identifiable(switching, units, q)(
+                           [(j, target["H_nominal"][:, target["state"]])])] for j in range(switching.n_modes)]},
         "streams": {}, "elapsed_s": elapsed,
         "cost_ms_per_step": {"exclusion_bank_static_per_step": float(np.median([r["bank_ms_static"] for r in results])),
                              "exclusion_bank_switching_per_step_3_streams":
@@ -220,6 +261,15 @@ def run_grid(st: GridSettings, progress: Callable[[int, int, float], None] | Non
             "detect_exclusion": _pctl([x["detect_exclusion"] for x in rs], T),
             "identify_first_unit": _pctl([x["identify_first_unit"] for x in rs], T),
             "identify_exposed_units": _pctl([x["identify_exposed"] for x in rs], T),
+            "runs_with_identifiable_unit_epoch1": sum(1 for x in rs if x["identifiable_per_epoch"]
+                                                      and x["identifiable_per_epoch"][0]),
+            "runs_all_identifiable_named_epoch1": sum(1 for x in rs if x["identify_identifiable_epoch1"] is not None),
+            "identify_identifiable_epoch1": _pctl([x["identify_identifiable_epoch1"] for x in rs], T),
+            "runs_identifiable_grew": sum(1 for x in rs if x["identifiable_per_epoch"]
+                                          and len(x["identifiable_per_epoch"][-1]) > len(x["identifiable_per_epoch"][0])),
+            "runs_all_identifiable_named_end": sum(1 for x in rs if x["identify_identifiable_end"] is not None),
+            "identify_identifiable_end": _pctl([x["identify_identifiable_end"] for x in rs], T),
+            "runs_named_beyond_identifiable": sum(1 for x in rs if x["named_not_identifiable"]),
             "runs_with_honest_flag_exclusion": sum(1 for x in rs if x["honest_flags_exclusion"]),
             "runs_with_honest_quarantine_paper": sum(1 for x in rs if x["honest_quarantined_paper"]),
             "runs_paper_quarantined_an_attacked_unit": sum(1 for x in rs if x["attacked_quarantined_paper"]),

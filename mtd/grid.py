@@ -329,6 +329,18 @@ def units_of(meta: dict[str, Any], m: int) -> list[tuple[int, ...]]:
     return [tuple(int(s) for s in np.flatnonzero(su == u)) for u in range(int(su.max()) + 1)]
 
 
+def unit_candidates(units: list[tuple[int, ...]], q: int) -> list[tuple[int, ...]]:
+    """Candidate attacked sets for identification by exclusion when the trust unit is a group of meters (a
+    substation's RTU): every union of at most ``q`` units, as sorted sensor tuples, smallest first (the
+    empty set first). A unit is flagged or cleared as a whole, and q counts units, not meters."""
+    from itertools import combinations
+
+    if q < 0:
+        raise GridError(f"q must be >= 0, found {q}")
+    return [tuple(sorted(s for u in c for s in units[u])) for r in range(min(q, len(units)) + 1)
+            for c in combinations(range(len(units)), r)]
+
+
 def build(case_name: str, *, dfacts: Sequence[str] | None = None, n_dfacts: int | None = None,
           size: float = 0.2, modes: int = 4, perturbations: np.ndarray | None = None, seed: int = 0,
           spec: GridSpec = GridSpec(), case: GridCase | None = None) -> tuple[Model, dict[str, Any]]:
