@@ -112,7 +112,8 @@ class Defender:
     """Fusion-side state: ledger, detectors, quarantine, centralized baseline, feedback."""
 
     def __init__(self, model: Model, config: DefenderConfig = DefenderConfig(),
-                 reduced: list[ReducedModel] | None = None, share: CovarianceShare | None = None):
+                 reduced: list[ReducedModel] | None = None, share: CovarianceShare | None = None,
+                 candidates: list[tuple[int, ...]] | None = None):
         self.model = model
         self.config = config
         self.reduced = reduced if reduced is not None else reduce_all(model)
@@ -122,7 +123,9 @@ class Defender:
         self.central_detector = CentralDetector(config.central_window, config.central_alpha)
         self.quarantine = Quarantine(model.m, strikes=config.strikes, readmit_after=config.readmit_after)
         self.L = lqr_gains(model) if config.feedback else None
-        self.exclusion = (ExclusionBank(model, config.exclusion, share=share)
+        # candidates: the exclusion bank's attacked sets (default all of <= q sensors; grid models:
+        # unions of <= q trust units, mtd.grid.unit_candidates)
+        self.exclusion = (ExclusionBank(model, config.exclusion, candidates=candidates, share=share)
                           if config.exclusion is not None else None)
         self._prepared: tuple[int, int | None] | None = None
         self._bank_restarted: str | None = None   # why the exclusion bank restarted, for the next notice

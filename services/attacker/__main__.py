@@ -41,7 +41,7 @@ from mtd.seal import SealKey, open_sealed, seal, switch_mode  # noqa: E402
 from mtd.attacks import INPUT_MODELS, POLICIES, Attacker, make_policy  # noqa: E402
 from mtd.control import lqr_gains  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
+from mtd.model import load_metadata, load_model  # noqa: E402
 from mtd.schedule import Schedule  # noqa: E402
 from services.common import (  # noqa: E402
     Shutdown,
@@ -69,6 +69,7 @@ class AttackerConfig:
     threshold: float
     input_model: str
     feedback: bool
+    belief: str | None
     node_id: str
     deployment: str
     log_level: str
@@ -82,7 +83,7 @@ class AttackerConfig:
             raise SystemExit("--policy oracle needs --leaked-keys (a leaked key file that opens the schedule)")
         return cls(Path(a.model), Path(a.keys), a.policy, sensors, a.kappa, a.start, a.seed,
                    Path(a.leaked_keys) if a.leaked_keys else None, a.threshold, a.input_model, a.feedback,
-                   a.id, a.deployment, a.log_level)
+                   a.belief, a.id, a.deployment, a.log_level)
 
 
 def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
@@ -118,10 +119,13 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     # The public feedback design (the adaptive policy's bank models the closed loop with it).
     gains = lqr_gains(model) if cfg.feedback and model.B is not None else None
 
+    belief = _belief(cfg.belief, cfg.model) if cfg.policy == "fdi" else None
+
     def make_attacker() -> Attacker:
         return Attacker(make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
                                     rng=np.random.default_rng(attack_ss), leaked_schedule=leaked,
-                                    feedback_gains=gains, threshold=cfg.threshold, input_model=cfg.input_model))
+                                    feedback_gains=gains, threshold=cfg.threshold, input_model=cfg.input_model,
+                                    belief=belief))
     try:
         chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
         reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
@@ -205,6 +209,23 @@ def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     return 0
 
 
+def _belief(text: str | None, model_path: Path):
+    """--belief of the fdi policy: None (mode 0), a mode index, "guess", or "nominal" (the static H the
+    attacker learned before the D-FACTS moved: meta_grid_H_nominal of a grid model file)."""
+    if text is None or text == "guess":
+        return text
+    if text == "nominal":
+        meta = load_metadata(model_path)
+        if "grid_H_nominal" not in meta:
+            raise SystemExit(f"--belief nominal: {model_path} records no nominal H (meta_grid_H_nominal; a grid "
+                             "model from mtd model grid has one)")
+        return np.asarray(meta["grid_H_nominal"], float)
+    try:
+        return int(text)
+    except ValueError:
+        raise SystemExit(f"--belief must be a mode index, guess or nominal, found {text!r}") from None
+
+
 def _epoch_mode(env: wire.Envelope) -> tuple[int, int]:
     return env.epoch, switch_mode(env)[0]
 
@@ -233,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "feedback law)")
     p.add_argument("--feedback", action=argparse.BooleanOptionalAction, default=True,
                    help="whether the deployment runs the (public) feedback design (default on)")
+    p.add_argument("--belief", default=None,
+                   help="fdi: the mode the stealthy injection a = H(j') c is built for: a mode index (default 0), "
+                        "guess (a new guess each epoch) or nominal (the grid model's pre-D-FACTS H)")
     p.add_argument("--id", default="attacker", help="liveliness id (default attacker)")
     add_common_args(p)
     return p

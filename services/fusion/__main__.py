@@ -55,7 +55,8 @@ from mtd.exclusion import ExclusionConfig  # noqa: E402
 from mtd.resilient import ResilientConfig  # noqa: E402
 from mtd.filters import reduce_all  # noqa: E402
 from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
+from mtd.grid import unit_candidates, units_of  # noqa: E402
+from mtd.model import load_metadata, load_model  # noqa: E402
 from mtd.seal import seal  # noqa: E402
 from services import checkpoint  # noqa: E402
 from services.common import (  # noqa: E402
@@ -135,6 +136,7 @@ class FusionConfig:
     lead: int
     checkpoint: Path | None
     journal_horizon: int
+    exclusion_units: bool
     node_id: str
     deployment: str
     log_level: str
@@ -156,7 +158,8 @@ class FusionConfig:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
                    Path(a.record) if a.record else None, Path(a.audit) if a.audit else None, a.steps, a.lead,
-                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.id, a.deployment,
+                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.exclusion_units, a.id,
+                   a.deployment,
                    a.log_level)
 
 
@@ -166,8 +169,16 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     keys = load_node_keys(cfg.keys / f"{NODE}.key")
     chain = Keychain(keys)
     reduced = reduce_all(model)
-    defender = Defender(model, cfg.defender, reduced)
-    excl_q = cfg.defender.exclusion.q if cfg.defender.exclusion is not None else 0
+    candidates = None
+    if cfg.exclusion_units:   # grid models: candidates are unions of <= q trust units (docs/grid.md)
+        meta = load_metadata(cfg.model)
+        if "sensor_unit" not in meta or cfg.defender.exclusion is None:
+            raise SystemExit("--exclusion-units needs --exclusion and a model file with trust units (meta_sensor_unit, "
+                             "written by mtd model grid)")
+        candidates = unit_candidates(units_of(meta, model.m), cfg.defender.exclusion.q)
+    defender = Defender(model, cfg.defender, reduced, candidates=candidates)
+    # width of the accepted-explanations array: the largest candidate set (q sensors, or q units' meters)
+    excl_q = max(map(len, defender.exclusion.candidates)) if defender.exclusion is not None else 0
     log_event(logger, "fusion.detector", describe=defender.detectors.describe())
     log_event(logger, "fusion.detector", describe=defender.central_detector.describe(model.m))
     names = model.sensor_names
@@ -563,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-step false-rejection budget = system-wide false-flag bound per step (default 1e-6)")
     g.add_argument("--glr-window", type=int, default=30,
                    help="window of the sequential GLR test beside the windowed chi-square (0: off; default 30)")
+    g.add_argument("--exclusion-units", action="store_true",
+                   help="candidates are unions of at most --exclusion-q trust units (meta_sensor_unit of a grid "
+                        "model: a bus's meters), not of single sensors")
     g.add_argument("--resilient", choices=("likely", "centre", "lasso", "median", "off"), default="likely",
                    help="with --exclusion: the estimate published and fed back between alarm and identification "
                         "(default likely; docs/identification.md)")
