@@ -9,6 +9,12 @@
    deadline misses) until the plant has run its steps;
 4. takes everything down (no process left behind) and writes ``summary.json`` and the figures with
    ``mtd report``.
+
+``--scenario grid14`` (docs/grid.md) runs ``deploy/grid14.toml`` instead: the IEEE 14-bus DC model with
+D-FACTS modes (``mtd model grid case14``), one sensor process per bus (its substation's meters), the
+stealthy ``fdi`` attacker built for the nominal H on buses 2-4, fusion with exclusion over unions of at
+most 2 buses and no feedback, in lockstep. It also prints one line mapping the quarantined meters to
+their buses, beside what the modes this run visited make identifiable at most (``mtd.fdi``).
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ from mtd.keys import default_nodes, init_keys
 from mtd.model import paper_model, save_model
 from mtd.report import report_run
 
-SCENARIOS = {"paper": (5, 6, 7, 8, 9), "oracle": (5, 6, 7, 8, 9), "clean": ()}
+SCENARIOS = {"paper": (5, 6, 7, 8, 9), "oracle": (5, 6, 7, 8, 9), "clean": (), "grid14": None}
+#: Grid scenarios: the case, and q of exclusion (units) that the deploy file's fusion runs with.
+GRID = {"grid14": ("case14", 2)}
 
 
 def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
@@ -37,6 +45,71 @@ def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
     save_model(paper_model(model_seed), run_dir / "model.npz")
     init_keys(run_dir / "keys", default_nodes(10, attacker=bool(attacked)), attacked=attacked)
     (run_dir / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": model_seed}))
+
+
+def prepare_grid(run_dir: Path, case: str, q: int) -> tuple[int, ...]:
+    """Run folder of a grid scenario: the grid model with its metadata, keys for its meters, and run.json
+    with the attack (the target of ``mtd experiment grid``: all meters of the units of the single-state
+    attack exposed in every mode with the fewest exposed units). Returns the attacked meters."""
+    from mtd.experiment_grid import choose_target
+    from mtd.grid import build, units_of
+    from mtd.model import save_model_atomic
+
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    model, meta = build(case)
+    units = units_of(meta, model.m)
+    target = choose_target(model, meta, units)
+    attacked = tuple(sorted(s for u in target["units"] for s in units[u]))
+    save_model_atomic(model, run_dir / "model.npz", meta)
+    init_keys(run_dir / "keys", default_nodes(model.m, attacker=True), attacked=attacked)
+    (run_dir / "run.json").write_text(json.dumps({
+        "attacked": list(attacked), "grid": {
+            "case": case, "q": q, "units": [str(u) for u in meta["units"]],
+            "sensor_unit": [int(u) for u in meta["sensor_unit"]], "attacked_units": list(target["units"]),
+            "state": int(target["state"]), "sensor_names": list(model.sensor_names)}}))
+    return attacked
+
+
+def grid_identifiable(run_dir: Path) -> list[int] | None:
+    """Units the modes of this run (plant.jsonl) make identifiable at most against the run's attack
+    (``mtd.fdi.exact_explanations`` at the deploy file's q; the attack's scale does not matter)."""
+    from mtd.fdi import exact_explanations, identifiable_units
+    from mtd.grid import units_of
+    from mtd.model import load_metadata, load_model
+    from mtd.report import read_jsonl
+
+    info = json.loads((run_dir / "run.json").read_text()).get("grid")
+    if info is None or not (run_dir / "plant.jsonl").exists():
+        return None
+    model, meta = load_model(run_dir / "model.npz"), load_metadata(run_dir / "model.npz")
+    a = np.asarray(meta["grid_H_nominal"], float)[:, info["state"]]
+    modes = sorted({int(r["mode"]) for r in read_jsonl(run_dir / "plant.jsonl") if "k" in r and "mode" in r})
+    if not modes:
+        return None
+    return identifiable_units(exact_explanations(model, units_of(meta, model.m), [(j, a) for j in modes], info["q"]))
+
+
+def bus_map_line(run_dir: Path, summary: dict) -> str | None:
+    """One line: which buses' meters were quarantined (n of the bus's meters), which buses were attacked,
+    and what the visited modes make identifiable at most."""
+    info = json.loads((run_dir / "run.json").read_text()).get("grid")
+    if info is None:
+        return None
+    su, names = info["sensor_unit"], info["units"]
+    per_unit: dict[int, list[int]] = {}
+    for s in summary.get("identified", []):
+        per_unit.setdefault(su[int(s)], []).append(int(s))
+    size = {u: su.count(u) for u in set(su)}
+    att = set(info["attacked_units"])
+    quarantined = ", ".join(f"{names[u]} ({len(ss)}/{size[u]} meters)" for u, ss in sorted(per_unit.items())) or "none"
+    honest = [names[u] for u in sorted(per_unit) if u not in att]
+    ident = grid_identifiable(run_dir)
+    return (f"bus map: quarantined {quarantined}; attacked {', '.join(names[u] for u in sorted(att))}; "
+            f"identifiable at most with the modes visited (q = {info['q']} buses): "
+            f"{', '.join(names[u] for u in ident) if ident else 'none'}; honest buses quarantined: "
+            f"{', '.join(honest) or 'none'}")
 
 
 class JsonlTail:
@@ -110,11 +183,13 @@ class Status:
         self.plant.close()
 
 
-def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
+def run(scenario: str, run_dir: Path, timeout: float, model_seed: int, overrides: dict | None = None) -> int:
     deploy_file = Path(__file__).with_name(f"{scenario}.toml")
-    attacked = SCENARIOS[scenario]
-    prepare(run_dir, attacked, model_seed)
-    dep = Deployment.from_file(deploy_file, run_dir=run_dir)
+    if scenario in GRID:
+        prepare_grid(run_dir, *GRID[scenario])
+    else:
+        prepare(run_dir, SCENARIOS[scenario], model_seed)
+    dep = Deployment.from_file(deploy_file, run_dir=run_dir, overrides=overrides)
     print(f"starting {deploy_file} (run folder {run_dir}) ...", flush=True)
     status = Status(run_dir)
     try:
@@ -151,8 +226,11 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int) -> int:
     paths = report_run(run_dir)
     print_summary(json.loads((run_dir / "summary.json").read_text()))
     print("wrote " + ", ".join(str(p) for p in paths))
-    for line in eavesdropper_lines(run_dir):
+    if (line := bus_map_line(run_dir, json.loads((run_dir / "summary.json").read_text()))) is not None:
         print(line)
+    if "eavesdropper" in dep.spec.services:
+        for line in eavesdropper_lines(run_dir):
+            print(line)
     return 0
 
 
@@ -218,8 +296,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run-dir", default="runs/demo")
     p.add_argument("--timeout", type=float, default=90.0, help="seconds before giving up (default 90)")
     p.add_argument("--model-seed", type=int, default=0)
+    p.add_argument("--router", default=None,
+                   help="router endpoint instead of the deploy file's (e.g. tcp/127.0.0.1:7450)")
     args = p.parse_args(argv)
-    return run(args.scenario, Path(args.run_dir), args.timeout, args.model_seed)
+    overrides = {"deployment": {"router": args.router}} if args.router else None
+    return run(args.scenario, Path(args.run_dir), args.timeout, args.model_seed, overrides)
 
 
 if __name__ == "__main__":
