@@ -195,7 +195,8 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int, overrides
     try:
         dep.up()
         print_console_url(dep)
-        print("all services ready; plant running in real time (Ctrl-C stops early)", flush=True)
+        pace = "in lockstep" if scenario in GRID else "in real time"
+        print(f"all services ready; plant running {pace} (Ctrl-C stops early)", flush=True)
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             rows = {r.instance: r for r in dep.ps()}
