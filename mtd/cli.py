@@ -75,7 +75,7 @@ def cmd_model_grid(args) -> int:
         eta = np.loadtxt(args.perturbations, delimiter=",", ndmin=2)
     dfacts = [d for d in args.dfacts.split(",") if d.strip()] if args.dfacts else None
     model, meta = build(args.case, dfacts=dfacts, n_dfacts=args.n_dfacts, size=args.size, modes=args.modes,
-                        perturbations=eta, seed=args.seed, spec=spec)
+                        perturbations=eta, seed=args.seed, spec=spec, patterns=args.patterns)
     save_model_atomic(model, Path(args.out), meta)
     names = meta["grid_branch_names"][meta["grid_dfacts"]]
     print(f"wrote {args.out}: {args.case}, l={model.n_modes} modes, n={model.n} bus angles, m={model.m} meters "
@@ -251,11 +251,12 @@ def cmd_experiment_grid(args) -> int:
     for case in args.case:
         st = GridSettings(case=case, size=args.size, n_dfacts=args.n_dfacts, modes=args.modes, kappa=args.kappa,
                           runs=args.runs, horizon=args.horizon, seed=args.seed, budget_ms=args.budget_ms, q=args.q,
-                          workers=args.workers)
+                          workers=args.workers, patterns=args.patterns)
         runs = [st] + (sweep_settings(st, args.sweep_size, args.sweep_dfacts) if case == args.case[0] else [])
         for i, s in enumerate(runs):
             p = prepare(s)
-            tag = f"{case}" if i == 0 else f"{case}_size{s.size:g}_dfacts{s.n_dfacts}"
+            tag = (f"{case}" if i == 0 else f"{case}_size{s.size:g}_dfacts{s.n_dfacts}") + (
+                "" if s.patterns == "random" else f"_{s.patterns}")
             print(f"{tag}: n={p['switching'].n}, m={p['switching'].m} meters in {len(p['units'])} units, "
                   f"q={p['q']} (bank cost per step {p['q_costs_ms']} ms, budget {s.budget_ms} ms), "
                   f"attacked units {p['target']['units']}, exposed {p['target']['exposed_units']}", file=sys.stderr)
@@ -422,6 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--size", type=float, default=0.2, help="relative reactance perturbation (default 0.2)")
     g.add_argument("--modes", type=int, default=4, help="number of modes l, random +-size sign patterns "
                                                         "(default 4; 0: the static grid, one nominal mode)")
+    g.add_argument("--patterns", choices=["random", "balanced"], default="random",
+                   help="sign patterns of the modes: random, or balanced (every line '+' in half the modes, so a "
+                        "switch changes each line with probability 1/2; docs/grid.md) (default random)")
     g.add_argument("--perturbations", help="CSV file, one row per mode, one column per D-FACTS branch: eta")
     g.add_argument("--measurements", default="flows+injections", choices=["flows+injections", "flows", "injections"])
     g.add_argument("--group", default="bus", choices=["bus", "none"],
@@ -506,6 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--size", type=float, default=0.2, help="reactance perturbation size (default 0.2)")
     e.add_argument("--n-dfacts", type=int, help="first N lines of the default D-FACTS placement (default all)")
     e.add_argument("--modes", type=int, default=4)
+    e.add_argument("--patterns", choices=["random", "balanced"], default="random",
+                   help="sign patterns of the modes (mtd model grid --patterns; default random)")
     e.add_argument("--kappa", type=float, default=30.0, help="attack size: RMS of a_s / sigma_s (default 30)")
     e.add_argument("--runs", type=int, default=100)
     e.add_argument("--horizon", type=int, help="steps per run (default 3N)")

@@ -51,6 +51,7 @@ class GridSettings:
     q: int | None = None                 # None: the largest that fits the budget
     bdd_alpha: float = 0.05
     workers: int = 2
+    patterns: str = "random"             # sign patterns of the modes (mtd.grid.sign_patterns)
 
 
 def bank_cost_ms(model: Model, units, q: int, steps: int = 4) -> float:
@@ -209,7 +210,8 @@ def _one_run(args) -> dict[str, Any]:
 def prepare(st: GridSettings, case=None) -> dict[str, Any]:
     case = case if case is not None else load_case(st.case)
     static, _ = build(st.case, modes=0, case=case)
-    switching, meta = build(st.case, size=st.size, modes=st.modes, n_dfacts=st.n_dfacts, case=case, seed=st.seed)
+    switching, meta = build(st.case, size=st.size, modes=st.modes, n_dfacts=st.n_dfacts, case=case, seed=st.seed,
+                            patterns=st.patterns)
     units = units_of(meta, switching.m)
     target = choose_target(switching, meta, units)
     target["H_nominal"] = np.asarray(meta["grid_H_nominal"], float)

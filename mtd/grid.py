@@ -204,12 +204,42 @@ def default_dfacts(case: GridCase, count: int | None = None) -> list[int]:
     return order
 
 
-def sign_patterns(k: int, l: int, size: float, rng: np.random.Generator) -> np.ndarray:
-    """(l, k) perturbations eta = +-size, rows distinct (as far as 2^k allows)."""
+PATTERNS = ("random", "balanced")
+
+
+def sign_patterns(k: int, l: int, size: float, rng: np.random.Generator, rule: str = "random") -> np.ndarray:
+    """(l, k) perturbations eta = +-size, rows distinct (as far as 2^k allows).
+
+    ``random``: each row an independent uniform sign pattern. ``balanced``: every column (D-FACTS line)
+    has floor(l/2) or ceil(l/2) '+' modes, so that at a switch between two IID uniform modes each line's
+    reactance changes with the largest probability two levels allow, 2 p (1 - p) = 1/2 (l even); among
+    seeded draws of such tables the one with the largest smallest Hamming distance between modes is
+    kept. Why it matters (docs/grid.md): an attacked bus whose explanation is ambiguous inside a mode is
+    told apart only at a switch that changes the reactance of a D-FACTS line at that bus.
+    """
     if l < 1:
         raise GridError(f"number of modes must be >= 1, found {l}")
+    if rule not in PATTERNS:
+        raise GridError(f"unknown pattern rule {rule!r}; choose from {PATTERNS}")
     if k == 0 or size == 0.0:
         return np.zeros((l, k))
+    if rule == "balanced":
+        if l == 1 or 2 ** k < l:
+            raise GridError(f"{l} balanced distinct sign patterns do not exist on {k} D-FACTS lines")
+        best, best_d = None, -1
+        half = np.array([1.0] * (l // 2) + [-1.0] * (l - l // 2))
+        for _ in range(200):
+            # each column: a random arrangement of l // 2 '+' (the odd mode out drawn at random)
+            cols = [rng.permutation(half if rng.random() < 0.5 or l % 2 == 0 else -half) for _ in range(k)]
+            T = np.array(cols).T
+            if len({tuple(r) for r in T}) < l:
+                continue
+            d = min(int(np.sum(T[i] != T[j])) for i in range(l) for j in range(i + 1, l))
+            if d > best_d:
+                best, best_d = T, d
+        if best is None:
+            raise GridError(f"no {l} distinct balanced sign patterns found on {k} D-FACTS lines")
+        return size * best
     rows: list[np.ndarray] = []
     for _ in range(1000 * l):
         s = rng.choice([-1.0, 1.0], k)
@@ -343,7 +373,8 @@ def unit_candidates(units: list[tuple[int, ...]], q: int) -> list[tuple[int, ...
 
 def build(case_name: str, *, dfacts: Sequence[str] | None = None, n_dfacts: int | None = None,
           size: float = 0.2, modes: int = 4, perturbations: np.ndarray | None = None, seed: int = 0,
-          spec: GridSpec = GridSpec(), case: GridCase | None = None) -> tuple[Model, dict[str, Any]]:
+          spec: GridSpec = GridSpec(), case: GridCase | None = None,
+          patterns: str = "random") -> tuple[Model, dict[str, Any]]:
     """`mtd model grid`: case name -> (model, metadata). ``modes = 0`` or ``size = 0``: the static grid
     (one nominal mode, no switching)."""
     case = case if case is not None else load_case(case_name)
@@ -361,5 +392,6 @@ def build(case_name: str, *, dfacts: Sequence[str] | None = None, n_dfacts: int 
     else:
         if not size > 0:
             raise GridError(f"perturbation size must be positive, found {size}")
-        eta = sign_patterns(len(idx), modes, size, np.random.default_rng(seed))
+        eta = sign_patterns(len(idx), modes, size, np.random.default_rng(seed), patterns)
+        rule += f"; {patterns} sign patterns"
     return grid_model(case, idx, eta, spec, rule)

@@ -187,3 +187,24 @@ def test_bus_map_line_names_buses_and_what_was_identifiable(tmp_path):
     with open(run / "plant.jsonl", "w") as fh:
         fh.write(json.dumps({"k": 0, "mode": 1, "x": [0.0] * 13}) + "\n")
     assert "(q = 2 buses): bus3;" in bus_map_line(run, {"identified": []})
+
+
+@pytest.mark.parametrize("k,l", [(10, 4), (3, 4), (6, 3), (29, 8)])
+def test_balanced_patterns_change_every_line_at_half_the_switches(k, l):
+    """Every column has floor(l/2) or ceil(l/2) '+' modes, rows are distinct, entries are +-size; so two
+    IID uniform modes differ on a given line with probability 2 p (1 - p), 1/2 for even l."""
+    from mtd.grid import sign_patterns
+
+    eta = sign_patterns(k, l, 0.2, np.random.default_rng(1), "balanced")
+    assert eta.shape == (l, k) and np.all(np.abs(eta) == 0.2)
+    assert len({tuple(r) for r in eta}) == l
+    plus = (eta > 0).sum(axis=0)
+    assert set(plus.tolist()) <= {l // 2, l - l // 2}
+    p_change = np.array([np.mean([eta[i, e] != eta[j, e] for i in range(l) for j in range(l)]) for e in range(k)])
+    assert np.allclose(p_change, 2 * plus / l * (1 - plus / l))
+    if l % 2 == 0:
+        assert np.allclose(p_change, 0.5)
+    with pytest.raises(GridError, match="pattern rule"):
+        sign_patterns(k, l, 0.2, np.random.default_rng(1), "latin")
+    with pytest.raises(GridError, match="do not exist"):
+        sign_patterns(1, 4, 0.2, np.random.default_rng(1), "balanced")
