@@ -285,8 +285,11 @@ def cmd_experiment_grid(args) -> int:
                           f"{e['runs_named_beyond_identifiable']}")
             print(f"  cost per step: exclusion bank {summary['cost_ms_per_step']}; {summary['elapsed_s']:.0f}s")
     for key, vals in (("size", args.sweep_size), ("n_dfacts", args.sweep_dfacts)):
+        if not vals:
+            continue
         base = args.case[0]
-        pts = [results[base]] + [results[t] for t in results if t.startswith(base + "_") and
+        suffix = "" if args.patterns == "random" else f"_{args.patterns}"
+        pts = [results[base + suffix]] + [results[t] for t in results if t.startswith(base + "_") and t != base + suffix and
                                  (f"_size{args.size:g}_" not in t if key == "size" else "dfactsNone" not in t)]
         if vals and len(pts) > 1:
             pts.sort(key=lambda s: (s["settings"][key] if s["settings"][key] is not None else len(s["settings"]["dfacts"])))
