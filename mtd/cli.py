@@ -75,7 +75,7 @@ def cmd_model_grid(args) -> int:
         eta = np.loadtxt(args.perturbations, delimiter=",", ndmin=2)
     dfacts = [d for d in args.dfacts.split(",") if d.strip()] if args.dfacts else None
     model, meta = build(args.case, dfacts=dfacts, n_dfacts=args.n_dfacts, size=args.size, modes=args.modes,
-                        perturbations=eta, seed=args.seed, spec=spec)
+                        perturbations=eta, seed=args.seed, spec=spec, patterns=args.patterns)
     save_model_atomic(model, Path(args.out), meta)
     names = meta["grid_branch_names"][meta["grid_dfacts"]]
     print(f"wrote {args.out}: {args.case}, l={model.n_modes} modes, n={model.n} bus angles, m={model.m} meters "
@@ -119,7 +119,8 @@ def cmd_design_check(args) -> int:
                 if key == "per_attack":
                     for r in val:
                         print(f"         state {r['state']}: units {r['units']}, exposure min "
-                              f"{min(r['exposure'], default=0):.3f}, exposed units per mode {r['exposed_units']}")
+                              f"{min(r['exposure'], default=0):.3f}, exposed units per mode {r['exposed_units']}, "
+                              f"identifiable within one epoch {r['identifiable_units'] or r.get('identifiable_skipped')}")
                 elif key == "sensors":
                     for s in val:
                         print(f"         sensor {s['sensor']}: reduced dim {s['reduced_dim']}, {s['method']}, "
@@ -250,11 +251,12 @@ def cmd_experiment_grid(args) -> int:
     for case in args.case:
         st = GridSettings(case=case, size=args.size, n_dfacts=args.n_dfacts, modes=args.modes, kappa=args.kappa,
                           runs=args.runs, horizon=args.horizon, seed=args.seed, budget_ms=args.budget_ms, q=args.q,
-                          workers=args.workers)
+                          workers=args.workers, patterns=args.patterns)
         runs = [st] + (sweep_settings(st, args.sweep_size, args.sweep_dfacts) if case == args.case[0] else [])
         for i, s in enumerate(runs):
             p = prepare(s)
-            tag = f"{case}" if i == 0 else f"{case}_size{s.size:g}_dfacts{s.n_dfacts}"
+            tag = (f"{case}" if i == 0 else f"{case}_size{s.size:g}_dfacts{s.n_dfacts}") + (
+                "" if s.patterns == "random" else f"_{s.patterns}")
             print(f"{tag}: n={p['switching'].n}, m={p['switching'].m} meters in {len(p['units'])} units, "
                   f"q={p['q']} (bank cost per step {p['q_costs_ms']} ms, budget {s.budget_ms} ms), "
                   f"attacked units {p['target']['units']}, exposed {p['target']['exposed_units']}", file=sys.stderr)
@@ -271,10 +273,23 @@ def cmd_experiment_grid(args) -> int:
                       f"{fmt(de['median']):>6s}/{fmt(de['p90']):<6s} {fmt(ie['median']):>10s}/{fmt(ie['p90']):<10s} "
                       f"{ie['never']:5d} {e['runs_with_honest_flag_exclusion'] + e['runs_with_honest_quarantine_paper']:6d} "
                       f"{e['bdd_snapshot_rate_first_epoch']:5.3f} {e['err_kf_deg_rms']:7.3f}")
+            print(f"  identifiable within one epoch per mode (q {summary['settings']['q']}): "
+                  f"{summary['target']['identifiable_units_per_mode']}")
+            for name, e in summary["streams"].items():
+                if e["runs_with_identifiable_unit_epoch1"] or e["runs_identifiable_grew"]:
+                    i1, ie2 = e["identify_identifiable_epoch1"], e["identify_identifiable_end"]
+                    print(f"  {name:22s} all identifiable named: epoch 1 {e['runs_all_identifiable_named_epoch1']}/"
+                          f"{e['runs_with_identifiable_unit_epoch1']} runs (med {fmt(i1['median'])}), by the end "
+                          f"{e['runs_all_identifiable_named_end']}/{e['runs']} (med {fmt(ie2['median'])}; tie broken "
+                          f"by a switch in {e['runs_identifiable_grew']}); named beyond identifiable "
+                          f"{e['runs_named_beyond_identifiable']}")
             print(f"  cost per step: exclusion bank {summary['cost_ms_per_step']}; {summary['elapsed_s']:.0f}s")
     for key, vals in (("size", args.sweep_size), ("n_dfacts", args.sweep_dfacts)):
+        if not vals:
+            continue
         base = args.case[0]
-        pts = [results[base]] + [results[t] for t in results if t.startswith(base + "_") and
+        suffix = "" if args.patterns == "random" else f"_{args.patterns}"
+        pts = [results[base + suffix]] + [results[t] for t in results if t.startswith(base + "_") and t != base + suffix and
                                  (f"_size{args.size:g}_" not in t if key == "size" else "dfactsNone" not in t)]
         if vals and len(pts) > 1:
             pts.sort(key=lambda s: (s["settings"][key] if s["settings"][key] is not None else len(s["settings"]["dfacts"])))
@@ -411,6 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--size", type=float, default=0.2, help="relative reactance perturbation (default 0.2)")
     g.add_argument("--modes", type=int, default=4, help="number of modes l, random +-size sign patterns "
                                                         "(default 4; 0: the static grid, one nominal mode)")
+    g.add_argument("--patterns", choices=["random", "balanced"], default="random",
+                   help="sign patterns of the modes: random, or balanced (every line '+' in half the modes, so a "
+                        "switch changes each line with probability 1/2; docs/grid.md) (default random)")
     g.add_argument("--perturbations", help="CSV file, one row per mode, one column per D-FACTS branch: eta")
     g.add_argument("--measurements", default="flows+injections", choices=["flows+injections", "flows", "injections"])
     g.add_argument("--group", default="bus", choices=["bus", "none"],
@@ -495,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--size", type=float, default=0.2, help="reactance perturbation size (default 0.2)")
     e.add_argument("--n-dfacts", type=int, help="first N lines of the default D-FACTS placement (default all)")
     e.add_argument("--modes", type=int, default=4)
+    e.add_argument("--patterns", choices=["random", "balanced"], default="random",
+                   help="sign patterns of the modes (mtd model grid --patterns; default random)")
     e.add_argument("--kappa", type=float, default=30.0, help="attack size: RMS of a_s / sigma_s (default 30)")
     e.add_argument("--runs", type=int, default=100)
     e.add_argument("--horizon", type=int, help="steps per run (default 3N)")
