@@ -161,7 +161,7 @@ def cmd_experiment_paper(args) -> int:
                              workers=args.workers)
     print(f"paper experiment: {settings.runs} runs x (normal, oracle, guess at kappa {list(settings.kappas)}), "
           f"horizon {settings.horizon}, {settings.workers} workers", file=sys.stderr)
-    summary, figs = run_paper(model, settings, progress=print_progress)
+    summary, figs = run_paper(model, settings, progress=print_progress, reference=args.reference)
     summary["model"] = args.model or f"paper_model(seed={args.model_seed})"
     _write_json(out / "summary.json", summary)
     paths = paper_figures(figs, out)
@@ -174,7 +174,8 @@ def cmd_experiment_paper(args) -> int:
         d, i = gk["detect_steps"], gk["identify_steps"]
         print(f"guess (kappa {kappa}): detect median {d['median']} p90 {d['p90']}; identify median {i['median']} "
               f"p90 {i['p90']} (never: {i['never']}/{i['runs']}); false quarantines {gk['false_quarantines']}")
-    print(f"{summary['elapsed_s']:.1f}s; wrote {out / 'summary.json'} and {len(paths)} figures")
+    print(f"{summary['elapsed_s']:.1f}s{' (reference path)' if args.reference else ''}; wrote {out / 'summary.json'} "
+          f"and {len(paths)} figures")
     return 0
 
 
@@ -200,7 +201,7 @@ def cmd_experiment_identify(args) -> int:
           f"(l={model.n_modes}, N={model.epoch_length}, "
           f"feedback {loop}); exclusion with q={st.q}, alpha={st.alpha:g} (per-step false-flag bound), "
           f"windows {list(st.windows)}", file=sys.stderr)
-    summary = run_identify(model, st, progress=print_progress)
+    summary = run_identify(model, st, progress=print_progress, reference=args.reference)
     out.mkdir(parents=True, exist_ok=True)
     identify_figure(summary, out / "identify_times.png")
     curves = {name: sc["learning"] for name, sc in summary["scenarios"].items() if "learning" in sc}
@@ -236,7 +237,10 @@ def cmd_experiment_identify(args) -> int:
     c = summary["cost"]
     print(f"cost per step: candidate covariances {c['covariance_ms_per_step']:.2f} ms (data independent, shared by "
           f"all streams), means + tests + rule {c['means_and_rule_ms_per_step_per_stream']:.3f} ms per stream; "
-          f"{summary['elapsed_s']:.0f}s; wrote {out / 'summary.json'}")
+          f"{summary['elapsed_s']:.0f}s{' (reference path)' if args.reference else ''}; wrote {out / 'summary.json'}")
+    tm = summary["time"]
+    print(f"time inside the workers: simulation {tm['simulation_s']:.1f}s, exclusion bank {tm['exclusion_s']:.1f}s "
+          f"({100 * tm['exclusion_s'] / max(tm['simulation_s'] + tm['exclusion_s'], 1e-9):.0f}% of the two)")
     return 0
 
 
@@ -458,6 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", help="model file (default: the paper generator with --model-seed)")
     e.add_argument("--model-seed", type=int, default=0, help="seed of the generated paper model (default 0)")
     e.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    e.add_argument("--reference", action="store_true",
+                   help="simulate every scenario of every run on its own (the path before the scenarios of a run "
+                        "went in lockstep): the same numbers, slower; to time or check the fast path")
     e.add_argument("--out", required=True, help="output folder for summary.json and figures")
     e.set_defaults(func=cmd_experiment_paper)
 
@@ -487,6 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n-modes", type=int, help="model variant: only the first l modes")
     e.add_argument("--alike", type=float, default=0.0,
                    help="model variant: blend A and the attacked sensors' C rows toward mode 0 (0..1)")
+    e.add_argument("--reference", action="store_true",
+                   help="simulate every scenario of every run on its own (the path before the scenarios of a run "
+                        "went in lockstep): the same numbers, slower; to time or check the fast path")
     e.add_argument("--out", required=True)
     e.set_defaults(func=cmd_experiment_identify)
 

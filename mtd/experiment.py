@@ -21,7 +21,10 @@ from .defender import DefenderConfig
 from .design import design_report
 from .model import Model
 from .schedule import Schedule
+from .control import lqr_gains
+from .filters import reduce_all
 from .sim import AttackSpec, simulate
+from .sim_batch import simulate_batch
 
 
 @dataclass(frozen=True)
@@ -42,14 +45,41 @@ def run_secret(seed: int, run: int) -> bytes:
 
 
 def _one_run(args: tuple) -> dict[str, Any]:
+    """One scenario of one run on its own (the reference path, ``reference=True``)."""
     model, scenario, run, seed, horizon, kappa, attacked, start, config, keep = args
-    sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
-    modes = sched.modes(horizon)
-    plant_seed = int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
+    modes, plant_seed = _run_modes(model, seed, run, horizon)
     attack = None
     if scenario != "normal":
         attack = AttackSpec(scenario, attacked, kappa, start)
     rec = simulate(model, modes, seed=plant_seed, attack=attack, config=config)
+    return _scenario_result(model, scenario, run, kappa, attacked, rec, keep, modes)
+
+
+def _one_batch(args: tuple) -> list[dict[str, Any]]:
+    """Every scenario of one run in lockstep (:func:`mtd.sim_batch.simulate_batch`: the same numbers as
+    :func:`_one_run` per scenario, the data-independent recursions computed once)."""
+    model, run, seed, horizon, kappas, attacked, start, config, keep, reduced, gains = args
+    modes, plant_seed = _run_modes(model, seed, run, horizon)
+    plan = _scenarios(kappas)
+    attacks = [None if sc == "normal" else AttackSpec(sc, attacked, kappa, start) for sc, kappa in plan]
+    recs = simulate_batch(model, modes, seed=plant_seed, attacks=attacks, config=config, reduced=reduced,
+                          feedback_gains=gains)
+    return [_scenario_result(model, sc, run, kappa, attacked, rec, keep, modes)
+            for (sc, kappa), rec in zip(plan, recs)]
+
+
+def _scenarios(kappas: tuple[float, ...]) -> list[tuple[str, float]]:
+    """(scenario, kappa) of one run: normal, the oracle at the first kappa, the guess at each."""
+    return [("normal", 0.0), ("oracle", kappas[0]), *(("guess", kappa) for kappa in kappas)]
+
+
+def _run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarray, int]:
+    sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
+    return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
+
+
+def _scenario_result(model: Model, scenario: str, run: int, kappa: float, attacked: tuple[int, ...], rec,
+                     keep: bool, modes: np.ndarray) -> dict[str, Any]:
     ef = np.linalg.norm(rec.err_fused, axis=1)
     ek = np.linalg.norm(rec.err_kf, axis=1)
     out: dict[str, Any] = {"scenario": scenario, "run": run, "kappa": kappa, "err_fused": ef, "err_kf": ek,
@@ -78,14 +108,14 @@ def _worker_init() -> None:
         os.environ[var] = "1"
 
 
-def run_jobs(fn: Callable[[Any], dict[str, Any]], jobs: list[Any], workers: int,
-             progress: Callable[[int, int, float], None] | None = None, *, chunksize: int = 1) -> list[dict[str, Any]]:
+def run_jobs(fn: Callable[[Any], Any], jobs: list[Any], workers: int,
+             progress: Callable[[int, int, float], None] | None = None, *, chunksize: int = 1) -> list[Any]:
     """``[fn(job) for job in jobs]`` in completion order, on ``workers`` spawned processes (BLAS pinned
     to one thread in each) when ``workers > 1``; ``progress(done, total, seconds)`` after each."""
     t0 = time.perf_counter()
-    results: list[dict[str, Any]] = []
+    results: list[Any] = []
 
-    def done(res: dict[str, Any]) -> None:
+    def done(res: Any) -> None:
         results.append(res)
         if progress:
             progress(len(results), len(jobs), time.perf_counter() - t0)
@@ -119,20 +149,27 @@ def _pctl(values: list[float | None], horizon: int) -> dict[str, Any]:
 
 
 def run_paper(model: Model, settings: PaperSettings, *, config: DefenderConfig | None = None,
-              progress: Callable[[int, int, float], None] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run the experiment. Returns (summary for summary.json, arrays for the figures)."""
+              progress: Callable[[int, int, float], None] | None = None,
+              reference: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment. Returns (summary for summary.json, arrays for the figures).
+
+    By default the scenarios of each run go in lockstep (one job per run, :func:`_one_batch`);
+    ``reference=True`` runs every scenario of every run on its own through :func:`mtd.sim.simulate`
+    (one job per scenario and run, as before the batching): the same numbers, slower.
+    """
     cfg = config or DefenderConfig()
-    jobs = []
-    for r in range(settings.runs):
-        jobs.append((model, "normal", r, settings.seed, settings.horizon, 0.0, settings.attacked,
-                     settings.start, cfg, r == 0))
-        jobs.append((model, "oracle", r, settings.seed, settings.horizon, settings.kappas[0], settings.attacked,
-                     settings.start, cfg, r == 0))
-        for kappa in settings.kappas:
-            jobs.append((model, "guess", r, settings.seed, settings.horizon, kappa, settings.attacked,
-                         settings.start, cfg, r == 0))
+    st = settings
     t0 = time.perf_counter()
-    results = run_jobs(_one_run, jobs, settings.workers, progress, chunksize=4)
+    if reference:
+        jobs = [(model, sc, r, st.seed, st.horizon, kappa, st.attacked, st.start, cfg, r == 0)
+                for r in range(st.runs) for sc, kappa in _scenarios(st.kappas)]
+        results = run_jobs(_one_run, jobs, st.workers, progress, chunksize=4)
+    else:
+        reduced = reduce_all(model)
+        gains = lqr_gains(model) if model.B is not None else None
+        batches = [(model, r, st.seed, st.horizon, st.kappas, st.attacked, st.start, cfg, r == 0, reduced, gains)
+                   for r in range(st.runs)]
+        results = [res for batch in run_jobs(_one_batch, batches, st.workers, progress) for res in batch]
     elapsed = time.perf_counter() - t0
     return _summarize(model, settings, cfg, results, elapsed)
 
@@ -161,7 +198,9 @@ def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results, el
                      "attacked": list(st.attacked), "start": st.start, "epoch_length": model.epoch_length,
                      "detector": {"window": cfg.window, "alpha": cfg.alpha, "central_window": cfg.central_window,
                                   "central_alpha": cfg.central_alpha},
-                     "feedback": True},
+                     "feedback": True,
+                     "input": ("feedback u = -L(mode) x_hat through the model's B" if model.B is not None else
+                               "error form: the model has no B; virtual input u = -A(mode) x_hat through B = I")},
         "seeds": {"experiment": st.seed, "runs": "SeedSequence([seed, run]) for the plant, "
                   "SeedSequence([seed, run, 0x5EC7E7]) for the schedule secret"},
         "normal": {

@@ -36,7 +36,10 @@ from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_secret
 from .model import Model
 from .schedule import Schedule
-from .sim import AttackSpec, simulate
+from .control import lqr_gains
+from .filters import reduce_all
+from .sim import AttackSpec, error_form, simulate
+from .sim_batch import simulate_batch
 
 
 @dataclass(frozen=True)
@@ -104,14 +107,22 @@ def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarr
 
 
 def _one_run(args) -> dict[str, Any]:
-    model, st, run = args
+    model, st, run, reference, reduced, gains = (*args, False, None, None)[:6]
     modes, plant_seed = run_modes(model, st.seed, run, st.horizon)
     scen = scenarios(st)
-    recs = []
-    for name, policy, kappa, start in scen:
-        attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start,
-                                                          threshold=st.threshold, input_model=st.input_model)
-        recs.append(simulate(model, modes, seed=plant_seed, attack=attack, feedback=st.feedback))
+    attacks = [None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start, threshold=st.threshold,
+                                                        input_model=st.input_model)
+               for name, policy, kappa, start in scen]
+    t_sim = time.perf_counter()
+    if reference:   # every scenario on its own (the path before the batching; the same numbers)
+        recs = [simulate(model, modes, seed=plant_seed, attack=a, feedback=st.feedback) for a in attacks]
+    else:           # the scenarios in lockstep, sharing the data-independent recursions (mtd.sim_batch)
+        recs = simulate_batch(model, modes, seed=plant_seed, attacks=attacks, feedback=st.feedback,
+                              reduced=reduced, feedback_gains=gains)
+    t_sim = time.perf_counter() - t_sim
+    if st.feedback and model.B is None:
+        model = error_form(model)[0]    # the simulation's virtual input u_k (mtd.sim.error_form) is known
+    t_bank = time.perf_counter()
     S = len(scen)
     attacked_idx = [i for i, s in enumerate(scen) if s[1] != "none"]
     # Streams: the data of every scenario, then the attack signal alone for each attacked scenario.
@@ -147,7 +158,9 @@ def _one_run(args) -> dict[str, Any]:
         e = bank.last_sq[S:]
         energy += e
         reached[(reached < 0) & (energy >= gamma_star)] = k
+    t_bank = time.perf_counter() - t_bank
     out: dict[str, Any] = {"run": run, "cost_cov_s": t_cov / T, "cost_mean_s_per_stream": t_mean / T / B,
+                           "time_simulation_s": t_sim, "time_exclusion_s": t_bank,
                            "n_candidates": bank.n_candidates, "scenarios": {}}
     honest = [s for s in range(m) if s not in st.attacked]
     for i, (name, policy, kappa, start) in enumerate(scen):
@@ -191,8 +204,13 @@ def _one_run(args) -> dict[str, Any]:
 
 
 def run_identify(model: Model, st: IdentifySettings,
-                 progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
-    jobs = [(model, st, r) for r in range(st.runs)]
+                 progress: Callable[[int, int, float], None] | None = None, *,
+                 reference: bool = False) -> dict[str, Any]:
+    """Run the experiment. ``reference=True``: each scenario simulated on its own (the path before the
+    scenarios of a run went in lockstep); the same numbers, slower."""
+    reduced = None if reference else reduce_all(model)
+    gains = lqr_gains(model) if not reference and st.feedback and model.B is not None else None
+    jobs = [(model, st, r, reference, reduced, gains) for r in range(st.runs)]
     t0 = time.perf_counter()
     results = run_jobs(_one_run, jobs, st.workers, progress)
     results.sort(key=lambda r: r["run"])
@@ -201,10 +219,17 @@ def run_identify(model: Model, st: IdentifySettings,
                      "policies": None if st.policies is None else list(st.policies),
                      "threshold": st.threshold,
                      "input_model": st.input_model, "feedback": st.feedback,
+                     "input": (None if not st.feedback else "feedback u = -L(mode) x_hat through the model's B"
+                               if model.B is not None else
+                               "error form: the model has no B; virtual input u = -A(mode) x_hat through B = I"),
                      "epoch_length": model.epoch_length,
                      "n_modes": model.n_modes,
                      "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
                      "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
+        "time": {"simulation_s": float(sum(r["time_simulation_s"] for r in results)),
+                 "exclusion_s": float(sum(r["time_exclusion_s"] for r in results)),
+                 "note": "CPU-side wall time summed over runs (all workers); exclusion = the bank's loop",
+                 "reference_path": reference},
         "cost": {"covariance_ms_per_step": 1e3 * float(np.median([r["cost_cov_s"] for r in results])),
                  "means_and_rule_ms_per_step_per_stream":
                      1e3 * float(np.median([r["cost_mean_s_per_stream"] for r in results]))},

@@ -10,7 +10,7 @@ u_{k-1}) and then updates with y_k and C_k; at k = 0 it starts from the prior (x
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -103,15 +103,10 @@ class CentralKF:
     def _mean_pred(self, prev_mode: int, u_prev: np.ndarray | None) -> np.ndarray:
         """x_{k|k-1} (x0 before the first step)."""
         m = self.model
-        if self.x is None:
+        if self.P is None:
             return m.x0.copy()
         Bu = None if (u_prev is None or m.B is None) else m.B[prev_mode] @ u_prev
         return predict_mean(self.x, m.A[prev_mode], Bu)
-
-    def _cov_pred(self, prev_mode: int) -> np.ndarray:
-        """P_{k|k-1} (P0 before the first step)."""
-        m = self.model
-        return m.P0.copy() if self.x is None else predict_cov(self.P, m.A[prev_mode], m.Q)
 
     def gain(self, mode: int, prev_mode: int | None = None, used: np.ndarray | None = None) -> CentralGain:
         """The data-independent part of the next step (covariances, gain, whitening) for ``used``.
@@ -119,16 +114,7 @@ class CentralKF:
         Depends only on the current covariance, the modes and the sensor set, so it can be computed
         before the readings arrive; :meth:`apply` then does the rest. ``step`` is ``apply(gain(...))``.
         """
-        m = self.model
-        prev = prev_mode if prev_mode is not None else mode
-        P_pred = self._cov_pred(prev)
-        idx = np.arange(m.m) if used is None else np.asarray(used, dtype=int)
-        if idx.size == 0:
-            return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, self.P)
-        C = m.C[mode][idx]
-        R = m.R[np.ix_(idx, idx)]
-        K, _, L = _gain_and_factor(P_pred, C, R)
-        return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), L, self.P)
+        return central_gain(self.model, self.P, mode, prev_mode, used)
 
     def apply(self, gain: CentralGain, y: np.ndarray, u_prev: np.ndarray | None = None) -> CentralEstimate:
         """Finish the step that ``gain`` was computed for, with the readings ``y`` (all m of them)."""
@@ -162,6 +148,22 @@ class CentralGain:
     P: np.ndarray                  # P_{k|k} (Joseph form)
     L: np.ndarray | None           # lower Cholesky factor of S (strict upper triangle: not zeroed, unused)
     base: np.ndarray | None        # the filter's covariance it was computed from (identity, to check)
+
+
+def central_gain(model: Model, P: np.ndarray | None, mode: int, prev_mode: int | None = None,
+                 used: np.ndarray | None = None) -> CentralGain:
+    """:meth:`CentralKF.gain` as a function of the filter's covariance ``P`` (None: before the first
+    step, the prior P0 is P_{0|-1}), so runs that share a covariance share the gain."""
+    prev = prev_mode if prev_mode is not None else mode
+    # P_{k|k-1} = A P A^T + Q (P0 before the first step)
+    P_pred = model.P0.copy() if P is None else predict_cov(P, model.A[prev], model.Q)
+    idx = np.arange(model.m) if used is None else np.asarray(used, dtype=int)
+    if idx.size == 0:
+        return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, P)
+    C = model.C[mode][idx]
+    R = model.R[np.ix_(idx, idx)]
+    K, _, L = _gain_and_factor(P_pred, C, R)
+    return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), L, P)
 
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------
@@ -203,6 +205,15 @@ def reduce_all(model: Model, subs: list[SensorSubspace] | None = None) -> list[R
     return [reduce_model(model, s, sub) for s, sub in enumerate(subs)]
 
 
+def with_input(reduced: list[ReducedModel], model: Model) -> list[ReducedModel]:
+    """The reduced models with ``model``'s input matrix (B_{k,s} = T_o^T B_k), e.g. reduced models of
+    a model without B used on its error form (:func:`mtd.sim.error_form`)."""
+    if model.B is None:
+        return reduced
+    return [rm if rm.B is not None else replace(rm, B=np.einsum("ni,lnp->lip", rm.T_o, model.B))
+            for rm in reduced]
+
+
 @dataclass(frozen=True)
 class LocalEstimate:
     """What a sensor publishes for step k: zeta_hat_{k,s}, its gain K_{k,s}, normalized residue z."""
@@ -228,6 +239,24 @@ class LocalGain:
     base: np.ndarray | None        # the covariance it was computed from (identity, to check)
 
 
+def local_gain(rm: ReducedModel, P: np.ndarray | None, mode: int, prev_mode: int | None = None,
+               eye: np.ndarray | None = None) -> LocalGain:
+    """:meth:`ReducedFilter.gain` as a function of the filter's covariance ``P`` (None: before the
+    first step), so runs on the same modes share it. ``eye``: the r x r identity (saves building it)."""
+    prev = prev_mode if prev_mode is not None else mode
+    # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s} (P0 before the first step)
+    P_pred = rm.P0.copy() if P is None else predict_cov(P, rm.A[prev], rm.Q)
+    c = rm.c[mode]
+    # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S
+    Pc = P_pred @ c
+    S = float(c @ Pc) + rm.R
+    K = Pc / S
+    # Joseph form P = (I - K c) P^- (I - K c)^T + R_ss K K^T (K[:, None] * c is np.outer(K, c))
+    IKC = (np.eye(rm.dim) if eye is None else eye) - K[:, None] * c
+    P_post = IKC @ P_pred @ IKC.T + rm.R * (K[:, None] * K)
+    return LocalGain(mode, prev, c, K, S, 0.5 * (P_post + P_post.T), P_pred, P)
+
+
 class ReducedFilter:
     """Kalman filter of one sensor on its reduced state, fed only its own scalar measurement."""
 
@@ -241,7 +270,7 @@ class ReducedFilter:
     def _mean_pred(self, prev_mode: int, u_prev: np.ndarray | None) -> np.ndarray:
         """zeta^-_{k+1,s} = A_{k,s} zeta_{k,s} + B_{k,s} u_k (zeta0 before the first step)."""
         rm = self.rm
-        if self.zeta is None:
+        if self.P is None:
             return rm.zeta0.copy()
         Bu = None if (u_prev is None or rm.B is None) else rm.B[prev_mode] @ u_prev
         return predict_mean(self.zeta, rm.A[prev_mode], Bu)
@@ -249,7 +278,7 @@ class ReducedFilter:
     def _cov_pred(self, prev_mode: int) -> np.ndarray:
         """P^{s,s}_{k+1|k} = A P A^T + Q_{s,s} (P0 before the first step)."""
         rm = self.rm
-        return rm.P0.copy() if self.zeta is None else predict_cov(self.P, rm.A[prev_mode], rm.Q)
+        return rm.P0.copy() if self.P is None else predict_cov(self.P, rm.A[prev_mode], rm.Q)
 
     def predict(self, prev_mode: int, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         return self._mean_pred(prev_mode, u_prev), self._cov_pred(prev_mode)
@@ -259,18 +288,7 @@ class ReducedFilter:
 
         :meth:`prepare` computes it for the next step ahead of the reading, off the critical path.
         """
-        rm = self.rm
-        prev = prev_mode if prev_mode is not None else mode
-        P_pred = self._cov_pred(prev)
-        c = rm.c[mode]
-        # Scalar measurement: S = c P^- c^T + R_ss, K = P^- c^T / S
-        Pc = P_pred @ c
-        S = float(c @ Pc) + rm.R
-        K = Pc / S
-        # Joseph form P = (I - K c) P^- (I - K c)^T + R_ss K K^T (K[:, None] * c is np.outer(K, c))
-        IKC = self._eye - K[:, None] * c
-        P = IKC @ P_pred @ IKC.T + rm.R * (K[:, None] * K)
-        return LocalGain(mode, prev, c, K, S, 0.5 * (P + P.T), P_pred, self.P)
+        return local_gain(self.rm, self.P, mode, prev_mode, self._eye)
 
     def prepare(self, next_mode: int, mode: int) -> None:
         """Compute the next step's gain now (call after step k with the modes of k+1 and k); the next

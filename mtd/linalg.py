@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-__all__ = ["cho", "cho_solve"]
+__all__ = ["cho", "cho_solve", "solve_lower"]
 
 
 def cho(A: np.ndarray) -> np.ndarray:
@@ -36,4 +36,14 @@ def cho_solve(c: np.ndarray, B: np.ndarray) -> np.ndarray:
     x, info = lapack.dpotrs(c, B, lower=1)
     if info != 0:
         raise ValueError(f"potrs argument {-info}")
+    return x
+
+
+def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``L^-1 B`` for the lower triangle of ``L`` (e.g. ``cho(A)``; its strict upper triangle is not
+    read), LAPACK ``trtrs`` as ``scipy.linalg.solve_triangular(L, B, lower=True)`` without its checks."""
+    x, info = lapack.dtrtrs(L, B, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (LAPACK trtrs info {info})" if info > 0
+                                    else f"trtrs argument {-info}")
     return x

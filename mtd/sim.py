@@ -9,6 +9,14 @@ loses every digit. The estimation errors of linear filters do not depend on the 
 simulation runs the literal plant with the stabilizing feedback on by default (``feedback=True``): the
 errors, residues and detector statistics are exactly those of the paper's u = 0 experiment, while the
 numbers stay of the size of the noise. ``feedback=False`` is the literal open loop, for short runs.
+
+A model without an input matrix B (the paper's own setting) runs in *error form* with feedback on
+(:func:`error_form`): a virtual input u_k = -A(mode_k) x_hat_k through B = I, known to every filter,
+makes the simulated state x_{k+1} = A_k (x_k - x_hat_k) + w_k the propagated estimation error, bounded
+over any horizon; the errors, residues and statistics are again exactly those of u = 0.
+
+:func:`mtd.sim_batch.simulate_batch` runs several attacks on one mode sequence and plant seed in
+lockstep (the scenarios of one Monte Carlo run) with the same numbers, several times faster.
 """
 
 from __future__ import annotations
@@ -21,9 +29,25 @@ import numpy as np
 from .attacks import Attacker, make_policy
 from .defender import Defender, DefenderConfig
 from .exclusion import CovarianceShare
-from .filters import ReducedFilter, reduce_all
+from .filters import ReducedFilter, reduce_all, with_input
 from .model import Model
 from .plant import Plant
+
+
+def error_form(model: Model) -> tuple[Model, np.ndarray]:
+    """The model with the virtual input matrix B = I and the feedback gains L(j) = A(j) of the error
+    form, for a model without B.
+
+    With u_k = -A(mode_k) x_hat_k:  x_{k+1} = A_k x_k + u_k + w_k = A_k (x_k - x_hat_k) + w_k, so the
+    state stays of the size of the estimation error; every filter is told u_k, so the errors
+    x_k - x_hat_k are those of the open loop u = 0 (linear filters: the error does not depend on a
+    known input).
+    """
+    if model.B is not None:
+        raise ValueError("error_form is for a model without an input matrix B")
+    virtual = Model(A=model.A, C=model.C, Q=model.Q, R=model.R, x0=model.x0, P0=model.P0,
+                    epoch_length=model.epoch_length, B=np.eye(model.n), sensor_names=model.sensor_names)
+    return virtual, np.array(model.A)
 
 
 @dataclass(frozen=True)
@@ -131,13 +155,18 @@ class Simulation:
         cfg = config or DefenderConfig()
         if feedback != cfg.feedback:
             cfg = DefenderConfig(**{**cfg.__dict__, "feedback": feedback})
+        gains = None
+        if cfg.feedback and model.B is None:
+            model, gains = error_form(model)
         seq = np.random.SeedSequence(seed)
         plant_ss, attack_ss = seq.spawn(2)
         self.model, self.modes = model, np.asarray(modes)
         self.plant = Plant(model, np.random.default_rng(plant_ss))
-        reduced = reduced if reduced is not None else reduce_all(model)
+        reduced = with_input(reduced, model) if reduced is not None else reduce_all(model)
         self.sensors = [ReducedFilter(rm) for rm in reduced]
         self.defender = Defender(model, cfg, reduced, share=share)
+        if gains is not None:
+            self.defender.L = gains
         self.attacker = None
         attacked: tuple[int, ...] = ()
         if attack is not None:
