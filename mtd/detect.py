@@ -41,20 +41,32 @@ class SensorDetectors:
         self._pos = np.zeros(m, dtype=int)
         self.gamma = chi2_threshold(alpha, window)
         self._gammas = np.array([chi2_threshold(alpha, d) for d in range(1, window + 1)])
+        self._all = np.ones(m, dtype=bool)
+        self._cols = np.arange(m)
 
     def update(self, z: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Add one step of normalized residues. Returns (alarms, statistics, thresholds), each (m,).
 
         Sensors with ``valid`` False (no message this step) keep their window unchanged.
         """
-        valid = np.ones(self.m, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-        z = np.where(valid, np.asarray(z, dtype=float), 0.0)
-        cols = np.flatnonzero(valid)
-        self._sq[self._pos[cols], cols] = z[cols] ** 2
-        self._pos[cols] = (self._pos[cols] + 1) % self.window
-        self._count[cols] = np.minimum(self._count[cols] + 1, self.window)
+        valid = self._all if valid is None else np.asarray(valid, dtype=bool)
+        if valid.all():
+            # every sensor reported (the usual step): the same updates without selecting columns
+            self._sq[self._pos, self._cols] = np.asarray(z, dtype=float) ** 2
+            self._pos += 1
+            self._pos %= self.window
+            np.minimum(self._count + 1, self.window, out=self._count)
+        else:
+            z = np.where(valid, np.asarray(z, dtype=float), 0.0)
+            cols = np.flatnonzero(valid)
+            self._sq[self._pos[cols], cols] = z[cols] ** 2
+            self._pos[cols] = (self._pos[cols] + 1) % self.window
+            self._count[cols] = np.minimum(self._count[cols] + 1, self.window)
         stats = self._sq.sum(axis=0)
-        thresholds = np.where(self._count > 0, self._gammas[np.maximum(self._count, 1) - 1], np.inf)
+        if self._count.all():
+            thresholds = self._gammas[self._count - 1]
+        else:
+            thresholds = np.where(self._count > 0, self._gammas[np.maximum(self._count, 1) - 1], np.inf)
         return (stats > thresholds) & valid, stats, thresholds
 
     def describe(self) -> str:

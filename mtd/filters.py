@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg as sla
 
-from .linalg import cho, cho_solve
+from .linalg import cho, cho_solve, solve_lower
 from .model import Model
 from .observability import SensorSubspace, subspaces
 
@@ -77,7 +77,7 @@ def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarr
 
 # --- centralized filter --------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)   # built every step: not frozen (3 us to build frozen, 0.7 us so); read-only
 class CentralEstimate:
     x: np.ndarray          # posterior estimate x_hat_k
     P: np.ndarray          # posterior covariance
@@ -92,6 +92,7 @@ class CentralKF:
         self.model = model
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
+        self._eye = np.eye(model.n)
 
     def state(self) -> dict:
         return {"x": None if self.x is None else self.x.copy(), "P": None if self.P is None else self.P.copy()}
@@ -114,20 +115,27 @@ class CentralKF:
         Depends only on the current covariance, the modes and the sensor set, so it can be computed
         before the readings arrive; :meth:`apply` then does the rest. ``step`` is ``apply(gain(...))``.
         """
-        return central_gain(self.model, self.P, mode, prev_mode, used)
+        return central_gain(self.model, self.P, mode, prev_mode, used, self._eye)
 
     def apply(self, gain: CentralGain, y: np.ndarray, u_prev: np.ndarray | None = None) -> CentralEstimate:
         """Finish the step that ``gain`` was computed for, with the readings ``y`` (all m of them)."""
-        x_pred = self._mean_pred(gain.prev_mode, u_prev)
+        m = self.model
+        if self.P is None:
+            x_pred = m.x0.copy()
+        else:
+            # x^- = A x + B u
+            x_pred = m.A[gain.prev_mode] @ self.x
+            if u_prev is not None and m.B is not None:
+                x_pred = x_pred + m.B[gain.prev_mode] @ u_prev
         if gain.idx.size == 0:
             self.x, self.P = x_pred, gain.P
             return CentralEstimate(x_pred, gain.P, np.zeros(0), gain.idx)
-        r = np.asarray(y)[gain.idx] - gain.C @ x_pred
+        y = np.asarray(y, dtype=float)
+        r = (y if gain.full else y[gain.idx]) - gain.C @ x_pred
         # x = x^- + K (y - C x^-) ; z = L^-1 r with S = L L^T
         self.x = x_pred + gain.K @ r
         self.P = gain.P
-        z = sla.solve_triangular(gain.L, r, lower=True, check_finite=False)
-        return CentralEstimate(self.x, self.P, z, gain.idx)
+        return CentralEstimate(self.x, self.P, solve_lower(gain.L, r), gain.idx)
 
     def step(self, y: np.ndarray, mode: int, prev_mode: int | None = None,
              u_prev: np.ndarray | None = None, used: np.ndarray | None = None) -> CentralEstimate:
@@ -135,7 +143,7 @@ class CentralKF:
         return self.apply(self.gain(mode, prev_mode, used), y, u_prev)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)   # built every step: not frozen (3 us to build frozen, 0.7 us so); read-only
 class CentralGain:
     """What :meth:`CentralKF.gain` computes ahead of the data for one step and one sensor set."""
 
@@ -148,22 +156,47 @@ class CentralGain:
     P: np.ndarray                  # P_{k|k} (Joseph form)
     L: np.ndarray | None           # lower Cholesky factor of S (strict upper triangle: not zeroed, unused)
     base: np.ndarray | None        # the filter's covariance it was computed from (identity, to check)
+    full: bool = False             # idx is every sensor in order (readings used as they are)
 
 
 def central_gain(model: Model, P: np.ndarray | None, mode: int, prev_mode: int | None = None,
-                 used: np.ndarray | None = None) -> CentralGain:
+                 used: np.ndarray | None = None, eye: np.ndarray | None = None) -> CentralGain:
     """:meth:`CentralKF.gain` as a function of the filter's covariance ``P`` (None: before the first
-    step, the prior P0 is P_{0|-1}), so runs that share a covariance share the gain."""
+    step, the prior P0 is P_{0|-1}), so runs that share a covariance share the gain. ``eye``: the
+    n x n identity (saves building it every step).
+
+    The formulas of :func:`kf_gain` and :func:`joseph`, with fewer numpy calls (at n = 15 a call costs
+    more than its arithmetic): C P^- is formed once for S and K, all sensors need no fancy indexing,
+    and S is factored as computed (Cholesky reads its lower triangle; no symmetrization).
+    """
     prev = prev_mode if prev_mode is not None else mode
-    # P_{k|k-1} = A P A^T + Q (P0 before the first step)
-    P_pred = model.P0.copy() if P is None else predict_cov(P, model.A[prev], model.Q)
-    idx = np.arange(model.m) if used is None else np.asarray(used, dtype=int)
+    # P_{k|k-1} = A P A^T + Q (P0 before the first step; not symmetrized: S is factored from its lower
+    # triangle and the Joseph update below is)
+    if P is None:
+        P_pred = model.P0.copy()
+    else:
+        A = model.A[prev]
+        P_pred = A @ P @ A.T + model.Q
+    m = model.C.shape[1]
+    if used is None:
+        idx = np.arange(m)
+    else:
+        idx = np.asarray(used, dtype=int)
     if idx.size == 0:
         return CentralGain(mode, prev, idx, None, None, P_pred, P_pred, None, P)
-    C = model.C[mode][idx]
-    R = model.R[np.ix_(idx, idx)]
-    K, _, L = _gain_and_factor(P_pred, C, R)
-    return CentralGain(mode, prev, idx, C, K, P_pred, joseph(P_pred, K, C, R), L, P)
+    full = used is None or (idx.size == m and np.array_equal(idx, np.arange(m)))
+    if full:
+        C, R = model.C[mode], model.R
+    else:
+        C, R = model.C[mode][idx], model.R[np.ix_(idx, idx)]
+    # S = C P^- C^T + R = L L^T ; K = P^- C^T S^-1, i.e. K^T = S^-1 (C P^-)
+    CP = C @ P_pred
+    L = cho(CP @ C.T + R)
+    K = cho_solve(L, CP).T
+    # Joseph form P = (I - K C) P^- (I - K C)^T + K R K^T, symmetrized
+    IKC = (np.eye(model.n) if eye is None else eye) - K @ C
+    P_post = IKC @ P_pred @ IKC.T + K @ R @ K.T
+    return CentralGain(mode, prev, idx, C, K, P_pred, 0.5 * (P_post + P_post.T), L, P, full)
 
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------
@@ -214,7 +247,7 @@ def with_input(reduced: list[ReducedModel], model: Model) -> list[ReducedModel]:
             for rm in reduced]
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)   # built every step: not frozen (3 us to build frozen, 0.7 us so); read-only
 class LocalEstimate:
     """What a sensor publishes for step k: zeta_hat_{k,s}, its gain K_{k,s}, normalized residue z."""
 
@@ -225,7 +258,7 @@ class LocalEstimate:
     y: float
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)   # built every step: not frozen (3 us to build frozen, 0.7 us so); read-only
 class LocalGain:
     """What :meth:`ReducedFilter.gain` computes ahead of the reading for one step."""
 

@@ -30,7 +30,7 @@ from .linalg import cho, cho_solve
 EPS_REL = 1e-9
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)   # built every step: not frozen (3 us to build frozen, 0.7 us so); read-only
 class FusedEstimate:
     x: np.ndarray                  # (n,) fused estimate (observed subspace; prediction along lost)
     P: np.ndarray                  # (n, n) covariance (J^-1 on the observed subspace)
@@ -211,12 +211,17 @@ class Quarantine:
 
     def update(self, step: int, alarms: np.ndarray, stats: np.ndarray, thresholds: np.ndarray,
                valid: np.ndarray | None = None) -> list[QuarantineEvent]:
-        valid = np.ones(self.m, dtype=bool) if valid is None else valid
         events: list[QuarantineEvent] = []
-        hit = alarms & valid
-        self._run = np.where(hit, self._run + 1, np.where(valid, 0, self._run))
-        self._clean = np.where(hit, 0, np.where(valid, self._clean + 1, self._clean))
-        for s in np.flatnonzero((self._run >= self.strikes) & ~self.quarantined):
+        if valid is None or valid.all():      # every sensor reported: the same counts, fewer calls
+            hit = alarms
+            self._run = np.where(hit, self._run + 1, 0)
+            self._clean = np.where(hit, 0, self._clean + 1)
+        else:
+            hit = alarms & valid
+            self._run = np.where(hit, self._run + 1, np.where(valid, 0, self._run))
+            self._clean = np.where(hit, 0, np.where(valid, self._clean + 1, self._clean))
+        new = (self._run >= self.strikes) & ~self.quarantined
+        for s in (np.flatnonzero(new) if new.any() else ()):
             self.quarantined[s] = True
             events.append(QuarantineEvent(step, int(s), "quarantine", "chi2", float(stats[s]),
                                           float(thresholds[s])))

@@ -48,3 +48,23 @@ def test_bad_alpha_is_refused():
     """A false-alarm probability outside (0, 1) is a clear error."""
     with pytest.raises(ValueError, match="alpha must be a probability"):
         chi2_threshold(1.5, 3)
+
+
+def test_windows_equal_brute_force_with_and_without_missing_messages():
+    """Statistics and thresholds equal a brute-force window over each sensor's delivered residues,
+    on steps where every sensor reports (the fast path) and where some do not."""
+    rng = np.random.default_rng(3)
+    m, w, alpha = 6, 4, 1e-3
+    det = SensorDetectors(m, w, alpha)
+    seen: list[list[float]] = [[] for _ in range(m)]
+    for k in range(60):
+        z = rng.standard_normal(m) * 3
+        valid = np.ones(m, bool) if k % 3 else rng.random(m) < 0.6
+        for s in np.flatnonzero(valid):
+            seen[s].append(z[s])
+        alarms, stats, thr = det.update(z, None if valid.all() and k % 2 else valid)
+        for s in range(m):
+            last = seen[s][-w:]
+            assert stats[s] == pytest.approx(sum(v * v for v in last), rel=1e-12, abs=0)
+            assert thr[s] == (pytest.approx(chi2.isf(alpha, len(last)), rel=1e-12) if last else np.inf)
+            assert alarms[s] == (bool(valid[s]) and stats[s] > thr[s])
