@@ -75,18 +75,21 @@ class GlsGain:
 
 def gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, *, n: int | None = None, eps: float | None = None,
              eps_rel: float = EPS_REL, used: tuple[int, ...] = (), lost: np.ndarray | None = None,
-             rank_rtol: float = 1e-9) -> GlsGain:
+             rank_rtol: float = 1e-9, stacked: np.ndarray | None = None) -> GlsGain:
     """GLS fusion weights of the given sensors (see :func:`fuse_gls` for the parameters).
 
-    ``n`` (state dimension) is needed only when ``T_blocks`` is empty.
+    ``n`` (state dimension) is needed only when ``T_blocks`` is empty; ``stacked`` is
+    ``np.hstack(T_blocks)`` if the caller keeps it (fused sets change rarely).
     """
     if not T_blocks:
         if n is None:
             raise ValueError("gls_gain: n is required when no sensor is fused")
         return GlsGain(np.zeros((n, 0)), np.eye(n), np.full((n, n), np.nan), used, True, np.eye(n))
     n = T_blocks[0].shape[0]
-    T = np.hstack(T_blocks)
-    Pt = P + _eps(P, eps, eps_rel) * np.eye(P.shape[0])
+    T = np.hstack(T_blocks) if stacked is None else stacked
+    # P~ = P + eps I (added to the diagonal only: the same numbers as adding eps * I)
+    Pt = np.array(P, dtype=float)
+    Pt.flat[::Pt.shape[0] + 1] += _eps(P, eps, eps_rel)
     c = cho(Pt)
     # J = T P~^-1 T^T ; x_hat = J^-1 T P~^-1 zeta_hat = G zeta_hat ; cov = J^-1
     Pinv_Tt = cho_solve(c, T.T)

@@ -9,13 +9,19 @@ What the scenarios share is computed once per step:
   filter's covariance and gain for scenarios that have fused the same sets so far (they share the
   covariance object, as :class:`mtd.exclusion.CovarianceShare` does for the exclusion bank);
 
-and the data-dependent part runs once for all scenarios, vectorised across them; the local filters
-run stacked in the ledger's rows (its diagonal blocks are their covariances, its gains theirs). The
-arithmetic is the same up to the order of floating-point sums (a stacked product instead of one per
-sensor or per scenario), so the recordings agree with the per-scenario path to about 1e-15 relative
-and every decision (alarm, quarantine) is the same; a test holds them to 1e-9
-(tests/unit/test_sim_batch.py). The per-scenario path is not reproducible to the last bit either:
-BLAS results depend on the memory alignment of the operands.
+and the data-dependent part runs once for all scenarios, vectorised across them. The arithmetic is
+the per-scenario path's: the same functions for the shared part (``local_gain``, the ledger,
+``gls_gain``, ``central_gain``), and every matrix-vector product as a stacked
+``np.matmul(M, x[..., None])``, which numpy evaluates per scenario with the kernel of ``M @ x``
+(gemv; inner products likewise with ddot), detectors and quarantine elementwise over a (scenario x
+sensor) row. So the recordings equal the per-scenario ones except where BLAS rounds differently for
+operands at other memory addresses (the per-scenario path is not reproducible to the last bit
+either), a difference float64 then carries through filters fed readings of up to 1e8 noise standard
+deviations (a quarantined sensor under a guessing attack); tests/unit/test_sim_batch.py holds every
+recorded number to 1e-9 (z on the scale of its reading) and every decision to equality.
+
+Measured (bench/experiments.py, docs/bench.md): 2.5-4 x less time than the per-scenario path for the
+three scenarios of ``mtd experiment paper``, more for the six of ``identify``.
 
 Scope: the defender without identification by exclusion (``DefenderConfig.exclusion`` None, hence no
 resilient estimate), every sensor delivering every step, as in :func:`mtd.sim.simulate`. Other
@@ -81,6 +87,7 @@ class _Batch:
             gains = lqr_gains(model)
         self.model, self.modes, self.cfg = model, modes, cfg
         self.L = gains if cfg.feedback else None
+        self._absC = np.abs(model.C)
         self.reduced = with_input(reduced, model) if reduced is not None else reduce_all(model)
         seq = np.random.SeedSequence(seed)
         plant_ss, attack_ss = seq.spawn(2)
@@ -110,7 +117,7 @@ class _Batch:
         ledger = CrossCovarianceLedger(model, reduced)
         slices = self.slices = ledger.slices
         eyes = [np.eye(rm.dim) for rm in reduced]
-        P_local: list[np.ndarray | None] = [None] * m
+        P_local: list[np.ndarray | None] = [None] * m      # local filters' covariances (shared)
         detectors = SensorDetectors(S * m, cfg.window, cfg.alpha)
         quarantine = Quarantine(S * m, strikes=cfg.strikes, readmit_after=cfg.readmit_after)
         central_detectors = [CentralDetector(cfg.central_window, cfg.central_alpha) for _ in range(S)]
@@ -157,8 +164,10 @@ class _Batch:
                     r_bmode[k, i], r_bprob[k, i] = believed
             r_y[k] = Y
 
-            # Local filters: gains shared (data independent; ReducedFilter.gain), means for all scenarios
-            Z = np.zeros((S, m))
+            # Local filters: gains shared (data independent; the same function as ReducedFilter.gain: the
+            # ledger's diagonal blocks equal them only to rounding, which a filter fed readings of 1e7 sigma
+            # (the oracle's) turns into visible differences), means for all scenarios at once
+            Z = np.empty((S, m))
             Zeta_new = np.empty_like(Zeta)
             for s, rm in enumerate(reduced):
                 g = local_gain(rm, P_local[s], mode, prev, eyes[s])
@@ -188,8 +197,8 @@ class _Batch:
             active_before = ~quarantine.quarantined.reshape(S, m)
             lost = self._precision(k, mode, Y, pred, active_before, noise_sd, lost_prev, notices)
             lost_prev = lost
-            alarms, stats, thr = detectors.update(np.nan_to_num(Z).ravel(), np.ones(S * m, bool))
-            for ev in quarantine.update(k, alarms & ~np.repeat(lost, m), stats, thr, np.ones(S * m, bool)):
+            alarms, stats, thr = detectors.update((Z if np.isfinite(Z).all() else np.nan_to_num(Z)).ravel())
+            for ev in quarantine.update(k, alarms & ~np.repeat(lost, m), stats, thr):
                 events[ev.sensor // m].append(QuarantineEvent(ev.step, ev.sensor % m, ev.action, ev.reason,
                                                               ev.statistic, ev.threshold, ev.evidence))
             qmask = quarantine.quarantined.reshape(S, m).copy()
@@ -217,7 +226,7 @@ class _Batch:
                         central_groups[key] = (central_gain(model, P_central[i], mode, prev,
                                                             np.array(used, dtype=int)), [])
                     central_groups[key][1].append(i)
-            Yc = np.nan_to_num(Y)
+            Yc = Y if np.isfinite(Y).all() else np.nan_to_num(Y)
             for cg, rows in central_groups.values():
                 self._central(cg, rows, Yc, XK, U, P_central, central_detectors, r_cstat, r_cthr, r_calarm, k)
                 r_trk[k, rows] = np.trace(cg.P)
@@ -254,11 +263,13 @@ class _Batch:
             sl = self.slices
             idx = np.concatenate([np.arange(sl[s].start, sl[s].stop) for s in used]) if used else np.zeros(0, int)
             T_blocks = [self.reduced[s].T_o for s in used]
-            layouts[used] = (idx, T_blocks, lost_subspace(T_blocks, self.model.n))
-        idx, T_blocks, lost = layouts[used]
+            layouts[used] = (idx, T_blocks, lost_subspace(T_blocks, self.model.n),
+                             np.hstack(T_blocks) if used else None, idx.size == P.shape[0])
+        idx, T_blocks, lost, stacked, every = layouts[used]
         if not used:
             return gls_gain([], P, n=self.model.n, used=used)
-        return gls_gain(T_blocks, P[np.ix_(idx, idx)], eps_rel=self.cfg.eps_rel, used=used, lost=lost)
+        return gls_gain(T_blocks, P if every else P[np.ix_(idx, idx)], eps_rel=self.cfg.eps_rel, used=used,
+                        lost=lost, stacked=stacked)
 
     def _central(self, cg: CentralGain, rows: list[int], Y: np.ndarray, XK: np.ndarray, U: np.ndarray | None,
                  P_central: list, detectors: list[CentralDetector], r_cstat, r_cthr, r_calarm, k: int) -> None:
@@ -293,7 +304,9 @@ class _Batch:
         if tol is None:
             return np.zeros(S, bool)
         x_ref = pred if pred is not None else np.repeat(self.model.x0[None], S, axis=0)
-        scale = np.abs(np.nan_to_num(Y)) + _mv(np.abs(self.model.C[mode]), np.abs(np.nan_to_num(x_ref)))
+        finite = np.isfinite(Y).all() and np.isfinite(x_ref).all()
+        scale = (np.abs(Y if finite else np.nan_to_num(Y))
+                 + _mv(self._absC[mode], np.abs(x_ref if finite else np.nan_to_num(x_ref))))
         ratio = np.where(active, UNIT_ROUNDOFF * scale / noise_sd, -np.inf)
         margin = ratio.max(axis=1)
         any_active = active.any(axis=1)
