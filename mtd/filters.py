@@ -101,14 +101,6 @@ class CentralKF:
         self.x = None if state["x"] is None else np.array(state["x"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
-    def _mean_pred(self, prev_mode: int, u_prev: np.ndarray | None) -> np.ndarray:
-        """x_{k|k-1} (x0 before the first step)."""
-        m = self.model
-        if self.P is None:
-            return m.x0.copy()
-        Bu = None if (u_prev is None or m.B is None) else m.B[prev_mode] @ u_prev
-        return predict_mean(self.x, m.A[prev_mode], Bu)
-
     def gain(self, mode: int, prev_mode: int | None = None, used: np.ndarray | None = None) -> CentralGain:
         """The data-independent part of the next step (covariances, gain, whitening) for ``used``.
 
