@@ -17,12 +17,12 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .control import lqr_gains
 from .defender import DefenderConfig
 from .design import design_report
+from .filters import reduce_all
 from .model import Model
 from .schedule import Schedule
-from .control import lqr_gains
-from .filters import reduce_all
 from .sim import AttackSpec, simulate
 from .sim_batch import simulate_batch
 
@@ -47,7 +47,7 @@ def run_secret(seed: int, run: int) -> bytes:
 def _one_run(args: tuple) -> dict[str, Any]:
     """One scenario of one run on its own (the reference path, ``reference=True``)."""
     model, scenario, run, seed, horizon, kappa, attacked, start, config, keep = args
-    modes, plant_seed = _run_modes(model, seed, run, horizon)
+    modes, plant_seed = run_modes(model, seed, run, horizon)
     attack = None
     if scenario != "normal":
         attack = AttackSpec(scenario, attacked, kappa, start)
@@ -59,7 +59,7 @@ def _one_batch(args: tuple) -> list[dict[str, Any]]:
     """Every scenario of one run in lockstep (:func:`mtd.sim_batch.simulate_batch`: the same numbers as
     :func:`_one_run` per scenario, the data-independent recursions computed once)."""
     model, run, seed, horizon, kappas, attacked, start, config, keep, reduced, gains = args
-    modes, plant_seed = _run_modes(model, seed, run, horizon)
+    modes, plant_seed = run_modes(model, seed, run, horizon)
     plan = _scenarios(kappas)
     attacks = [None if sc == "normal" else AttackSpec(sc, attacked, kappa, start) for sc, kappa in plan]
     recs = simulate_batch(model, modes, seed=plant_seed, attacks=attacks, config=config, reduced=reduced,
@@ -73,7 +73,9 @@ def _scenarios(kappas: tuple[float, ...]) -> list[tuple[str, float]]:
     return [("normal", 0.0), ("oracle", kappas[0]), *(("guess", kappa) for kappa in kappas)]
 
 
-def _run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarray, int]:
+def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarray, int]:
+    """Run ``run``'s mode sequence (its own schedule secret) and plant seed: the same for every
+    scenario and variant of an experiment, so they are compared on the same runs."""
     sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
     return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
 

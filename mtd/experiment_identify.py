@@ -33,9 +33,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from .exclusion import ExclusionBank, ExclusionConfig
-from .experiment import _pctl, run_jobs, run_secret
+from .experiment import _pctl, run_jobs, run_modes
 from .model import Model
-from .schedule import Schedule
 from .control import lqr_gains
 from .filters import reduce_all
 from .sim import AttackSpec, error_form, simulate
@@ -97,13 +96,6 @@ def scenarios(st: IdentifySettings) -> list[tuple[str, str, float, int]]:
 def _first(mask: np.ndarray) -> int | None:
     hit = np.flatnonzero(mask)
     return int(hit[0]) if hit.size else None
-
-
-def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarray, int]:
-    """Run ``run``'s mode sequence (its own schedule secret) and plant seed: the same for every
-    scenario and variant of an experiment, so they are compared on the same runs."""
-    sched = Schedule(run_secret(seed, run), model.n_modes, model.epoch_length, model.n)
-    return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
 
 
 def _one_run(args) -> dict[str, Any]:
