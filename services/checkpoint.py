@@ -5,7 +5,7 @@
   atomically: the bytes go to ``<file>.tmp`` which then replaces the file with ``os.replace``. A process
   killed at any instant leaves either the old or the new checkpoint, never a torn one. There is no
   fsync: the faults in scope are process crashes, and the page cache outlives the process.
-- :class:`SkipRanges`: the steps one sensor skipped (predict-only, its reading never arrived), kept as
+- :class:`SkipRanges` (from :mod:`mtd.nodes.protocol`): the steps one sensor skipped (predict-only, its reading never arrived), kept as
   merged ``[first, last]`` ranges so a long outage is one entry. Every estimate carries the ranges that
   end within the report horizon (docs/services.md, "Skipped steps and the ledger").
 """
@@ -18,6 +18,8 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
+from mtd.nodes.protocol import SkipRanges
 
 __all__ = ["save", "load", "SkipRanges", "CheckpointError"]
 
@@ -75,29 +77,3 @@ def load(path: str | Path) -> dict[str, Any] | None:
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: not a checkpoint (top level is {type(state).__name__})")
     return state
-
-
-class SkipRanges:
-    """Merged, sorted ``[first, last]`` ranges of skipped steps of one sensor."""
-
-    def __init__(self, ranges: list[list[int]] | None = None) -> None:
-        self.ranges: list[list[int]] = [[int(a), int(b)] for a, b in (ranges or [])]
-
-    def add(self, k: int) -> None:
-        """Record that step ``k`` was skipped (steps are added in increasing order)."""
-        if self.ranges and self.ranges[-1][1] + 1 >= k >= self.ranges[-1][0]:
-            self.ranges[-1][1] = max(self.ranges[-1][1], k)
-        else:
-            self.ranges.append([k, k])
-
-    def report(self, k: int, horizon: int) -> list[list[int]]:
-        """Ranges that end at or after ``k - horizon`` (their start is not clipped: a receiver must see
-        that a range reaches back beyond what it can still correct)."""
-        self.ranges = [r for r in self.ranges if r[1] >= k - 4 * horizon]
-        return [list(r) for r in self.ranges if r[1] >= k - horizon]
-
-    def __contains__(self, k: int) -> bool:
-        return any(a <= k <= b for a, b in self.ranges)
-
-    def total(self) -> int:
-        return sum(b - a + 1 for a, b in self.ranges)

@@ -1,20 +1,17 @@
-"""What the services say to each other: key expressions, message bodies, and the shared I/O logic.
+"""The services' side of the protocol: the Zenoh-facing pieces, and the pure ones re-exported.
 
-No mathematics lives here. This module holds what more than one service needs:
+The pure protocol (key expressions, keychain, strict receiver, mode book, bodies) lives in
+:mod:`mtd.nodes.protocol`, where the role nodes use it; this module re-exports it for the services
+and adds what touches Zenoh, a clock or the environment:
 
-- :class:`Topics`: every key expression of one deployment (DESIGN section 4), under ``mtd/<deployment>/``.
 - :class:`SeqSource`: per-source sequence numbers that keep increasing across restarts
   (``max(last + 1, time.time_ns())``).
 - :class:`Inbox`: the only thing a Zenoh callback touches. The callback appends ``(tag, key, bytes)``
   to an unbounded ``queue.SimpleQueue``, rings a doorbell lock and returns (on the network thread
   itself, no Python thread in between); the service's main thread does all the work.
-- :class:`Receiver`: strict decoding (``mtd.wire.decode``), replay protection (``ReplayGuard``) and
-  rejection counting by reason (``RejectCounter``) in one call; rejected messages return ``None`` and
-  never reach a filter.
-- :class:`ModeBook`: the epoch -> mode table that plant, sensors and fusion build from the scheduler's
-  sealed switching commands, with a query fallback (``sched/epoch/<e>``) for missed epochs.
-- body helpers for the input message (``u`` plus an explicit ``has_u`` flag, since at step 0 there is
-  no input yet) and for arrays that may hold non-finite numbers (the wire refuses them).
+- :class:`Keychain` (reads ``MTD_INSECURE_PLAINTEXT``), :class:`Receiver` (logs rejections),
+  :class:`ModeBook` with blocking queries on a session (for services that are not nodes yet).
+- :func:`query_inputs` (a blocking query of the plant's input history) and :func:`raw_header`.
 """
 
 from __future__ import annotations
@@ -25,7 +22,6 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -33,9 +29,20 @@ import numpy as np
 import zenoh
 
 from mtd import seal, wire
-from mtd.keys import MissingKey, NodeKeys
+from mtd.keys import NodeKeys
+from mtd.nodes import protocol as _pure
+from mtd.nodes.protocol import (
+    SkipRanges,
+    Topics,
+    finite_or_zero,
+    input_body,
+    parse_ids,
+    parse_input,
+    parse_skipped,
+    transducer_id,
+)
 from mtd.seal import SealKey
-from services.common import key_prefix, log_event
+from services.common import log_event
 
 __all__ = [
     "Keychain",
@@ -45,6 +52,7 @@ __all__ = [
     "Inbox",
     "Receiver",
     "ModeBook",
+    "SkipRanges",
     "input_body",
     "parse_input",
     "finite_or_zero",
@@ -61,167 +69,34 @@ __all__ = [
 #: wait; it costs nothing when no other thread wants the GIL.
 SWITCH_INTERVAL_S = 0.0005
 
-def transducer_id(sensor_name: str) -> str:
-    """Source id of a tampered transducer stream: ``transducer-<sensor name>``."""
-    return f"transducer-{sensor_name}"
-
-
 #: Environment variable that turns sealing off in every service (``1``): INSECURE, benchmarks only.
 INSECURE_PLAINTEXT_ENV = "MTD_INSECURE_PLAINTEXT"
 
 
-class Keychain:
-    """A node's stream keys as :class:`mtd.seal.SealKey` objects, prepared once per stream.
-
-    Takes one or more :class:`mtd.keys.NodeKeys` (a sensor process holds one file per hosted sensor;
-    streams they share, ``input`` and ``switch``, must carry the same keys).
-    """
+class Keychain(_pure.Keychain):
+    """:class:`mtd.nodes.protocol.Keychain` with bodies in the clear when ``MTD_INSECURE_PLAINTEXT=1``
+    (INSECURE, only for measuring what sealing costs: bench.sealing), said loudly in the log."""
 
     def __init__(self, *node_keys: NodeKeys) -> None:
-        if not node_keys:
-            raise ValueError("a keychain needs at least one key file")
-        self.nodes = node_keys
-        self._cache: dict[tuple[str, str], SealKey] = {}
-        # INSECURE and only for measuring what sealing costs (bench.sealing): bodies in the clear.
-        self.plaintext = os.environ.get(INSECURE_PLAINTEXT_ENV) == "1"
-        if self.plaintext:
+        plaintext = os.environ.get(INSECURE_PLAINTEXT_ENV) == "1"
+        super().__init__(*node_keys, plaintext=plaintext)
+        if plaintext:
             logging.getLogger("mtd").warning(
                 "%s=1: message bodies go UNENCRYPTED (tagged only); any subscriber reads the schedule off "
                 "them. For benchmarks only.", INSECURE_PLAINTEXT_ENV)
 
-    def key(self, stream: str, use: str = "read") -> SealKey:
-        """The key of ``stream`` for ``use`` (``read``, ``write`` or ``verify``).
 
-        Raises
-        ------
-        MissingKey
-            If none of the node's files grants that use of the stream.
-        """
-        got = self._cache.get((stream, use))
-        if got is not None:
-            return got
-        errors = []
-        for nk in self.nodes:
-            try:
-                g = nk.grant(stream, use)
-            except MissingKey as err:
-                errors.append(err)
-                continue
-            got = self._cache[(stream, use)] = SealKey(g.mac, None if use == "verify" else g.aead, self.plaintext)
-            return got
-        raise errors[0]
+class Receiver(_pure.Receiver):
+    """:class:`mtd.nodes.protocol.Receiver` whose rejections are logged (warning level: someone may be
+    attacking) as ``msg=message.rejected reason=... stream=...``."""
 
-    def ring(self, stream: str, source: str, use: str = "read") -> dict[str, SealKey]:
-        """``{source: key}`` for :meth:`Receiver.accept` on ``stream``."""
-        return {source: self.key(stream, use)}
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        super().__init__(self._log_reject)
 
-    def seal(self, stream: str, env: wire.Envelope) -> bytes:
-        """``env`` sealed and tagged with this node's write key of ``stream``."""
-        return seal.seal(env, self.key(stream, "write"))
-
-    def sealed_query(self, node: str, seq: int, step: int, epoch: int, *, reached: bool = False) -> bytes:
-        """The payload of a query by ``node`` about ``step`` (epoch ``epoch``): a ``query`` envelope
-        sealed with the node's query key, which the scheduler and the plant require. ``reached``: the
-        node is at that epoch (only the plant's such queries move the scheduler's clock; asking ahead,
-        as ``ModeBook.prime`` does, must not, or a late joiner would never hear the current epoch)."""
-        return self.seal(f"query/{node}", wire.Envelope("query", node, seq, step, epoch, {"reached": reached}))
-
-    def query_key(self, source: str) -> SealKey | None:
-        """The key ``source``'s queries are sealed with, if this node answers them (else None): a
-        key lookup for :meth:`Receiver.accept` on the queries the scheduler and the plant answer."""
-        stream = f"query/{source}"
-        return self.key(stream) if self.holds(stream) else None
-
-    def holds(self, stream: str, use: str = "read") -> bool:
-        try:
-            self.key(stream, use)
-        except MissingKey:
-            return False
-        return True
-
-
-def parse_ids(text: str) -> tuple[int, ...]:
-    """``"0,1,2"`` -> ``(0, 1, 2)``; also ranges ``"5-9"``. Empty text gives ``()``."""
-    out: list[int] = []
-    for part in (p.strip() for p in text.split(",")):
-        if not part:
-            continue
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out.extend(range(int(lo), int(hi) + 1))
-        else:
-            out.append(int(part))
-    if len(set(out)) != len(out):
-        raise ValueError(f"sensor ids must be unique, got {text!r}")
-    return tuple(out)
-
-
-@dataclass(frozen=True)
-class Topics:
-    """Key expressions of one deployment (DESIGN section 4)."""
-
-    deployment: str
-
-    @property
-    def prefix(self) -> str:
-        return key_prefix(self.deployment)
-
-    def reading(self, sensor: str) -> str:
-        return f"{self.prefix}/plant/reading/{sensor}"
-
-    def tampered(self, sensor: str) -> str:
-        return f"{self.prefix}/tampered/{sensor}"
-
-    @property
-    def input(self) -> str:
-        return f"{self.prefix}/plant/input"
-
-    def estimate(self, sensor: str) -> str:
-        return f"{self.prefix}/sensor/{sensor}/estimate"
-
-    @property
-    def estimates(self) -> str:
-        return f"{self.prefix}/sensor/*/estimate"
-
-    @property
-    def fused(self) -> str:
-        return f"{self.prefix}/fusion/estimate"
-
-    @property
-    def control(self) -> str:
-        """The input fusion computed for the plant (feedback), apart from the estimate observers read."""
-        return f"{self.prefix}/fusion/control"
-
-    @property
-    def event(self) -> str:
-        return f"{self.prefix}/fusion/event"
-
-    @property
-    def switch(self) -> str:
-        return f"{self.prefix}/sched/switch"
-
-    def epoch(self, e: int) -> str:
-        return f"{self.prefix}/sched/epoch/{e}"
-
-    @property
-    def epochs(self) -> str:
-        return f"{self.prefix}/sched/epoch/*"
-
-    def input_history(self, first: int, last: int) -> str:
-        """Query key for the plant's recorded inputs of steps ``first..last``."""
-        return f"{self.prefix}/plant/history/input/{first}/{last}"
-
-    @property
-    def input_histories(self) -> str:
-        return f"{self.prefix}/plant/history/input/*/*"
-
-    @property
-    def admin(self) -> str:
-        return f"{self.prefix}/admin/**"
-
-    @property
-    def readmit(self) -> str:
-        return f"{self.prefix}/admin/readmit"
+    def _log_reject(self, reason: str, stream: str, detail: str, total: int) -> None:
+        log_event(self.logger, "message.rejected", level=logging.WARNING, reason=reason, stream=stream,
+                  detail=detail, total=total)
 
 
 class SeqSource:
@@ -314,94 +189,6 @@ class Inbox:
             return None
 
 
-class Receiver:
-    """Strict decoding, replay window and rejection counting for one receiving node.
-
-    The replay window is kept per stream (one ``ReplayGuard`` per key expression): Zenoh keeps the
-    order of one key, but each subscriber has its own callback thread, so messages of one source on
-    two keys may reach the inbox in either order. A sender's ``seq`` grows across all its streams,
-    so it grows on each one. ``guard`` is the window of switching commands (``ModeBook``).
-    """
-
-    def __init__(self, logger: logging.Logger) -> None:
-        self.logger = logger
-        self.guard = wire.ReplayGuard()
-        self._guards: dict[str, wire.ReplayGuard] = {}
-        self.rejects = wire.RejectCounter()
-
-    def reject(self, reason: str, stream: str, detail: str = "") -> None:
-        """Count one rejection and log it (warning level: someone may be attacking)."""
-        self.rejects.add(reason)
-        log_event(self.logger, "message.rejected", level=logging.WARNING, reason=reason, stream=stream,
-                  detail=detail[:200], total=self.rejects.total)
-
-    def accept(
-        self,
-        payload: bytes,
-        keys: Mapping[str, SealKey] | Callable[[str], SealKey | None],
-        *,
-        expect_type: str,
-        stream: str,
-        shapes: Mapping[str, tuple[int, ...]] | None = None,
-        source: str | None = None,
-        header_only: bool = False,
-    ) -> wire.Envelope | None:
-        """Authenticate, open and replay-check ``payload``; ``None`` if rejected or a duplicate.
-
-        ``keys`` maps each source allowed on the stream to the stream key it seals with
-        (:meth:`Keychain.ring`). ``source`` (optional) is the only source id allowed on this stream
-        (e.g. ``sensor-3`` on ``sensor/s3/estimate``): a validly tagged message from another source
-        is rejected as ``"unknown_source"``. ``header_only`` checks the tag and header and leaves
-        the body sealed (a ``verify`` grant).
-        """
-        try:
-            if header_only:
-                env = seal.verify_header(payload, keys, expect_type=expect_type)
-            else:
-                env = seal.open_sealed(payload, keys, expect_type=expect_type, shapes=shapes)
-            if source is not None and env.source != source:
-                raise wire.WireError("unknown_source", f"{env.source!r} may not publish on {stream}")
-            guard = self._guards.get(stream)
-            if guard is None:
-                guard = self._guards[stream] = wire.ReplayGuard()
-            guard.check(env, payload)
-        except wire.WireError as err:
-            if err.reason != "duplicate":
-                self.reject(err.reason, stream, str(err))
-            return None
-        return env
-
-
-# --------------------------------------------------------------------------- bodies
-
-
-def input_body(u: np.ndarray | None, p: int) -> dict[str, Any]:
-    """Body of ``plant/input``: the input applied before this step, with an explicit flag.
-
-    ``has_u`` is False when no input was applied (step 0, or feedback off): receivers must then pass
-    ``u_prev=None`` to the filters, exactly as the in-process simulation does. ``u`` is always a
-    (p,) array so the receiver can check its shape; it is zeros when ``has_u`` is False.
-    """
-    if u is None:
-        return {"has_u": False, "u": np.zeros(p)}
-    return {"has_u": True, "u": np.asarray(u, dtype=float)}
-
-
-def parse_input(body: Mapping[str, Any]) -> np.ndarray | None:
-    """``u_prev`` from an input (or fused-estimate) body: the array, or ``None`` if ``has_u`` is False."""
-    has_u = body.get("has_u")
-    if not isinstance(has_u, bool):
-        raise wire.WireError("field", "has_u must be a bool")
-    return np.array(body["u"], dtype=float) if has_u else None
-
-
-def finite_or_zero(a: np.ndarray) -> tuple[np.ndarray, bool]:
-    """``(a with non-finite entries set to 0, whether a was all finite)``: the wire refuses NaN/Inf."""
-    a = np.asarray(a, dtype=float)
-    ok = bool(np.all(np.isfinite(a)))
-    return (a if ok else np.where(np.isfinite(a), a, 0.0)), ok
-
-
 def raw_header(payload: bytes) -> tuple[int, Mapping[str, Any]] | None:
     """Step and body of an envelope *without* verifying its tag, or ``None`` if it does not parse.
 
@@ -424,94 +211,16 @@ def raw_header(payload: bytes) -> tuple[int, Mapping[str, Any]] | None:
 # --------------------------------------------------------------------------- modes
 
 
-class ModeBook:
-    """Epoch -> mode table built from the scheduler's sealed switching commands.
+class ModeBook(_pure.ModeBook):
+    """:class:`mtd.nodes.protocol.ModeBook` with blocking queries on a session, for services that are
+    not nodes yet (they wait for a mode inside their own loop with :meth:`wait_mode`)."""
 
-    ``offer(payload)`` takes a ``sched/switch`` sample: strict decode with the scheduler's MAC key,
-    replay/epoch window (``ReplayGuard.check_epoch``), decryption with the schedule AEAD key. Rules:
-
-    - a byte-identical copy of an accepted command for an epoch >= current - 1 is a benign duplicate
-      (standby scheduler, periodic republish) and is dropped silently;
-    - a copy of a command for an older epoch is counted as ``epoch_old`` (a replay: no honest sender
-      repeats it);
-    - a valid command for an epoch that is not yet in the book but older than the last accepted one
-      (a late joiner catching up from the periodic republish) fills the gap; below the current epoch
-      it is ``epoch_old``;
-    - beyond ``current + lead + 2`` it is ``epoch_future``; bad tags are ``tag``, bad ciphertexts
-      ``decrypt``; an epoch length other than the model's is ``field``.
-
-    ``mode(k)`` looks the mode up; ``query(e)`` asks the ``sched/epoch/<e>`` queryable (main thread
-    only, with a timeout), with the payload ``sign_query(e)`` when given (the plant signs its queries,
-    which lets them move the scheduler's idea of the current epoch; see services/scheduler). A query reply is checked with the same decode and decryption and must be
-    for the epoch asked; it bypasses the monotonic epoch window, because it answers our own question
-    for a specific epoch and the mode of an epoch is a fixed function of the secret.
-    """
-
-    def __init__(self, keys: Keychain, receiver: Receiver, *, epoch_length: int, lead: int, n_modes: int,
-                 logger: logging.Logger, sign_query: Callable[[int, bool], bytes] | None = None) -> None:
-        self._keyring = keys.ring("switch", "scheduler")
-        self.receiver = receiver
-        self.N = epoch_length
-        self.lead = lead
-        self.n_modes = n_modes
+    def __init__(self, keys: _pure.Keychain, receiver: _pure.Receiver, *, epoch_length: int, lead: int,
+                 n_modes: int, logger: logging.Logger, sign_query: Callable[[int, bool], bytes] | None = None,
+                 topics: Topics | None = None) -> None:
+        super().__init__(keys, receiver, epoch_length=epoch_length, lead=lead, n_modes=n_modes,
+                         topics=topics or Topics("demo"), sign_query=sign_query)
         self.logger = logger
-        self.modes: dict[int, int] = {}
-        self._bytes: dict[int, bytes] = {}
-        self.current = 0
-        self._sign_query = sign_query
-
-    @property
-    def max_ahead(self) -> int:
-        return self.lead + 2
-
-    def advance(self, k: int) -> None:
-        """Tell the book the node has reached step ``k`` (moves the current epoch forward only)."""
-        self.current = max(self.current, k // self.N)
-
-    def _open(self, payload: bytes, stream: str) -> tuple[wire.Envelope, int] | None:
-        try:
-            env = seal.open_sealed(payload, self._keyring, expect_type="switch")
-            mode, n = seal.switch_mode(env)
-            if n != self.N or env.step != env.epoch * self.N or not 0 <= mode < self.n_modes:
-                raise wire.WireError("field", f"switch for epoch {env.epoch} does not fit the model")
-        except wire.WireError as err:
-            self.receiver.reject(err.reason, stream, str(err))
-            return None
-        return env, mode
-
-    def _store(self, env: wire.Envelope, mode: int, payload: bytes, how: str) -> None:
-        self.modes[env.epoch] = mode
-        self._bytes[env.epoch] = payload
-        log_event(self.logger, "schedule.epoch", level=logging.DEBUG, epoch=env.epoch, via=how)
-
-    def offer(self, payload: bytes) -> None:
-        """Process one ``sched/switch`` sample."""
-        stream = "sched/switch"
-        opened = self._open(payload, stream)
-        if opened is None:
-            return
-        env, mode = opened
-        e = env.epoch
-        if self._bytes.get(e) == payload:
-            if e >= self.current - 1:
-                return  # benign duplicate
-            self.receiver.reject("epoch_old", stream, f"replayed command for past epoch {e}")
-            return
-        try:
-            self.receiver.guard.check_epoch(env.source, e, self.current, self.max_ahead, payload=payload)
-        except wire.WireError as err:
-            if err.reason == "duplicate":
-                return
-            if err.reason == "epoch_old" and e not in self.modes and e >= self.current:
-                self._store(env, mode, payload, "late_fill")
-                return
-            self.receiver.reject(err.reason, stream, str(err))
-            return
-        self._store(env, mode, payload, "switch")
-
-    def mode(self, k: int) -> int | None:
-        """Mode of step ``k`` if its epoch is known."""
-        return self.modes.get(k // self.N)
 
     def query(self, session: zenoh.Session, topics: Topics, epoch: int, *, timeout: float = 0.5) -> bool:
         """Ask the scheduler's queryable for ``epoch`` once; True if the book now has it."""
@@ -519,33 +228,19 @@ class ModeBook:
             return True
         if epoch > self.current + self.max_ahead:
             return False
-        stream = "sched/epoch"
         # Every query is sealed with the node's query key (the scheduler answers nothing else); the
         # plant's queries for an epoch it has reached also move the scheduler's clock.
         payload = self._sign_query(epoch, epoch <= self.current) if self._sign_query is not None else None
         for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
             sample = reply.ok
-            if sample is None:
-                continue
-            payload = sample.payload.to_bytes()
-            opened = self._open(payload, stream)
-            if opened is None:
-                continue
-            env, mode = opened
-            if env.epoch != epoch:
-                self.receiver.reject("epoch_old", stream, f"asked for epoch {epoch}, got {env.epoch}")
-                continue
-            self._store(env, mode, payload, "query")
+            if sample is not None:
+                self.offer_reply(epoch, sample.payload.to_bytes())
         return epoch in self.modes
 
-    def prime(self, session: zenoh.Session, topics: Topics, first_step: int, *, timeout: float = 0.3) -> list[int]:
-        """Fetch the commands of the epochs from ``first_step``'s to ``lead`` beyond it, before the loop.
-
-        A node that subscribes after the scheduler published them would otherwise learn them only
-        from the next periodic republish or from a query in :meth:`wait_mode` once the first step is
-        due (50 ms and more: five steps at 100 Hz, measured as deadline misses). Returns the epochs
-        still missing (the scheduler is not up yet: :meth:`wait_mode` keeps asking).
-        """
+    def prime_blocking(self, session: zenoh.Session, topics: Topics, first_step: int, *,
+                       timeout: float = 0.3) -> list[int]:
+        """Fetch the commands of the epochs from ``first_step``'s to ``lead`` beyond it, before the loop;
+        returns the epochs still missing (the scheduler is not up yet: :meth:`wait_mode` keeps asking)."""
         self.advance(first_step)
         first = first_step // self.N
         return [e for e in range(first, first + self.lead + 1) if not self.query(session, topics, e, timeout=timeout)]
@@ -602,17 +297,4 @@ def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, 
         except (wire.WireError, KeyError) as err:
             reason = err.reason if isinstance(err, wire.WireError) else "field"
             receiver.reject(reason, stream, str(err))
-    return out
-
-
-def parse_skipped(value: Any) -> list[tuple[int, int]]:
-    """The ``skipped`` field of an estimate: a list of ``[first, last]`` step ranges (ints, first <= last)."""
-    if not isinstance(value, list) or len(value) > 1024:
-        raise wire.WireError("field", "skipped must be a list of at most 1024 ranges")
-    out = []
-    for r in value:
-        if (not isinstance(r, list) or len(r) != 2 or not all(isinstance(x, int) and not isinstance(x, bool)
-                                                             for x in r) or not 0 <= r[0] <= r[1]):
-            raise wire.WireError("field", f"bad skipped range {r!r}")
-        out.append((r[0], r[1]))
     return out

@@ -33,93 +33,25 @@ are audited; a restarted fusion resumes from it, and the audit log keeps each ev
 
 from __future__ import annotations
 
-from services.common import pin_blas
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
 
-pin_blas()
+import zenoh
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import logging  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
-
-from mtd import wire  # noqa: E402
-from mtd.defender import Defender, DefenderConfig  # noqa: E402
-from mtd.exclusion import ExclusionConfig  # noqa: E402
-from mtd.resilient import ResilientConfig  # noqa: E402
-from mtd.filters import reduce_all  # noqa: E402
-from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
-from mtd.seal import seal  # noqa: E402
-from services import checkpoint  # noqa: E402
-from services.common import (  # noqa: E402
-    Shutdown,
-    add_common_args,
-    announce_ready,
-    config_from_args,
-    liveliness_key,
-    log_event,
-    run_service,
-    setup_logging,
-)
-from services.protocol import (  # noqa: E402
-    SWITCH_INTERVAL_S,
-    Inbox,
-    Keychain,
-    ModeBook,
-    Receiver,
-    SeqSource,
-    Topics,
-    finite_or_zero,
-    input_body,
-    parse_input,
-    parse_skipped,
-    query_inputs,
-)
-from mtd.journal import LedgerJournal  # noqa: E402
-from services.recording import AuditLog, JsonlRecorder  # noqa: E402
+from mtd.defender import DefenderConfig
+from mtd.exclusion import ExclusionConfig
+from mtd.filters import reduce_all
+from mtd.keys import load_node_keys
+from mtd.model import load_model
+from mtd.nodes.fusion import FusionNode, FusionSettings, NodeConfigError
+from mtd.resilient import ResilientConfig
+from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
+from services.protocol import SWITCH_INTERVAL_S, Keychain, SeqSource, Topics
+from services.runtime import Runtime, Sinks
 
 NODE = "fusion"
-
-
-def _num(x: float) -> float | None:
-    """A finite float, or None (the wire refuses NaN/Inf; an operator readmission has no statistic)."""
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def _plain(value: Any) -> Any:
-    """A notice's detail as wire values: numpy scalars and arrays to Python, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [_plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return _num(value)
-    return value if value is None or isinstance(value, str) else str(value)
-
-
-#: Accepted explanations sent in the fused estimate, at most (a fixed-size array, so that the body's
-#: size does not follow how many are accepted).
-ACCEPTED_SENT = 16
-
-
-def _accepted_array(accepted: tuple[tuple[int, ...], ...], q: int) -> np.ndarray:
-    """(ACCEPTED_SENT, q) int64: each accepted explanation's sensors, padded with -1."""
-    out = np.full((ACCEPTED_SENT, max(q, 1)), -1, dtype=np.int64)
-    for row, expl in enumerate(accepted[:ACCEPTED_SENT]):
-        out[row, :len(expl)] = expl
-    return out
 
 
 @dataclass(frozen=True)
@@ -160,376 +92,29 @@ class FusionConfig:
                    a.log_level)
 
 
+def build_node(cfg: FusionConfig) -> FusionNode:
+    """The fusion node of this configuration (model and ``fusion.key`` loaded)."""
+    model = load_model(cfg.model)
+    keys = Keychain(load_node_keys(cfg.keys / f"{NODE}.key"))
+    settings = FusionSettings(defender=cfg.defender, lockstep=cfg.mode == "lockstep",
+                              deadline_s=cfg.deadline_ms / 1000.0, steps=cfg.steps, lead=cfg.lead,
+                              journal_horizon=cfg.journal_horizon)
+    try:
+        return FusionNode(model, reduce_all(model), keys, Topics(cfg.deployment), settings, SeqSource().next)
+    except NodeConfigError as exc:
+        raise SystemExit(str(exc)) from exc
+
+
 def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     logger = setup_logging("fusion", cfg.node_id, cfg.log_level)
-    model = load_model(cfg.model)
-    keys = load_node_keys(cfg.keys / f"{NODE}.key")
-    chain = Keychain(keys)
-    reduced = reduce_all(model)
-    defender = Defender(model, cfg.defender, reduced)
-    excl_q = cfg.defender.exclusion.q if cfg.defender.exclusion is not None else 0
-    log_event(logger, "fusion.detector", describe=defender.detectors.describe())
-    log_event(logger, "fusion.detector", describe=defender.central_detector.describe(model.m))
-    names = model.sensor_names
-    index = {name: i for i, name in enumerate(names)}
-    topics = Topics(cfg.deployment)
-    receiver = Receiver(logger)
-
-    def sealed_query(step: int) -> bytes:
-        return chain.sealed_query(NODE, seq.next(), step, step // model.epoch_length)
-
-    book = ModeBook(chain, receiver, epoch_length=model.epoch_length, lead=cfg.lead, n_modes=model.n_modes,
-                    logger=logger, sign_query=lambda e, _reached: sealed_query(e * model.epoch_length))
-    missing_keys = [i for i in range(model.m) if not chain.holds(f"estimate/{i}")]
-    if missing_keys:
-        raise SystemExit(f"fusion.key holds no key for the estimates of sensors {missing_keys}: run mtd keys init "
-                         f"for a deployment of {model.m} sensors")
-    sensor_keys = {i: chain.ring(f"estimate/{i}", f"sensor-{i}") for i in range(model.m)}
-    plant_keys = chain.ring("input", "plant")
-    # The operator's commands come from the operator's tool or from the console acting on its behalf.
-    operator_keys = {who: chain.key("admin") for who in ("operator", "console")}
-    fused_key, control_key, event_key = (chain.key(s, "write") for s in ("fused", "control", "event"))
-    shapes = {i: {"zeta": (reduced[i].dim,)} for i in range(model.m)}
-    N, p, m = model.epoch_length, model.p, model.m
-    lockstep = cfg.mode == "lockstep"
-    deadline = cfg.deadline_ms / 1000.0
-
-    estimates: dict[int, dict[int, tuple[np.ndarray, float, float, bool]]] = {}
-    inputs: dict[int, np.ndarray | None] = {}
-    first_seen: dict[int, float] = {}
-    readmit_requests: list[tuple[int, int, str]] = []
-    late = 0
-    deadline_misses = 0
-    next_k = 0
-    last_u: np.ndarray | None = None
-    newest_input = -1
-    next_input_query = 0.0
-    journal = LedgerJournal(defender.ledger, m, horizon=cfg.journal_horizon)
-    applied_through = [-1] * m            # skip ranges of sensor s applied up to this step
-    future_skips: list[set[int]] = [set() for _ in range(m)]   # steps >= next_k that s reported skipped
-    unsynced: set[int] = set()            # sensors whose skip report reaches beyond the journal
-    late_from: list[list[int]] = []       # (step, sensor) of estimates that came after their step was done
-    corrections: list[list[int]] = []     # (step, sensor) whose mask was corrected to "skipped"
-    pending_events: list[dict] = []       # events of the step being checkpointed (re-audited on resume)
-    resumed = False
-    inbox = Inbox()
-    seq = SeqSource()
-    audit = AuditLog(cfg.audit)
-    recorder = JsonlRecorder(cfg.record)
-
-    if cfg.checkpoint is not None:
-        state = checkpoint.load(cfg.checkpoint)
-        if state is not None:
-            defender.restore(state["defender"])
-            journal.restore(state["journal"], state["defender"]["ledger"])
-            next_k = int(state["next_k"])
-            last_u = state["last_u"]
-            applied_through = [int(x) for x in state["applied_through"]]
-            future_skips = [set(int(j) for j in js) for js in state["future_skips"]]
-            unsynced = set(int(x) for x in state["unsynced"])
-            late, deadline_misses = int(state["late"]), int(state["deadline_misses"])
-            again = sum(audit.append(**ev) for ev in state["pending_events"])
-            resumed = True
-            log_event(logger, "fusion.resumed", next_step=next_k, quarantined=list(defender.quarantine.state()[
-                "quarantined"].nonzero()[0].tolist()), reaudited=again, journal_from=journal.oldest)
-
-    def save_checkpoint() -> None:
-        if cfg.checkpoint is None:
-            return
-        checkpoint.save(cfg.checkpoint, {
-            "version": 1, "next_k": next_k, "last_u": last_u, "defender": defender.checkpoint(),
-            "journal": journal.state(), "applied_through": applied_through,
-            "future_skips": [sorted(j for j in js if j >= next_k) for js in future_skips],
-            "unsynced": sorted(unsynced), "late": late, "deadline_misses": deadline_misses,
-            "pending_events": pending_events})
-
-    def seen(k: int) -> bool:
-        nonlocal late
-        if k < next_k:
-            late += 1
-            return False
-        first_seen.setdefault(k, time.monotonic())
-        return True
-
-    def learn_skips(s: int, k: int, updated: bool, ranges: list[tuple[int, int]]) -> None:
-        """What sensor s says it did: at step k (``updated``) and in the ``skipped`` ranges."""
-        steps = [(k, updated)] if k < next_k else []
-        for a, b in ranges:
-            if b <= applied_through[s]:
-                continue
-            for j in range(max(a, applied_through[s] + 1), b + 1):
-                steps.append((j, False))
-            applied_through[s] = b
-        for j, upd in steps:
-            if j >= next_k:
-                if not upd:
-                    future_skips[s].add(j)
-                continue
-            result = journal.correct(j, s, upd)
-            if result == "changed" and not upd:
-                corrections.append([j, s])
-            elif result == "too_old" and s not in unsynced:
-                unsynced.add(s)
-                log_event(logger, "fusion.unsynced", level=logging.ERROR, sensor=s, step=j, journal_from=journal.oldest)
-
-    def handle(item: tuple[str, str, bytes]) -> None:
-        nonlocal newest_input
-        tag, key, payload = item
-        if tag == "switch":
-            book.offer(payload)
-        elif tag == "input":
-            env = receiver.accept(payload, plant_keys, expect_type="input", stream="plant/input",
-                                  shapes={"u": (p,)}, source="plant")
-            if env is None:
-                return
-            try:
-                u = parse_input(env.body)
-            except (wire.WireError, KeyError) as err:
-                receiver.reject("field", "plant/input", str(err))
-                return
-            book.advance(env.step)
-            newest_input = max(newest_input, env.step)
-            if seen(env.step):
-                inputs[env.step] = u
-        elif tag == "estimate":
-            parts = key.split("/")
-            s = index.get(parts[-2]) if len(parts) >= 2 else None
-            if s is None:
-                receiver.reject("unknown_source", key, "estimate for an unknown sensor")
-                return
-            env = receiver.accept(payload, sensor_keys[s], expect_type="estimate", stream=f"sensor/{names[s]}",
-                                  shapes=shapes[s], source=f"sensor-{s}")
-            if env is None:
-                return
-            z, y = env.body.get("z"), env.body.get("y")
-            updated = env.body.get("updated", True)
-            since = env.body.get("since", 0)
-            if not isinstance(since, int) or isinstance(since, bool) or since < 0:
-                receiver.reject("field", f"sensor/{names[s]}", "since must be an int >= 0")
-                return
-            if since > 0 and s not in unsynced:
-                # The sensor's filter restarted from the prior (a restart without checkpoint, or it
-                # diverged): its cross-covariances with the others are unknown, so it is not fused again.
-                unsynced.add(s)
-                log_event(logger, "fusion.unsynced", level=logging.ERROR, sensor=s, step=env.step, since=since,
-                          why="the sensor restarted from its prior")
-            try:
-                if not isinstance(z, float) or not isinstance(y, float) or not isinstance(updated, bool):
-                    raise wire.WireError("field", "z and y must be floats, updated a bool")
-                ranges = parse_skipped(env.body.get("skipped", []))
-            except wire.WireError as err:
-                receiver.reject("field", f"sensor/{names[s]}", str(err))
-                return
-            learn_skips(s, env.step, updated, ranges)
-            if seen(env.step):
-                estimates.setdefault(env.step, {})[s] = (np.array(env.body["zeta"]), z, y, updated)
-            else:
-                late_from.append([env.step, s])
-        elif tag == "admin":
-            if key != topics.readmit:
-                receiver.reject("admin_key", key, "unknown admin command")
-                return
-            env = receiver.accept(payload, operator_keys, expect_type="admin", stream="admin/readmit")
-            if env is None:
-                return
-            s, who = env.body.get("sensor"), env.body.get("operator", "")
-            if not isinstance(s, int) or isinstance(s, bool) or not 0 <= s < m:
-                receiver.reject("field", "admin/readmit", f"bad sensor {s!r}")
-                return
-            if not isinstance(who, str) or len(who) > 64:
-                receiver.reject("field", "admin/readmit", "operator must be a str of at most 64 characters")
-                return
-            # Who asked: the sending node (operator tool or console) and the person it names, if any.
-            readmit_requests.append((env.step, s, f"{env.source}:{who}" if who else env.source))
-
-    def pump(timeout: float) -> None:
-        item = inbox.get(timeout)
-        while item is not None:
-            handle(item)
-            item = inbox.get_nowait()
-
-    def ready(k: int) -> bool:
-        if lockstep:
-            return k in inputs and len(estimates.get(k, {})) == m
-        if k in inputs and len(estimates.get(k, {})) == m:
-            return True
-        started = [t for j, t in first_seen.items() if j >= k]
-        return bool(started) and time.monotonic() - min(started) >= deadline
-
-    def wait_s() -> float:
-        """How long the main loop may wait for a message: 10 ms, or less when a realtime deadline of a
-        pending step comes sooner (the step is fused at its deadline, not at the next 10 ms poll)."""
-        if lockstep:
-            return 0.01
-        started = [t for j, t in first_seen.items() if j >= next_k]
-        if not started:
-            return 0.01
-        return min(0.01, max(0.0, min(started) + deadline - time.monotonic()))
-
+    node = build_node(cfg)
     with zenoh.open(zconf) as session:
-        subs = [
-            inbox.subscribe(session, topics.switch, "switch"),
-            inbox.subscribe(session, topics.input, "input"),
-            inbox.subscribe(session, topics.estimates, "estimate"),
-            inbox.subscribe(session, topics.admin, "admin"),
-        ]
-        cc_fused = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
-        pub_fused = session.declare_publisher(topics.fused, congestion_control=cc_fused)
-        pub_control = session.declare_publisher(topics.control, congestion_control=cc_fused)
-        pub_event = session.declare_publisher(topics.event, congestion_control=zenoh.CongestionControl.BLOCK)
-        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "fusion", cfg.node_id))
+        rt = Runtime(node, session, logger=logger, deployment=cfg.deployment, node_id=cfg.node_id,
+                     shutdown=shutdown, sinks=Sinks(record=cfg.record, audit=cfg.audit, checkpoint=cfg.checkpoint))
+        rt.resume()
         log_event(logger, "fusion.up", mode=cfg.mode, deadline_ms=cfg.deadline_ms, feedback=cfg.defender.feedback,
-                  sensors=m, resumed_at=next_k if resumed else "-")
-        if missing_epochs := book.prime(session, topics, next_k):  # the first commands, before the clock runs
-            log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
-        announce_ready()
-
-        def publish_event(k: int, body: dict) -> None:
-            env = wire.Envelope("event", NODE, seq.next(), k, k // N, body)
-            pub_event.put(seal(env, event_key))
-            log_event(logger, "fusion.event", **body)
-
-        def audit_row(k: int, body: dict) -> dict:
-            row = {"step": k, "sensor": body.get("sensor"), "action": body["action"], "reason": body["reason"],
-                   "statistic": body.get("statistic"), "threshold": body.get("threshold")}
-            if body.get("evidence"):
-                row["detail"] = json.dumps(body["evidence"], separators=(",", ":"))
-            elif body.get("requested_by"):
-                row["detail"] = json.dumps({"requested_by": body["requested_by"], "requested_at": body.get("requested_at")},
-                                           separators=(",", ":"))
-            return row
-
-        def fetch_inputs(k: int) -> None:
-            nonlocal next_input_query
-            now = time.monotonic()
-            if lockstep or now < next_input_query or newest_input <= k:
-                return
-            next_input_query = now + 0.2
-            got = query_inputs(session, topics, k, newest_input - 1, plant_keys, p, receiver,
-                               query=sealed_query(k), timeout=0.2)
-            for j, u in got.items():
-                if j >= next_k:
-                    inputs.setdefault(j, u)
-
-        while not shutdown.is_set() and (cfg.steps == 0 or next_k < cfg.steps):
-            pump(wait_s())
-            readmitted = [{"step": next_k, "sensor": ev.sensor, "sensor_name": names[ev.sensor],
-                           "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
-                           "threshold": _num(ev.threshold), "requested_at": k_req, "requested_by": who}
-                          for k_req, s, who in readmit_requests for ev in defender.readmit(next_k, s)]
-            readmit_requests.clear()
-            if readmitted:
-                pending_events[:] = [audit_row(next_k, body) for body in readmitted]
-                save_checkpoint()
-                for body in readmitted:
-                    audit.append(**audit_row(next_k, body))
-                    publish_event(next_k, body)
-            while not shutdown.is_set() and ready(next_k):
-                k = next_k
-                if k not in inputs:
-                    fetch_inputs(k)
-                got = estimates.pop(k, {})
-                complete = k in inputs and len(got) == m
-                if not complete:
-                    deadline_misses += 1
-                input_missing = k not in inputs
-                u_prev = inputs.pop(k) if not input_missing else last_u
-                mode = book.wait_mode(k, session, topics, pump, shutdown.is_set)
-                prev = book.wait_mode(k - 1, session, topics, pump, shutdown.is_set) if k else None
-                if mode is None or (k and prev is None):
-                    break
-                # Which sensors updated at k: a message says so; for a missing one, what it reported in
-                # its skipped ranges so far, else "updated" (a lost or late message); corrected later.
-                mask = np.ones(m, dtype=bool)
-                for s in range(m):
-                    if s in got:
-                        mask[s] = got[s][3]
-                    else:
-                        mask[s] = k not in future_skips[s]
-                    future_skips[s].discard(k)
-                replayed = journal.replay()
-                journal.record(k, mode, prev, mask)
-                use = {s: v for s, v in got.items() if v[3] and s not in unsynced}
-                est = {s: (use[s][0], use[s][1]) for s in sorted(use)}
-                y = np.full(m, np.nan)
-                for s in use:
-                    y[s] = use[s][2]
-                res = defender.step(k, mode, prev, u_prev, est, y, updated=mask)
-                P, P_ok = finite_or_zero(res.P_fused)
-                stats, _ = finite_or_zero(res.stats)
-                thr, _ = finite_or_zero(res.thresholds)
-                x_pub = res.x_resilient if res.x_resilient is not None else res.x_fused
-                body = {"x": res.x_fused, "P": P, "P_finite": P_ok, "x_kf": res.x_kf,
-                        "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
-                        "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
-                        "central_stat": _num(res.central_stat), "central_threshold": _num(res.central_threshold),
-                        # The estimate the attacked set cannot drive (docs/identification.md), what the
-                        # feedback acts on: x itself outside the window between alarm and identification.
-                        "x_resilient": finite_or_zero(x_pub)[0], "resilient": bool(res.resilient),
-                        "resilient_source": res.resilient_source, "resilient_radius": _num(res.resilient_radius),
-                        "n_accepted": int(res.n_accepted), "accepted": _accepted_array(res.accepted, excl_q),
-                        "safe": res.safe or "", "precision_lost": bool(res.precision_lost)}
-                events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
-                           "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
-                           **({"evidence": ev.evidence} if ev.evidence else {})}
-                          for ev in res.events]
-                if res.central_alarm:
-                    events.append({"step": k, "sensor": None, "action": "alarm", "reason": "central",
-                                   "statistic": float(res.central_stat), "threshold": float(res.central_threshold)})
-                # The defender's own mode changes: resilient estimate on/off (with the accepted
-                # explanations), safe control on/off, float64 precision lost/back.
-                events += [{"step": nt.step, "sensor": None, "action": nt.kind, "reason": "defender",
-                            "statistic": None, "threshold": None, "evidence": _plain(nt.detail)}
-                           for nt in res.notices]
-                last_u = res.u
-                first_seen.pop(k, None)
-                next_k = k + 1
-                # Checkpoint (with this step's events) before auditing: a crash in between re-audits them
-                # on resume, and the audit log's unique index keeps each event exactly once.
-                pending_events[:] = [audit_row(k, ev) for ev in events]
-                save_checkpoint()
-                for ev in events:
-                    audit.append(**audit_row(k, ev))
-                # The plant's input first (lockstep waits on it), then the estimate for observers.
-                pub_control.put(seal(wire.Envelope("control", NODE, seq.next(), k, k // N, input_body(res.u, p)),
-                                     control_key))
-                pub_fused.put(seal(wire.Envelope("fused", NODE, seq.next(), k, k // N, body), fused_key))
-                for ev in events:
-                    publish_event(k, ev)
-                # Off the critical path: the next step's data-independent part (ledger, fusion and
-                # centralized gains, exclusion covariances), assuming every sensor delivers.
-                if (next_mode := book.mode(k + 1)) is not None:
-                    defender.prepare(next_mode, mode)
-                missing = sorted(set(range(m)) - set(got))
-                recorder.write({
-                    "k": k, "t": time.time(), "mode": mode, "x_fused": res.x_fused, "x_kf": res.x_kf,
-                    "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
-                    "stats": res.stats, "thresholds": res.thresholds, "central_stat": float(res.central_stat),
-                    "central_alarm": bool(res.central_alarm), "u": res.u, "deadline_miss": not complete,
-                    "x_resilient": x_pub, "resilient": bool(res.resilient), "resilient_source": res.resilient_source,
-                    "resilient_radius": _num(res.resilient_radius), "n_accepted": int(res.n_accepted),
-                    "safe": res.safe, "precision_lost": bool(res.precision_lost),
-                    "notices": [[nt.step, nt.kind] for nt in res.notices],
-                    "missing": missing, "input_missing": input_missing,
-                    "skipped": [int(s) for s in np.flatnonzero(~mask)], "unsynced": sorted(unsynced),
-                    "late_from": list(late_from), "corrections": list(corrections), "replayed": replayed,
-                    "resumed": resumed,
-                    "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
-                    "rejected": receiver.rejects.as_dict(), "late": late,
-                })
-                late_from.clear()
-                corrections.clear()
-                resumed = False
-        log_event(logger, "fusion.stopping", steps_done=next_k, deadline_misses=deadline_misses, late=late,
-                  rejected=receiver.rejects.as_dict(), ledger_replays=journal.replays)
-        recorder.write({"final": True, "steps_done": next_k, "deadline_misses": deadline_misses, "late": late,
-                        "rejected": receiver.rejects.as_dict(), "ledger_replays": journal.replays})
-        recorder.close()
-        audit.close()
-        token.undeclare()
-        for sub in subs:
-            sub.undeclare()
-    return 0
+                  sensors=node.model.m, resumed_at=node.next_k if node.resumed else "-")
+        return rt.run()
 
 
 def build_parser() -> argparse.ArgumentParser:

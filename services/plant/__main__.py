@@ -215,7 +215,7 @@ def run(cfg: PlantConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                        for name in model.sensor_names]
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "plant", cfg.node_id))
         log_event(logger, "plant.up", mode=cfg.mode, steps=cfg.steps, seed=cfg.seed, n=model.n, m=model.m)
-        if missing_epochs := book.prime(session, topics, 0):  # the first commands, before the clock runs
+        if missing_epochs := book.prime_blocking(session, topics, 0):  # the first commands, before the clock runs
             log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
         # A put from a fresh session is dropped until the router has told it of the subscribers: wait
         # (at most MATCH_WAIT_S) until the input and every reading have one, or step 0 may be lost,

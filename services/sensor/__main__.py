@@ -257,7 +257,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
                   tampered=",".join(map(str, cfg.tampered)) or "-",
                   dims=",".join(str(reduced[i].dim) for i in cfg.ids),
                   resumed=",".join(f"{i}@{k}" for i, k in resumed_from.items()) or "-")
-        if missing_epochs := book.prime(session, topics, min(next_k.values())):  # the first commands, before the clock runs
+        if missing_epochs := book.prime_blocking(session, topics, min(next_k.values())):  # the first commands, before the clock runs
             log_event(logger, "schedule.missing", level=logging.WARNING, epochs=missing_epochs, at="start")
         announce_ready()
         while not shutdown.is_set():

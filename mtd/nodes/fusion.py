@@ -1,0 +1,516 @@
+"""Fusion as a node: collects each step's estimates, detects, quarantines, fuses, controls; no I/O.
+
+For step k it collects ``sensor/<s>/estimate`` from the m sensors and ``plant/input`` k, until all
+arrived (lockstep) or ``deadline_s`` after the first message of step k (realtime: a deadline miss;
+the missing sensors are absent for the defender, which keeps the covariance bookkeeping equal to an
+in-process run fed the same delivered data). Then ``Defender.step`` and, in this order: the
+checkpoint (with the step's events), the audit rows, ``fusion/control`` (the plant waits on it in
+lockstep), ``fusion/estimate``, ``fusion/event``, the next step's data-independent part
+(``Defender.prepare``), the step's record. The protocol rules are docs/services.md "fusion".
+
+Missing things become queries and the node waits in state: the mode of a step (``sched/epoch/<e>``,
+retried every 0.5 s) and, in realtime, a lost input (``plant/history/input``, waited for at most
+``INPUT_WAIT_S``; without it the step uses fusion's own last u, as a deadline miss).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mtd import wire
+from mtd.defender import Defender, DefenderConfig, StepResult
+from mtd.filters import ReducedModel
+from mtd.journal import LedgerJournal
+from mtd.model import Model
+from mtd.seal import seal
+
+from .actions import Audit, Checkpoint, Message, Publish, Query, Record, Stop
+from .base import Node, SeqFn
+from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input, parse_skipped
+
+__all__ = ["FusionNode", "FusionSettings", "ACCEPTED_SENT", "NodeConfigError"]
+
+NODE = "fusion"
+#: Accepted explanations sent in the fused estimate, at most (a fixed-size array, so that the body's
+#: size does not follow how many are accepted).
+ACCEPTED_SENT = 16
+#: Realtime: how long a step waits for the reply to its query of a lost input.
+INPUT_WAIT_S = 0.2
+
+
+class NodeConfigError(ValueError):
+    """A node cannot run with the keys or model it was given (the message says what to do)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FusionSettings:
+    """What the fusion node needs of its service's options."""
+
+    defender: DefenderConfig
+    lockstep: bool = True
+    deadline_s: float = 0.2
+    steps: int = 0
+    lead: int = 2
+    journal_horizon: int = 1024
+
+
+def _num(x: float | None) -> float | None:
+    """A finite float, or None (the wire refuses NaN/Inf; an operator readmission has no statistic)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _plain(value: Any) -> Any:
+    """A notice's detail as wire values: numpy scalars and arrays to Python, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _num(value)
+    return value if value is None or isinstance(value, str) else str(value)
+
+
+def _accepted_array(accepted: tuple[tuple[int, ...], ...], q: int) -> np.ndarray:
+    """(ACCEPTED_SENT, q) int64: each accepted explanation's sensors, padded with -1."""
+    out = np.full((ACCEPTED_SENT, max(q, 1)), -1, dtype=np.int64)
+    for row, expl in enumerate(accepted[:ACCEPTED_SENT]):
+        out[row, :len(expl)] = expl
+    return out
+
+
+def audit_row(k: int, body: dict[str, Any]) -> dict[str, Any]:
+    """The audit-log row of one event body."""
+    row = {"step": k, "sensor": body.get("sensor"), "action": body["action"], "reason": body["reason"],
+           "statistic": body.get("statistic"), "threshold": body.get("threshold")}
+    if body.get("evidence"):
+        row["detail"] = json.dumps(body["evidence"], separators=(",", ":"))
+    elif body.get("requested_by"):
+        row["detail"] = json.dumps({"requested_by": body["requested_by"], "requested_at": body.get("requested_at")},
+                                   separators=(",", ":"))
+    return row
+
+
+class FusionNode(Node):
+    """Fusion's state and decisions. ``defender`` and ``journal`` hold the mathematics' state."""
+
+    role = "fusion"
+
+    def __init__(self, model: Model, reduced: list[ReducedModel], keys: Keychain, topics: Topics,
+                 settings: FusionSettings, next_seq: SeqFn) -> None:
+        super().__init__(next_seq)
+        self.model, self.reduced, self.topics, self.cfg = model, reduced, topics, settings
+        m = model.m
+        missing = [i for i in range(m) if not keys.holds(f"estimate/{i}")]
+        if missing:
+            raise NodeConfigError(f"fusion.key holds no key for the estimates of sensors {missing}: run mtd keys "
+                                  f"init for a deployment of {m} sensors")
+        self.keys = keys
+        self.defender = Defender(model, settings.defender, reduced)
+        self.excl_q = settings.defender.exclusion.q if settings.defender.exclusion is not None else 0
+        self.book = ModeBook(keys, self.receiver, epoch_length=model.epoch_length, lead=settings.lead,
+                             n_modes=model.n_modes, topics=topics, sign_query=self._epoch_query)
+        self.index = {name: i for i, name in enumerate(model.sensor_names)}
+        self.sensor_keys = {i: keys.ring(f"estimate/{i}", f"sensor-{i}") for i in range(m)}
+        self.plant_keys = keys.ring("input", "plant")
+        # The operator's commands come from the operator's tool or from the console acting on its behalf.
+        self.operator_keys = {who: keys.key("admin") for who in ("operator", "console")}
+        self.fused_key, self.control_key, self.event_key = (keys.key(s, "write") for s in ("fused", "control", "event"))
+        self.shapes = {i: {"zeta": (reduced[i].dim,)} for i in range(m)}
+        # Collected messages, by step.
+        self.estimates: dict[int, dict[int, tuple[np.ndarray, float, float, bool]]] = {}
+        self.inputs: dict[int, np.ndarray | None] = {}
+        self.first_seen: dict[int, float] = {}
+        self.input_asked: dict[int, float] = {}     # step -> until when its history query is awaited
+        self.next_input_query = -float("inf")
+        self.newest_input = -1
+        self.readmit_requests: list[tuple[int, int, str]] = []
+        # Progress and counters.
+        self.next_k = 0
+        self.last_u: np.ndarray | None = None
+        self.late = 0
+        self.deadline_misses = 0
+        # Skips and the ledger journal (docs/services.md "Update mask", "Ledger journal and replay").
+        self.journal = LedgerJournal(self.defender.ledger, m, horizon=settings.journal_horizon)
+        self.applied_through = [-1] * m             # skip ranges of sensor s applied up to this step
+        self.future_skips: list[set[int]] = [set() for _ in range(m)]   # steps >= next_k s reported skipped
+        self.unsynced: set[int] = set()             # sensors fusion no longer fuses
+        self.late_from: list[list[int]] = []        # (step, sensor) of estimates after their step was done
+        self.corrections: list[list[int]] = []      # (step, sensor) whose mask was corrected to "skipped"
+        self.pending_events: list[dict[str, Any]] = []   # rows of the step being checkpointed
+        self.resumed = False
+
+    # ------------------------------------------------------------------ queries
+    def _query_payload(self, step: int) -> bytes:
+        return self.keys.sealed_query(NODE, self.next_seq(), step, step // self.model.epoch_length)
+
+    def _epoch_query(self, e: int, _reached: bool) -> bytes:
+        return self._query_payload(e * self.model.epoch_length)
+
+    # ------------------------------------------------------------------ checkpoint
+    def checkpoint_state(self) -> dict[str, Any]:
+        return {"version": 1, "next_k": self.next_k, "last_u": self.last_u, "defender": self.defender.checkpoint(),
+                "journal": self.journal.state(), "applied_through": list(self.applied_through),
+                "future_skips": [sorted(j for j in js if j >= self.next_k) for js in self.future_skips],
+                "unsynced": sorted(self.unsynced), "late": self.late, "deadline_misses": self.deadline_misses,
+                "pending_events": [dict(r) for r in self.pending_events]}
+
+    def restore(self, state: dict[str, Any]) -> list:
+        """Resume from a checkpoint: the state, and the last step's events audited again (a no-op for
+        those that made it: the audit log keeps each event once)."""
+        self.defender.restore(state["defender"])
+        self.journal.restore(state["journal"], state["defender"]["ledger"])
+        self.next_k = int(state["next_k"])
+        self.last_u = state["last_u"]
+        self.applied_through = [int(x) for x in state["applied_through"]]
+        self.future_skips = [set(int(j) for j in js) for js in state["future_skips"]]
+        self.unsynced = set(int(x) for x in state["unsynced"])
+        self.late, self.deadline_misses = int(state["late"]), int(state["deadline_misses"])
+        self.resumed = True
+        self._emit(*(Audit(ev) for ev in state["pending_events"]))
+        quarantined = self.defender.quarantine.state()["quarantined"].nonzero()[0].tolist()
+        self._log("fusion.resumed", next_step=self.next_k, quarantined=list(quarantined),
+                  reaudited=len(state["pending_events"]), journal_from=self.journal.oldest)
+        return self._take()
+
+    # ------------------------------------------------------------------ start
+    def subscriptions(self) -> list[tuple[str, str]]:
+        t = self.topics
+        return [(t.switch, "switch"), (t.input, "input"), (t.estimates, "estimate"), (t.admin, "admin")]
+
+    def start(self, now: float) -> list:
+        self._log("fusion.detector", describe=self.defender.detectors.describe())
+        self._log("fusion.detector", describe=self.defender.central_detector.describe(self.model.m))
+        self._emit(*self.book.prime(self.next_k, now))
+        return self._take()
+
+    def primed(self) -> bool:
+        return not self.book.missing(self.next_k)
+
+    # ------------------------------------------------------------------ messages
+    def _handle(self, msg: Message, now: float) -> None:
+        if msg.tag == "switch":
+            self.book.offer(msg.payload)
+        elif msg.tag == "input":
+            self._on_input(msg.payload, now)
+        elif msg.tag == "estimate":
+            self._on_estimate(msg.key, msg.payload, now)
+        elif msg.tag == "admin":
+            self._on_admin(msg.key, msg.payload)
+        elif msg.tag == "reply:inputs":
+            self._on_input_reply(msg.payload)
+        elif msg.tag.startswith("reply:"):
+            self.book.on_reply_tag(msg.tag[len("reply:"):], msg.payload)
+
+    def _seen(self, k: int, now: float) -> bool:
+        if k < self.next_k:
+            self.late += 1
+            return False
+        self.first_seen.setdefault(k, now)
+        return True
+
+    def _on_input(self, payload: bytes, now: float) -> None:
+        env = self.receiver.accept(payload, self.plant_keys, expect_type="input", stream="plant/input",
+                                   shapes={"u": (self.model.p,)}, source="plant")
+        if env is None:
+            return
+        try:
+            u = parse_input(env.body)
+        except wire.WireError as err:
+            self.receiver.reject("field", "plant/input", str(err))
+            return
+        self.book.advance(env.step)
+        self.newest_input = max(self.newest_input, env.step)
+        if self._seen(env.step, now):
+            self.inputs[env.step] = u
+
+    def _on_input_reply(self, payload: bytes) -> None:
+        # The byte-identical plant/input of a step asked for: it bypasses the replay window (an old
+        # message is what was asked for) and must be for a step still to come.
+        env = self.receiver.accept(payload, self.plant_keys, expect_type="input", stream="plant/history/input",
+                                   shapes={"u": (self.model.p,)}, source="plant", replay=False)
+        if env is None:
+            return
+        try:
+            u = parse_input(env.body)
+        except wire.WireError as err:
+            self.receiver.reject("field", "plant/history/input", str(err))
+            return
+        if env.step >= self.next_k:
+            self.inputs.setdefault(env.step, u)
+
+    def _on_estimate(self, key: str, payload: bytes, now: float) -> None:
+        parts = key.split("/")
+        s = self.index.get(parts[-2]) if len(parts) >= 2 else None
+        if s is None:
+            self.receiver.reject("unknown_source", key, "estimate for an unknown sensor")
+            return
+        stream = f"sensor/{self.model.sensor_names[s]}"
+        env = self.receiver.accept(payload, self.sensor_keys[s], expect_type="estimate", stream=stream,
+                                   shapes=self.shapes[s], source=f"sensor-{s}")
+        if env is None:
+            return
+        z, y, updated = env.body.get("z"), env.body.get("y"), env.body.get("updated", True)
+        since = ordinal(env.body.get("since", 0))
+        if since is None:
+            self.receiver.reject("field", stream, "since must be an int >= 0")
+            return
+        if since > 0 and s not in self.unsynced:
+            # The sensor's filter restarted from the prior (a restart without checkpoint, or it
+            # diverged): its cross-covariances with the others are unknown, so it is not fused again.
+            self.unsynced.add(s)
+            self._log("fusion.unsynced", logging.ERROR, sensor=s, step=env.step, since=since,
+                      why="the sensor restarted from its prior")
+        try:
+            if not isinstance(z, float) or not isinstance(y, float) or not isinstance(updated, bool):
+                raise wire.WireError("field", "z and y must be floats, updated a bool")
+            ranges = parse_skipped(env.body.get("skipped", []))
+        except wire.WireError as err:
+            self.receiver.reject("field", stream, str(err))
+            return
+        self._learn_skips(s, env.step, updated, ranges)
+        if self._seen(env.step, now):
+            self.estimates.setdefault(env.step, {})[s] = (np.array(env.body["zeta"]), z, y, updated)
+        else:
+            self.late_from.append([env.step, s])
+
+    def _learn_skips(self, s: int, k: int, updated: bool, ranges: list[tuple[int, int]]) -> None:
+        """What sensor s says it did: at step k (``updated``) and in the ``skipped`` ranges."""
+        steps = [(k, updated)] if k < self.next_k else []
+        for a, b in ranges:
+            if b <= self.applied_through[s]:
+                continue
+            steps.extend((j, False) for j in range(max(a, self.applied_through[s] + 1), b + 1))
+            self.applied_through[s] = b
+        for j, upd in steps:
+            if j >= self.next_k:
+                if not upd:
+                    self.future_skips[s].add(j)
+                continue
+            result = self.journal.correct(j, s, upd)
+            if result == "changed" and not upd:
+                self.corrections.append([j, s])
+            elif result == "too_old" and s not in self.unsynced:
+                self.unsynced.add(s)
+                self._log("fusion.unsynced", logging.ERROR, sensor=s, step=j, journal_from=self.journal.oldest)
+
+    def _on_admin(self, key: str, payload: bytes) -> None:
+        if key != self.topics.readmit:
+            self.receiver.reject("admin_key", key, "unknown admin command")
+            return
+        env = self.receiver.accept(payload, self.operator_keys, expect_type="admin", stream="admin/readmit")
+        if env is None:
+            return
+        s, who = env.body.get("sensor"), env.body.get("operator", "")
+        if ordinal(s) is None or not s < self.model.m:
+            self.receiver.reject("field", "admin/readmit", f"bad sensor {s!r}")
+            return
+        if not isinstance(who, str) or len(who) > 64:
+            self.receiver.reject("field", "admin/readmit", "operator must be a str of at most 64 characters")
+            return
+        # Who asked: the sending node (operator tool or console) and the person it names, if any.
+        self.readmit_requests.append((env.step, s, f"{env.source}:{who}" if who else env.source))
+
+    # ------------------------------------------------------------------ steps
+    @property
+    def done(self) -> bool:
+        return self.cfg.steps != 0 and self.next_k >= self.cfg.steps
+
+    def _complete(self, k: int) -> bool:
+        return k in self.inputs and len(self.estimates.get(k, {})) == self.model.m
+
+    def _ready(self, k: int, now: float) -> bool:
+        if self._complete(k):
+            return True
+        if self.cfg.lockstep:
+            return False
+        started = [t for j, t in self.first_seen.items() if j >= k]
+        return bool(started) and now - min(started) >= self.cfg.deadline_s
+
+    def wait_s(self, now: float) -> float:
+        """10 ms, or less when a realtime deadline of a pending step comes sooner (the step is fused at
+        its deadline, not at the next 10 ms poll)."""
+        if self.cfg.lockstep:
+            return 0.01
+        started = [t for j, t in self.first_seen.items() if j >= self.next_k]
+        if not started:
+            return 0.01
+        return min(0.01, max(0.0, min(started) + self.cfg.deadline_s - now))
+
+    def _input_or_wait(self, k: int, now: float) -> bool:
+        """Realtime, input k missing at k's deadline: ask the plant's history (at most every 0.2 s) and
+        wait up to INPUT_WAIT_S for the reply. True when step k may go on (with or without it)."""
+        if k in self.inputs or self.cfg.lockstep:
+            return True
+        if k in self.input_asked:
+            return now >= self.input_asked[k]
+        if self.newest_input <= k or now < self.next_input_query:
+            return True
+        self.next_input_query = now + INPUT_WAIT_S
+        last = self.newest_input - 1
+        for j in range(k, last + 1):
+            self.input_asked[j] = now + INPUT_WAIT_S
+        self._emit(Query(self.topics.input_history(k, last), self._query_payload(k), "inputs", INPUT_WAIT_S))
+        return False
+
+    def due(self, now: float) -> list:
+        self._readmissions()
+        while not self.done and self._ready(self.next_k, now):
+            k = self.next_k
+            if not self._input_or_wait(k, now):
+                break
+            mode, prev = self.book.mode(k), (self.book.mode(k - 1) if k else None)
+            if mode is None or (k and prev is None):
+                self._emit(*self.book.need(k, now))
+                break
+            self._step(k, mode, prev)
+        if self.done:
+            self._emit(Stop(0))
+        return self._take()
+
+    def _readmissions(self) -> None:
+        k = self.next_k
+        bodies = [{"step": k, "sensor": ev.sensor, "sensor_name": self.model.sensor_names[ev.sensor],
+                   "action": ev.action, "reason": ev.reason, "statistic": _num(ev.statistic),
+                   "threshold": _num(ev.threshold), "requested_at": k_req, "requested_by": who}
+                  for k_req, s, who in self.readmit_requests for ev in self.defender.readmit(k, s)]
+        self.readmit_requests.clear()
+        if not bodies:
+            return
+        self.pending_events = [audit_row(k, body) for body in bodies]
+        self._emit(Checkpoint(self.checkpoint_state()))
+        self._emit(*(Audit(audit_row(k, body)) for body in bodies))
+        for body in bodies:
+            self._publish_event(k, body)
+
+    def _publish_event(self, k: int, body: dict[str, Any]) -> None:
+        env = wire.Envelope("event", NODE, self.next_seq(), k, k // self.model.epoch_length, body)
+        self._emit(Publish(self.topics.event, seal(env, self.event_key), block=True))
+        self._log("fusion.event", **body)
+
+    def _mask(self, k: int, got: dict[int, Any]) -> np.ndarray:
+        """Which sensors updated at k: a message says so; for a missing one, what it reported in its
+        skipped ranges so far, else "updated" (a lost or late message; corrected later by replay)."""
+        mask = np.ones(self.model.m, dtype=bool)
+        for s in range(self.model.m):
+            mask[s] = got[s][3] if s in got else k not in self.future_skips[s]
+            self.future_skips[s].discard(k)
+        return mask
+
+    def _step(self, k: int, mode: int, prev: int | None) -> None:
+        m = self.model.m
+        got = self.estimates.pop(k, {})
+        complete = k in self.inputs and len(got) == m
+        if not complete:
+            self.deadline_misses += 1
+        input_missing = k not in self.inputs
+        u_prev = self.inputs.pop(k) if not input_missing else self.last_u
+        mask = self._mask(k, got)
+        replayed = self.journal.replay()
+        self.journal.record(k, mode, prev, mask)
+        use = {s: v for s, v in got.items() if v[3] and s not in self.unsynced}
+        est = {s: (use[s][0], use[s][1]) for s in sorted(use)}
+        y = np.full(m, np.nan)
+        for s in use:
+            y[s] = use[s][2]
+        res = self.defender.step(k, mode, prev, u_prev, est, y, updated=mask)
+        events = self._events(k, res)
+        self.last_u = res.u
+        self.first_seen.pop(k, None)
+        self.input_asked = {j: t for j, t in self.input_asked.items() if j > k}
+        self.next_k = k + 1
+        # Checkpoint (with this step's events) before auditing: a crash in between re-audits them on
+        # resume, and the audit log's unique index keeps each event exactly once.
+        self.pending_events = [audit_row(k, ev) for ev in events]
+        self._emit(Checkpoint(self.checkpoint_state()))
+        self._emit(*(Audit(audit_row(k, ev)) for ev in events))
+        self._publish_step(k, res, events)
+        # Off the critical path: the next step's data-independent part (ledger, fusion and centralized
+        # gains, exclusion covariances), assuming every sensor delivers.
+        if (next_mode := self.book.mode(k + 1)) is not None:
+            self.defender.prepare(next_mode, mode)
+        extra = {"deadline_miss": not complete, "missing": sorted(set(range(m)) - set(got)),
+                 "input_missing": input_missing, "skipped": [int(s) for s in np.flatnonzero(~mask)],
+                 "replayed": replayed}
+        self._emit(Record(self._record(k, mode, res, extra)))
+        self.late_from.clear()
+        self.corrections.clear()
+        self.resumed = False
+
+    def _events(self, k: int, res: StepResult) -> list[dict[str, Any]]:
+        names = self.model.sensor_names
+        events = [{"step": k, "sensor": ev.sensor, "sensor_name": names[ev.sensor], "action": ev.action,
+                   "reason": ev.reason, "statistic": _num(ev.statistic), "threshold": _num(ev.threshold),
+                   **({"evidence": ev.evidence} if ev.evidence else {})}
+                  for ev in res.events]
+        if res.central_alarm:
+            events.append({"step": k, "sensor": None, "action": "alarm", "reason": "central",
+                           "statistic": float(res.central_stat), "threshold": float(res.central_threshold)})
+        # The defender's own mode changes: resilient estimate on/off (with the accepted explanations),
+        # safe control on/off, float64 precision lost/back.
+        events += [{"step": nt.step, "sensor": None, "action": nt.kind, "reason": "defender",
+                    "statistic": None, "threshold": None, "evidence": _plain(nt.detail)}
+                   for nt in res.notices]
+        return events
+
+    def _published(self, res: StepResult) -> np.ndarray:
+        return res.x_resilient if res.x_resilient is not None else res.x_fused
+
+    def _publish_step(self, k: int, res: StepResult, events: list[dict[str, Any]]) -> None:
+        N, p = self.model.epoch_length, self.model.p
+        P, P_ok = finite_or_zero(res.P_fused)
+        stats, _ = finite_or_zero(res.stats)
+        thr, _ = finite_or_zero(res.thresholds)
+        body = {"x": res.x_fused, "P": P, "P_finite": P_ok, "x_kf": res.x_kf,
+                "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
+                "stats": stats, "thresholds": thr, "central_alarm": bool(res.central_alarm),
+                "central_stat": _num(res.central_stat), "central_threshold": _num(res.central_threshold),
+                # The estimate the attacked set cannot drive (docs/identification.md), what the feedback
+                # acts on: x itself outside the window between alarm and identification.
+                "x_resilient": finite_or_zero(self._published(res))[0], "resilient": bool(res.resilient),
+                "resilient_source": res.resilient_source, "resilient_radius": _num(res.resilient_radius),
+                "n_accepted": int(res.n_accepted), "accepted": _accepted_array(res.accepted, self.excl_q),
+                "safe": res.safe or "", "precision_lost": bool(res.precision_lost)}
+        block = self.cfg.lockstep
+        # The plant's input first (lockstep waits on it), then the estimate for observers.
+        control = wire.Envelope("control", NODE, self.next_seq(), k, k // N, input_body(res.u, p))
+        self._emit(Publish(self.topics.control, seal(control, self.control_key), block=block))
+        fused = wire.Envelope("fused", NODE, self.next_seq(), k, k // N, body)
+        self._emit(Publish(self.topics.fused, seal(fused, self.fused_key), block=block))
+        for ev in events:
+            self._publish_event(k, ev)
+
+    def _record(self, k: int, mode: int, res: StepResult, extra: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "k": k, "mode": mode, "x_fused": res.x_fused, "x_kf": res.x_kf,
+            "used": list(res.used), "quarantined": list(res.quarantined), "degraded": bool(res.degraded),
+            "stats": res.stats, "thresholds": res.thresholds, "central_stat": float(res.central_stat),
+            "central_alarm": bool(res.central_alarm), "u": res.u, "deadline_miss": extra["deadline_miss"],
+            "x_resilient": self._published(res), "resilient": bool(res.resilient),
+            "resilient_source": res.resilient_source, "resilient_radius": _num(res.resilient_radius),
+            "n_accepted": int(res.n_accepted), "safe": res.safe, "precision_lost": bool(res.precision_lost),
+            "notices": [[nt.step, nt.kind] for nt in res.notices],
+            "missing": extra["missing"], "input_missing": extra["input_missing"], "skipped": extra["skipped"],
+            "unsynced": sorted(self.unsynced), "late_from": list(self.late_from),
+            "corrections": list(self.corrections), "replayed": extra["replayed"], "resumed": self.resumed,
+            "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
+            "rejected": self.receiver.rejects.as_dict(), "late": self.late,
+        }
+
+    def stop(self, now: float) -> list:
+        totals = {"steps_done": self.next_k, "deadline_misses": self.deadline_misses, "late": self.late,
+                  "rejected": self.receiver.rejects.as_dict(), "ledger_replays": self.journal.replays}
+        self._log("fusion.stopping", **totals)
+        self._emit(Record({"final": True, **totals}))
+        return self._take()

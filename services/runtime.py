@@ -1,0 +1,180 @@
+"""The one Zenoh runtime: drives any role node (``mtd.nodes``) and makes no decision of its own.
+
+Receive -> node -> execute. Zenoh callbacks only append to the :class:`services.protocol.Inbox`;
+the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands it to
+``node.on_message``, then calls ``node.due`` and executes the returned actions in order:
+
+- ``Publish``: ``put`` on a publisher declared once per (key, congestion control);
+- ``Query``: ``session.get`` whose replies come back through the inbox as ``reply:<tag>`` messages
+  (consolidation NONE: the plant's history answers many samples on one key);
+- ``Reply`` / ``Done``: answer or finish a query taken from one of the node's queryables;
+- ``Record``, ``Audit``, ``Checkpoint``: the JSONL recorder, the SQLite audit log, the checkpoint
+  file (``services.checkpoint.save``, atomic);
+- ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
+
+Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits up to ``PRIME_S`` for
+what that asked (the first epochs' commands), declares the liveliness token, and at the end
+executes ``node.stop`` and closes everything it declared.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
+from mtd.nodes.base import Node
+from services import checkpoint
+from services.common import Shutdown, announce_ready, liveliness_key, log_event
+from services.protocol import Inbox
+from services.recording import AuditLog, JsonlRecorder
+
+__all__ = ["Runtime", "Sinks", "PRIME_S"]
+
+#: At start, wait at most this long for the replies to the node's first queries before announcing ready.
+PRIME_S = 0.6
+
+
+@dataclass
+class Sinks:
+    """Where a node's records, audit rows and checkpoints go (each optional)."""
+
+    record: Path | None = None
+    audit: Path | None = None
+    checkpoint: Path | None = None
+
+
+class Runtime:
+    """Runs ``node`` on an open Zenoh ``session`` until ``shutdown`` or a ``Stop`` action."""
+
+    def __init__(self, node: Node, session: zenoh.Session, *, logger: logging.Logger, deployment: str,
+                 node_id: str, shutdown: Shutdown, sinks: Sinks | None = None) -> None:
+        self.node, self.session, self.logger, self.shutdown = node, session, logger, shutdown
+        self.deployment, self.node_id = deployment, node_id
+        self.sinks = sinks or Sinks()
+        self.inbox = Inbox()
+        self.recorder = JsonlRecorder(self.sinks.record)
+        self.audit = AuditLog(self.sinks.audit)
+        self._pubs: dict[tuple[str, bool], Any] = {}
+        self._queryables: list[tuple[str, Any]] = []
+        self._queries: dict[int, Any] = {}
+        self._ids = itertools.count(1)
+        self.code: int | None = None
+
+    # ---- lifecycle
+    def resume(self) -> None:
+        """Give the node its checkpoint, if there is one (before :meth:`run`)."""
+        if self.sinks.checkpoint is None:
+            return
+        state = checkpoint.load(self.sinks.checkpoint)
+        if state is not None:
+            self.execute(self.node.restore(state))  # type: ignore[attr-defined]
+
+    def run(self, *, ready: bool = True) -> int:
+        subs = [self.inbox.subscribe(self.session, key, tag) for key, tag in self.node.subscriptions()]
+        self._queryables = [(name, self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256)))
+                            for key, name in self.node.queryables()]
+        token = self.session.liveliness().declare_token(liveliness_key(self.deployment, self.node.role, self.node_id))
+        try:
+            self.execute(self.node.start(time.monotonic()))
+            waited = time.monotonic()
+            while not self.node.primed() and time.monotonic() - waited < PRIME_S and not self.shutdown.is_set():
+                self.pump(0.02)
+            if ready:
+                announce_ready()
+            while self.code is None and not self.shutdown.is_set():
+                self.pump(self.node.wait_s(time.monotonic()))
+                self.execute(self.node.due(time.monotonic()))
+            self.execute(self.node.stop(time.monotonic()))
+        finally:
+            self.recorder.close()
+            self.audit.close()
+            for query in self._queries.values():
+                query.drop()
+            token.undeclare()
+            for _, queryable in self._queryables:
+                queryable.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        return self.code or 0
+
+    def pump(self, timeout: float) -> None:
+        """Wait up to ``timeout`` for a message, then hand the node every message there is."""
+        item = self.inbox.get(timeout)
+        while item is not None:
+            msg = item if isinstance(item, Message) else Message(*item)
+            self.execute(self.node.on_message(msg, time.monotonic()))
+            item = self.inbox.get_nowait()
+        self._take_queries()
+
+    def _take_queries(self) -> None:
+        for name, queryable in self._queryables:
+            while (query := queryable.try_recv()) is not None:
+                qid = next(self._ids)
+                self._queries[qid] = query
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                msg = Message(f"query:{name}", str(query.key_expr), payload, qid)
+                self.execute(self.node.on_message(msg, time.monotonic()))
+
+    # ---- actions
+    def execute(self, actions: list[Action]) -> None:
+        for action in actions:
+            self._do(action)
+
+    def _do(self, a: Action) -> None:
+        if isinstance(a, Publish):
+            self._publisher(a.key, a.block).put(a.payload)
+        elif isinstance(a, Log):
+            log_event(self.logger, a.event, level=a.level, **a.fields)
+        elif isinstance(a, Record):
+            rec = dict(a.fields)
+            if not rec.get("final"):
+                rec.setdefault("t", time.time())
+            self.recorder.write(rec)
+        elif isinstance(a, Audit):
+            self.audit.append(**a.row)
+        elif isinstance(a, Checkpoint):
+            if self.sinks.checkpoint is not None:
+                checkpoint.save(self.sinks.checkpoint, dict(a.state))
+        elif isinstance(a, Query):
+            self._query(a)
+        elif isinstance(a, Reply):
+            query = self._queries.get(a.query_id)
+            if query is not None:
+                query.reply(a.key, a.payload)
+        elif isinstance(a, Done):
+            query = self._queries.pop(a.query_id, None)
+            if query is not None:
+                query.drop()
+        elif isinstance(a, Stop):
+            self.code = a.code
+        else:
+            raise TypeError(f"not an action: {a!r}")
+
+    def _publisher(self, key: str, block: bool) -> Any:
+        pub = self._pubs.get((key, block))
+        if pub is None:
+            cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            pub = self._pubs[(key, block)] = self.session.declare_publisher(key, congestion_control=cc)
+        return pub
+
+    def _query(self, q: Query) -> None:
+        put, tag = self.inbox.put, "reply:" + q.tag
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            sample = reply.ok
+            if sample is not None:
+                put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+
+        self.session.get(q.key, zenoh.handlers.Callback(on_reply, indirect=False), payload=q.payload,
+                         timeout=q.timeout, consolidation=zenoh.ConsolidationMode.NONE)
+
+    def publishers(self) -> list[Any]:
+        """The publishers declared so far (the plant checks they are matched before its clock runs)."""
+        return list(self._pubs.values())
