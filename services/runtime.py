@@ -12,8 +12,8 @@ the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands
   file (``services.checkpoint.save``, atomic);
 - ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
 
-Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits up to ``PRIME_S`` for
-what that asked (the first epochs' commands), declares the liveliness token, and at the end
+Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits for
+what that asked (the first epochs' commands; ``node.prime_timeout_s``), declares the liveliness token, and at the end
 executes ``node.stop`` and closes everything it declared.
 """
 
@@ -35,10 +35,10 @@ from services.common import Shutdown, announce_ready, liveliness_key, log_event
 from services.protocol import Inbox
 from services.recording import AuditLog, JsonlRecorder
 
-__all__ = ["Runtime", "Sinks", "PRIME_S"]
+__all__ = ["Runtime", "Sinks"]
 
-#: At start, wait at most this long for the replies to the node's first queries before announcing ready.
-PRIME_S = 0.6
+#: Depth of the Rust-side ring of a "ring:" subscription.
+RING = 256
 
 
 @dataclass
@@ -63,9 +63,11 @@ class Runtime:
         self.audit = AuditLog(self.sinks.audit)
         self._pubs: dict[tuple[str, bool], Any] = {}
         self._queryables: list[tuple[str, Any]] = []
+        self._rings: list[tuple[str, Any]] = []
         self._queries: dict[int, Any] = {}
         self._ids = itertools.count(1)
         self.code: int | None = None
+        self._wall_offset = time.time() - time.monotonic()   # the nodes' `now` is monotonic
 
     # ---- lifecycle
     def resume(self) -> None:
@@ -77,14 +79,21 @@ class Runtime:
             self.execute(self.node.restore(state))  # type: ignore[attr-defined]
 
     def run(self, *, ready: bool = True) -> int:
-        subs = [self.inbox.subscribe(self.session, key, tag) for key, tag in self.node.subscriptions()]
+        subs = [self.inbox.subscribe(self.session, key, tag) for key, tag in self.node.subscriptions()
+                if not tag.startswith("ring:")]
+        # "ring:" subscriptions are read in batches from a Rust-side ring at every poll (the oldest
+        # dropped when full), not through the inbox: a wake-up per message costs more than it is worth.
+        self._rings = [(tag, self.session.declare_subscriber(key, zenoh.handlers.RingChannel(RING)))
+                       for key, tag in self.node.subscriptions() if tag.startswith("ring:")]
+        subs += [sub for _, sub in self._rings]
         self._queryables = [(name, self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256)))
                             for key, name in self.node.queryables()]
         token = self.session.liveliness().declare_token(liveliness_key(self.deployment, self.node.role, self.node_id))
         try:
             self.execute(self.node.start(time.monotonic()))
             waited = time.monotonic()
-            while not self.node.primed() and time.monotonic() - waited < PRIME_S and not self.shutdown.is_set():
+            while (not self.node.primed(time.monotonic()) and time.monotonic() - waited < self.node.prime_timeout_s
+                   and not self.shutdown.is_set()):
                 self.pump(0.02)
             if ready:
                 announce_ready()
@@ -111,6 +120,10 @@ class Runtime:
             msg = item if isinstance(item, Message) else Message(*item)
             self.execute(self.node.on_message(msg, time.monotonic()))
             item = self.inbox.get_nowait()
+        for tag, ring in self._rings:
+            while (sample := ring.try_recv()) is not None:
+                msg = Message(tag, str(sample.key_expr), sample.payload.to_bytes())
+                self.execute(self.node.on_message(msg, time.monotonic()))
         self._take_queries()
 
     def _take_queries(self) -> None:
@@ -134,8 +147,8 @@ class Runtime:
             log_event(self.logger, a.event, level=a.level, **a.fields)
         elif isinstance(a, Record):
             rec = dict(a.fields)
-            if not rec.get("final"):
-                rec.setdefault("t", time.time())
+            if a.at is not None:
+                rec["t"] = a.at + self._wall_offset
             self.recorder.write(rec)
         elif isinstance(a, Audit):
             self.audit.append(**a.row)

@@ -13,7 +13,7 @@ Action tree::
     +-- Query       ask a queryable; replies come back as Message(tag="reply:" + tag)
     +-- Reply       answer a query the node was given (Message.query_id), then Done ends it
     +-- Done        no more replies to that query
-    +-- Record      one JSONL record (the runtime adds the wall time "t" if absent)
+    +-- Record      one JSONL record (the runtime adds the wall time "t" of ``at``)
     +-- Audit       one row of the append-only audit log (exactly once by its unique index)
     +-- Checkpoint  the node's whole restorable state, written atomically before what follows
     +-- Log         one structured log line (event name, level, fields)
@@ -71,7 +71,11 @@ class Done:
 
 @dataclass(frozen=True)
 class Record:
+    """``at``: the node's ``now`` the record is about; the runtime writes it as the wall time ``t``
+    (Zenoh: ``at`` plus the offset of the wall clock to the monotonic one; in memory: virtual time)."""
+
     fields: Mapping[str, Any]
+    at: float | None = None
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,8 @@ class Node:
     """
 
     role = "node"
+    #: how long a runtime waits for :meth:`primed` before announcing ready anyway
+    prime_timeout_s = 0.6
 
     def __init__(self, next_seq: SeqFn) -> None:
         self.next_seq = next_seq
@@ -59,7 +61,7 @@ class Node:
         """Actions before the node announces it is ready (e.g. the first epochs' queries)."""
         return self._take()
 
-    def primed(self) -> bool:
+    def primed(self, now: float) -> bool:
         """Whether what :meth:`start` asked for has come (the runtime waits a little for it)."""
         return True
 

@@ -57,6 +57,7 @@ class FusionSettings:
     steps: int = 0
     lead: int = 2
     journal_horizon: int = 1024
+    checkpoint: bool = False     # emit a Checkpoint after every step, before its audit and publications
 
 
 def _num(x: float | None) -> float | None:
@@ -166,6 +167,10 @@ class FusionNode(Node):
                 "unsynced": sorted(self.unsynced), "late": self.late, "deadline_misses": self.deadline_misses,
                 "pending_events": [dict(r) for r in self.pending_events]}
 
+    def _checkpoint(self) -> None:
+        if self.cfg.checkpoint:
+            self._emit(Checkpoint(self.checkpoint_state()))
+
     def restore(self, state: dict[str, Any]) -> list:
         """Resume from a checkpoint: the state, and the last step's events audited again (a no-op for
         those that made it: the audit log keeps each event once)."""
@@ -195,7 +200,7 @@ class FusionNode(Node):
         self._emit(*self.book.prime(self.next_k, now))
         return self._take()
 
-    def primed(self) -> bool:
+    def primed(self, now: float) -> bool:
         return not self.book.missing(self.next_k)
 
     # ------------------------------------------------------------------ messages
@@ -374,7 +379,7 @@ class FusionNode(Node):
             if mode is None or (k and prev is None):
                 self._emit(*self.book.need(k, now))
                 break
-            self._step(k, mode, prev)
+            self._step(k, mode, prev, now)
         if self.done:
             self._emit(Stop(0))
         return self._take()
@@ -389,7 +394,7 @@ class FusionNode(Node):
         if not bodies:
             return
         self.pending_events = [audit_row(k, body) for body in bodies]
-        self._emit(Checkpoint(self.checkpoint_state()))
+        self._checkpoint()
         self._emit(*(Audit(audit_row(k, body)) for body in bodies))
         for body in bodies:
             self._publish_event(k, body)
@@ -408,7 +413,7 @@ class FusionNode(Node):
             self.future_skips[s].discard(k)
         return mask
 
-    def _step(self, k: int, mode: int, prev: int | None) -> None:
+    def _step(self, k: int, mode: int, prev: int | None, now: float) -> None:
         m = self.model.m
         got = self.estimates.pop(k, {})
         complete = k in self.inputs and len(got) == m
@@ -433,7 +438,7 @@ class FusionNode(Node):
         # Checkpoint (with this step's events) before auditing: a crash in between re-audits them on
         # resume, and the audit log's unique index keeps each event exactly once.
         self.pending_events = [audit_row(k, ev) for ev in events]
-        self._emit(Checkpoint(self.checkpoint_state()))
+        self._checkpoint()
         self._emit(*(Audit(audit_row(k, ev)) for ev in events))
         self._publish_step(k, res, events)
         # Off the critical path: the next step's data-independent part (ledger, fusion and centralized
@@ -443,7 +448,7 @@ class FusionNode(Node):
         extra = {"deadline_miss": not complete, "missing": sorted(set(range(m)) - set(got)),
                  "input_missing": input_missing, "skipped": [int(s) for s in np.flatnonzero(~mask)],
                  "replayed": replayed}
-        self._emit(Record(self._record(k, mode, res, extra)))
+        self._emit(Record(self._record(k, mode, res, extra), at=now))
         self.late_from.clear()
         self.corrections.clear()
         self.resumed = False

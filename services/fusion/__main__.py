@@ -98,7 +98,7 @@ def build_node(cfg: FusionConfig) -> FusionNode:
     keys = Keychain(load_node_keys(cfg.keys / f"{NODE}.key"))
     settings = FusionSettings(defender=cfg.defender, lockstep=cfg.mode == "lockstep",
                               deadline_s=cfg.deadline_ms / 1000.0, steps=cfg.steps, lead=cfg.lead,
-                              journal_horizon=cfg.journal_horizon)
+                              journal_horizon=cfg.journal_horizon, checkpoint=cfg.checkpoint is not None)
     try:
         return FusionNode(model, reduce_all(model), keys, Topics(cfg.deployment), settings, SeqSource().next)
     except NodeConfigError as exc:

@@ -1,0 +1,247 @@
+"""The in-memory twin of the Zenoh runtime: a bus with a virtual clock that runs the same role nodes.
+
+One event queue ordered by (virtual time, insertion order) holds deliveries, timer ticks and fault
+injections; nothing else decides an order, so a run is a pure function of its inputs and seeds.
+Each node lives in a :class:`Host` (its node, its "disk" of checkpoint, audit rows and records, its
+log). The bus executes a node's actions as ``services.runtime`` does over Zenoh:
+
+- ``Publish``: every live host with a matching subscription gets a delivery per copy the
+  :class:`Links` model returns (none: lost; two: duplicated; each with its own delay, so copies and
+  messages reorder);
+- ``Query``: delivered to the live hosts with a matching queryable as ``query:<name>``; their
+  ``Reply`` goes back to the asker as ``reply:<tag>`` unless it arrives after the query's timeout;
+- ``Checkpoint``, ``Audit`` (exactly once by (step, sensor, action, reason), as the SQLite index),
+  ``Record``, ``Log``: kept by the host; ``Stop``: the node is done.
+
+A node that raises is recorded in ``Host.crashes`` and treated as a process that died (no restart
+unless the fault schedule restarts it): the checker reports it.
+"""
+
+from __future__ import annotations
+
+import copy
+import heapq
+import itertools
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
+from mtd.nodes.base import Node
+
+__all__ = ["Bus", "Host", "Links", "key_matches"]
+
+
+def key_matches(pattern: str, key: str) -> bool:
+    """Zenoh key-expression matching for what the nodes use: ``*`` is one chunk, ``**`` any number."""
+    return _match(pattern.split("/"), key.split("/"))
+
+
+def _match(p: list[str], k: list[str]) -> bool:
+    if not p:
+        return not k
+    if p[0] == "**":
+        return any(_match(p[1:], k[i:]) for i in range(len(k) + 1))
+    if not k:
+        return False
+    return (p[0] == "*" or p[0] == k[0]) and _match(p[1:], k[1:])
+
+
+class Links:
+    """The perfect network: every message arrives once after ``latency`` seconds."""
+
+    def __init__(self, latency: float = 0.001) -> None:
+        self.latency = latency
+
+    def copies(self, src: str, dst: str, key: str, now: float) -> list[float]:
+        """Delays of the copies of one message from ``src`` to ``dst`` (empty: lost)."""
+        return [self.latency]
+
+
+@dataclass
+class Host:
+    """One process of the simulated deployment, with what survives its crashes (``disk``)."""
+
+    name: str
+    factory: Callable[[Callable[[], int]], Node]
+    node: Node | None = None
+    alive: bool = False
+    incarnation: int = 0
+    finished: int | None = None
+    checkpoint: dict[str, Any] | None = None          # the disk: last checkpoint written
+    audit: dict[tuple, dict[str, Any]] = field(default_factory=dict)
+    audit_attempts: list[dict[str, Any]] = field(default_factory=list)
+    records: list[dict[str, Any]] = field(default_factory=list)
+    logs: list[tuple[float, Log]] = field(default_factory=list)
+    crashes: list[str] = field(default_factory=list)
+    subs: list[tuple[str, str]] = field(default_factory=list)
+    queryables: list[tuple[str, str]] = field(default_factory=list)
+    tick_at: float | None = None
+    last_seq: int = 0
+
+    def events(self, name: str) -> list[tuple[float, Log]]:
+        return [(t, log) for t, log in self.logs if log.event == name]
+
+
+@dataclass
+class _Query:
+    asker: str
+    incarnation: int
+    tag: str
+    deadline: float
+
+
+class Bus:
+    """Hosts, the event queue and the virtual clock ``now`` (seconds)."""
+
+    def __init__(self, links: Links | None = None) -> None:
+        self.links = links or Links()
+        self.hosts: dict[str, Host] = {}
+        self.now = 0.0
+        self._queue: list[tuple[float, int, str, str, Any]] = []
+        self._order = itertools.count()
+        self._queries: dict[int, _Query] = {}
+        self._qids = itertools.count(1)
+        self.delivered = 0
+
+    # ---- hosts
+    def add(self, name: str, factory: Callable[[Callable[[], int]], Node], *, start: bool = True) -> Host:
+        """A host whose node ``factory(next_seq)`` builds (again at each restart)."""
+        host = self.hosts[name] = Host(name, factory)
+        if start:
+            self.start(name)
+        return host
+
+    def _seq(self, host: Host) -> Callable[[], int]:
+        def next_seq() -> int:
+            # As services.protocol.SeqSource on the virtual clock: grows across restarts.
+            host.last_seq = max(host.last_seq + 1, int(self.now * 1e9))
+            return host.last_seq
+        return next_seq
+
+    def start(self, name: str) -> None:
+        """Start (or restart) a host's process: a fresh node, restored from its disk if it has one."""
+        host = self.hosts[name]
+        host.incarnation += 1
+        host.finished = None
+        host.tick_at = None
+        node = host.node = host.factory(self._seq(host))
+        host.alive = True
+        host.subs, host.queryables = node.subscriptions(), node.queryables()
+        if host.checkpoint is not None and hasattr(node, "restore"):
+            self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))  # type: ignore[attr-defined]
+        self._run(host, lambda: node.start(self.now))
+        self._tick(host, self.now)
+
+    def crash(self, name: str) -> None:
+        """Kill a host's process: its node and everything in flight to it are gone; its disk stays."""
+        host = self.hosts[name]
+        host.alive = False
+        host.node = None
+
+    # ---- the clock
+    def at(self, t: float, what: Callable[[], None]) -> None:
+        """Run ``what`` at virtual time ``t`` (fault injections)."""
+        heapq.heappush(self._queue, (t, next(self._order), "call", "", what))
+
+    def run(self, until: float, *, stop: Callable[[], bool] | None = None) -> None:
+        """Process events up to virtual time ``until`` or until ``stop()`` holds."""
+        while self._queue and self._queue[0][0] <= until:
+            t, _, kind, name, item = heapq.heappop(self._queue)
+            self.now = max(self.now, t)
+            if kind == "call":
+                item()
+            else:
+                self._event(kind, name, item)
+            if stop is not None and stop():
+                return
+        self.now = max(self.now, until)
+
+    def _event(self, kind: str, name: str, item: Any) -> None:
+        host = self.hosts[name]
+        incarnation, payload = item
+        if not host.alive or host.incarnation != incarnation or host.node is None:
+            return
+        node = host.node
+        if kind == "tick":
+            if host.tick_at != self.now:
+                return  # superseded by an earlier tick
+            host.tick_at = None
+        else:
+            self.delivered += 1
+            self._run(host, lambda: node.on_message(payload, self.now))
+        if host.alive and host.finished is None:
+            self._run(host, lambda: node.due(self.now))
+        if host.alive and host.finished is None and host.node is node:
+            self._tick(host, self.now + max(node.wait_s(self.now), 1e-4))
+
+    def _tick(self, host: Host, t: float) -> None:
+        if host.tick_at is not None and host.tick_at <= t:
+            return
+        host.tick_at = t
+        heapq.heappush(self._queue, (t, next(self._order), "tick", host.name, (host.incarnation, None)))
+
+    def _deliver(self, dst: Host, msg: Message, delay: float) -> None:
+        heapq.heappush(self._queue, (self.now + delay, next(self._order), "msg", dst.name, (dst.incarnation, msg)))
+
+    # ---- actions
+    def _run(self, host: Host, call: Callable[[], list[Action]]) -> None:
+        try:
+            actions = call()
+        except Exception:  # noqa: BLE001 - a node that raises is a process that died: record it
+            host.crashes.append(f"t={self.now:.6f}\n{traceback.format_exc()}")
+            self.crash(host.name)
+            return
+        for action in actions:
+            self._do(host, action)
+
+    def _do(self, host: Host, a: Action) -> None:
+        if isinstance(a, Publish):
+            for dst in self.hosts.values():
+                if dst.alive and any(key_matches(pat, a.key) for pat, _ in dst.subs):
+                    tag = next(tag for pat, tag in dst.subs if key_matches(pat, a.key))
+                    for delay in self.links.copies(host.name, dst.name, a.key, self.now):
+                        self._deliver(dst, Message(tag, a.key, a.payload), delay)
+        elif isinstance(a, Query):
+            self._query(host, a)
+        elif isinstance(a, Reply):
+            self._reply(host, a)
+        elif isinstance(a, Checkpoint):
+            host.checkpoint = copy.deepcopy(dict(a.state))
+        elif isinstance(a, Audit):
+            row = dict(a.row)
+            host.audit_attempts.append(row)
+            host.audit.setdefault((row["step"], row.get("sensor"), row["action"], row["reason"]), row)
+        elif isinstance(a, Record):
+            rec = dict(a.fields)
+            if a.at is not None:
+                rec["t"] = a.at
+            host.records.append(rec)
+        elif isinstance(a, Log):
+            host.logs.append((self.now, a))
+        elif isinstance(a, Stop):
+            host.finished = a.code
+        elif not isinstance(a, Done):
+            raise TypeError(f"not an action: {a!r}")
+
+    def _query(self, host: Host, q: Query) -> None:
+        for dst in self.hosts.values():
+            names = [name for pat, name in dst.queryables if key_matches(pat, q.key)] if dst.alive else []
+            if not names:
+                continue
+            qid = next(self._qids)
+            self._queries[qid] = _Query(host.name, host.incarnation, q.tag, self.now + q.timeout)
+            for delay in self.links.copies(host.name, dst.name, q.key, self.now)[:1]:
+                self._deliver(dst, Message(f"query:{names[0]}", q.key, q.payload or b"", qid), delay)
+
+    def _reply(self, host: Host, r: Reply) -> None:
+        q = self._queries.get(r.query_id)
+        if q is None:
+            return
+        asker = self.hosts[q.asker]
+        if asker.incarnation != q.incarnation:
+            return
+        for delay in self.links.copies(host.name, asker.name, r.key, self.now):
+            if self.now + delay <= q.deadline:
+                self._deliver(asker, Message(f"reply:{q.tag}", r.key, r.payload), delay)

@@ -1,0 +1,110 @@
+"""A whole deployment on the in-memory bus: scheduler, fusion, sensor hosts, attacker and plant nodes.
+
+:func:`build` adds to a :class:`mtd.dst.bus.Bus` the same nodes the services run, with keys derived
+in memory from one root secret (``mtd.keys.node_keys``, as ``mtd keys init`` would write them) and
+the random streams of ``mtd.sim.simulate``: the plant's noise from ``SeedSequence(seed).spawn(2)[0]``
+and the attacker's from ``[1]``. A lockstep run with no faults then reproduces ``simulate`` (a test).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mtd.attacks import Attacker, make_policy
+from mtd.control import lqr_gains
+from mtd.defender import DefenderConfig
+from mtd.filters import ReducedModel, reduce_all
+from mtd.keys import default_nodes, node_keys, schedule_secret
+from mtd.model import Model
+from mtd.nodes.attacker import AttackerNode, AttackerSettings
+from mtd.nodes.fusion import FusionNode, FusionSettings
+from mtd.nodes.plant import PlantNode, PlantSettings
+from mtd.nodes.protocol import Keychain, Topics
+from mtd.nodes.scheduler import SchedulerNode, SchedulerSettings
+from mtd.nodes.sensor import SensorHost, SensorSettings
+from mtd.plant import Plant
+from mtd.schedule import Schedule
+from mtd.sim import AttackSpec
+
+from .bus import Bus
+
+__all__ = ["World", "build", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
+
+FUSION, PLANT, SCHEDULER, ATTACKER = "fusion", "plant", "scheduler", "attacker"
+
+
+@dataclass(frozen=True, kw_only=True)
+class World:
+    """What one simulated deployment runs: model, secrets, seeds, processes and their options."""
+
+    model: Model
+    root: bytes
+    seed: int
+    steps: int
+    #: sensor hosts: name -> hosted sensor ids (default: two hosts splitting the sensors)
+    hosts: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    attack: AttackSpec | None = None
+    defender: DefenderConfig = field(default_factory=lambda: DefenderConfig(feedback=True))
+    lockstep: bool = True
+    rate: float = 20.0
+    deadline_s: float = 0.02
+    skip_grace_s: float = 0.01
+    checkpoint_sensors: bool = True
+    checkpoint_fusion: bool = True
+    lead: int = 2
+
+    def sensor_hosts(self) -> tuple[tuple[str, tuple[int, ...]], ...]:
+        if self.hosts:
+            return self.hosts
+        m = self.model.m
+        half = (m + 1) // 2
+        return (("sensors_a", tuple(range(half))), ("sensors_b", tuple(range(half, m))))
+
+    def schedule(self) -> Schedule:
+        return Schedule(schedule_secret(self.root), self.model.n_modes, self.model.epoch_length, self.model.n)
+
+    def modes(self) -> np.ndarray:
+        return self.schedule().modes(self.steps)
+
+
+def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> None:
+    """Add every process of ``world`` to ``bus`` (started in dependency order, the plant last)."""
+    model = world.model
+    reduced = reduced if reduced is not None else reduce_all(model)
+    attacked = tuple(world.attack.sensors) if world.attack is not None else ()
+    nodes = default_nodes(model.m, attacker=bool(attacked))
+    keys = {name: node_keys(world.root, name, nodes, attacked=attacked) for name in nodes}
+    topics = Topics("dst")
+    schedule = world.schedule()
+    N = model.epoch_length
+
+    bus.add(SCHEDULER, lambda seq: SchedulerNode(schedule.mode_of_epoch, N, Keychain(keys["scheduler"]), topics,
+                                                 SchedulerSettings(lead=world.lead), seq))
+    fusion_settings = FusionSettings(defender=world.defender, lockstep=world.lockstep, deadline_s=world.deadline_s,
+                                     steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion)
+    bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
+    for name, ids in world.sensor_hosts():
+        settings = SensorSettings(ids=ids, tampered=tuple(i for i in ids if i in attacked), lead=world.lead,
+                                  realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
+                                  checkpoint=world.checkpoint_sensors)
+        chain = Keychain(*(keys[f"sensor-{i}"] for i in ids))
+        bus.add(name, lambda seq, s=settings, c=chain: SensorHost(model, reduced, c, topics, s, seq))
+    plant_ss, attack_ss = np.random.SeedSequence(world.seed).spawn(2)
+    if world.attack is not None:
+        spec = world.attack
+        gains = lqr_gains(model) if world.defender.feedback and model.B is not None else None
+
+        def make_attacker(leaked):  # type: ignore[no-untyped-def]
+            return Attacker(make_policy(spec.policy, model, attacked, kappa=spec.kappa, start=spec.start,
+                                        rng=np.random.default_rng(attack_ss), leaked_schedule=leaked,
+                                        feedback_gains=gains, threshold=spec.threshold,
+                                        input_model=spec.input_model, belief=spec.belief))
+
+        bus.add(ATTACKER, lambda seq: AttackerNode(model, Keychain(keys["attacker"]), topics,
+                                                   AttackerSettings(sensors=attacked, start=spec.start), make_attacker,
+                                                   seq, leaked_schedule=schedule.mode_of_epoch))
+    plant_settings = PlantSettings(steps=world.steps, lockstep=world.lockstep, rate=world.rate, lead=world.lead)
+    bus.add(PLANT, lambda seq: PlantNode(model, Plant(model, np.random.default_rng(plant_ss)), Keychain(keys["plant"]),
+                                         topics, plant_settings, seq))
