@@ -20,6 +20,7 @@ unless the fault schedule restarts it): the checker reports it.
 from __future__ import annotations
 
 import copy
+import functools
 import heapq
 import itertools
 import traceback
@@ -33,6 +34,7 @@ from mtd.nodes.base import Node
 __all__ = ["Bus", "Host", "Links", "key_matches"]
 
 
+@functools.lru_cache(maxsize=4096)
 def key_matches(pattern: str, key: str) -> bool:
     """Zenoh key-expression matching for what the nodes use: ``*`` is one chunk, ``**`` any number."""
     return _match(pattern.split("/"), key.split("/"))
@@ -79,6 +81,7 @@ class Host:
     queryables: list[tuple[str, str]] = field(default_factory=list)
     tick_at: float | None = None
     last_seq: int = 0
+    torn: int | None = None          # crash after this many actions of the next action list
 
     def events(self, name: str) -> list[tuple[float, Log]]:
         return [(t, log) for t, log in self.logs if log.event == name]
@@ -104,6 +107,8 @@ class Bus:
         self._queries: dict[int, _Query] = {}
         self._qids = itertools.count(1)
         self.delivered = 0
+        #: every publication: (virtual time, source host, key, payload), for the checker
+        self.trace: list[tuple[float, str, str, bytes]] = []
 
     # ---- hosts
     def add(self, name: str, factory: Callable[[Callable[[], int]], Node], *, start: bool = True) -> Host:
@@ -133,6 +138,13 @@ class Bus:
             self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))  # type: ignore[attr-defined]
         self._run(host, lambda: node.start(self.now))
         self._tick(host, self.now)
+
+    def crash_torn(self, name: str, after: int) -> None:
+        """Kill a host in the middle of its next action list, after ``after`` of its actions (at least
+        one action of that list is not executed): a crash between a checkpoint and what follows it."""
+        host = self.hosts[name]
+        if host.alive:
+            host.torn = after
 
     def crash(self, name: str) -> None:
         """Kill a host's process: its node and everything in flight to it are gone; its disk stays."""
@@ -193,16 +205,28 @@ class Bus:
             host.crashes.append(f"t={self.now:.6f}\n{traceback.format_exc()}")
             self.crash(host.name)
             return
+        if host.torn is not None and actions:
+            cut = min(host.torn, len(actions) - 1)
+            host.torn = None
+            for action in actions[:cut]:
+                self._do(host, action)
+            self.crash(host.name)
+            return
         for action in actions:
             self._do(host, action)
 
     def _do(self, host: Host, a: Action) -> None:
         if isinstance(a, Publish):
+            self.trace.append((self.now, host.name, a.key, a.payload))
+            forge = getattr(self.links, "forge", None)
             for dst in self.hosts.values():
-                if dst.alive and any(key_matches(pat, a.key) for pat, _ in dst.subs):
-                    tag = next(tag for pat, tag in dst.subs if key_matches(pat, a.key))
+                tag = next((tag for pat, tag in dst.subs if key_matches(pat, a.key)), None) if dst.alive else None
+                if tag is not None:
                     for delay in self.links.copies(host.name, dst.name, a.key, self.now):
                         self._deliver(dst, Message(tag, a.key, a.payload), delay)
+                        bad = forge(host.name, dst.name, a.payload, self.now) if forge is not None else None
+                        if bad is not None:
+                            self._deliver(dst, Message(tag, a.key, bad), delay)
         elif isinstance(a, Query):
             self._query(host, a)
         elif isinstance(a, Reply):

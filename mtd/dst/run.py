@@ -1,0 +1,169 @@
+"""Run seeds: one seed -> one world and one fault schedule -> one verdict; soak, reproduce, shrink.
+
+    python -m mtd.dst --seeds 1000            # the default run of the tests
+    python -m mtd.dst --seeds 20000 --first 1000   # a longer soak
+    python -m mtd.dst --seed 123 --shrink     # reproduce one seed bit for bit and shrink its faults
+
+A seed fixes everything: the plant's noise (``World.seed``), the fault schedule (:func:`faults.draw`)
+and the links' own draws (loss, duplication, jitter, forgery). :func:`shrink` removes faults one at a
+time while the run still fails (and halves the horizon while it still fails), so a failure ends as a
+short fault schedule that fails on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtd.filters import ReducedModel, reduce_all
+from mtd.model import Model
+
+from .bus import Bus
+from .check import Verdict, check
+from .deployment import FUSION, PLANT, SCHEDULER, World, build
+from .faults import Fault, FaultyLinks, describe, draw, install
+
+__all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "soak", "main"]
+
+ROOT = bytes(range(32))
+
+
+@functools.lru_cache(maxsize=4)
+def small_model(seed: int = 42) -> Model:
+    """4 states in two 2-blocks, 3 sensors (sensor 1 misses block 1), 2 modes, N = 8: the
+    simulator's default deployment, small so a seed runs in tens of milliseconds."""
+    rng = np.random.default_rng(seed)
+    n, m, l = 4, 3, 2
+    A = np.zeros((l, n, n))
+    C = np.zeros((l, m, n))
+    for j in range(l):
+        A[j, :2, :2] = rng.uniform(-1, 1, (2, 2)) * 0.6 + np.eye(2) * 0.5
+        A[j, :2, 2:] = rng.uniform(0.2, 1, (2, 2))
+        A[j, 2:, 2:] = rng.uniform(-1, 1, (2, 2)) * 0.6 + np.eye(2) * 0.5
+        C[j, 0, :2] = rng.uniform(0.5, 1, 2)
+        C[j, 1, 2:] = rng.uniform(0.5, 1, 2)
+        C[j, 2, :] = rng.uniform(0.5, 1, 4)
+    U = rng.uniform(0, 1, (n, n))
+    V = rng.uniform(0, 1, (m, m))
+    return Model(A=A, C=C, Q=U @ U.T + 0.1 * np.eye(n), R=V @ V.T + 0.1 * np.eye(m), x0=rng.standard_normal(n),
+                 P0=np.eye(n), epoch_length=8, B=np.eye(n), sensor_names=("s0", "s1", "s2"))
+
+
+@functools.lru_cache(maxsize=4)
+def _reduced(model: Model) -> list[ReducedModel]:
+    return reduce_all(model)
+
+
+def base_world(seed: int, *, steps: int = 40) -> World:
+    """The default simulated deployment: the small model, realtime at 20 Hz, two sensor hosts."""
+    return World(model=small_model(), root=ROOT, seed=seed, steps=steps, lockstep=False, rate=20.0,
+                 hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))))
+
+
+def faults_of(seed: int, world: World) -> tuple[Fault, ...]:
+    hosts = [SCHEDULER, FUSION, PLANT, *(name for name, _ in world.sensor_hosts())]
+    return draw(seed, hosts=hosts, sensor_hosts=[name for name, _ in world.sensor_hosts()],
+                horizon=world.steps / world.rate)
+
+
+@dataclass
+class Outcome:
+    seed: int
+    verdict: Verdict
+    faults: tuple[Fault, ...]
+    wall_s: float
+    virtual_s: float
+
+
+def run_world(world: World, faults: tuple[Fault, ...], seed: int) -> tuple[Bus, Verdict]:
+    """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict."""
+    reduced = _reduced(world.model)
+    bus = Bus(FaultyLinks(faults=faults, seed=seed))
+    build(bus, world, reduced)
+    install(bus, faults)
+    limit = world.steps / world.rate + 5.0
+    bus.run(limit, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None)
+    return bus, check(bus, world, faults, reduced)
+
+
+def run_seed(seed: int, *, steps: int = 40) -> Outcome:
+    t0 = time.perf_counter()
+    world = base_world(seed, steps=steps)
+    faults = faults_of(seed, world)
+    bus, verdict = run_world(world, faults, seed)
+    return Outcome(seed, verdict, faults, time.perf_counter() - t0, bus.now)
+
+
+def shrink(world: World, faults: tuple[Fault, ...], seed: int,
+           fails: Callable[[World, tuple[Fault, ...]], bool] | None = None) -> tuple[World, tuple[Fault, ...]]:
+    """A smaller (world, faults) that still fails: drop faults one at a time, then halve the steps."""
+    if fails is None:
+        def fails(w: World, f: tuple[Fault, ...]) -> bool:
+            return not run_world(w, f, seed)[1].ok
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(faults)):
+            fewer = faults[:i] + faults[i + 1:]
+            if fails(world, fewer):
+                faults, changed = fewer, True
+                break
+    while world.steps > 8:
+        shorter = dataclasses.replace(world, steps=world.steps // 2)
+        if not fails(shorter, faults):
+            break
+        world = shorter
+    return world, faults
+
+
+def soak(seeds: range, *, steps: int = 40, progress: Callable[[Outcome], None] | None = None) -> list[Outcome]:
+    """Run every seed; the failing ones are returned (all, when ``progress`` wants to see each)."""
+    failed = []
+    for seed in seeds:
+        out = run_seed(seed, steps=steps)
+        if progress is not None:
+            progress(out)
+        if not out.verdict.ok:
+            failed.append(out)
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mtd.dst",
+                                description="Deterministic simulation of a deployment under seeded network and "
+                                            "process faults; each seed's history is judged by mtd.dst.check.")
+    p.add_argument("--seeds", type=int, default=1000, help="how many seeds to run (default 1000)")
+    p.add_argument("--first", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--steps", type=int, default=40, help="steps per run (default 40, 2 s at 20 Hz)")
+    p.add_argument("--seed", type=int, default=None, help="run this one seed, print its faults and verdict")
+    p.add_argument("--shrink", action="store_true", help="with --seed: shrink a failure to a short fault schedule")
+    a = p.parse_args(argv)
+    if a.seed is not None:
+        out = run_seed(a.seed, steps=a.steps)
+        print(f"seed {a.seed}: {'ok' if out.verdict.ok else 'FAILED'} ({out.wall_s:.2f} s wall, "
+              f"{out.virtual_s:.2f} s virtual, {out.verdict.compared_steps} steps compared, "
+              f"max error {out.verdict.max_error:.3g})\nfaults:\n{describe(out.faults)}")
+        for v in out.verdict.violations:
+            print("  " + v)
+        if a.shrink and not out.verdict.ok:
+            world, faults = shrink(base_world(a.seed, steps=a.steps), out.faults, a.seed)
+            print(f"shrunk to {world.steps} steps and:\n{describe(faults)}")
+        return 0 if out.verdict.ok else 1
+    t0 = time.perf_counter()
+    failed = soak(range(a.first, a.first + a.seeds), steps=a.steps)
+    dt = time.perf_counter() - t0
+    print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s")
+    for out in failed[:20]:
+        print(f"  seed {out.seed}: {out.verdict.violations[0]}  (python -m mtd.dst --seed {out.seed} --shrink)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
