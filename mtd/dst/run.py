@@ -28,7 +28,7 @@ from mtd.model import Model
 from .bus import Bus
 from .check import Verdict, check
 from .deployment import FUSION, PLANT, SCHEDULER, World, build
-from .faults import Fault, FaultyLinks, describe, draw, install
+from .faults import Crash, Fault, FaultyLinks, describe, draw, install
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "soak", "main"]
 
@@ -83,8 +83,14 @@ class Outcome:
 
 
 def run_world(world: World, faults: tuple[Fault, ...], seed: int) -> tuple[Bus, Verdict]:
-    """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict."""
+    """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
+
+    Only the processes the schedule crashes write checkpoints (the others never read one back, and
+    copying the defender's state every step is most of a short run's cost)."""
     reduced = _reduced(world.model)
+    crashed = {f.host for f in faults if isinstance(f, Crash)}
+    world = dataclasses.replace(world, checkpoint_fusion=FUSION in crashed,
+                                checkpoint_sensors=bool(crashed - {FUSION}))
     bus = Bus(FaultyLinks(faults=faults, seed=seed))
     build(bus, world, reduced)
     install(bus, faults)

@@ -1,0 +1,139 @@
+"""Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
+
+The default run covers ``MTD_DST_SEEDS`` seeds (1,000 unless set); a longer soak is
+``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
+the protocol is wrong, and a failing seed shrinks to a short fault schedule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+import pytest
+
+import mtd.dst.deployment as deployment
+from mtd.dst.bus import Bus
+from mtd.dst.check import check
+from mtd.dst.deployment import FUSION, PLANT, World, build
+from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, install
+from mtd.dst.run import ROOT, _reduced, base_world, faults_of, run_seed, run_world, shrink, small_model
+from mtd.nodes.fusion import FusionNode
+from mtd.sim import AttackSpec
+
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "1000"))
+
+
+def test_every_seed_of_the_default_run_passes_the_checker():
+    """Each seed's faults (loss, duplication, delay, partition, slow node, forged copies, crash and
+    torn crash with restart) leave every invariant of mtd.dst.check intact."""
+    t0 = time.perf_counter()
+    failed = []
+    compared = 0
+    for seed in range(SEEDS):
+        out = run_seed(seed)
+        compared += out.verdict.compared_steps
+        if not out.verdict.ok:
+            failed.append((seed, out.verdict.violations[:2]))
+    dt = time.perf_counter() - t0
+    print(f"\n{SEEDS} seeds in {dt:.1f} s ({dt / SEEDS * 1000:.0f} ms a seed), {compared} fused steps compared")
+    assert failed == [], failed[:5]
+    assert compared > SEEDS * 5   # the reference comparison is not vacuous
+
+
+def _records(bus: Bus) -> list[dict]:
+    return [r for r in bus.hosts[FUSION].records if "k" in r]
+
+
+def test_a_seed_reproduces_bit_for_bit():
+    """The same seed gives the same history: every publication's bytes and every fused estimate."""
+    world = base_world(17)
+    faults = faults_of(17, world)
+    a, _ = run_world(world, faults, 17)
+    b, _ = run_world(world, faults, 17)
+    assert a.trace == b.trace
+    assert [np.asarray(r["x_fused"]).tobytes() for r in _records(a)] == [
+        np.asarray(r["x_fused"]).tobytes() for r in _records(b)]
+
+
+class _NoReplayFusion(FusionNode):
+    """Mutant: never replays the ledger when a sensor reports a skip fusion did not assume."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.journal.replay = lambda: 0
+
+
+class _IgnoresSkipsFusion(FusionNode):
+    """Mutant: takes every sensor as updated, whatever its ``updated`` flag and ``skipped`` ranges say."""
+
+    def _mask(self, k, got):
+        mask = super()._mask(k, got)
+        mask[:] = True
+        return mask
+
+    def _learn_skips(self, s, k, updated, ranges):
+        return None
+
+
+LOSSY = (Loss("sensors_a", 0.3, 1.0, 0.6), Delay("*", 0.3, 1.0, 0.0, 0.04))
+
+
+@pytest.mark.parametrize("mutant", [_NoReplayFusion, _IgnoresSkipsFusion])
+def test_the_checker_fails_a_fusion_that_gets_the_update_mask_wrong(monkeypatch, mutant):
+    """Reading and estimate loss make sensors skip; a fusion whose ledger ignores that is caught."""
+    world = base_world(3)
+    _, ok = run_world(world, LOSSY, 3)
+    assert ok.ok, ok.violations
+    monkeypatch.setattr(deployment, "FusionNode", mutant)
+    _, bad = run_world(world, LOSSY, 3)
+    assert not bad.ok
+    assert any(v.startswith("fused_equals_reference") for v in bad.violations), bad.violations
+
+
+def test_a_failing_schedule_shrinks_to_the_fault_that_matters(monkeypatch):
+    """Shrinking drops the faults a failure does not need and halves the run while it still fails."""
+    monkeypatch.setattr(deployment, "FusionNode", _IgnoresSkipsFusion)
+    world = base_world(3, steps=40)
+    noise = (Delay("plant", 1.2, 1.3, 0.001, 0.0), Duplicate("*", 1.4, 1.5, 0.5))
+    assert not run_world(world, LOSSY + noise, 3)[1].ok
+    small_world, faults = shrink(world, LOSSY + noise, 3)
+    assert set(faults) <= set(LOSSY) and len(faults) < len(LOSSY + noise)
+    assert small_world.steps <= world.steps
+    assert not run_world(small_world, faults, 3)[1].ok
+    for i in range(len(faults)):   # and each fault left is needed
+        assert run_world(small_world, faults[:i] + faults[i + 1:], 3)[1].ok
+
+
+def test_a_sensor_restarted_without_checkpoint_resyncs_and_fusion_stops_fusing_it():
+    """A sensor host that loses its disk after step 50 restarts from the prior (since > 0), fusion
+    marks it unsynced, and every estimate fusion still makes equals the reference."""
+    world = dataclasses.replace(base_world(11, steps=90), checkpoint_sensors=True)
+    faults = (Crash("sensors_b", 3.0, 3.2, wipe=True),)
+    bus, verdict = run_world(world, faults, 11)
+    assert verdict.ok, verdict.violations
+    assert _records(bus)[-1]["unsynced"] == [2]
+    assert [log.fields["sensor"] for _, log in bus.hosts["sensors_b"].events("sensor.resync")] == [2]
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known gap (docs/services.md): with nothing left to fuse the centralized baseline's "
+                          "covariance grows until CentralKF.gain's Cholesky fails; mtd/defender.py is not this "
+                          "change's to edit")
+def test_nothing_left_to_fuse_does_not_end_fusion():
+    """The paper-deploy kill, small: sensor 2 attacked and quarantined, the host of 0 and 1 restarted
+    without checkpoint (resync: unsynced). Fusion must keep running with nothing to fuse."""
+    model = small_model()
+    world = World(model=model, root=ROOT, seed=1, steps=420, attack=AttackSpec("bias", (2,), 8.0, 0),
+                  lockstep=False, hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))), checkpoint_sensors=False)
+    faults = (Crash("sensors_a", 3.0, 3.5, wipe=True),)
+    bus = Bus(FaultyLinks(faults=faults, seed=1))
+    build(bus, world, _reduced(model))
+    install(bus, faults)
+    bus.run(world.steps / world.rate + 5, stop=lambda: bus.hosts[FUSION].finished is not None
+            and bus.hosts[PLANT].finished is not None)
+    verdict = check(bus, world, faults, _reduced(model))
+    assert _records(bus)[200]["used"] == []
+    assert not any(v.startswith("no_raise") for v in verdict.violations), verdict.violations
