@@ -9,9 +9,11 @@ and adds what touches Zenoh, a clock or the environment:
 - :class:`Inbox`: the only thing a Zenoh callback touches. The callback appends ``(tag, key, bytes)``
   to an unbounded ``queue.SimpleQueue``, rings a doorbell lock and returns (on the network thread
   itself, no Python thread in between); the service's main thread does all the work.
-- :class:`Keychain` (reads ``MTD_INSECURE_PLAINTEXT``), :class:`Receiver` (logs rejections),
-  :class:`ModeBook` with blocking queries on a session (for services that are not nodes yet).
-- :func:`query_inputs` (a blocking query of the plant's input history) and :func:`raw_header`.
+- :class:`Keychain` (reads ``MTD_INSECURE_PLAINTEXT``), :class:`Receiver` (logs rejections), and
+  :func:`raw_header` (the step and body of an envelope without verifying it, for keyless observers).
+
+The mode book and the input-history query are the nodes' (``mtd.nodes.protocol.ModeBook``: a
+missing epoch is a ``Query`` action the runtime executes; nothing here blocks on a query).
 """
 
 from __future__ import annotations
@@ -25,10 +27,8 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import msgpack
-import numpy as np
 import zenoh
 
-from mtd import seal, wire
 from mtd.keys import NodeKeys
 from mtd.nodes import protocol as _pure
 from mtd.nodes.protocol import (
@@ -41,7 +41,6 @@ from mtd.nodes.protocol import (
     parse_skipped,
     transducer_id,
 )
-from mtd.seal import SealKey
 from services.common import log_event
 
 __all__ = [
@@ -51,7 +50,6 @@ __all__ = [
     "SeqSource",
     "Inbox",
     "Receiver",
-    "ModeBook",
     "SkipRanges",
     "input_body",
     "parse_input",
@@ -59,7 +57,6 @@ __all__ = [
     "raw_header",
     "transducer_id",
     "parse_ids",
-    "query_inputs",
     "parse_skipped",
 ]
 
@@ -206,95 +203,3 @@ def raw_header(payload: bytes) -> tuple[int, Mapping[str, Any]] | None:
     if not isinstance(k, int) or isinstance(k, bool) or k < 0 or not isinstance(body, dict):
         return None
     return k, body
-
-
-# --------------------------------------------------------------------------- modes
-
-
-class ModeBook(_pure.ModeBook):
-    """:class:`mtd.nodes.protocol.ModeBook` with blocking queries on a session, for services that are
-    not nodes yet (they wait for a mode inside their own loop with :meth:`wait_mode`)."""
-
-    def __init__(self, keys: _pure.Keychain, receiver: _pure.Receiver, *, epoch_length: int, lead: int,
-                 n_modes: int, logger: logging.Logger, sign_query: Callable[[int, bool], bytes] | None = None,
-                 topics: Topics | None = None) -> None:
-        super().__init__(keys, receiver, epoch_length=epoch_length, lead=lead, n_modes=n_modes,
-                         topics=topics or Topics("demo"), sign_query=sign_query)
-        self.logger = logger
-
-    def query(self, session: zenoh.Session, topics: Topics, epoch: int, *, timeout: float = 0.5) -> bool:
-        """Ask the scheduler's queryable for ``epoch`` once; True if the book now has it."""
-        if epoch in self.modes:
-            return True
-        if epoch > self.current + self.max_ahead:
-            return False
-        # Every query is sealed with the node's query key (the scheduler answers nothing else); the
-        # plant's queries for an epoch it has reached also move the scheduler's clock.
-        payload = self._sign_query(epoch, epoch <= self.current) if self._sign_query is not None else None
-        for reply in session.get(topics.epoch(epoch), timeout=timeout, payload=payload):
-            sample = reply.ok
-            if sample is not None:
-                self.offer_reply(epoch, sample.payload.to_bytes())
-        return epoch in self.modes
-
-    def prime_blocking(self, session: zenoh.Session, topics: Topics, first_step: int, *,
-                       timeout: float = 0.3) -> list[int]:
-        """Fetch the commands of the epochs from ``first_step``'s to ``lead`` beyond it, before the loop;
-        returns the epochs still missing (the scheduler is not up yet: :meth:`wait_mode` keeps asking)."""
-        self.advance(first_step)
-        first = first_step // self.N
-        return [e for e in range(first, first + self.lead + 1) if not self.query(session, topics, e, timeout=timeout)]
-
-    def wait_mode(self, k: int, session: zenoh.Session, topics: Topics, pump: Callable[[float], None],
-                  should_stop: Callable[[], bool], *, timeout: float = 0.5) -> int | None:
-        """Mode of step ``k``, pumping the inbox and querying until known; ``None`` on shutdown."""
-        self.advance(k)
-        e = k // self.N
-        attempt = 0
-        while not should_stop():
-            mode = self.mode(k)
-            if mode is not None:
-                return mode
-            pump(0.05)
-            if self.mode(k) is not None:
-                continue
-            attempt += 1
-            if self.query(session, topics, e, timeout=timeout):
-                continue
-            if attempt % 10 == 1:
-                log_event(self.logger, "schedule.missing", level=logging.WARNING, epoch=e, attempts=attempt)
-        return None
-
-
-# --------------------------------------------------------------------------- lost inputs
-
-
-def query_inputs(session: zenoh.Session, topics: Topics, first: int, last: int, plant_key: Mapping[str, SealKey],
-                 p: int, receiver: Receiver, *, query: bytes | None = None,
-                 timeout: float = 0.3) -> dict[int, np.ndarray | None]:
-    """Ask the plant's input history for steps ``first..last``; ``{step: u_prev}`` for those answered.
-
-    Each reply is the byte-identical ``plant/input`` message the plant published for that step,
-    sealed with the input stream's key; it must be for a step inside the range asked. It bypasses the
-    stream's replay window, as a ``sched/epoch`` reply does: it answers our own question, and an old
-    message is what was asked for. Main thread only (``get`` blocks up to ``timeout``).
-    """
-    out: dict[int, np.ndarray | None] = {}
-    if last < first:
-        return out
-    stream = "plant/history/input"
-    # Every reply has the query's key: without consolidation NONE, Zenoh would keep only the latest.
-    for reply in session.get(topics.input_history(first, last), timeout=timeout, payload=query,
-                             consolidation=zenoh.ConsolidationMode.NONE):
-        sample = reply.ok
-        if sample is None:
-            continue
-        try:
-            env = seal.open_sealed(sample.payload.to_bytes(), plant_key, expect_type="input", shapes={"u": (p,)})
-            if env.source != "plant" or not first <= env.step <= last:
-                raise wire.WireError("field", f"asked for steps {first}..{last}, got {env.step}")
-            out[env.step] = parse_input(env.body)
-        except (wire.WireError, KeyError) as err:
-            reason = err.reason if isinstance(err, wire.WireError) else "field"
-            receiver.reject(reason, stream, str(err))
-    return out

@@ -22,6 +22,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -78,7 +79,8 @@ class Runtime:
         if state is not None:
             self.execute(self.node.restore(state))  # type: ignore[attr-defined]
 
-    def run(self, *, ready: bool = True) -> int:
+    def run(self, *, ready: bool = True, before_ready: Callable[[Runtime], None] | None = None) -> int:
+        """Start the node, announce ready (after ``before_ready(self)``, if given), loop, stop."""
         subs = [self.inbox.subscribe(self.session, key, tag) for key, tag in self.node.subscriptions()
                 if not tag.startswith("ring:")]
         # "ring:" subscriptions are read in batches from a Rust-side ring at every poll (the oldest
@@ -95,6 +97,9 @@ class Runtime:
             while (not self.node.primed(time.monotonic()) and time.monotonic() - waited < self.node.prime_timeout_s
                    and not self.shutdown.is_set()):
                 self.pump(0.02)
+            if before_ready is not None:
+                before_ready(self)
+            self.execute(self.node.due(time.monotonic()))   # e.g. the scheduler's first commands
             if ready:
                 announce_ready()
             while self.code is None and not self.shutdown.is_set():
@@ -188,6 +193,13 @@ class Runtime:
         self.session.get(q.key, zenoh.handlers.Callback(on_reply, indirect=False), payload=q.payload,
                          timeout=q.timeout, consolidation=zenoh.ConsolidationMode.NONE)
 
-    def publishers(self) -> list[Any]:
-        """The publishers declared so far (the plant checks they are matched before its clock runs)."""
-        return list(self._pubs.values())
+    def wait_matched(self, keys: list[str], *, block: bool, timeout: float) -> list[str]:
+        """Declare publishers on ``keys`` and wait (pumping, at most ``timeout``) until each has a
+        subscriber; the keys still unmatched. A put from a fresh session is dropped until the router
+        has told it of the subscribers, so a clock that starts at once may lose its first step."""
+        pubs = {key: self._publisher(key, block) for key in keys}
+        waited = time.monotonic()
+        while (not self.shutdown.is_set() and time.monotonic() - waited < timeout
+               and not all(pub.matching_status.matching for pub in pubs.values())):
+            self.pump(0.02)
+        return [key for key, pub in pubs.items() if not pub.matching_status.matching]

@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from mtd import wire
 from mtd.defender import Defender
 from mtd.filters import ReducedFilter, ReducedModel
 from mtd.keys import default_nodes, node_keys

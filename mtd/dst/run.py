@@ -85,12 +85,13 @@ class Outcome:
 def run_world(world: World, faults: tuple[Fault, ...], seed: int) -> tuple[Bus, Verdict]:
     """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
 
-    Only the processes the schedule crashes write checkpoints (the others never read one back, and
-    copying the defender's state every step is most of a short run's cost)."""
+    Of the processes the world checkpoints, only those the schedule crashes write checkpoints (the
+    others never read one back, and copying the defender's state every step is most of a short run's
+    cost)."""
     reduced = _reduced(world.model)
     crashed = {f.host for f in faults if isinstance(f, Crash)}
-    world = dataclasses.replace(world, checkpoint_fusion=FUSION in crashed,
-                                checkpoint_sensors=bool(crashed - {FUSION}))
+    world = dataclasses.replace(world, checkpoint_fusion=world.checkpoint_fusion and FUSION in crashed,
+                                checkpoint_sensors=world.checkpoint_sensors and bool(crashed - {FUSION}))
     bus = Bus(FaultyLinks(faults=faults, seed=seed))
     build(bus, world, reduced)
     install(bus, faults)

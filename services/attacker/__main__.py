@@ -22,38 +22,24 @@ step's mode; commands come ``lead`` epochs ahead, so in lockstep it never waits)
 
 from __future__ import annotations
 
-from services.common import pin_blas
+import argparse
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
 
-pin_blas()
+import numpy as np
+import zenoh
 
-import argparse  # noqa: E402
-import logging  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
-
-from mtd import wire  # noqa: E402
-from mtd.keys import KeyFileError, MissingKey  # noqa: E402
-from mtd.seal import SealKey, open_sealed, seal, switch_mode  # noqa: E402
-from mtd.attacks import INPUT_MODELS, POLICIES, Attacker, make_policy  # noqa: E402
-from mtd.control import lqr_gains  # noqa: E402
-from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
-from mtd.schedule import Schedule  # noqa: E402
-from services.common import (  # noqa: E402
-    Shutdown,
-    add_common_args,
-    announce_ready,
-    config_from_args,
-    liveliness_key,
-    log_event,
-    run_service,
-    setup_logging,
-)
-from services.protocol import Inbox, Keychain, Receiver, SeqSource, Topics, parse_ids, transducer_id  # noqa: E402
+from mtd.attacks import INPUT_MODELS, POLICIES, Attacker, make_policy
+from mtd.control import lqr_gains
+from mtd.keys import KeyFileError, MissingKey, load_node_keys
+from mtd.model import Model, load_model
+from mtd.nodes.attacker import AttackerNode, AttackerSettings
+from mtd.schedule import Schedule
+from mtd.seal import SealKey
+from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
+from services.protocol import Keychain, SeqSource, Topics, parse_ids
+from services.runtime import Runtime
 
 
 @dataclass(frozen=True)
@@ -85,128 +71,52 @@ class AttackerConfig:
                    a.id, a.deployment, a.log_level)
 
 
-def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
-    logger = setup_logging("attacker", cfg.node_id, cfg.log_level)
+def _leaked(cfg: AttackerConfig, model: Model) -> tuple[Callable[[int], int] | None, Mapping[str, SealKey] | None]:
+    """What a leaked key file gives: the schedule itself (the scheduler's secret), or the key to
+    overhear the switching commands (any file that opens the switch stream, a sensor's say)."""
+    if cfg.leaked_keys is None:
+        return None, None
+    leaked_file = load_node_keys(cfg.leaked_keys)
+    grant = leaked_file.streams.get("switch")
+    if leaked_file.schedule_secret is not None:
+        return Schedule(leaked_file.schedule_secret, model.n_modes, model.epoch_length, model.n).mode_of_epoch, None
+    if grant is not None and grant.aead is not None:
+        return None, {"scheduler": SealKey(grant.mac, grant.aead)}
+    raise SystemExit(f"{cfg.leaked_keys} holds neither the schedule secret nor a key of the switch stream")
+
+
+def build_node(cfg: AttackerConfig) -> AttackerNode:
+    """The attacker node; its generator is ``SeedSequence(seed).spawn(2)[1]``, as in ``mtd.sim``."""
     model = load_model(cfg.model)
-    names = model.sensor_names
     for s in cfg.sensors:
         if not 0 <= s < model.m:
             raise SystemExit(f"sensor index {s} out of range 0..{model.m - 1}")
     _, attack_ss = np.random.SeedSequence(cfg.seed).spawn(2)
-    leaked = None
-    overheard: dict[int, int] = {}
-    switch_key: dict[str, SealKey] | None = None
-    if cfg.leaked_keys is not None:
-        leaked_file = load_node_keys(cfg.leaked_keys)
-        grant = leaked_file.streams.get("switch")
-        if leaked_file.schedule_secret is not None:
-            leaked = Schedule(leaked_file.schedule_secret, model.n_modes, model.epoch_length, model.n).mode_of_epoch
-        elif grant is not None and grant.aead is not None:
-            switch_key = {"scheduler": SealKey(grant.mac, grant.aead)}
-            leaked = overheard.__getitem__
-        else:
-            raise SystemExit(f"{cfg.leaked_keys} holds neither the schedule secret nor a key of the switch stream")
-
-    def knows(k: int) -> bool:
-        """The policy can act at step k: no leaked commands needed, or the ones it needs overheard."""
-        N = model.epoch_length
-        return switch_key is None or (k // N in overheard and cfg.start // N in overheard)
-
-    attacker: Attacker | None = None
-    waiting_note = [time.monotonic() + 2.0]
-
+    leaked_schedule, switch_key = _leaked(cfg, model)
     # The public feedback design (the adaptive policy's bank models the closed loop with it).
     gains = lqr_gains(model) if cfg.feedback and model.B is not None else None
 
-    def make_attacker() -> Attacker:
+    def make_attacker(leaked: Callable[[int], int] | None) -> Attacker:
         return Attacker(make_policy(cfg.policy, model, cfg.sensors, kappa=cfg.kappa, start=cfg.start,
                                     rng=np.random.default_rng(attack_ss), leaked_schedule=leaked,
                                     feedback_gains=gains, threshold=cfg.threshold, input_model=cfg.input_model))
     try:
-        chain = Keychain(load_node_keys(cfg.keys / "attacker.key"))
-        reading_keys = {s: chain.ring(f"transducer/{s}", "plant") for s in cfg.sensors}
-        tamper_keys = {s: chain.key(f"transducer/{s}", "write") for s in cfg.sensors}
+        keys = Keychain(load_node_keys(cfg.keys / "attacker.key"))
+        return AttackerNode(model, keys, Topics(cfg.deployment), AttackerSettings(sensors=cfg.sensors, start=cfg.start),
+                            make_attacker, SeqSource().next, leaked_schedule=leaked_schedule, switch_key=switch_key)
     except (MissingKey, KeyFileError) as err:
         raise SystemExit(f"{err}; the attacker's key file is made with: mtd keys init {cfg.keys} --attacker "
                          f"{','.join(map(str, cfg.sensors))}") from err
-    receiver = Receiver(logger)
-    topics = Topics(cfg.deployment)
-    inbox = Inbox()
-    seq = SeqSource()
-    pending: dict[int, dict[int, float]] = {}
-    next_k = 0
-    N = model.epoch_length
+
+
+def run(cfg: AttackerConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("attacker", cfg.node_id, cfg.log_level)
+    node = build_node(cfg)
     with zenoh.open(zconf) as session:
-        subs = [inbox.subscribe(session, topics.reading(names[s]), f"reading:{s}") for s in cfg.sensors]
-        if switch_key is not None:
-            subs.append(inbox.subscribe(session, topics.switch, "switch"))
-        # BLOCK: the tampered stream replaces the sensor's transducer; losing it would be a fault of
-        # the simulation, not an attack.
-        pubs = {s: session.declare_publisher(topics.tampered(names[s]), congestion_control=zenoh.CongestionControl.BLOCK)
-                for s in cfg.sensors}
-        token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "attacker", cfg.node_id))
+        rt = Runtime(node, session, logger=logger, deployment=cfg.deployment, node_id=cfg.node_id, shutdown=shutdown)
         log_event(logger, "attacker.up", policy=cfg.policy, sensors=",".join(map(str, cfg.sensors)),
                   kappa=cfg.kappa, start=cfg.start, leaked=cfg.leaked_keys is not None)
-        announce_ready()
-        while not shutdown.is_set():
-            item = inbox.get(0.05)
-            while item is not None:
-                tag, _, payload = item
-                if tag == "switch":
-                    assert switch_key is not None
-                    try:
-                        overheard.setdefault(*_epoch_mode(open_sealed(payload, switch_key)))
-                    except wire.WireError:
-                        pass  # a forged or noisy command: nothing to learn
-                    item = inbox.get_nowait()
-                    continue
-                s = int(tag.split(":", 1)[1])
-                env = receiver.accept(payload, reading_keys[s], expect_type="reading",
-                                      stream=f"plant/reading/{names[s]}", source="plant")
-                y = env.body.get("y") if env is not None else None
-                if env is not None and isinstance(y, float) and env.step >= next_k:
-                    pending.setdefault(env.step, {})[s] = y
-                item = inbox.get_nowait()
-            while True:
-                if not (next_k in pending and len(pending[next_k]) == len(cfg.sensors)):
-                    # Readings of one key arrive in order: a later step complete for every sensor means
-                    # next_k will never be (lost, or published before a restart). Jump to it. Cannot
-                    # happen in lockstep, where step k+1 waits for the tampered readings of k.
-                    later = [j for j, got in pending.items() if j > next_k and len(got) == len(cfg.sensors)]
-                    if not later:
-                        break
-                    for j in [j for j in pending if j < min(later)]:
-                        del pending[j]
-                    log_event(logger, "attacker.jump", level=logging.INFO, from_step=next_k, to_step=min(later))
-                    next_k = min(later)
-                k = next_k
-                if not knows(k):
-                    now = time.monotonic()
-                    if now >= waiting_note[0]:  # say what it waits for, every 2 s at most
-                        waiting_note[0] = now + 2.0
-                        log_event(logger, "attacker.waiting", level=logging.WARNING, step=k,
-                                  overheard=sorted(overheard)[:8], pending=sorted(pending)[:8])
-                    break
-                if attacker is None:
-                    attacker = make_attacker()
-                got = pending.pop(k)
-                y = np.array([got[s] for s in cfg.sensors])
-                tampered = attacker.tamper(k, y)
-                for s, value in zip(cfg.sensors, tampered):
-                    src = transducer_id(names[s])
-                    env = wire.Envelope("tampered", src, seq.next(), k, k // N, {"y": float(value)})
-                    pubs[s].put(seal(env, tamper_keys[s]))
-                log_event(logger, "attacker.step", level=logging.DEBUG, step=k)
-                next_k = k + 1
-        log_event(logger, "attacker.stopping", next_step=next_k, rejected=receiver.rejects.as_dict())
-        token.undeclare()
-        for sub in subs:
-            sub.undeclare()
-    return 0
-
-
-def _epoch_mode(env: wire.Envelope) -> tuple[int, int]:
-    return env.epoch, switch_mode(env)[0]
+        return rt.run()
 
 
 def build_parser() -> argparse.ArgumentParser:
