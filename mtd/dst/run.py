@@ -164,9 +164,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"shrunk to {world.steps} steps and:\n{describe(faults)}")
         return 0 if out.verdict.ok else 1
     t0 = time.perf_counter()
-    failed = soak(range(a.first, a.first + a.seeds), steps=a.steps)
+    seen: list[Outcome] = []
+    failed = soak(range(a.first, a.first + a.seeds), steps=a.steps, progress=seen.append)
     dt = time.perf_counter() - t0
-    print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s")
+    compared = sum(o.verdict.compared_steps for o in seen)
+    recovery = max((o.verdict.recovery_s or 0.0 for o in seen), default=0.0)
+    kinds: dict[str, int] = {}
+    for o in seen:
+        for f in o.faults:
+            kinds[type(f).__name__] = kinds.get(type(f).__name__, 0) + 1
+    print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s "
+          f"({dt / max(a.seeds, 1) * 1000:.0f} ms a seed); {compared} fused steps compared with the reference; "
+          f"longest recovery after the last fault {recovery:.2f} s; faults drawn: "
+          + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())))
     for out in failed[:20]:
         print(f"  seed {out.seed}: {out.verdict.violations[0]}  (python -m mtd.dst --seed {out.seed} --shrink)")
     return 1 if failed else 0
