@@ -77,7 +77,7 @@ class Runtime:
             return
         state = checkpoint.load(self.sinks.checkpoint)
         if state is not None:
-            self.execute(self.node.restore(state))  # type: ignore[attr-defined]
+            self.execute(self.node.restore(state))
 
     def run(self, *, ready: bool = True, before_ready: Callable[[Runtime], None] | None = None) -> int:
         """Start the node, announce ready (after ``before_ready(self)``, if given), loop, stop."""

@@ -134,10 +134,12 @@ class Bus:
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
-        if host.checkpoint is not None and hasattr(node, "restore"):
-            self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))  # type: ignore[attr-defined]
-        self._run(host, lambda: node.start(self.now))
-        self._tick(host, self.now)
+        if host.checkpoint is not None:
+            self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))
+        if host.alive:
+            self._run(host, lambda: node.start(self.now))
+        if host.alive:
+            self._tick(host, self.now)
 
     def crash_torn(self, name: str, after: int) -> None:
         """Kill a host in the middle of its next action list, after ``after`` of its actions (at least

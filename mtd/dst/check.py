@@ -50,6 +50,7 @@ class Verdict:
     compared_steps: int = 0
     max_error: float = 0.0
     recovery_s: float | None = None
+    recovery_checked: int = 0        # steps judged complete-or-not after the recovery bound
 
     def fail(self, what: str) -> None:
         self.ok = False
@@ -207,6 +208,7 @@ def _check_recovery(world: World, faults: tuple[Fault, ...], recs: dict[int, dic
     bad = [k for k, r in sorted(recs.items())
            if truth[k]["t"] >= healed and (r["missing"] or r["input_missing"])]
     last_bad = max(bad, default=None)
+    v.recovery_checked = sum(1 for k in recs if truth[k]["t"] >= healed + RECOVERY_S)
     v.recovery_s = 0.0 if last_bad is None else max(0.0, truth[last_bad]["t"] - healed)
     if v.recovery_s > RECOVERY_S:
         v.fail(f"recovered: step {last_bad} incomplete {v.recovery_s:.2f} s after the last fault healed "

@@ -169,7 +169,8 @@ def install(bus: Bus, faults: tuple[Fault, ...]) -> None:
 
 def draw(seed: int, *, hosts: list[str], sensor_hosts: list[str], horizon: float, max_faults: int = 3,
          crash_fusion: bool = True, wipe_after: float | None = None) -> tuple[Fault, ...]:
-    """A schedule of 1..max_faults faults from ``seed``, all healed before 70 % of ``horizon``.
+    """A schedule of 1..max_faults faults from ``seed``, all healed by half the ``horizon`` (so that
+    the run's second half shows the recovery, judged from ``check.RECOVERY_S`` after the heal).
 
     A sensor host loses its disk (``wipe``) only in a crash after ``wipe_after`` (None: never): a
     sensor restarted without checkpoint re-synchronises only once the run is past
@@ -177,7 +178,7 @@ def draw(seed: int, *, hosts: list[str], sensor_hosts: list[str], horizon: float
     reference of :mod:`mtd.dst.check` does not model (one estimate per sensor and step)."""
     rng = np.random.default_rng([seed, 1])
     out: list[Fault] = []
-    heal_by = 0.7 * horizon
+    heal_by = 0.5 * horizon
     for _ in range(int(rng.integers(1, max_faults + 1))):
         start = float(rng.uniform(0.1, heal_by * 0.8))
         end = float(min(heal_by, start + rng.uniform(0.05, 0.6)))

@@ -168,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = soak(range(a.first, a.first + a.seeds), steps=a.steps, progress=seen.append)
     dt = time.perf_counter() - t0
     compared = sum(o.verdict.compared_steps for o in seen)
+    judged = sum(o.verdict.recovery_checked for o in seen)
     recovery = max((o.verdict.recovery_s or 0.0 for o in seen), default=0.0)
     kinds: dict[str, int] = {}
     for o in seen:
@@ -175,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             kinds[type(f).__name__] = kinds.get(type(f).__name__, 0) + 1
     print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s "
           f"({dt / max(a.seeds, 1) * 1000:.0f} ms a seed); {compared} fused steps compared with the reference; "
-          f"longest recovery after the last fault {recovery:.2f} s; faults drawn: "
+          f"{judged} steps judged after the recovery bound, longest recovery after the last fault "
+          f"{recovery:.2f} s; faults drawn: "
           + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())))
     for out in failed[:20]:
         print(f"  seed {out.seed}: {out.verdict.violations[0]}  (python -m mtd.dst --seed {out.seed} --shrink)")

@@ -22,7 +22,7 @@ from mtd.attacks import Attacker
 from mtd.model import Model
 from mtd.seal import SealKey, open_sealed, seal, switch_mode
 
-from .actions import Message, Publish
+from .actions import Action, Message, Publish
 from .base import Node, SeqFn
 from .protocol import Keychain, Topics, transducer_id
 
@@ -104,7 +104,7 @@ class AttackerNode(Node):
     def _full(self, j: int) -> bool:
         return len(self.pending.get(j, {})) == len(self.sensors)
 
-    def due(self, now: float) -> list:
+    def due(self, now: float) -> list[Action]:
         while True:
             if not self._full(self.next_k):
                 # Readings of one key arrive in order: a later step complete for every sensor means
@@ -145,6 +145,6 @@ class AttackerNode(Node):
         self._log("attacker.step", logging.DEBUG, step=k)
         self.next_k = k + 1
 
-    def stop(self, now: float) -> list:
+    def stop(self, now: float) -> list[Action]:
         self._log("attacker.stopping", next_step=self.next_k, rejected=self.receiver.rejects.as_dict())
         return self._take()

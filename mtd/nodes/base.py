@@ -57,6 +57,10 @@ class Node:
         """``(key expression, name)`` of every queryable; queries come as ``query:<name>`` messages."""
         return []
 
+    def restore(self, state: dict[str, Any]) -> list[Action]:
+        """Take back the state of a checkpoint this node's kind wrote (default: keeps nothing)."""
+        return self._take()
+
     def start(self, now: float) -> list[Action]:
         """Actions before the node announces it is ready (e.g. the first epochs' queries)."""
         return self._take()

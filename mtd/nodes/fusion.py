@@ -29,7 +29,7 @@ from mtd.journal import LedgerJournal
 from mtd.model import Model
 from mtd.seal import seal
 
-from .actions import Audit, Checkpoint, Message, Publish, Query, Record, Stop
+from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record, Stop
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input, parse_skipped
 
@@ -171,7 +171,7 @@ class FusionNode(Node):
         if self.cfg.checkpoint:
             self._emit(Checkpoint(self.checkpoint_state()))
 
-    def restore(self, state: dict[str, Any]) -> list:
+    def restore(self, state: dict[str, Any]) -> list[Action]:
         """Resume from a checkpoint: the state, and the last step's events audited again (a no-op for
         those that made it: the audit log keeps each event once)."""
         self.defender.restore(state["defender"])
@@ -194,7 +194,7 @@ class FusionNode(Node):
         t = self.topics
         return [(t.switch, "switch"), (t.input, "input"), (t.estimates, "estimate"), (t.admin, "admin")]
 
-    def start(self, now: float) -> list:
+    def start(self, now: float) -> list[Action]:
         self._log("fusion.detector", describe=self.defender.detectors.describe())
         self._log("fusion.detector", describe=self.defender.central_detector.describe(self.model.m))
         self._emit(*self.book.prime(self.next_k, now))
@@ -369,7 +369,7 @@ class FusionNode(Node):
         self._emit(Query(self.topics.input_history(k, last), self._query_payload(k), "inputs", INPUT_WAIT_S))
         return False
 
-    def due(self, now: float) -> list:
+    def due(self, now: float) -> list[Action]:
         self._readmissions()
         while not self.done and self._ready(self.next_k, now):
             k = self.next_k
@@ -513,7 +513,7 @@ class FusionNode(Node):
             "rejected": self.receiver.rejects.as_dict(), "late": self.late,
         }
 
-    def stop(self, now: float) -> list:
+    def stop(self, now: float) -> list[Action]:
         totals = {"steps_done": self.next_k, "deadline_misses": self.deadline_misses, "late": self.late,
                   "rejected": self.receiver.rejects.as_dict(), "ledger_replays": self.journal.replays}
         self._log("fusion.stopping", **totals)

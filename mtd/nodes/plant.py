@@ -25,7 +25,7 @@ from mtd.model import Model
 from mtd.plant import Plant
 from mtd.seal import seal
 
-from .actions import Done, Message, Publish, Record, Reply, Stop
+from .actions import Action, Done, Message, Publish, Record, Reply, Stop
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, Topics, input_body, parse_input
 
@@ -87,7 +87,7 @@ class PlantNode(Node):
         """Every key the plant publishes on (the runtime checks they have subscribers before step 0)."""
         return [self.topics.input] + [self.topics.reading(name) for name in self.model.sensor_names]
 
-    def start(self, now: float) -> list:
+    def start(self, now: float) -> list[Action]:
         self._emit(*self.book.prime(0, now))
         return self._take()
 
@@ -139,7 +139,7 @@ class PlantNode(Node):
             return 0.05
         return min(0.05, max(0.0, self.next_tick - now))
 
-    def due(self, now: float) -> list:
+    def due(self, now: float) -> list[Action]:
         while self.finished is None:
             if self.phase == "emit" and not self._emit_step(now):
                 break
@@ -240,7 +240,7 @@ class PlantNode(Node):
         self.phase = "emit"
         return True
 
-    def stop(self, now: float) -> list:
+    def stop(self, now: float) -> list[Action]:
         self._log("plant.stopping", steps_done=self.k, rejected=self.receiver.rejects.as_dict())
         self._flush_truth()
         return self._take()

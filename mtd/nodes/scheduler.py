@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from mtd.seal import seal_switch
 
-from .actions import Done, Message, Publish, Reply
+from .actions import Action, Done, Message, Publish, Reply
 from .base import Node, SeqFn
 from .protocol import Keychain, Topics
 
@@ -71,7 +71,7 @@ class SchedulerNode(Node):
     def queryables(self) -> list[tuple[str, str]]:
         return [(self.topics.epochs, "epoch")]
 
-    def start(self, now: float) -> list:
+    def start(self, now: float) -> list[Action]:
         self.listen_until = now + self.cfg.startup_listen_s
         return self._take()
 
@@ -126,7 +126,7 @@ class SchedulerNode(Node):
     def wait_s(self, now: float) -> float:
         return 0.01
 
-    def due(self, now: float) -> list:
+    def due(self, now: float) -> list[Action]:
         if not self.primed(now):
             return self._take()
         if not self.resumed:
@@ -144,7 +144,7 @@ class SchedulerNode(Node):
             self.next_republish = now + self.cfg.republish_s
         return self._take()
 
-    def stop(self, now: float) -> list:
+    def stop(self, now: float) -> list[Action]:
         self._log("scheduler.stopping", published=self.published, current=self.current,
                   rejected=self.receiver.rejects.as_dict())
         return self._take()

@@ -27,7 +27,7 @@ from mtd.filters import ReducedFilter, ReducedModel
 from mtd.model import Model
 from mtd.seal import seal
 
-from .actions import Checkpoint, Message, Publish, Query
+from .actions import Action, Checkpoint, Message, Publish, Query
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, SkipRanges, Topics, parse_input, transducer_id
 
@@ -105,7 +105,7 @@ class SensorHost(Node):
             str(i): {"next_k": self.next_k[i], "filter": self.filters[i].state(), "skipped": self.skips[i].ranges,
                      "skipped_total": self.skipped_total[i], "since": self.since[i]} for i in self.ids}}
 
-    def restore(self, state: dict[str, Any]) -> list:
+    def restore(self, state: dict[str, Any]) -> list[Action]:
         for i in self.ids:
             st = state.get("sensors", {}).get(str(i))
             if st is None:
@@ -127,7 +127,7 @@ class SensorHost(Node):
                  for i in self.ids]
         return subs
 
-    def start(self, now: float) -> list:
+    def start(self, now: float) -> list[Action]:
         self._emit(*self.book.prime(min(self.next_k.values()), now))
         return self._take()
 
@@ -218,7 +218,7 @@ class SensorHost(Node):
                          0.3))
         self._log("sensor.inputs_asked", first=wanted[0], last=wanted[-1])
 
-    def due(self, now: float) -> list:
+    def due(self, now: float) -> list[Action]:
         progress = True
         while progress:
             out = [est for i in self.ids if (est := self._advance(i, now)) is not None]
@@ -300,7 +300,7 @@ class SensorHost(Node):
             for j in [j for j in self.readings[i] if j < self.next_k[i]]:
                 del self.readings[i][j]
 
-    def stop(self, now: float) -> list:
+    def stop(self, now: float) -> list[Action]:
         self._log("sensor.stopping", next_step=",".join(str(self.next_k[i]) for i in self.ids),
                   skipped=",".join(f"{i}:{self.skipped_total[i]}" for i in self.ids),
                   rejected=self.receiver.rejects.as_dict())

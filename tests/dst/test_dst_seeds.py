@@ -31,16 +31,18 @@ def test_every_seed_of_the_default_run_passes_the_checker():
     torn crash with restart) leave every invariant of mtd.dst.check intact."""
     t0 = time.perf_counter()
     failed = []
-    compared = 0
+    compared = recovery_checked = 0
     for seed in range(SEEDS):
         out = run_seed(seed)
         compared += out.verdict.compared_steps
+        recovery_checked += out.verdict.recovery_checked
         if not out.verdict.ok:
             failed.append((seed, out.verdict.violations[:2]))
     dt = time.perf_counter() - t0
-    print(f"\n{SEEDS} seeds in {dt:.1f} s ({dt / SEEDS * 1000:.0f} ms a seed), {compared} fused steps compared")
+    print(f"\n{SEEDS} seeds in {dt:.1f} s ({dt / SEEDS * 1000:.0f} ms a seed), {compared} fused steps compared, "
+          f"{recovery_checked} steps judged after the recovery bound")
     assert failed == [], failed[:5]
-    assert compared > SEEDS * 5   # the reference comparison is not vacuous
+    assert compared > SEEDS * 5 and recovery_checked > SEEDS   # neither comparison is vacuous
 
 
 def _records(bus: Bus) -> list[dict]:
