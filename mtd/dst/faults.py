@@ -159,6 +159,10 @@ def install(bus: Bus, faults: tuple[Fault, ...]) -> None:
 
             def restart(n: str = name, wipe: bool = f.wipe) -> None:
                 host = bus.hosts[n]
+                if host.torn is not None:
+                    # No action list came while the torn crash was armed: the process dies now.
+                    host.torn = None
+                    bus.crash(n)
                 if host.alive:
                     return
                 if wipe:

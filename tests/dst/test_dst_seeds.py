@@ -18,7 +18,7 @@ import mtd.dst.deployment as deployment
 from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
-from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, install
+from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
 from mtd.dst.run import ROOT, _reduced, base_world, faults_of, run_seed, run_world, shrink, small_model
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
@@ -139,3 +139,14 @@ def test_nothing_left_to_fuse_does_not_end_fusion():
     verdict = check(bus, world, faults, _reduced(model))
     assert _records(bus)[200]["used"] == []
     assert not any(v.startswith("no_raise") for v in verdict.violations), verdict.violations
+
+
+def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
+    """Seed 864 of the first 1,000-seed run: fusion partitioned, a torn crash armed in the partition
+    never found an action list to cut, so the process was never restarted. It dies at the restart
+    time and comes back, and the run passes."""
+    world = base_world(864)
+    faults = (Partition(("fusion",), 0.72, 1.0), Crash("fusion", 0.8, 0.92, torn=2))
+    bus, verdict = run_world(world, faults, 864)
+    assert bus.hosts[FUSION].incarnation == 2
+    assert verdict.ok, verdict.violations
