@@ -38,8 +38,11 @@ from services.recording import AuditLog, JsonlRecorder
 
 __all__ = ["Runtime", "Sinks"]
 
-#: Depth of the Rust-side ring of a "ring:" subscription.
+#: Depth of the Rust-side ring of a "ring:" subscription, and how often it is drained.
 RING = 256
+RING_POLL_S = 0.01
+#: The longest wait for a message before the node is asked again (and shutdown checked).
+MAX_WAIT_S = 0.05
 
 
 @dataclass
@@ -103,7 +106,7 @@ class Runtime:
             if ready:
                 announce_ready()
             while self.code is None and not self.shutdown.is_set():
-                self.pump(self.node.wait_s(time.monotonic()))
+                self.pump(self._wait_s())
                 self.execute(self.node.due(time.monotonic()))
             self.execute(self.node.stop(time.monotonic()))
         finally:
@@ -117,6 +120,12 @@ class Runtime:
             for sub in subs:
                 sub.undeclare()
         return self.code or 0
+
+    def _wait_s(self) -> float:
+        """The node's next timer, at most 50 ms (shutdown is checked between waits) and at most
+        ``RING_POLL_S`` when a ring subscription must be drained."""
+        wait = min(self.node.wait_s(time.monotonic()), MAX_WAIT_S)
+        return min(wait, RING_POLL_S) if self._rings else wait
 
     def pump(self, timeout: float) -> None:
         """Wait up to ``timeout`` for a message, then hand the node every message there is."""

@@ -344,14 +344,16 @@ class FusionNode(Node):
         return bool(started) and now - min(started) >= self.cfg.deadline_s
 
     def wait_s(self, now: float) -> float:
-        """10 ms, or less when a realtime deadline of a pending step comes sooner (the step is fused at
-        its deadline, not at the next 10 ms poll)."""
-        if self.cfg.lockstep:
-            return 0.01
-        started = [t for j, t in self.first_seen.items() if j >= self.next_k]
-        if not started:
-            return 0.01
-        return min(0.01, max(0.0, min(started) + self.cfg.deadline_s - now))
+        """Until the next timer: a realtime deadline of a pending step (fused at its deadline, not at
+        the next poll), the end of a wait for a lost input; else 50 ms (a message wakes the runtime
+        anyway; the mode book's 0.5 s retries need no finer clock)."""
+        timers = [0.05]
+        if not self.cfg.lockstep:
+            started = [t for j, t in self.first_seen.items() if j >= self.next_k]
+            if started:
+                timers.append(min(started) + self.cfg.deadline_s - now)
+            timers += [t - now for t in self.input_asked.values()]
+        return max(0.0, min(timers))
 
     def _input_or_wait(self, k: int, now: float) -> bool:
         """Realtime, input k missing at k's deadline: ask the plant's history (at most every 0.2 s) and

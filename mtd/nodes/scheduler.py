@@ -124,7 +124,11 @@ class SchedulerNode(Node):
         self.published = max(self.published, last)
 
     def wait_s(self, now: float) -> float:
-        return 0.01
+        """Until the end of the start-up listening or the next republication (a verified input or a
+        query is handled when it comes; the Zenoh runtime polls the input ring every 10 ms)."""
+        if self.listen_until is not None and not self.resumed:
+            return max(0.0, self.listen_until - now)
+        return max(0.0, min(0.05, self.next_republish - now))
 
     def due(self, now: float) -> list[Action]:
         if not self.primed(now):

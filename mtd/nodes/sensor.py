@@ -194,7 +194,16 @@ class SensorHost(Node):
 
     # ------------------------------------------------------------------ steps
     def wait_s(self, now: float) -> float:
-        return 0.02
+        """Until a reading may be taken as lost (the grace after a later input), or the next query of
+        a lost input may go; else 50 ms."""
+        timers = [0.05]
+        for i in self.ids:
+            later = [t for j, t in self.input_seen.items() if j > self.next_k[i]]
+            if later and self.next_k[i] not in self.readings[i]:
+                timers.append(min(later) + self.cfg.skip_grace_s - now)
+        if any(k not in self.inputs and self.newest_input > k for k in self.next_k.values()):
+            timers.append(self.next_query - now)
+        return max(0.0, min(timers))
 
     def _reading_lost(self, i: int, k: int, now: float) -> bool:
         """Reading k of sensor i will never come: one key keeps its order, so a reading of a later step
