@@ -4,26 +4,20 @@ No mathematics lives here (that is the ``mtd`` library); this module only turns 
 into a Zenoh session configuration, turns SIGTERM/SIGINT into a normal shutdown, and writes one
 structured log line per event.
 
-A service's ``__main__`` follows this shape::
+A role service's ``__main__`` is a config, a node and the runtime (``services.runtime``)::
 
-    from services.common import pin_blas
-    pin_blas()                                  # before numpy is imported anywhere
-    import numpy as np
-    import zenoh
-    from services.common import (READY_MARKER, Shutdown, add_common_args, announce_ready,
-                                 config_from_args, liveliness_key, setup_logging)
+    @dataclass(frozen=True)
+    class FusionConfig: ...                      # built from argparse in one place (from_args)
 
-    def main(argv=None) -> int:
-        args = build_parser().parse_args(argv)
-        logger = setup_logging("sensor", args.id, args.log_level)
-        shutdown = Shutdown()
-        with zenoh.open(config_from_args(args)) as session:
-            ...declare subscribers (channels, not blocking callbacks)...
-            session.liveliness().declare_token(liveliness_key(args.deployment, "sensor", args.id))
-            announce_ready()                    # prints READY_MARKER: the launcher waits for it
-            while not shutdown.is_set():
-                ...
-        return 0
+    def run(cfg, zconf, shutdown) -> int:
+        logger = setup_logging("fusion", cfg.node_id, cfg.log_level)
+        node = build_node(cfg)                   # mtd.nodes.fusion.FusionNode: every decision
+        with zenoh.open(zconf) as session:
+            return Runtime(node, session, logger=logger, deployment=cfg.deployment,
+                           node_id=cfg.node_id, shutdown=shutdown).run()
+
+BLAS is pinned when the ``services`` package is imported (``services/__init__.py``), before numpy;
+:func:`pin_blas` does the same for a program outside the package.
 
 Why each piece exists (measured facts in ``ZENOH.md``): a callback subscriber still open at interpreter
 exit, or an exception escaping before ``close()``, hangs the process forever, so sessions are opened
