@@ -10,9 +10,12 @@ forged copy cannot enter it. Invariants:
 - ``no_raise``: no node raised (a fault or its own numbers never end a process);
 - ``sensor_equals_reference``: every estimate a sensor published equals the reference filter's;
 - ``fused_equals_reference``: every fused estimate equals the reference defender's, to 1e-9
-  relative, up to the first step whose record was lost with a torn crash;
+  relative, up to the first step whose record was lost with a torn crash. Not judged when a sensor
+  published two different estimates for one step (restarted without checkpoint before it
+  re-synchronises, it skips from step 0 again; the reference keeps one history per sensor);
 - ``no_honest_quarantine``: nobody outside the attacked set is ever quarantined;
-- ``audit_once``: each decision (step, sensor, action, reason) is made once and is in the audit log;
+- ``audit_once``: each decision (quarantine, readmission, centralized alarm: step, sensor, action,
+  reason) is made once and is in the audit log;
 - ``finished``: fusion processed every step;
 - ``recovered``: from ``RECOVERY_S`` after the last fault healed, every step is complete (every
   sensor not resynced delivered in time, the input there).
@@ -28,11 +31,11 @@ import numpy as np
 from mtd.defender import Defender
 from mtd.filters import ReducedFilter, ReducedModel
 from mtd.keys import default_nodes, node_keys
-from mtd.nodes.protocol import Keychain, parse_skipped
+from mtd.nodes.protocol import Keychain, parse_skipped, transducer_id
 from mtd.seal import open_sealed
 
 from .bus import Bus
-from .deployment import FUSION, PLANT, World
+from .deployment import ATTACKER, FUSION, PLANT, World
 from .faults import Crash, Fault
 
 __all__ = ["Verdict", "check", "RECOVERY_S", "TOLERANCE"]
@@ -51,6 +54,7 @@ class Verdict:
     max_error: float = 0.0
     recovery_s: float | None = None
     recovery_checked: int = 0        # steps judged complete-or-not after the recovery bound
+    reference: str = "compared"       # or why the reference comparison was skipped
 
     def fail(self, what: str) -> None:
         self.ok = False
@@ -58,28 +62,45 @@ class Verdict:
             self.violations.append(what)
 
 
-def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, dict]:
-    """Genuine readings ``{(s, k): y}`` and estimates ``{(s, k): body}`` off the wire trace."""
+def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, dict, set[int]]:
+    """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
+    or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
+    wire trace, each opened with the keys its receiver holds; and the sensors that published two
+    different estimates for one step (restarted from nothing before they re-synchronise, they skip
+    from step 0 again and so rewrite their history)."""
     model = world.model
     nodes = default_nodes(model.m, attacker=bool(attacked))
     fusion_keys = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked))
     names = {f"dst/plant/reading/{name}": s for s, name in enumerate(model.sensor_names)}
+    tampered = {f"dst/tampered/{name}": s for s, name in enumerate(model.sensor_names)}
     est_names = {f"dst/sensor/{name}/estimate": s for s, name in enumerate(model.sensor_names)}
-    reading_keys = {s: Keychain(node_keys(world.root, f"sensor-{s}", nodes, attacked=attacked)).ring(
-        f"transducer/{s}", "plant") for s in range(model.m) if s not in attacked}
+    chains = {s: Keychain(node_keys(world.root, f"sensor-{s}", nodes, attacked=attacked)) for s in range(model.m)}
+    reading_keys = {s: ({transducer_id(model.sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
+                        else chains[s].ring(f"transducer/{s}", "plant")) for s in range(model.m)}
     readings: dict[tuple[int, int], float] = {}
     estimates: dict[tuple[int, int], dict[str, Any]] = {}
+    rewritten: set[int] = set()
     for _, src, key, payload in bus.trace:
         short = key.split("/", 1)[1] if key.startswith("mtd/") else key
-        if src == PLANT and short in names and names[short] in reading_keys:
+        if src == PLANT and short in names and names[short] not in attacked:
             s = names[short]
             env = open_sealed(payload, reading_keys[s], expect_type="reading")
+            readings[(s, env.step)] = env.body["y"]
+        elif src == ATTACKER and short in tampered:
+            s = tampered[short]
+            env = open_sealed(payload, reading_keys[s], expect_type="tampered")
             readings[(s, env.step)] = env.body["y"]
         elif short in est_names:
             s = est_names[short]
             env = open_sealed(payload, fusion_keys.ring(f"estimate/{s}", f"sensor-{s}"), expect_type="estimate")
-            estimates.setdefault((s, env.step), env.body)
-    return readings, estimates
+            first = estimates.setdefault((s, env.step), env.body)
+            if first is not env.body and not _same(first, env.body):
+                rewritten.add(s)
+    return readings, estimates, rewritten
+
+
+def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return a["updated"] == b["updated"] and np.array_equal(np.asarray(a["zeta"]), np.asarray(b["zeta"]))
 
 
 def _sensor_actions(model_m: int, steps: int, estimates: dict) -> tuple[np.ndarray, dict[int, set[int]]]:
@@ -101,8 +122,6 @@ def _reference_sensors(world: World, reduced: list[ReducedModel], modes: np.ndar
                        readings: dict, updated: np.ndarray, since: dict[int, set[int]], attacked: tuple[int, ...],
                        estimates: dict, verdict: Verdict) -> None:
     for s in range(world.model.m):
-        if s in attacked:
-            continue
         f = ReducedFilter(reduced[s])
         for k in range(world.steps):
             if k in since.get(s, ()):
@@ -144,11 +163,14 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
         v.fail(f"finished: fusion recorded {len(recs)} of {world.steps} steps")
     _check_decisions(bus, recs, attacked, v)
     truth = {r["k"]: r for r in bus.hosts[PLANT].records if "k" in r and "x" in r}
-    if attacked or len(truth) < world.steps:
-        return v   # the reference needs the attacker's own draws; the invariants above still hold
+    if len(truth) < world.steps:
+        return v
     modes = world.modes()
     u_prev = [None] + [truth[k]["u"] for k in range(world.steps - 1)]
-    readings, estimates = _open_all(bus, world, attacked)
+    readings, estimates, rewritten = _open_all(bus, world, attacked)
+    if rewritten:
+        v.reference = f"skipped: sensors {sorted(rewritten)} published two histories"
+        return v
     updated, since = _sensor_actions(world.model.m, world.steps, estimates)
     _reference_sensors(world, reduced, modes, u_prev, readings, updated, since, attacked, estimates, v)
     _reference_fusion(world, reduced, modes, u_prev, recs, estimates, updated, v)
@@ -163,8 +185,8 @@ def _check_decisions(bus: Bus, recs: dict[int, dict[str, Any]], attacked: tuple[
         honest = sorted(set(r["quarantined"]) - set(attacked))
         if honest:
             v.fail(f"no_honest_quarantine: step {k} quarantined {honest}")
-        for step, sensor, action, reason in r["events"]:
-            key = (step, sensor, action, reason)
+        decided = [tuple(e) for e in r["events"]] + ([(k, None, "alarm", "central")] if r["central_alarm"] else [])
+        for key in decided:
             if key in seen:
                 v.fail(f"audit_once: {key} decided twice")
             seen.add(key)

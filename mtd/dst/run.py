@@ -24,10 +24,11 @@ import numpy as np
 
 from mtd.filters import ReducedModel, reduce_all
 from mtd.model import Model
+from mtd.sim import AttackSpec
 
 from .bus import Bus
 from .check import Verdict, check
-from .deployment import FUSION, PLANT, SCHEDULER, World, build
+from .deployment import ATTACKER, FUSION, PLANT, SCHEDULER, World, build
 from .faults import Crash, Fault, FaultyLinks, describe, draw, install
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "soak", "main"]
@@ -61,14 +62,25 @@ def _reduced(model: Model) -> list[ReducedModel]:
     return reduce_all(model)
 
 
+#: One seed in ATTACK_EVERY runs with sensor 2 attacked (a constant bias of ATTACK_KAPPA innovation
+#: standard deviations from a step between 5 and 19, inside the faults' window): quarantine
+#: decisions, their audit rows and the attacker node then go through the faults too.
+ATTACK_EVERY, ATTACK_KAPPA = 4, 40.0
+
+
 def base_world(seed: int, *, steps: int = 40) -> World:
-    """The default simulated deployment: the small model, realtime at 20 Hz, two sensor hosts."""
+    """The default simulated deployment: the small model, realtime at 20 Hz, two sensor hosts; every
+    ``ATTACK_EVERY``-th seed with sensor 2 attacked."""
+    attack = (AttackSpec("bias", (2,), ATTACK_KAPPA, 5 + (seed // ATTACK_EVERY) % 15)
+              if seed % ATTACK_EVERY == ATTACK_EVERY - 1 else None)
     return World(model=small_model(), root=ROOT, seed=seed, steps=steps, lockstep=False, rate=20.0,
-                 hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))))
+                 hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))), attack=attack)
 
 
 def faults_of(seed: int, world: World) -> tuple[Fault, ...]:
     hosts = [SCHEDULER, FUSION, PLANT, *(name for name, _ in world.sensor_hosts())]
+    if world.attack is not None:
+        hosts.append(ATTACKER)
     return draw(seed, hosts=hosts, sensor_hosts=[name for name, _ in world.sensor_hosts()],
                 horizon=world.steps / world.rate)
 
@@ -169,13 +181,16 @@ def main(argv: list[str] | None = None) -> int:
     dt = time.perf_counter() - t0
     compared = sum(o.verdict.compared_steps for o in seen)
     judged = sum(o.verdict.recovery_checked for o in seen)
+    skipped = sum(o.verdict.reference != "compared" for o in seen)
+    attacked = sum(base_world(o.seed).attack is not None for o in seen)
     recovery = max((o.verdict.recovery_s or 0.0 for o in seen), default=0.0)
     kinds: dict[str, int] = {}
     for o in seen:
         for f in o.faults:
             kinds[type(f).__name__] = kinds.get(type(f).__name__, 0) + 1
     print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s "
-          f"({dt / max(a.seeds, 1) * 1000:.0f} ms a seed); {compared} fused steps compared with the reference; "
+          f"({dt / max(a.seeds, 1) * 1000:.0f} ms a seed; {attacked} under attack); {compared} fused steps "
+          f"compared with the reference ({skipped} seeds not compared); "
           f"{judged} steps judged after the recovery bound, longest recovery after the last fault "
           f"{recovery:.2f} s; faults drawn: "
           + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())))

@@ -4,7 +4,9 @@ The deploy file's own service commands are parsed with each service's own argume
 config (``services.<role>.__main__``), so the simulated deployment has the file's hosts, tampered
 sensors, checkpoints, deadline, detectors, rate and attack; a process is crashed only if the file
 gives it a restart policy, and restarts with its checkpoint only if the file gives it one (none of
-the four checkpoints its sensors: a restarted sensor host starts from nothing).
+the four checkpoints its sensors: a restarted sensor host starts from nothing, and before step 50
+it skips from step 0 again, a second history of the same steps that mtd.dst.check then does not
+compare with its reference; the other invariants are judged).
 """
 
 from __future__ import annotations
@@ -80,11 +82,6 @@ def test_deploy_file_under_fault_schedules(name):
         world, restartable, checkpointed = world_of(DEPLOY / f"{name}.toml", seed)
         hosts = ["scheduler", FUSION, "plant", *(h for h, _ in world.sensor_hosts())]
         victims = [h for h in restartable if h != FUSION]
-        if world.attack is None and not world.checkpoint_sensors:
-            # Restarted without checkpoint before step 50, a sensor skips from step 0 and rewrites the
-            # history fusion had of it; mtd.dst.check's reference keeps one history per sensor, so
-            # such crashes are judged only where it is not needed (runs under attack).
-            victims = []
         faults = draw(seed, hosts=hosts, sensor_hosts=victims or ["(none)"], horizon=STEPS / world.rate,
                       crash_fusion=FUSION in restartable)
         faults = tuple(f for f in faults if getattr(f, "host", "") != "(none)")
