@@ -1,6 +1,8 @@
 """Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
 
-The default run covers ``MTD_DST_SEEDS`` seeds (1,000 unless set); a longer soak is
+The default run covers ``MTD_DST_SEEDS`` seeds (300 unless set: about 85 s on the idle 2-core machine,
+so the whole suite stays well under 15 minutes; the issue's 1,000 seeds take 282 s there, see
+docs/faults.md); ``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
 ``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
 the protocol is wrong, and a failing seed shrinks to a short fault schedule.
 """
@@ -23,7 +25,7 @@ from mtd.dst.run import ROOT, _reduced, base_world, faults_of, run_seed, run_wor
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
-SEEDS = int(os.environ.get("MTD_DST_SEEDS", "1000"))
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "300"))
 
 
 def test_every_seed_of_the_default_run_passes_the_checker():
