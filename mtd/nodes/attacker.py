@@ -140,6 +140,10 @@ class AttackerNode(Node):
         tampered = self.attacker.tamper(k, y)
         N, names = self.model.epoch_length, self.model.sensor_names
         for s, value in zip(self.sensors, tampered):
+            if not np.isfinite(value):
+                # An injection that grew past float64 cannot be sent; the sensor sees no tampered reading.
+                self._log("attacker.nonfinite", logging.WARNING, step=k, sensor=int(s))
+                continue
             env = wire.Envelope("tampered", transducer_id(names[s]), self.next_seq(), k, k // N, {"y": float(value)})
             self._emit(Publish(self.topics.tampered(names[s]), seal(env, self.tamper_keys[s]), block=True))
         self._log("attacker.step", logging.DEBUG, step=k)

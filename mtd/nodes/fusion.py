@@ -121,6 +121,8 @@ class FusionNode(Node):
             raise NodeConfigError(f"fusion.key holds no key for the estimates of sensors {missing}: run mtd keys "
                                   f"init for a deployment of {m} sensors")
         self.keys = keys
+        #: first step of the current stretch of non-finite estimates (None: the last one was finite)
+        self.nonfinite_since: int | None = None
         self.defender = Defender(model, settings.defender, reduced,
                                  candidates=None if settings.candidates is None else list(settings.candidates))
         # width of the accepted-explanations array: the largest candidate set (q sensors, or q units' meters)
@@ -496,6 +498,21 @@ class FusionNode(Node):
                 "n_accepted": int(res.n_accepted), "accepted": _accepted_array(res.accepted, self.excl_q),
                 "safe": res.safe or "", "precision_lost": bool(res.precision_lost)}
         block = self.cfg.lockstep
+        if not (np.isfinite(res.x_fused).all() and np.isfinite(res.x_kf).all()
+                and (res.u is None or np.isfinite(res.u).all())):
+            # Nothing the wire cannot carry is sent, and fusion does not stop on numbers it computed:
+            # the plant and observers see the step missing (the plant holds its input and counts it),
+            # the local record keeps the numbers. Said once per stretch of such steps.
+            if self.nonfinite_since is None:
+                self.nonfinite_since = k
+                self._log("fusion.nonfinite", logging.ERROR, step=k,
+                          why="the fused estimate or the input is not finite: not published")
+            for ev in events:
+                self._publish_event(k, ev)
+            return
+        if self.nonfinite_since is not None:
+            self._log("fusion.finite_again", logging.WARNING, step=k, since=self.nonfinite_since)
+            self.nonfinite_since = None
         # The plant's input first (lockstep waits on it), then the estimate for observers.
         control = wire.Envelope("control", NODE, self.next_seq(), k, k // N, input_body(res.u, p))
         self._emit(Publish(self.topics.control, seal(control, self.control_key), block=block))

@@ -9,6 +9,9 @@ input u_{k-1} applied to reach x_k) and one ``plant/reading/<sensor>`` per senso
 - realtime: advances at the next tick of ``rate`` with the newest fused input of a step <= k, or
   holds the previous one.
 
+A state that is no longer finite (an unstable mode run with no or stale input grows past float64)
+ends the run: ``plant.diverged`` and ``Stop(4)``.
+
 Truth ``(k, mode, x_k, u_k)`` is a ``Record`` only, written after the next step's messages are out.
 It answers ``plant/history/input/<first>/<last>`` with the input messages it published (the last
 ``HISTORY`` steps) to a query sealed by a node that reads the input. docs/services.md "plant".
@@ -192,6 +195,15 @@ class PlantNode(Node):
         self.mode_k = mode
         y = self.plant.read(mode)
         self.x_k = self.plant.x.copy()
+        if not (np.isfinite(y).all() and np.isfinite(self.x_k).all()):
+            # The simulated plant's state overflowed float64: the plant is wrecked and no reading of it
+            # exists. Say so and stop with exit code 4 (not a traceback on the first unsendable number).
+            self._log("plant.diverged", logging.ERROR, step=k,
+                      why="the plant's state is no longer finite (it grew past float64): the plant is wrecked")
+            self._flush_truth()
+            self._emit(Record({"event": "plant_diverged", "k": k, "epoch": k // N}, at=now))
+            self._stop(4)
+            return False
         e = k // N
         payload = seal(wire.Envelope("input", NODE, self.next_seq(), k, e, input_body(self.u_prev, p)), self.input_key)
         self.history[k] = payload

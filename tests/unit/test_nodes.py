@@ -129,3 +129,43 @@ def test_a_sensor_host_checkpoints_then_publishes_its_round(setup):
     assert isinstance(out[0], Checkpoint)
     assert [a.key for a in out[1:]] == [TOPICS.estimate(model.sensor_names[s]) for s in (0, 1)]
     assert host.next_k == {0: 1, 1: 1}
+
+
+def test_a_plant_whose_state_overflowed_says_so_and_stops_with_code_4(setup):
+    """No traceback on the first reading float64 cannot carry: plant.diverged, a record, Stop(4)."""
+    from mtd.nodes.actions import Stop
+    from mtd.nodes.plant import PlantNode, PlantSettings
+    from mtd.plant import Plant
+
+    model, _, keys = setup
+    plant = Plant(model, np.random.default_rng(0))
+    node = PlantNode(model, plant, keys["plant"], TOPICS, PlantSettings(lockstep=True), _seq())
+    node.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), 0.0)
+    plant.x = np.full(model.n, np.inf)
+    out = node.due(0.0)
+    logs = [a.event for a in out if isinstance(a, Log)]
+    assert "plant.diverged" in logs
+    assert [a.code for a in out if isinstance(a, Stop)] == [4]
+    assert not [a for a in out if isinstance(a, Publish) and "reading" in a.key]
+    assert [a.fields["event"] for a in out if isinstance(a, Record) and "event" in a.fields] == ["plant_diverged"]
+
+
+def test_fusion_does_not_publish_or_stop_on_a_non_finite_estimate(setup):
+    """A fused estimate that is not finite is not sent (no WireError, no exit), said once; the next
+    finite step is published again with fusion.finite_again."""
+    model, _, keys = setup
+    node = _fusion(setup)
+    node.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), 0.0)
+    _deliver_step0(node, setup)
+    real_step = node.defender.step
+
+    def overflowing(*a, **kw):
+        res = real_step(*a, **kw)
+        res.x_fused = np.full_like(res.x_fused, np.inf)
+        return res
+
+    node.defender.step = overflowing
+    out = node.due(0.1)
+    assert not [a for a in out if isinstance(a, Publish) and a.key in (TOPICS.fused, TOPICS.control)]
+    assert [a.event for a in out if isinstance(a, Log)].count("fusion.nonfinite") == 1
+    assert node.nonfinite_since == 0
