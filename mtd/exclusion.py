@@ -23,6 +23,16 @@ explanation are white N(0, I)), so max_j g_j against chi2.isf(alpha_glr / W, dof
 probability <= alpha_glr per step (union bound over the W start times). alpha is split between the
 two tests (``glr_share``), so the false-flag bound above is unchanged.
 
+**Matched-subspace test (issue 10, optional: ``matched=True``).** The guessing attacker's signal on a
+compromised sensor s is C^s(g) x*_k with x*_{k+1} = A(g) x*_k: inside an epoch, with guess g, it is
+C^s(g) A(g)^t T_s^o xi for some xi in R^{r_s} (t steps into the epoch, T_s^o the basis of what s
+observes). For each candidate c, guess g and retained sensor s, the response of c's filter to that
+signal started at the epoch start is a data-independent whitened innovation sequence H_i xi; the GLR
+for xi is v^T G^-1 v with v = sum_i H_i^T z_i and G = sum_i H_i^T H_i over the epoch so far,
+chi-square with rank G <= r_s degrees of freedom under H0 (z_i white, H_i not data dependent). One
+threshold chi2.isf(alpha_m / (l m), r_s) per (g, s): the union bound over the l guesses and m
+sensors keeps the candidate's per-step false rejection at most alpha_m, the matched test's share.
+
 **Why the moving target matters.** The complement explanation (the honest sensors are the attacked
 ones) is consistent with the data as long as the attacked sensors' readings are consistent with the
 true dynamics on their own; a guessing attacker is not (its bias follows the wrong mode), so the
@@ -63,12 +73,16 @@ class ExclusionConfig:
     glr_window: int = 30
     #: share of alpha given to the GLR (the windowed chi-square tests get the rest)
     glr_share: float = 0.5
+    #: matched-subspace GLR per candidate, guessed mode and retained sensor, anchored at the epoch start
+    matched: bool = False
+    #: share of alpha given to the matched test (the other tests split the rest as without it)
+    matched_share: float = 1.0 / 3.0
 
     def __post_init__(self) -> None:
         if self.q < 0:
             raise ValueError(f"q must be >= 0, found {self.q}")
-        if not self.windows and self.glr_window < 1:
-            raise ValueError("windows must be positive integers (or a GLR window given)")
+        if not self.windows and self.glr_window < 1 and not self.matched:
+            raise ValueError("windows must be positive integers (or a GLR window or the matched test given)")
         if self.windows and min(self.windows) < 1:
             raise ValueError("windows must be positive integers")
         if not 0.0 < self.alpha < 1.0:
@@ -77,19 +91,34 @@ class ExclusionConfig:
             raise ValueError(f"glr_window must be >= 0, found {self.glr_window}")
         if self.glr_window and self.windows and not 0.0 < self.glr_share < 1.0:
             raise ValueError(f"glr_share must be in (0, 1) when both tests run, found {self.glr_share}")
+        if self.matched and (self.windows or self.glr_window) and not 0.0 < self.matched_share < 1.0:
+            raise ValueError(f"matched_share must be in (0, 1) when other tests run, found {self.matched_share}")
+
+    @property
+    def _rest(self) -> float:
+        """Budget of the windowed chi-square and GLR together (alpha minus the matched test's share)."""
+        if not self.matched:
+            return self.alpha
+        return self.alpha * (1.0 - self.matched_share) if (self.windows or self.glr_window) else 0.0
 
     @property
     def alpha_chi2(self) -> float:
         """Budget of the windowed chi-square tests (all windows together)."""
         if not self.windows:
             return 0.0
-        return self.alpha * (1.0 - self.glr_share) if self.glr_window else self.alpha
+        return self._rest * (1.0 - self.glr_share) if self.glr_window else self._rest
 
     @property
     def alpha_glr(self) -> float:
         if not self.glr_window:
             return 0.0
-        return self.alpha * self.glr_share if self.windows else self.alpha
+        return self._rest * self.glr_share if self.windows else self._rest
+
+    @property
+    def alpha_matched(self) -> float:
+        if not self.matched:
+            return 0.0
+        return self.alpha - self._rest
 
 
 def candidate_sets(m: int, q: int) -> list[tuple[int, ...]]:
@@ -172,6 +201,13 @@ class ExclusionBank:
         self._glr_count = self._glr_pos = 0
         self._glr_len = np.full(Wg, -1) if Wg else None          # terms in each running sum (-1: unused)
         self._Wh: np.ndarray | None = None
+        self._whiten = bool(Wg or config.matched)
+        self._k = 0                                   # step index of the next advance (epoch position)
+        self._ms = _MatchedPlan(model, config, self.member) if config.matched else None
+        self._ms_state: tuple | None = None           # data-independent state of the matched test
+        self._ms_state_before: tuple | None = None
+        self._ms_v: tuple | None = None               # (anchor step, (N, l R, B) sums v since it)
+        self.last_matched: np.ndarray | None = None
         self.last_glr: np.ndarray | None = None
         self.last_glr_start: np.ndarray | None = None
         self.P: np.ndarray | None = None
@@ -222,18 +258,27 @@ class ExclusionBank:
         return len(self.candidates)
 
     # --- covariance part: data independent ---------------------------------------------------
-    def advance_covariance(self, mode: int, prev_mode: int | None) -> None:
+    def advance_covariance(self, mode: int, prev_mode: int | None, k: int | None = None) -> None:
         """P^- = A_c P A_c^T + Q_c, gain and whitening for step k (the same for every stream).
 
         May run ahead of the data (the schedule is known ``lead`` epochs in advance);
-        :meth:`undo_covariance` takes it back if the step then goes differently.
+        :meth:`undo_covariance` takes it back if the step then goes differently. ``k`` (the step's
+        index, for the matched test's epoch position) defaults to one more than the last step.
         """
         self._P_before = self.P
+        self._k_before = self._k
+        k = self._k if k is None else int(k)
+        self._k_now, self._k = k, k + 1
+        self._ms_state_before = self._ms_state
         if self.share is not None:
-            key = (id(self.P), mode, prev_mode, bool(self.config.glr_window), tuple(self.candidates))
+            key = (id(self.P), mode, prev_mode, self._whiten, tuple(self.candidates),
+                   k % self.model.epoch_length if self._ms is not None else None)
             hit = self.share.get(key, self.P)
             if hit is not None:
-                self.P, self._K, self._Sinv, self._Cm, self._Wh = hit
+                self.P, self._K, self._Sinv, self._Cm, self._Wh, ms_state = hit
+                if self._ms is not None:
+                    self._ms_state = ms_state if ms_state is not None else self._ms.advance(
+                        self._ms_state, k, prev_mode, self.A, self._Cm, self._K, self._Wh, self._retained)
                 self._mode, self._prev = mode, prev_mode
                 return
         if self.P is None:
@@ -247,7 +292,7 @@ class ExclusionBank:
         S = C @ PCt + self.R
         S = 0.5 * (S + S.transpose(0, 2, 1))
         # Only r^T S^-1 r enters the tests, so S^-1 replaces a square root (one batched inverse).
-        if self.config.glr_window:
+        if self._whiten:
             # S = L L^T ; whitened innovation eps = L^-1 r (white N(0, I) for the true explanation)
             Wh = np.linalg.inv(np.linalg.cholesky(S))
             self._Wh = Wh
@@ -262,16 +307,28 @@ class ExclusionBank:
         self.P = 0.5 * (P + P.transpose(0, 2, 1))
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
+        if self._ms is not None:
+            self._ms_state = self._ms.advance(self._ms_state, k, prev_mode, self.A, C, K, self._Wh, self._retained)
         if self.share is not None:
-            self.share.put(key, self._P_before, (self.P, K, Sinv, C, self._Wh if self.config.glr_window else None))
+            # The matched state depends on this bank's own history too (a restart), so it is shared
+            # only between banks that reached this posterior together (same base object).
+            self.share.put(key, self._P_before, (self.P, K, Sinv, C, self._Wh if self._whiten else None,
+                                                 self._ms_state))
 
     def undo_covariance(self) -> None:
         """Revert the last :meth:`advance_covariance` (before any :meth:`update_means` of that step)."""
         self.P = self._P_before
+        self._k = self._k_before
+        self._ms_state = self._ms_state_before
 
-    def skip_step(self, mode: int, prev_mode: int | None, u_prev: np.ndarray | None = None) -> None:
+    def skip_step(self, mode: int, prev_mode: int | None, u_prev: np.ndarray | None = None,
+                  k: int | None = None) -> None:
         """A step without a complete set of readings: every candidate filter predicts only (an exact
-        Kalman filter with no measurement at that step) and the windows are left unchanged."""
+        Kalman filter with no measurement at that step) and the windows are left unchanged. The
+        matched test restarts its sums at the next step (its hypothesis then starts there)."""
+        self._k = (self._k if k is None else int(k)) + 1
+        if self._ms is not None:
+            self._ms_state, self._ms_v = None, None
         if self.P is None:
             self.P = self.P0.copy()
             self.x = self.x0[:, :, None] * np.ones(self.batch)[None, None, :]
@@ -296,6 +353,7 @@ class ExclusionBank:
             self._eps[:] = 0.0
             self._glr_len[:] = -1
         self._glr_count = self._glr_pos = 0
+        self._ms_state = self._ms_v = None
         self.identified[:] = False
         self.holdoff = holdoff
 
@@ -331,9 +389,27 @@ class ExclusionBank:
         # last_ratio: max over this candidate's tests of statistic / threshold (accepted iff <= 1)
         self.last_ratio = np.zeros(sq.shape)
         accepted = self._windows(sq) if self.config.windows else np.ones(sq.shape, dtype=bool)
+        eps = self._Wh @ r if self._whiten else None
         if self.config.glr_window:
-            accepted &= self._glr(self._Wh @ r)
+            accepted &= self._glr(eps)
+        if self._ms is not None:
+            accepted &= self._matched(eps)
         return accepted
+
+    def _matched(self, eps: np.ndarray) -> np.ndarray:
+        """Matched-subspace GLR (see the module docstring): v += H_k^T eps_k per (candidate, guess,
+        sensor basis), statistic v^T (G + delta I)^-1 v per (candidate, guess, sensor)."""
+        st = self._ms_state
+        if st is None:                          # no response model (not reached: advance makes one)
+            self.last_matched = np.zeros((eps.shape[2], eps.shape[0]))
+            return np.ones(self.last_matched.shape, dtype=bool)
+        stat, self._ms_v = self._ms.statistic(st, self._ms_v, eps)
+        self.last_matched_stat = stat                                   # (N, l, m, B)
+        ratio = stat / self._ms.gamma[None, None, :, None]
+        worst = ratio.max(axis=(1, 2)).T                                # (B, N)
+        self.last_matched = worst
+        self.last_ratio = np.maximum(self.last_ratio, worst)
+        return worst <= 1.0
 
     def _glr(self, eps: np.ndarray) -> np.ndarray:
         """Window-limited GLR for a bias of unknown direction theta in the whitened innovations
@@ -410,6 +486,84 @@ class ExclusionBank:
         if c.glr_window:
             tests.append(f"window-limited GLR max_j ||sum_(i>=j) z_i||^2/(k-j+1) over the last {c.glr_window} "
                          f"start times below chi2.isf({c.alpha_glr:.3g}/{c.glr_window}, dof)")
+        if c.matched:
+            tests.append(f"matched-subspace GLR per guessed mode and retained sensor s since the epoch start "
+                         f"below chi2.isf({c.alpha_matched:.3g}/(l m), r_s)")
         return (f"identification by exclusion: {self.n_candidates} candidate sets |K'| <= {c.q}; each accepted "
                 f"while its retained filter's whitened innovations z pass: {'; '.join(tests)}; per-step "
                 f"system-wide false-flag probability <= {c.alpha:.3g}")
+
+
+class _MatchedPlan:
+    """The data-independent part of the matched-subspace test: attack bases, every candidate filter's
+    response to them since the epoch start, and the Gram matrices G (inverted here, off the
+    critical path, as inverse Cholesky factors). Columns are ordered (guess g, sensor s, basis vector of T_s^o)."""
+
+    def __init__(self, model: Model, config: ExclusionConfig, member: np.ndarray):
+        m, l = model.m, model.n_modes
+        subs = subspaces(model.A, model.C)
+        self.r = np.array([subs[s].T_o.shape[1] for s in range(m)])
+        self.off = np.r_[0, np.cumsum(self.r)]
+        R = int(self.off[-1])
+        self.T = np.hstack([subs[s].T_o for s in range(m)])              # (n, R)
+        # colmask[s, j]: column j belongs to sensor s's basis
+        self.colmask = np.zeros((m, R))
+        for s in range(m):
+            self.colmask[s, self.off[s]:self.off[s + 1]] = 1.0
+        self.Am, self.Cm, self.l, self.m, self.R = model.A, model.C, l, m, R
+        self.N = model.epoch_length
+        # union bound over the l guesses and m sensors of a candidate
+        self.gamma = np.array([chi2_threshold(config.alpha_matched / (l * m), int(r)) for r in self.r])
+        self.retains = ~member                                           # (N, m)
+
+    def advance(self, state: tuple | None, k: int, prev_mode: int | None, A: np.ndarray, C: np.ndarray,
+                K: np.ndarray, Wh: np.ndarray, retained: np.ndarray) -> tuple:
+        """State after step k: (epoch start, Xi (l, n, R), Gamma (N, n, l R), H (N, m, l R), Ginv per s)."""
+        Nc, m, l, R = K.shape[0], self.m, self.l, self.R
+        if k % self.N == 0 or state is None or prev_mode is None:
+            start = k
+            Xi = np.broadcast_to(self.T, (l,) + self.T.shape).copy()      # x*_start = T xi, per guess
+            Gam_pred = np.zeros((Nc, self.T.shape[0], l * R))
+            G = None
+        else:
+            start, Xi, Gam, _, G, _ = state
+            # x*_{k} = A(g) x*_{k-1} for the guess g; the candidate filter predicts with the true mode
+            Xi = self.Am @ Xi
+            Gam_pred = A[prev_mode] @ Gam
+        # attack readings: row s carries C^s(g) x* through sensor s's own basis columns only
+        M = (self.Cm @ Xi) * self.colmask[None]                           # (l, m, R)
+        M = M.transpose(1, 0, 2).reshape(m, l * R)
+        # innovation response rho = M - C Gamma^- on the retained rows; Gamma = Gamma^- + K rho
+        rho = (M[None] - C @ Gam_pred) * retained[:, :, None]
+        Gam = Gam_pred + K @ rho
+        H = Wh @ rho                                                       # whitened (N, m, l R)
+        Hg = H.reshape(Nc, m, l, R)
+        blocks = []
+        for s in range(m):
+            Hs = Hg[:, :, :, self.off[s]:self.off[s + 1]]                 # (N, m, l, r_s)
+            # G_s += H_s^T H_s for each (candidate, guess)
+            inc = np.einsum("cmlr,cmlq->clrq", Hs, Hs)
+            blocks.append(inc if G is None else G[s] + inc)
+        Ginv = []
+        for s in range(m):
+            Gs = blocks[s]
+            r = Gs.shape[-1]
+            # G + delta I = L L^T; statistic ||L^-1 v||^2 = v^T (G + delta I)^-1 v <= v^T G^+ v (so the
+            # chi2(r_s) threshold stays valid), a sum of squares (no cancellation for small delta)
+            delta = 1e-10 * np.trace(Gs, axis1=-2, axis2=-1)[..., None, None] / r + 1e-30
+            Ginv.append(np.linalg.inv(np.linalg.cholesky(Gs + delta * np.eye(r))))
+        return (start, Xi, Gam, H, blocks, Ginv)
+
+    def statistic(self, state: tuple, v: tuple | None, eps: np.ndarray) -> tuple[np.ndarray, tuple]:
+        """Add this step's H^T eps to the sums v = (epoch start, (N, l R, B)) of the same start (else
+        start afresh) and return the statistics (N, l, m, B) and the new sums."""
+        start, _, _, H, _, Ginv = state
+        inc = np.einsum("cmd,cmb->cdb", H, eps)
+        v = inc if v is None or v[0] != start else v[1] + inc
+        Nc, B = v.shape[0], v.shape[2]
+        vg = v.reshape(Nc, self.l, self.R, B)
+        stat = np.empty((Nc, self.l, self.m, B))
+        for s in range(self.m):
+            vs = vg[:, :, self.off[s]:self.off[s + 1], :]                 # (N, l, r_s, B)
+            stat[:, :, s, :] = ((Ginv[s] @ vs) ** 2).sum(axis=2)
+        return stat, (start, v)
