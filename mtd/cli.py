@@ -191,7 +191,7 @@ def cmd_experiment_identify(args) -> int:
                           q=args.q, alpha=args.alpha, workers=args.workers,
                           policies=None if args.policy is None else tuple(args.policy),
                           threshold=args.threshold, input_model=args.input_model,
-                          feedback=not args.no_feedback, glr_window=args.glr_window)
+                          feedback=not args.no_feedback, glr_window=args.glr_window, matched=args.matched)
     out = Path(args.out)
     what = (f"{', '.join(st.policies)} at" if st.policies else "guess at") + f" kappa {list(st.kappas)}"
     extra = "" if st.policies else " + mid-epoch + oracle + normal"
@@ -297,6 +297,7 @@ def cmd_experiment_resilient(args) -> int:
         kw["extra_variants"] = tuple(args.extra_variants)
     st = ResilientSettings(runs=args.runs, horizon=args.horizon, kappas=tuple(args.kappa), seed=args.seed,
                            glr_window=args.glr_window, alpha=args.alpha, workers=args.workers, policy=args.policy,
+                           matched=args.matched,
                            **kw)
     out = Path(args.out)
     print(f"resilient experiment: {st.runs} runs, horizon {st.horizon}, feedback on, {st.policy} attacker at kappa "
@@ -471,6 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--glr-window", type=int, default=0,
                    help="add the window-limited GLR of this window to the exclusion tests (default 0: off, "
                         "the windowed chi-square of issue 5 alone)")
+    e.add_argument("--matched", action="store_true",
+                   help="add the matched-subspace GLR (per candidate, guessed mode and retained sensor, since "
+                        "the epoch start; alpha split three ways); costly, see docs/identification.md")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--model")
     e.add_argument("--model-seed", type=int, default=0)
@@ -519,6 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--normal-variants", nargs="+", help="variants in normal operation")
     e.add_argument("--extra-variants", nargs="*", help="variants at kappa 1, mid-epoch start and oracle")
     e.add_argument("--glr-window", type=int, default=30, help="GLR window of the sequential test (0: off)")
+    e.add_argument("--matched", action="store_true",
+                   help="the resilient variants also run the matched-subspace GLR (costly, docs/identification.md)")
     e.add_argument("--alpha", type=float, default=1e-6, help="per-step false-flag bound (default 1e-6)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--model")

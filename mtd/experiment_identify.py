@@ -51,6 +51,8 @@ class IdentifySettings:
     windows: tuple[int, ...] = (1, 3, 10, 30)
     glr_window: int = 0
     glr_share: float = 0.5
+    #: add the matched-subspace GLR (per candidate, guessed mode and retained sensor; alpha / 3)
+    matched: bool = False
     workers: int = 2
     #: None: the default scenario set; else each of these policies at each kappa from k = 0
     policies: tuple[str, ...] | None = None
@@ -117,7 +119,7 @@ def _one_run(args) -> dict[str, Any]:
     # Streams: the data of every scenario, then the attack signal alone for each attacked scenario.
     B = S + len(attacked_idx)
     cfg = ExclusionConfig(q=st.q, windows=st.windows, alpha=st.alpha, glr_window=st.glr_window,
-                          glr_share=st.glr_share)
+                          glr_share=st.glr_share, matched=st.matched)
     bank = ExclusionBank(model, cfg, batch=B)
     prior = np.concatenate([np.ones(S), np.zeros(len(attacked_idx))])
     competitor = ~np.all(bank.member[:, list(st.attacked)], axis=1)          # K' not containing all of K
@@ -204,6 +206,7 @@ def run_identify(model: Model, st: IdentifySettings,
                      "epoch_length": model.epoch_length,
                      "n_modes": model.n_modes,
                      "attacked": list(st.attacked), "q": st.q, "alpha": st.alpha, "windows": list(st.windows),
+                     "glr_window": st.glr_window, "matched": st.matched,
                      "false_flag_bound_per_step": st.alpha, "n_candidates": results[0]["n_candidates"]},
         "cost": {"covariance_ms_per_step": 1e3 * float(np.median([r["cost_cov_s"] for r in results])),
                  "means_and_rule_ms_per_step_per_stream":

@@ -42,14 +42,14 @@ from .resilient import ResilientConfig
 from .sim import AttackSpec, Simulation
 
 
-def variant_config(name: str, glr_window: int = 30, alpha: float = 1e-6) -> DefenderConfig:
+def variant_config(name: str, glr_window: int = 30, alpha: float = 1e-6, matched: bool = False) -> DefenderConfig:
     """The defender configuration of a variant name (see the module docstring)."""
     if name == "paper":
         return DefenderConfig(feedback=True)
     if name == "today":
         return DefenderConfig(feedback=True, exclusion=ExclusionConfig(alpha=alpha, glr_window=0), resilient=None)
     method, _, policy = name.partition("_")
-    ex = ExclusionConfig(alpha=alpha, glr_window=glr_window)
+    ex = ExclusionConfig(alpha=alpha, glr_window=glr_window, matched=matched)
     return DefenderConfig(feedback=True, exclusion=ex,
                           resilient=ResilientConfig(method=method, safe_policy=policy or "none"))
 
@@ -68,6 +68,8 @@ class ResilientSettings:
     attacked: tuple[int, ...] = (5, 6, 7, 8, 9)
     glr_window: int = 30
     alpha: float = 1e-6
+    #: the resilient variants also run the matched-subspace GLR (mtd.exclusion, ``matched``)
+    matched: bool = False
     #: variants run on every main scenario (kappas)
     variants: tuple[str, ...] = ("paper", "today") + METHODS
     #: variants run in normal operation
@@ -100,7 +102,7 @@ def _one_run(args) -> dict[str, Any]:
         attack = None if policy == "none" else AttackSpec(policy, st.attacked, kappa, start)
         for v in variants:
             sims[(name, v)] = Simulation(model, modes, seed=plant_seed, attack=attack,
-                                         config=variant_config(v, st.glr_window, st.alpha), reduced=reduced,
+                                         config=variant_config(v, st.glr_window, st.alpha, st.matched), reduced=reduced,
                                          share=share)
     # Attack signal alone through a bank like the info variant's (zero prior): the innovation bias b_k.
     info_key = (f"{st.policy}_k2", st.info_variant)
@@ -175,6 +177,7 @@ def summarize(st: ResilientSettings, results: list[dict[str, Any]], elapsed: flo
     summary: dict[str, Any] = {
         "settings": {"runs": st.runs, "horizon": st.horizon, "seed": st.seed, "kappas": list(st.kappas),
                      "attacked": list(st.attacked), "glr_window": st.glr_window, "alpha": st.alpha,
+                     "matched": st.matched,
                      "policy": st.policy, "variants": list(st.variants), "feedback": True,
                      "false_flag_bound_per_step": st.alpha},
         "elapsed_s": elapsed,
