@@ -1,7 +1,7 @@
 """Per-step cost of the exclusion bank with and without the sequential (GLR) test (issue 10).
 
 ``python -m bench.exclusion_glr``: paper model, m = 10, q = 5 (638 candidates), one data stream,
-120 steps in one mode, the first 20 not timed; BLAS pinned to one thread. Rows: windowed chi-square
+60 steps in one mode, the first 10 not timed, the configurations taking turns every step; BLAS pinned to one thread. Rows: windowed chi-square
 alone, + the window-limited GLR (the default), + the matched-subspace GLR (``matched=True``).
 """
 
@@ -23,22 +23,27 @@ from mtd.plant import Plant  # noqa: E402
 
 def main() -> None:
     model = paper_model(0)
-    for window, matched in ((0, False), (30, False), (30, True)):
-        bank = ExclusionBank(model, ExclusionConfig(glr_window=window, matched=matched))
-        plant = Plant(model, np.random.default_rng(0))
-        t_cov = t_mean = 0.0
-        for k in range(120):
-            y = plant.read(0)[None]
+    configs = {"windowed chi-square alone": ExclusionConfig(glr_window=0),
+               "+ GLR (default)": ExclusionConfig(),
+               "+ GLR + matched": ExclusionConfig(matched=True)}
+    banks = {name: ExclusionBank(model, cfg) for name, cfg in configs.items()}
+    plant = Plant(model, np.random.default_rng(0))
+    cost = {name: [0.0, 0.0] for name in banks}
+    # The banks take turns on every step, so a changing machine load affects them alike.
+    for k in range(60):
+        y = plant.read(0)[None]
+        for name, bank in banks.items():
             t0 = time.perf_counter()
             bank.advance_covariance(0, 0 if k else None)
             t1 = time.perf_counter()
             bank.identify(bank.update_means(y))
             t2 = time.perf_counter()
-            plant.advance(0, None)
-            if k >= 20:
-                t_cov, t_mean = t_cov + t1 - t0, t_mean + t2 - t1
-        print(f"glr_window={window:2d} matched={matched!s:5}: covariances {t_cov / 100 * 1e3:.2f} ms, "
-              f"means + tests + rule {t_mean / 100 * 1e3:.2f} ms per step")
+            if k >= 10:
+                cost[name][0] += t1 - t0
+                cost[name][1] += t2 - t1
+        plant.advance(0, None)
+    for name, (c, mn) in cost.items():
+        print(f"{name:26s}: covariances {c / 50 * 1e3:8.2f} ms, means + tests + rule {mn / 50 * 1e3:7.2f} ms per step")
 
 
 if __name__ == "__main__":

@@ -537,12 +537,12 @@ class _MatchedPlan:
         rho = (M[None] - C @ Gam_pred) * retained[:, :, None]
         Gam = Gam_pred + K @ rho
         H = Wh @ rho                                                       # whitened (N, m, l R)
-        Hg = H.reshape(Nc, m, l, R)
+        Hg = np.ascontiguousarray(H.reshape(Nc, m, l, R).transpose(0, 2, 3, 1))   # (N, l, R, m)
         blocks = []
         for s in range(m):
-            Hs = Hg[:, :, :, self.off[s]:self.off[s + 1]]                 # (N, m, l, r_s)
+            Hs = Hg[:, :, self.off[s]:self.off[s + 1], :]                 # (N, l, r_s, m)
             # G_s += H_s^T H_s for each (candidate, guess)
-            inc = np.einsum("cmlr,cmlq->clrq", Hs, Hs)
+            inc = Hs @ Hs.transpose(0, 1, 3, 2)
             blocks.append(inc if G is None else G[s] + inc)
         Ginv = []
         for s in range(m):
@@ -558,7 +558,7 @@ class _MatchedPlan:
         """Add this step's H^T eps to the sums v = (epoch start, (N, l R, B)) of the same start (else
         start afresh) and return the statistics (N, l, m, B) and the new sums."""
         start, _, _, H, _, Ginv = state
-        inc = np.einsum("cmd,cmb->cdb", H, eps)
+        inc = H.transpose(0, 2, 1) @ eps                                  # (N, l R, B)
         v = inc if v is None or v[0] != start else v[1] + inc
         Nc, B = v.shape[0], v.shape[2]
         vg = v.reshape(Nc, self.l, self.R, B)
