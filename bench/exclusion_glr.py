@@ -1,8 +1,9 @@
 """Per-step cost of the exclusion bank with and without the sequential (GLR) test (issue 10).
 
 ``python -m bench.exclusion_glr``: paper model, m = 10, q = 5 (638 candidates), one data stream,
-60 steps in one mode, the first 10 not timed, the configurations taking turns every step; BLAS pinned to one thread. Rows: windowed chi-square
-alone, + the window-limited GLR (the default), + the matched-subspace GLR (``matched=True``).
+60 steps in one mode, the first 10 not timed, the configurations taking turns every step; BLAS
+pinned to one thread. Rows: windowed chi-square alone, + the window-limited GLR (the default),
++ the matched-subspace GLR (``matched=True``).
 """
 
 from __future__ import annotations
