@@ -150,7 +150,7 @@ def rule(member: np.ndarray, acc_seq: np.ndarray) -> np.ndarray:
 
 
 def table(pattern: str) -> None:
-    files = sorted(glob.glob(pattern))
+    files = sorted(glob.glob(pattern), key=lambda f: int(Path(f).stem.split("_")[-1]))
     res = {c: [] for c in COMBOS}
     honest = 0
     last = Counter()
@@ -179,7 +179,8 @@ def table(pattern: str) -> None:
             if ident[K].all():
                 break
         last[blockers] += 1
-    print(f"{len(files)} runs; identification (steps from the attack start; None = not within the horizon)")
+    print(f"runs {[int(Path(f).stem.split('_')[-1]) for f in files]}; identification (steps from the attack "
+          "start; None = not within the horizon)")
     for c, v in res.items():
         x = np.array([T + 1000 if e is None else e for e in v])
         print(f"  {c:28s} median {np.median(x):5.1f}  p90 {np.percentile(x, 90):5.1f}  {v}")
