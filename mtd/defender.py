@@ -125,6 +125,7 @@ class Defender:
         self.exclusion = (ExclusionBank(model, config.exclusion, share=share)
                           if config.exclusion is not None else None)
         self._prepared: tuple[int, int | None] | None = None
+        self._prepared_k: int | None = None          # the step the preparation was for
         self._bank_restarted: str | None = None   # why the exclusion bank restarted, for the next notice
         self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
@@ -385,8 +386,9 @@ class Defender:
         """
         if self.exclusion is not None and self._prepared is None:
             try:
-                self.exclusion.advance_covariance(next_mode, mode)
-                self._prepared = (next_mode, mode)
+                k_next = self.last.k + 1 if self.last is not None else None
+                self.exclusion.advance_covariance(next_mode, mode, k_next)
+                self._prepared, self._prepared_k = (next_mode, mode), k_next
             except np.linalg.LinAlgError:
                 self._restart_exclusion("a candidate covariance stopped being positive definite")
         used = tuple(int(s) for s in np.flatnonzero(~self.quarantine.quarantined))
@@ -401,15 +403,16 @@ class Defender:
         u = None if u_prev is None else np.asarray(u_prev, float)[None]
         prepared, self._prepared = self._prepared, None
         self._accepted_fresh = False
-        if prepared is not None and (prepared != (mode, prev_mode) or not received.all()):
+        if prepared is not None and (prepared != (mode, prev_mode) or not received.all()
+                                     or self._prepared_k not in (None, k)):
             bank.undo_covariance()
             prepared = None
         if not received.all():
-            bank.skip_step(mode, prev_mode, u)
+            bank.skip_step(mode, prev_mode, u, k)
             return []
         if prepared is None:
             try:
-                bank.advance_covariance(mode, prev_mode)
+                bank.advance_covariance(mode, prev_mode, k)
             except np.linalg.LinAlgError:
                 self._restart_exclusion("a candidate covariance stopped being positive definite")
                 return []

@@ -268,7 +268,6 @@ class ExclusionBank:
         self._P_before = self.P
         self._k_before = self._k
         k = self._k if k is None else int(k)
-        self._k_now, self._k = k, k + 1
         self._ms_state_before = self._ms_state
         if self.share is not None:
             key = (id(self.P), mode, prev_mode, self._whiten, tuple(self.candidates),
@@ -280,6 +279,7 @@ class ExclusionBank:
                     self._ms_state = ms_state if ms_state is not None else self._ms.advance(
                         self._ms_state, k, prev_mode, self.A, self._Cm, self._K, self._Wh, self._retained)
                 self._mode, self._prev = mode, prev_mode
+                self._k = k + 1
                 return
         if self.P is None:
             P_pred = self.P0
@@ -309,6 +309,7 @@ class ExclusionBank:
         self._mode, self._prev = mode, prev_mode
         if self._ms is not None:
             self._ms_state = self._ms.advance(self._ms_state, k, prev_mode, self.A, C, K, self._Wh, self._retained)
+        self._k = k + 1                     # only once the step's covariances exist (a failure counts nothing)
         if self.share is not None:
             # The matched state depends on this bank's own history too (a restart), so it is shared
             # only between banks that reached this posterior together (same base object).
