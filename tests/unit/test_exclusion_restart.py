@@ -22,11 +22,11 @@ def test_a_failing_candidate_covariance_restarts_the_bank_with_a_notice(monkeypa
     real = ExclusionBank.advance_covariance
     calls = {"n": 0}
 
-    def failing_once(self, mode, prev_mode):
+    def failing_once(self, mode, prev_mode, k=None):
         calls["n"] += 1
         if calls["n"] == 20:  # once, in the middle of the run
             raise np.linalg.LinAlgError("not positive definite")
-        return real(self, mode, prev_mode)
+        return real(self, mode, prev_mode, k)
 
     monkeypatch.setattr(ExclusionBank, "advance_covariance", failing_once)
     rec = simulate(model, modes, seed=2, config=cfg)
