@@ -130,6 +130,7 @@ class Defender:
         self._prepared: tuple[int, int | None] | None = None
         self._prepared_k: int | None = None          # the step the preparation was for
         self._bank_restarted: str | None = None   # why the exclusion bank restarted, for the next notice
+        self._central_restarted = False            # the centralized baseline restarted, for the next notice
         self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
@@ -190,12 +191,12 @@ class Defender:
         if not fits:
             P, gains = self._ledger_next(mode, prev_mode, updated)
             return _Plan((mode, prev_mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
-                         self.central.gain(mode, prev_mode, np.array(used, dtype=int)))
+                         self._central_gain(mode, prev_mode, used))
         assert plan is not None
         if plan.used == used and plan.central.base is self.central.P:
             return plan
         return _Plan(plan.modes, updated, plan.ledger_base, plan.P, plan.gains, used,
-                     self._fusion_gain(plan.P, used), self.central.gain(mode, prev_mode, np.array(used, dtype=int)))
+                     self._fusion_gain(plan.P, used), self._central_gain(mode, prev_mode, used))
 
     def step(self, k: int, mode: int, prev_mode: int | None, u_prev: np.ndarray | None,
              estimates: Mapping[int, tuple[np.ndarray, float]], readings: np.ndarray,
@@ -244,6 +245,10 @@ class Defender:
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
         plan = self._plan(mode, prev_mode, upd, used)
+        if self._central_restarted:
+            notices.append(DefenderEvent(k, "central_restart", {"why": "the centralized baseline's covariance "
+                                                                       "stopped being positive definite"}))
+            self._central_restarted = False
         # Commit the ledger: P_{k|k} of every local filter pair (data independent).
         self.ledger.P, self.ledger.gains = plan.P, plan.gains
         # With nothing fused the gain is empty and the estimate is the prediction (0 at k = 0), degraded.
@@ -410,7 +415,7 @@ class Defender:
         updated = np.ones(self.model.m, dtype=bool)
         P, gains = self._ledger_next(next_mode, mode, updated)
         self._next = _Plan((next_mode, mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
-                           self.central.gain(next_mode, mode, np.array(used, dtype=int)))
+                           self._central_gain(next_mode, mode, used))
 
     def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received, decide: bool = True
                         ) -> list[QuarantineEvent]:
@@ -491,6 +496,17 @@ class Defender:
             # fused estimate with an inflated prior and decide nothing for two epochs.
             x = self.last.x_fused if self.last is not None else self.model.x0
             self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
+
+    def _central_gain(self, mode: int, prev_mode: int | None, used: tuple[int, ...]):
+        """The centralized baseline's next gain; a covariance that stopped being positive definite
+        (nothing fused for long on an unstable mode: it grows like rho(A)^2k until Cholesky fails)
+        restarts the baseline from the prior and says so (``central_restart``) instead of ending fusion."""
+        try:
+            return self.central.gain(mode, prev_mode, np.array(used, dtype=int))
+        except np.linalg.LinAlgError:
+            self.central = CentralKF(self.model)
+            self._central_restarted = True
+            return self.central.gain(mode, prev_mode, np.array(used, dtype=int))
 
     def _restart_exclusion(self, why: str) -> None:
         """Start the candidate filters afresh from the last fused estimate, as after a fusion restart,

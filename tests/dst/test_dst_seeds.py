@@ -122,10 +122,6 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_fusion_stops_fusing_i
     assert [log.fields["sensor"] for _, log in bus.hosts["sensors_b"].events("sensor.resync")] == [2]
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known gap (docs/services.md): with nothing left to fuse the centralized baseline's "
-                          "covariance grows until CentralKF.gain's Cholesky fails; mtd/defender.py is not this "
-                          "change's to edit")
 def test_nothing_left_to_fuse_does_not_end_fusion():
     """The paper-deploy kill, small: sensor 2 attacked and quarantined, the host of 0 and 1 restarted
     without checkpoint (resync: unsynced). Fusion must keep running with nothing to fuse."""
@@ -141,6 +137,9 @@ def test_nothing_left_to_fuse_does_not_end_fusion():
     verdict = check(bus, world, faults, _reduced(model))
     assert _records(bus)[200]["used"] == []
     assert not any(v.startswith("no_raise") for v in verdict.violations), verdict.violations
+    # it said why the baseline started again (the Cholesky that used to end fusion)
+    notices = [e for r in _records(bus) for e in (r.get("notices") or []) if "central_restart" in str(e)]
+    assert notices, "no central_restart notice"
 
 
 def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
