@@ -131,6 +131,7 @@ class Defender:
         self._prepared_k: int | None = None          # the step the preparation was for
         self._bank_restarted: str | None = None   # why the exclusion bank restarted, for the next notice
         self._central_restarted = False            # the centralized baseline restarted, for the next notice
+        self._gain_trouble: str | None = None      # why the fusion gain needed a larger eps, for the next notice
         self._next: _Plan | None = None
         self._layout_cache: dict[tuple[int, ...], tuple] = {}
         self.last: StepResult | None = None
@@ -178,7 +179,21 @@ class Defender:
         idx, T_blocks, lost = self._layout(used)
         if not used:
             return gls_gain([], P, n=self.model.n, used=used)
-        return gls_gain(T_blocks, P[np.ix_(idx, idx)], eps_rel=self.config.eps_rel, used=used, lost=lost)
+        Pu = P[np.ix_(idx, idx)]
+        # GLS with any positive definite weight is unbiased ("Fusion"): when the ledger's block stops
+        # being positive definite in float64 (a long outage propagates it unobserved), a larger eps keeps
+        # an unbiased, no longer minimum-variance estimate; past that, the prediction alone (degraded).
+        # Said once per step (gain_regularised), instead of ending fusion.
+        for scale in (1.0, 1e3, 1e6):
+            try:
+                gain = gls_gain(T_blocks, Pu, eps_rel=self.config.eps_rel * scale, used=used, lost=lost)
+            except np.linalg.LinAlgError:
+                continue
+            if scale > 1.0:
+                self._gain_trouble = f"the ledger's block is not positive definite: eps scaled by {scale:g}"
+            return gain
+        self._gain_trouble = "the ledger's block is not positive definite at any eps tried: prediction only"
+        return gls_gain([], P, n=self.model.n, used=())
 
     def _plan(self, mode: int, prev_mode: int | None, updated: np.ndarray, used: tuple[int, ...]) -> _Plan:
         """The data-independent part of this step: the one :meth:`prepare` computed if it was computed
@@ -245,6 +260,9 @@ class Defender:
         active = ~self.quarantine.quarantined
         used = tuple(int(s) for s in np.flatnonzero(active & received))
         plan = self._plan(mode, prev_mode, upd, used)
+        if self._gain_trouble is not None:
+            notices.append(DefenderEvent(k, "gain_regularised", {"why": self._gain_trouble}))
+            self._gain_trouble = None
         if self._central_restarted:
             notices.append(DefenderEvent(k, "central_restart", {"why": "the centralized baseline's covariance "
                                                                        "stopped being positive definite"}))

@@ -105,3 +105,30 @@ def test_prepared_local_filter_equals_unprepared_exactly(paper):
             if k + 1 < len(modes):
                 guess = int(modes[k + 1]) if rng.random() > 0.1 else (int(modes[k + 1]) + 1) % paper.n_modes
                 a.prepare(guess, int(mode))
+
+
+def test_a_ledger_block_that_is_not_positive_definite_does_not_end_fusion(small_model):
+    """A long outage can leave the ledger's block of the fused sensors indefinite in float64 (a mesh
+    test cut a host off for 3 s and fusion died in gls_gain's Cholesky). The gain then takes a larger
+    eps (still unbiased) and says so; an indefinite block gives the prediction alone."""
+    import numpy as np
+
+    from mtd.defender import Defender, DefenderConfig
+    from mtd.filters import reduce_all
+
+    d = Defender(small_model, DefenderConfig(), reduce_all(small_model))
+    used = tuple(range(small_model.m))
+    idx, _, _ = d._layout(used)
+    size = int(np.max(idx)) + 1 if len(idx) else 0
+    rng = np.random.default_rng(0)
+    F = rng.standard_normal((size, size))
+    P = F @ F.T + np.eye(size)
+    w, V = np.linalg.eigh(P)
+    slightly = V @ np.diag(np.r_[-1e-6 * w.max(), w[1:]]) @ V.T        # a rounding-sized negative eigenvalue
+    gain = d._fusion_gain(slightly, used)
+    assert gain.G.shape[1] == len(idx) and "eps scaled by" in d._gain_trouble
+    d._gain_trouble = None
+    gain = d._fusion_gain(-np.eye(size), used)                        # hopeless: the prediction alone
+    assert gain.G.shape[1] == 0 and gain.used == () and "prediction only" in d._gain_trouble
+    d._gain_trouble = None
+    assert d._fusion_gain(P, used).G.shape[1] == len(idx) and d._gain_trouble is None
