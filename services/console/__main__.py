@@ -20,25 +20,21 @@ with congestion control DROP in real time, so a slow, stopped or gone console co
 
 from __future__ import annotations
 
-from services.common import pin_blas
+import argparse
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from http import HTTPStatus
+from pathlib import Path
+from typing import Any
 
-pin_blas()
+import zenoh
 
-import argparse  # noqa: E402
-import queue  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from http import HTTPStatus  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
-
-import zenoh  # noqa: E402
-
-from mtd import wire  # noqa: E402
-from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
-from services.common import (  # noqa: E402
+from mtd import wire
+from mtd.keys import load_node_keys
+from mtd.model import load_model
+from services.common import (
     Shutdown,
     add_common_args,
     announce_ready,
@@ -48,10 +44,10 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.console.files import AuditReader, JsonlTail  # noqa: E402
-from services.console.server import ConsoleServer, Hub, make_readmit_validator  # noqa: E402
-from services.console.state import ConsoleState, Downsampler, frame_since  # noqa: E402
-from services.protocol import Inbox, Keychain, Receiver, SeqSource, Topics  # noqa: E402
+from services.console.files import AuditReader, JsonlTail
+from services.console.server import ConsoleServer, Hub, make_readmit_validator
+from services.console.state import ConsoleState, Downsampler, frame_since
+from services.protocol import Inbox, Keychain, Receiver, SeqSource, Topics
 
 NODE = "console"
 FUSED_RING = 1024        # about 10 s of estimates at 100 Hz; older ones are dropped when behind

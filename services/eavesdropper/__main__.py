@@ -25,27 +25,23 @@ inference and written to ``--summary``.
 
 from __future__ import annotations
 
-from services.common import pin_blas
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-pin_blas()
+import numpy as np
+import zenoh
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
-
-from mtd import eavesdrop, wire  # noqa: E402
-from mtd.control import lqr_gains  # noqa: E402
-from mtd.keys import load_node_keys  # noqa: E402
-from mtd.model import load_model  # noqa: E402
-from mtd.seal import SealKey, open_sealed, switch_mode  # noqa: E402
-from services.common import (  # noqa: E402
+from mtd import eavesdrop, wire
+from mtd.control import lqr_gains
+from mtd.keys import load_node_keys
+from mtd.model import load_model
+from mtd.seal import SealKey, open_sealed, switch_mode
+from services.common import (
     Shutdown,
     add_common_args,
     announce_ready,
@@ -55,8 +51,8 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from services.protocol import Inbox, Topics  # noqa: E402
-from services.recording import read_jsonl  # noqa: E402
+from services.protocol import Inbox, Topics
+from services.recording import read_jsonl
 
 MAX_OBSERVATIONS = 5_000_000   # about 100 minutes of the demo; beyond that it stops recording (and says so)
 

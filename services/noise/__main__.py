@@ -46,26 +46,22 @@ first, then idles until SIGINT/SIGTERM (exit 0). ``--summary`` writes what it se
 
 from __future__ import annotations
 
-from services.common import pin_blas
+import argparse
+import collections
+import json
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
 
-pin_blas()
+import msgpack
+import numpy as np
+import zenoh
 
-import argparse  # noqa: E402
-import collections  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import msgpack  # noqa: E402
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
-
-from mtd import wire  # noqa: E402
-from mtd.model import load_model  # noqa: E402
-from services.common import (  # noqa: E402
+from mtd import wire
+from mtd.model import load_model
+from services.common import (
     Shutdown,
     add_common_args,
     announce_ready,
@@ -75,8 +71,8 @@ from services.common import (  # noqa: E402
     run_service,
     setup_logging,
 )
-from mtd.seal import SealKey, seal, seal_switch  # noqa: E402
-from services.protocol import Topics, transducer_id  # noqa: E402
+from mtd.seal import SealKey, seal, seal_switch
+from services.protocol import Topics, transducer_id
 
 KINDS = ("garbage", "noncanonical", "version", "fields", "type", "source", "shape", "nonfinite", "oversize",
          "bad_tag", "sealed", "replay", "epoch_old", "epoch_forged", "admin")
