@@ -47,6 +47,9 @@ from typing import Any, NoReturn
 
 import zenoh
 
+from mtd.keys import KeyFileError
+from mtd.model import ModelError
+
 __all__ = [
     "DEFAULT_ROUTER_ENDPOINT",
     "READY_MARKER",
@@ -552,6 +555,11 @@ def run_service(main: Callable[[], int | None]) -> NoReturn:
         code = main()
     except KeyboardInterrupt:
         code = 130
+    except (ModelError, KeyFileError) as exc:
+        # A missing or bad input file (the launcher's restart verbs skip its preflight): one line that
+        # names it, exit 2 as for bad usage, no traceback.
+        logging.getLogger("mtd").error("cannot start: %s", exc)
+        code = 2
     except Exception:  # noqa: BLE001 - the process boundary: log it, exit non-zero
         logging.getLogger("mtd").exception("service crashed")
         code = 1
