@@ -266,7 +266,8 @@ def eavesdropper_lines(run_dir: Path) -> list[str]:
         verdict = "at chance" if r["at_chance"] else "ABOVE CHANCE: the schedule leaks"
         out.append(f"  {name}: mode right at {r['accuracy']:.1%} of {r['steps']} {r.get('unit', 'step')}s "
                    f"(chance {r['chance']:.1%}, 3-sigma bound {r['bound']:.1%}"
-                   + (f", permutation p = {r['p_value']:.2f}" if "p_value" in r else "") + f"): {verdict}")
+                   + (f", permutation p = {r['p_value']:.3f} of {r['permutations']} epoch shuffles"
+                      if "p_value" in r else "") + f"): {verdict}")
     return out
 
 

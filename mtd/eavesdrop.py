@@ -19,7 +19,8 @@ truth and chance (1/l) by :func:`score`:
 - with a leaked key that opens ``switch`` (the oracle case), the modes themselves; the service does
   this, the score is the same function.
 
-An accuracy within ``1/l + 3 standard errors`` is chance. What is not tried here: side channels of
+A decoded inference (plaintext, leaked key) is chance within ``1/l + 3 standard errors``; the traffic
+classifier's verdict is :func:`permutation_pvalue` (``p > ALPHA``), since its steps are not independent. What is not tried here: side channels of
 the hosts (CPU, cache, power), the Zenoh routers' own timestamps beyond arrival order, unsupervised
 clustering (dominated by the labelled classifier on the same features), and anything that needs a
 key.
@@ -36,7 +37,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
-__all__ = ["Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
+# The traffic verdict: a keyless classifier is at chance unless fewer than ALPHA of the epoch shuffles
+# score as well as the real schedule (about the tail of a 3-sigma bound, and a test that can fail:
+# 1 / (PERMUTATIONS + 1) < ALPHA).
+ALPHA = 0.002
+PERMUTATIONS = 999
+
+__all__ = ["ALPHA", "PERMUTATIONS", "Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
            "supervised_loglik", "per_step_modes", "per_epoch_modes", "permutation_pvalue", "score", "KINDS"]
 
 #: Stream kinds in feature order (the key expressions of DESIGN section 4).
@@ -224,7 +231,8 @@ def per_epoch_modes(steps: np.ndarray, loglik: np.ndarray, epoch_length: int) ->
 
 
 def permutation_pvalue(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int], n_modes: int,
-                       epoch_length: int, *, folds: int = 5, n_perm: int = 200, seed: int = 0) -> dict[str, Any]:
+                       epoch_length: int, *, folds: int = 5, n_perm: int = PERMUTATIONS,
+                       seed: int = 0) -> dict[str, Any]:
     """How often the traffic classifier does as well on epochs whose modes were shuffled among them.
 
     The standard error of :func:`score` assumes independent steps; traffic features that drift over a
@@ -232,18 +240,12 @@ def permutation_pvalue(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int
     per-step score can pass its 3-sigma bound by chance far more often than 0.1 %. Shuffling the
     modes among whole epochs keeps every such correlation and destroys only the link to the mode:
     the p-value is the share of ``n_perm`` shuffles (plus the observed one) scoring at least as well,
-    per step and per epoch.
+    per step and per epoch. The traffic verdict is ``p > ALPHA``; with ``PERMUTATIONS`` shuffles the
+    smallest p is ``1 / (PERMUTATIONS + 1)``, below ``ALPHA``, so a leak can fail it.
     """
     epochs = sorted({int(k) // epoch_length for k in truth})
     epoch_mode = {e: truth[next(k for k in truth if k // epoch_length == e)] for e in epochs}
-
-    def accuracy(mapping: Mapping[int, int]) -> tuple[float, float]:
-        t = {k: mapping[k // epoch_length] for k in truth}
-        scored, loglik = supervised_loglik(steps, X, t, n_modes, epoch_length, folds=folds)
-        st = score(per_step_modes(scored, loglik), t, n_modes)["accuracy"] or 0.0
-        ep = score(per_epoch_modes(scored, loglik, epoch_length), mapping, n_modes)["accuracy"] or 0.0
-        return st, ep
-
+    accuracy = _ShuffleScorer(steps, X, set(truth), n_modes, epoch_length, folds).accuracies
     observed = accuracy(epoch_mode)
     rng = np.random.default_rng(seed)
     labels = np.array([epoch_mode[e] for e in epochs])
@@ -252,8 +254,86 @@ def permutation_pvalue(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int
         perm = dict(zip(epochs, (int(v) for v in rng.permutation(labels))))
         at_least += np.array(accuracy(perm)) >= np.array(observed)
     p = (1 + at_least) / (1 + n_perm)
-    return {"permutations": n_perm, "accuracy_step": observed[0], "accuracy_epoch": observed[1],
+    return {"permutations": n_perm, "alpha": ALPHA, "accuracy_step": observed[0], "accuracy_epoch": observed[1],
             "p_step": float(p[0]), "p_epoch": float(p[1])}
+
+
+class _ShuffleScorer:
+    """The scores of :func:`supervised_loglik` + :func:`per_step_modes` / :func:`per_epoch_modes` for
+    many labellings that are constant over epochs, without refitting from the rows each time.
+
+    A fold's training rows, feature mask and variance floor do not depend on the labels, and a class's
+    mean and variance are sums of per-epoch sums, so each labelling costs l small reductions per fold
+    (about 30x faster than refitting; equal to it, tests/unit/test_eavesdrop.py).
+    """
+
+    def __init__(self, steps: np.ndarray, X: np.ndarray, known: set[int], n_modes: int, epoch_length: int,
+                 folds: int) -> None:
+        rows = np.array([int(k) in known for k in steps], dtype=bool)
+        steps, X = steps[rows], X[rows]
+        self.n_modes = n_modes
+        # Epochs as indices 0..E-1 (a labelling is then one array of E modes).
+        self.epochs, self.row_epoch = np.unique(steps // epoch_length, return_inverse=True)
+        self.folds: list[tuple[Any, ...]] = []
+        if len(steps) < 2 * folds:
+            return
+        group = self.epochs[self.row_epoch] % folds
+        for f in range(folds):
+            test = group == f
+            if not test.any() or test.all():
+                continue
+            Xt = X[~test]
+            keep = Xt.std(axis=0) > 0
+            if not keep.any():
+                self.folds.append((test, None))
+                continue
+            centre = Xt[:, keep].mean(axis=0)  # centred sums: no cancellation in E[x^2] - E[x]^2
+            Xt, Xs = Xt[:, keep] - centre, X[test][:, keep] - centre
+            floor = 1e-3 * Xt.var(axis=0) + 1e-18
+            train_epochs, inverse = np.unique(self.row_epoch[~test], return_inverse=True)
+            count = np.bincount(inverse, minlength=len(train_epochs)).astype(float)
+            s1 = np.zeros((len(train_epochs), Xt.shape[1]))
+            s2 = np.zeros_like(s1)
+            np.add.at(s1, inverse, Xt)
+            np.add.at(s2, inverse, Xt ** 2)
+            self.folds.append((test, (train_epochs, count, s1, s2, Xs, floor, float(len(Xt)))))
+
+    def loglik(self, mapping: Mapping[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row mask of the scored rows, their log-likelihoods, the modes per epoch index) for the
+        epoch -> mode ``mapping``."""
+        n, modes = len(self.row_epoch), np.array([mapping[int(e)] for e in self.epochs])
+        out, scored = np.zeros((n, self.n_modes)), np.zeros(n, dtype=bool)
+        for test, fit in self.folds:
+            scored |= test
+            if fit is None:
+                continue  # nothing varies: every mode equally likely (zeros)
+            train_epochs, count, s1, s2, Xs, floor, n_train = fit
+            labels = modes[train_epochs]
+            ll = np.full((len(Xs), self.n_modes), -1e300)
+            for j in range(self.n_modes):
+                sel = labels == j
+                c = count[sel].sum()
+                if c == 0:
+                    continue
+                mu = s1[sel].sum(axis=0) / c
+                var = np.maximum(s2[sel].sum(axis=0) / c - mu ** 2, 0.0) + floor
+                ll[:, j] = (-0.5 * (((Xs - mu) ** 2) / var + np.log(2 * np.pi * var)).sum(axis=1)
+                            + math.log(c / n_train))
+            out[test] = ll
+        return scored, out[scored], modes
+
+    def accuracies(self, mapping: Mapping[int, int]) -> tuple[float, float]:
+        """(per-step accuracy, per-epoch accuracy) of the classifier trained on ``mapping``."""
+        scored, ll, modes = self.loglik(mapping)
+        if not scored.any():
+            return 0.0, 0.0
+        epochs = self.row_epoch[scored]
+        st = float(np.mean(ll.argmax(axis=1) == modes[epochs]))
+        ep_index, inverse = np.unique(epochs, return_inverse=True)
+        sums = np.zeros((len(ep_index), self.n_modes))
+        np.add.at(sums, inverse, ll)
+        ep = float(np.mean(sums.argmax(axis=1) == modes[ep_index]))
+        return st, ep
 
 
 def score(predicted: Mapping[int, int], truth: Mapping[int, int], n_modes: int) -> dict[str, Any]:

@@ -105,9 +105,10 @@ def analyse(model: Any, obs: list[eavesdrop.Observation], truth: dict[int, int],
     if leaked_modes is not None:
         predicted = {k: leaked_modes[k // N] for k in truth if k // N in leaked_modes}
         out["leaked_key"] = eavesdrop.score(predicted, truth, l)
-    if permutation is not None:
-        out["traffic"]["p_value"] = permutation["p_step"]
-        out["traffic_epoch"]["p_value"] = permutation["p_epoch"]
+    if permutation is not None:  # the verdict on traffic: the permutation test (the 3-sigma one is kept)
+        for name, p in (("traffic", permutation["p_step"]), ("traffic_epoch", permutation["p_epoch"])):
+            out[name].update(p_value=p, permutations=permutation["permutations"], alpha=eavesdrop.ALPHA,
+                             at_chance_iid=out[name]["at_chance"], at_chance=p > eavesdrop.ALPHA)
     return out
 
 
@@ -163,7 +164,8 @@ def run(cfg: EavesdropperConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int
         unit = r.get("unit", "step")
         print(f"eavesdropper: {name}: mode right at {r['accuracy']:.1%} of {r['steps']} {unit}s "
               f"(chance {r['chance']:.1%}, 3-sigma bound {r['bound']:.1%}"
-              + (f", permutation p = {r['p_value']:.3f}" if "p_value" in r else "") + "): "
+              + (f", permutation p = {r['p_value']:.3f} of {r['permutations']} epoch shuffles, verdict at "
+                 f"p <= {r['alpha']}" if "p_value" in r else "") + "): "
               f"{'at chance' if r['at_chance'] else 'ABOVE CHANCE: the schedule leaks'}", flush=True)
     if cfg.summary is not None:
         tmp = cfg.summary.with_name(cfg.summary.name + ".tmp")

@@ -272,8 +272,10 @@ def test_replicas_substitute_replica_and_name(make_deployment: Callable[..., Dep
         assert f"key=mtd/t/alive/dummy/d-{i}" in text
         assert rows[f"dummy.{i}"].status == "alive"
         assert Path(dep.pid_path(f"dummy.{i}")).read_text().strip() == str(rows[f"dummy.{i}"].pid)
-    combined = dep.logs("dummy")
-    assert all(re.search(rf"^dummy\.{i} \| MTD-READY$", combined, re.M) for i in range(3))
+    # Readiness here is the liveliness token, which the dummy declares just before it prints
+    # MTD-READY: the line may land a moment after up() returns (it failed CI once).
+    wait_for(lambda: all(re.search(rf"^dummy\.{i} \| MTD-READY$", dep.logs("dummy"), re.M) for i in range(3)),
+             timeout=5.0, what="MTD-READY in the combined log of dummy.0..2")
     with pytest.raises(DeployError, match="has 3 instances"):
         dep.kill("dummy")
 

@@ -168,9 +168,13 @@ def test_a_keyless_listener_learns_nothing_and_a_leaked_key_is_the_oracle(reaper
     assert no_key["plaintext"] == 0 and no_key["sealed"] == no_key["messages_overheard"]
     assert no_key["inference"]["plaintext"]["steps"] == 0
     traffic, per_epoch = no_key["inference"]["traffic"], no_key["inference"]["traffic_epoch"]
-    assert traffic["steps"] >= 1000 and traffic["at_chance"], traffic
-    assert per_epoch["steps"] >= 30 and per_epoch["at_chance"], per_epoch
-    assert traffic["p_value"] > 1e-3 and per_epoch["p_value"] > 1e-3, (traffic, per_epoch)  # epoch-block shuffles
+    # The traffic verdict is the epoch-shuffle permutation test (the per-step 3-sigma bound assumes
+    # independent steps; the steps of an epoch are not, and it failed CI once at 17.8 % against 17.3 %).
+    # With 999 shuffles the smallest p is 0.001 < alpha: a leak fails this.
+    assert traffic["steps"] >= 1000 and per_epoch["steps"] >= 30, (traffic, per_epoch)
+    for r in (traffic, per_epoch):
+        assert r["permutations"] >= 999 and 1 / (r["permutations"] + 1) < r["alpha"], r
+        assert r["at_chance"] and r["p_value"] > r["alpha"], r
     for kind in ("reading", "tampered", "input", "estimate", "control", "switch"):  # fixed-shape bodies
         for key, sizes in no_key["body_sizes"][kind].items():
             assert len(sizes) == 1, (kind, key, sizes)

@@ -131,3 +131,28 @@ def test_permutation_pvalue_separates_a_leak_from_drift() -> None:
     steps, X = eavesdrop.metadata_features(obs_leak)
     r = eavesdrop.permutation_pvalue(steps, X, truth, l, N, n_perm=50)
     assert r["p_step"] == r["p_epoch"] == pytest.approx(1 / 51)
+
+
+def test_shuffle_scorer_equals_refitting_and_the_default_test_can_fail() -> None:
+    """The permutation test's fast scorer gives the scores of supervised_loglik + per_step_modes /
+    per_epoch_modes refitted from the rows, for the true labelling and shuffled ones; and with the
+    default number of shuffles a mode-dependent delay gets p below ALPHA (so the verdict can fail)."""
+    rng = np.random.default_rng(5)
+    N, l = 10, 4
+    modes = np.repeat(rng.integers(0, l, 30), N)
+    truth = {k: int(j) for k, j in enumerate(modes)}
+    obs = _synthetic(modes, lambda j: 200 + 8 * (j % 2), lambda j, r: 1e-3 + r.normal(0, 1e-3), rng)
+    steps, X = eavesdrop.metadata_features(obs)
+    scorer = eavesdrop._ShuffleScorer(steps, X, set(truth), l, N, 5)
+    epochs = sorted({k // N for k in truth})
+    for trial in range(4):
+        labels = rng.permutation([truth[e * N] for e in epochs]) if trial else [truth[e * N] for e in epochs]
+        mapping = dict(zip(epochs, (int(v) for v in labels)))
+        t = {k: mapping[k // N] for k in truth}
+        scored, loglik = eavesdrop.supervised_loglik(steps, X, t, l, N)
+        slow = (eavesdrop.score(eavesdrop.per_step_modes(scored, loglik), t, l)["accuracy"],
+                eavesdrop.score(eavesdrop.per_epoch_modes(scored, loglik, N), mapping, l)["accuracy"])
+        assert scorer.accuracies(mapping) == pytest.approx(slow, abs=1e-12), trial
+    r = eavesdrop.permutation_pvalue(steps, X, truth, l, N)
+    assert r["permutations"] == eavesdrop.PERMUTATIONS and r["p_step"] == pytest.approx(1 / 1000)
+    assert r["p_step"] < eavesdrop.ALPHA
