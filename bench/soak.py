@@ -361,7 +361,12 @@ def judge(samples: Samples, first: dict[int, int], run_dir: Path, probe_out: Pat
     sizes = {name: {"bytes_last": series[-1] if series else 0,
                     "bytes_per_min": (float(np.polyfit(t, series, 1)[0] * 60) if len(series) > 2 else None)}
              for name, series in samples.files.items()}
+    plant_path = run_dir / "plant.jsonl"
+    ages = [r.get("u_age") for r in read_jsonl(plant_path) if "k" in r] if plant_path.exists() else []
+    stale = [a for a in ages if a is not None and a > 1]
+    inputs = {"steps": len(ages), "older_than_one_step": len(stale), "max_age": max(stale, default=None)}
     return {"processes": procs, "fused_steps": len(records), "deadline_misses": len(miss_ks),
+            "stale_inputs": inputs,
             "misses_explained": int(st["misses_with_stall"]),
             "misses_unexplained": len(miss_ks) - int(st["misses_with_stall"]),
             "misses_without_reading_seen": len(unseen), "stalls": st, "files": sizes,
@@ -412,6 +417,10 @@ def print_table(r: dict[str, Any]) -> None:
     print(f"fused steps {r['fused_steps']}, deadline misses {r['deadline_misses']} "
           f"(deadline {r['deadline_ms']:g} ms): explained by a probe stall {r['misses_explained']}, "
           f"unexplained {r['misses_unexplained']}; probe max stall {st['max_ms']:.1f} ms")
+    si = r.get("stale_inputs", {})
+    if si.get("steps"):
+        print(f"plant inputs older than one step: {si['older_than_one_step']} of {si['steps']} steps"
+              + (f" (oldest {si['max_age']} steps)" if si["max_age"] is not None else ""))
     for name, f in r["files"].items():
         rate = f["bytes_per_min"]
         print(f"{name:<14} {f['bytes_last'] / 2**20:8.1f} MiB at the end, "

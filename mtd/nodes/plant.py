@@ -7,7 +7,10 @@ input u_{k-1} applied to reach x_k) and one ``plant/reading/<sensor>`` per senso
 - lockstep: waits for ``fusion/control`` of step k and advances with its u (``wait_fusion_s`` > 0
   bounds the wait: ``Stop(3)``);
 - realtime: advances at the next tick of ``rate`` with the newest fused input of a step <= k, or
-  holds the previous one.
+  holds the previous one. The input's age (k minus the step it was computed for) is in every truth
+  record (``u_age``); an input older than ``STALE_AGE`` steps is said once (``plant.stale_input``,
+  WARNING) and its end too (``plant.input_fresh``): feedback on a held input is a delay the loop may
+  not survive (docs/bench.md "Soak").
 
 A state that is no longer finite (an unstable mode run with no or stale input grows past float64)
 ends the run: ``plant.diverged`` and ``Stop(4)``.
@@ -36,6 +39,7 @@ __all__ = ["PlantNode", "PlantSettings", "HISTORY", "STALL_S"]
 
 NODE = "plant"
 HISTORY = 4096      # steps of published inputs kept for plant/history/input queries
+STALE_AGE = 1       # an applied input older than this many steps is reported (plant.stale_input)
 STALL_S = 0.5       # waiting this long for a switching command is reported as schedule_exhausted
 
 
@@ -79,6 +83,9 @@ class PlantNode(Node):
         self.stall_since: float | None = None
         self.stall_noted = False
         self.truth_pending: list[Record] = []
+        self.u_from: int | None = None       # the step the applied input was computed for
+        self.stale_since: int | None = None  # first step of the current stretch of stale input
+        self.input_ages = {"none": 0, "0": 0, "1": 0, "older": 0}  # steps applied per input age
 
     def subscriptions(self) -> list[tuple[str, str]]:
         return [(self.topics.switch, "switch"), (self.topics.control, "control")]
@@ -232,27 +239,42 @@ class PlantNode(Node):
                     self._stop(3)
                 return False
             u = self.fused_u.pop(k)
+            self.u_from = k
         else:
             assert self.next_tick is not None
             if now < self.next_tick:
                 return False
             ready = [j for j in self.fused_u if j <= k]
             if ready:
-                u = self.fused_u[max(ready)]
+                u, self.u_from = self.fused_u[max(ready)], max(ready)
                 for j in ready:
                     del self.fused_u[j]
             else:
                 u = self.u_prev  # nothing new from fusion: hold the previous input
                 self._log("plant.late_input", logging.DEBUG, step=k, applied_from="held")
         assert self.mode_k is not None
+        age = self._note_input_age(k)
         self.plant.advance(self.mode_k, u)
-        self.truth_pending.append(Record({"k": k, "mode": self.mode_k, "x": self.x_k, "u": u}, at=now))
+        self.truth_pending.append(Record({"k": k, "mode": self.mode_k, "x": self.x_k, "u": u, "u_age": age}, at=now))
         self.u_prev = u
         self.k = k + 1
         self.phase = "emit"
         return True
 
+    def _note_input_age(self, k: int) -> int | None:
+        """Age of the input applied at step k (None before any came); says when it goes stale and back."""
+        age = None if self.u_from is None else k - self.u_from
+        self.input_ages["none" if age is None else str(age) if age <= 1 else "older"] += 1
+        if age is not None and age > STALE_AGE and self.stale_since is None:
+            self.stale_since = k
+            self._log("plant.stale_input", logging.WARNING, step=k, age=age, input_of=self.u_from)
+        elif self.stale_since is not None and (age is None or age <= STALE_AGE):
+            self._log("plant.input_fresh", step=k, stale_steps=k - self.stale_since)
+            self.stale_since = None
+        return age
+
     def stop(self, now: float) -> list[Action]:
-        self._log("plant.stopping", steps_done=self.k, rejected=self.receiver.rejects.as_dict())
+        self._log("plant.stopping", steps_done=self.k, rejected=self.receiver.rejects.as_dict(),
+                  input_ages=dict(self.input_ages))
         self._flush_truth()
         return self._take()

@@ -169,3 +169,39 @@ def test_fusion_does_not_publish_or_stop_on_a_non_finite_estimate(setup):
     assert not [a for a in out if isinstance(a, Publish) and a.key in (TOPICS.fused, TOPICS.control)]
     assert [a.event for a in out if isinstance(a, Log)].count("fusion.nonfinite") == 1
     assert node.nonfinite_since == 0
+
+
+def test_a_realtime_plant_says_when_it_holds_an_input_older_than_one_step(setup):
+    """Each truth record carries the applied input's age; an input held past STALE_AGE steps is said
+    once (plant.stale_input, with its age and step) and its end once (plant.input_fresh), and the stop
+    log counts the steps per age."""
+    from mtd.nodes.plant import STALE_AGE, PlantNode, PlantSettings
+    from mtd.plant import Plant
+
+    model, _, keys = setup
+    node = PlantNode(model, Plant(model, np.random.default_rng(0)), keys["plant"], TOPICS,
+                     PlantSettings(lockstep=False, rate=10.0), _seq())
+    node.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), 0.0)
+    node.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 1, 1)), 0.0)
+
+    def control(step: int) -> bytes:
+        body = {"has_u": True, "u": np.ones(model.p)}
+        return seal(wire.Envelope("control", "fusion", 50 + step, step, 0, body),
+                    keys["fusion"].key("control", "write"))
+
+    fed = {0, 1, 6}  # fusion's input reaches the plant for steps 0, 1 and 6 only
+    records, events, t = [], [], 0.0
+    for k in range(8):
+        if k in fed:
+            node.on_message(Message("control", TOPICS.control, control(k)), t)
+        out = node.due(t) + node.due(t + 0.1)
+        records += [a.fields for a in out if isinstance(a, Record) and "k" in a.fields]
+        events += [(a.event, a.fields) for a in out if isinstance(a, Log) and a.event.startswith("plant.")
+                   and a.event in ("plant.stale_input", "plant.input_fresh")]
+        t += 0.1
+    ages = {r["k"]: r["u_age"] for r in records}
+    assert [ages[k] for k in range(7)] == [0, 0, 1, 2, 3, 4, 0], ages
+    assert events == [("plant.stale_input", {"step": 2 + STALE_AGE, "age": 2, "input_of": 1}),
+                      ("plant.input_fresh", {"step": 6, "stale_steps": 3})]
+    stop = [a.fields for a in node.stop(t) if isinstance(a, Log) and a.event == "plant.stopping"][0]
+    assert stop["input_ages"]["older"] == 3 and stop["input_ages"]["0"] >= 3
