@@ -1,4 +1,4 @@
-"""Scenario tests through real processes: the clean scenario over 2,000 steps, and a launcher restart."""
+"""Scenario tests through real processes: the clean scenario over 1,000 steps, and a launcher restart."""
 
 from __future__ import annotations
 
@@ -14,13 +14,14 @@ from tests.integration.test_services import Deployment, start_lockstep, world  #
 
 
 @pytest.mark.time_limit(240)
-def test_clean_scenario_quarantines_nothing_over_2000_steps(reaper, world, router_endpoint):  # noqa: F811
-    """Without attacker, 2,000 lockstep steps over Zenoh quarantine no sensor and raise no event."""
-    steps = 2000
+def test_clean_scenario_quarantines_nothing_over_1000_steps(reaper, world, router_endpoint):  # noqa: F811
+    """Without attacker, 1,000 lockstep steps over Zenoh quarantine no sensor and raise no event (the
+    simulated deployment runs far longer clean histories: tests/dst)."""
+    steps = 1000
     dep = Deployment(reaper, world, router_endpoint)
     record = start_lockstep(dep, steps, attacker=False)
     plant = dep.procs["plant"]
-    wait_for(lambda: plant.poll() is not None, 220, interval=0.5, what="plant finishing 2,000 steps")
+    wait_for(lambda: plant.poll() is not None, 220, interval=0.5, what="plant finishing 1,000 steps")
     assert plant.returncode == 0, dep.log("plant")[-3000:]
     wait_for(lambda: len([r for r in read_jsonl(record) if "k" in r]) >= steps, 15, what="fusion recording")
     dep.stop_all()
