@@ -263,7 +263,7 @@ def make_world(work: Path, groups: int) -> World:
     save_model(model, path)
     keys = work / f"keys-{model.m}"
     if not keys.exists():
-        subprocess.run([PYTHON, "-m", "mtd.cli", "keys", "init", str(keys), "--sensors", str(model.m)],
+        subprocess.run([PYTHON, "-m", "cli", "keys", "init", str(keys), "--sensors", str(model.m)],
                        check=True, cwd=REPO_ROOT, capture_output=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
     return World(path, keys, model)

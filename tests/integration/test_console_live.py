@@ -257,7 +257,7 @@ def test_replay_of_a_recorded_run_follows_the_time_slider(tmp_path, reaper, brow
     _recorded_run(run)
     out = tmp_path / "serve.out"
     with open(out, "wb") as fo:
-        proc = reaper.spawn([PYTHON, "-m", "mtd.cli", "report", str(run), "--serve", "--port", "0"], stdout=fo,
+        proc = reaper.spawn([PYTHON, "-m", "cli", "report", str(run), "--serve", "--port", "0"], stdout=fo,
                             stderr=subprocess.STDOUT, cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
     found = wait_for(lambda: URL_LINE.search(out.read_text()) or proc.poll() is not None, 30, what="replay URL")
     assert proc.poll() is None, out.read_text()

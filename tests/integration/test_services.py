@@ -48,7 +48,7 @@ ATTACKED = (5, 6, 7, 8, 9)
 
 
 def _mtd(*args: str) -> None:
-    subprocess.run([PYTHON, "-m", "mtd.cli", *args], check=True, cwd=REPO_ROOT, capture_output=True, timeout=60)
+    subprocess.run([PYTHON, "-m", "cli", *args], check=True, cwd=REPO_ROOT, capture_output=True, timeout=60)
 
 
 @pytest.fixture

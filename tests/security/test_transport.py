@@ -34,7 +34,7 @@ SENSORS_A, SENSORS_B = "0-4", "5-9"
 @pytest.fixture
 def certs(world):
     out = world["dir"] / "certs"
-    subprocess.run([PYTHON, "-m", "mtd.cli", "keys", "certs", str(out)], check=True, cwd=REPO_ROOT,
+    subprocess.run([PYTHON, "-m", "cli", "keys", "certs", str(out)], check=True, cwd=REPO_ROOT,
                    capture_output=True, timeout=60)
     return out
 

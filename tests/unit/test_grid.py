@@ -166,7 +166,7 @@ def test_unknown_case_is_named():
 
 
 def test_cli_grid_error_writes_nothing(tmp_path, capsys):
-    from mtd.cli import main
+    from cli import main
     out = tmp_path / "x.npz"
     assert main(["model", "grid", "case14", "--dfacts", "line0,line42", "--out", str(out)]) == 2
     assert "line42" in capsys.readouterr().err and not out.exists()
@@ -218,7 +218,7 @@ def test_continuous_mode_without_dt_is_refused():
 
 
 def test_cli_import_writes_a_model(tmp_path):
-    from mtd.cli import main
+    from cli import main
     src = tmp_path / "modes.py"
     src.write_text("import control\nmodes = [control.ss([[-1.0]], [[1.0]], [[1.0]], [[0.0]]),"
                    " control.ss([[-3.0]], [[1.0]], [[1.0]], [[0.0]])]\n")

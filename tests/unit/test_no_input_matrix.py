@@ -96,7 +96,7 @@ def test_both_experiments_accept_a_model_without_b(no_b, tmp_path, experiment, a
     """`mtd experiment paper|identify --model FILE` with no B: runs (error form), numbers finite."""
     path, _ = no_b
     out = tmp_path / experiment
-    proc = subprocess.run([sys.executable, "-m", "mtd.cli", "experiment", experiment, "--model", str(path),
+    proc = subprocess.run([sys.executable, "-m", "cli", "experiment", experiment, "--model", str(path),
                            "--workers", "1", "--out", str(out), *args], capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr

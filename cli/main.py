@@ -37,7 +37,7 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def cmd_model_generate(args) -> int:
-    from .model import paper_model, save_model
+    from mtd.model import paper_model, save_model
 
     if not args.paper:
         print("only --paper generation is available (the paper's 'Numerical Example')", file=sys.stderr)
@@ -62,8 +62,8 @@ def _matrix_arg(text: str | None):
 
 
 def cmd_model_grid(args) -> int:
-    from .grid import GridSpec, build
-    from .model import save_model_atomic
+    from mtd.grid import GridSpec, build
+    from mtd.model import save_model_atomic
 
     spec = GridSpec(measurements=args.measurements, group=args.group, sigma_flow=args.sigma_flow,
                     sigma_injection=args.sigma_injection, sigma_drift=args.sigma_drift,
@@ -85,8 +85,8 @@ def cmd_model_grid(args) -> int:
 
 
 def cmd_model_import(args) -> int:
-    from .model import save_model_atomic
-    from .statespace import load_modes, model_from_statespace
+    from mtd.model import save_model_atomic
+    from mtd.statespace import load_modes, model_from_statespace
 
     modes = load_modes(args.modes)
     model, meta = model_from_statespace(modes, Q=_matrix_arg(args.Q), R=_matrix_arg(args.R),
@@ -99,9 +99,9 @@ def cmd_model_import(args) -> int:
 
 
 def cmd_design_check(args) -> int:
-    from .design import design_report
-    from .grid import units_of
-    from .model import load_metadata, load_model
+    from mtd.design import design_report
+    from mtd.grid import units_of
+    from mtd.model import load_metadata, load_model
 
     model = load_model(args.model)
     meta = load_metadata(args.model)
@@ -140,8 +140,8 @@ def cmd_design_check(args) -> int:
 
 
 def cmd_analyze_covariance(args) -> int:
-    from .analysis import covariance_traces, read_modes
-    from .model import load_model
+    from mtd.analysis import covariance_traces, read_modes
+    from mtd.model import load_model
 
     model = load_model(args.model)
     res = covariance_traces(model, read_modes(args.modes))
@@ -152,9 +152,9 @@ def cmd_analyze_covariance(args) -> int:
 
 
 def cmd_experiment_paper(args) -> int:
-    from .experiment import PaperSettings, print_progress, run_paper
-    from .model import load_model, paper_model
-    from .plots import paper_figures
+    from mtd.experiment import PaperSettings, print_progress, run_paper
+    from mtd.model import load_model, paper_model
+    from mtd.plots import paper_figures
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)
     out = Path(args.out)
@@ -181,10 +181,10 @@ def cmd_experiment_paper(args) -> int:
 
 
 def cmd_experiment_identify(args) -> int:
-    from .experiment import print_progress
-    from .experiment_identify import (IdentifySettings, identify_figure, learning_figure, model_variant,
+    from mtd.experiment import print_progress
+    from mtd.experiment_identify import (IdentifySettings, identify_figure, learning_figure, model_variant,
                                       run_identify)
-    from .model import load_model, paper_model
+    from mtd.model import load_model, paper_model
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)
     if args.epoch_length is not None or args.n_modes is not None or args.alike:
@@ -246,8 +246,8 @@ def cmd_experiment_identify(args) -> int:
 
 
 def cmd_experiment_grid(args) -> int:
-    from .experiment import print_progress
-    from .experiment_grid import GridSettings, grid_figure, prepare, run_grid, sweep_settings
+    from mtd.experiment import print_progress
+    from mtd.experiment_grid import GridSettings, grid_figure, prepare, run_grid, sweep_settings
 
     out = Path(args.out)
     results = {}
@@ -302,9 +302,9 @@ def cmd_experiment_grid(args) -> int:
 
 
 def cmd_experiment_resilient(args) -> int:
-    from .experiment import print_progress
-    from .experiment_resilient import METHODS, ResilientSettings, run_resilient
-    from .model import load_model, paper_model
+    from mtd.experiment import print_progress
+    from mtd.experiment_resilient import METHODS, ResilientSettings, run_resilient
+    from mtd.model import load_model, paper_model
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)
     kw = {}
@@ -354,7 +354,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_keys(args) -> int:
-    from .keys import default_nodes, init_keys
+    from mtd.keys import default_nodes, init_keys
 
     attacked = parse_index_list(args.attacker) if args.attacker else ()
     if args.nodes:
@@ -384,7 +384,7 @@ def parse_index_list(text: str) -> tuple[int, ...]:
 
 
 def cmd_keys_certs(args) -> int:
-    from .certs import default_cert_names, make_bundle, save_certs
+    from mtd.certs import default_cert_names, make_bundle, save_certs
 
     names = args.names.split(",") if args.names else default_cert_names()
     paths = save_certs(Path(args.dir), make_bundle(names, days=args.days), overwrite=args.force)
@@ -400,7 +400,7 @@ def cmd_deploy(argv: list[str]) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import report_run
+    from mtd.report import report_run
 
     paths = report_run(Path(args.run_dir))
     for p in paths:
@@ -604,7 +604,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cmd_deploy(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .model import ModelError
+    from mtd.model import ModelError
 
     try:
         return int(args.func(args))
