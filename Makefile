@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo paper test faults toxiproxy bench clean
+.PHONY: setup demo paper lint test faults toxiproxy bench clean
 
 setup: $(STAMP)
 
@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	@# PYTHONWARNINGS: setuptools' editable build warns that a folder is named like the package (mtd/ is
 	@# the package); nothing for a user to act on.
-	PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet -e '.[test]'
+	PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet -e '.[test,dev]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
@@ -25,8 +25,15 @@ demo: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/mtd experiment paper --kappa 2 0.5 1 5 --out runs/paper
 
-# Debian's headless Chromium for the console's browser test first (tolerant: without it that test skips).
-test: $(STAMP)
+# Static checks: ruff (its defaults, complexity and bugbear; pyproject.toml) over the repository, and
+# mypy --strict over the library.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy --strict mtd/
+
+# The static checks first, then Debian's headless Chromium for the console's browser test (tolerant:
+# without it that test skips), then the tests.
+test: lint
 	-@sh tools/install_chromium.sh
 	$(BIN)/python -m pytest -q
 
