@@ -49,33 +49,33 @@ _BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREA
 for _var, _value in _BLAS_ENV.items():
     os.environ.setdefault(_var, _value)
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import shutil  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import FrameType  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import math
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
 
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
+import numpy as np
+import zenoh
 
-from bench import zenoh_floor  # noqa: E402
-from mtd.defender import DefenderConfig  # noqa: E402
-from mtd.keys import load_root, schedule_secret  # noqa: E402
-from mtd.model import Model, paper_model, save_model  # noqa: E402
-from mtd.schedule import Schedule  # noqa: E402
-from mtd.sim import simulate  # noqa: E402
-from services.common import READY_MARKER, zenoh_config  # noqa: E402
-from services.protocol import Topics, raw_header  # noqa: E402
-from services.recording import read_jsonl  # noqa: E402
+from bench import zenoh_floor
+from mtd.defender import DefenderConfig
+from mtd.keys import load_root, schedule_secret
+from mtd.model import Model, paper_model, save_model
+from mtd.schedule import Schedule
+from mtd.sim import simulate
+from services.common import READY_MARKER, zenoh_config
+from services.protocol import Topics, raw_header
+from services.recording import read_jsonl
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable

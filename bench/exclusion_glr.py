@@ -13,13 +13,13 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import time  # noqa: E402
+import time
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from mtd.exclusion import ExclusionBank, ExclusionConfig  # noqa: E402
-from mtd.model import paper_model  # noqa: E402
-from mtd.plant import Plant  # noqa: E402
+from mtd.exclusion import ExclusionBank, ExclusionConfig
+from mtd.model import paper_model
+from mtd.plant import Plant
 
 
 def main() -> None:

@@ -30,19 +30,19 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import glob  # noqa: E402
-from collections import Counter  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import glob
+from collections import Counter
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-from scipy.stats import chi2  # noqa: E402
+import numpy as np
+from scipy.stats import chi2
 
-from mtd.exclusion import ExclusionBank, ExclusionConfig  # noqa: E402
-from mtd.experiment_identify import run_modes  # noqa: E402
-from mtd.model import paper_model  # noqa: E402
-from mtd.observability import subspaces  # noqa: E402
-from mtd.sim import AttackSpec, Simulation  # noqa: E402
+from mtd.exclusion import ExclusionBank, ExclusionConfig
+from mtd.experiment_identify import run_modes
+from mtd.model import paper_model
+from mtd.observability import subspaces
+from mtd.sim import AttackSpec, Simulation
 
 K = [5, 6, 7, 8, 9]
 COMBOS = {"base (windows + GLR)": ["win", "glr"], "+ U (oracle-structured)": ["win", "glr", "U"],

@@ -24,16 +24,16 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import shutil  # noqa: E402
-import statistics  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import shutil
+import statistics
+from pathlib import Path
+from typing import Any
 
-import zenoh  # noqa: E402
+import zenoh
 
-from bench.distributed import (  # noqa: E402
+from bench.distributed import (
     Cluster,
     free_port,
     lockstep_figures,
@@ -41,8 +41,8 @@ from bench.distributed import (  # noqa: E402
     realtime_figures,
     run_topology,
 )
-from services.common import zenoh_config  # noqa: E402
-from services.protocol import INSECURE_PLAINTEXT_ENV  # noqa: E402
+from services.common import zenoh_config
+from services.protocol import INSECURE_PLAINTEXT_ENV
 
 VARIANTS = ("sealed", "plaintext")
 

@@ -28,18 +28,18 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import struct  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import struct
+import sys
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
+import numpy as np
+import zenoh
 
-from services.common import READY_MARKER, Shutdown, zenoh_config  # noqa: E402
-from services.protocol import Inbox  # noqa: E402
+from services.common import READY_MARKER, Shutdown, zenoh_config
+from services.protocol import Inbox
 
 SIZES = {"reading": 120, "input": 250, "estimate": 300, "fused": 2700}
 _STEP = struct.Struct("<q")

@@ -38,27 +38,27 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"  # before numpy: many small matrices, several processes on two cores
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import re  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import FrameType  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
 
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
+import numpy as np
+import zenoh
 
-from bench.distributed import free_port, stall_figures  # noqa: E402
-from services.common import zenoh_config  # noqa: E402
-from services.protocol import raw_header  # noqa: E402
-from services.recording import read_jsonl  # noqa: E402
+from bench.distributed import free_port, stall_figures
+from services.common import zenoh_config
+from services.protocol import raw_header
+from services.recording import read_jsonl
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable

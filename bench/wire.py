@@ -27,15 +27,15 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from mtd import seal, wire  # noqa: E402
-from tests.property.test_wire_props import REFERENCE  # noqa: E402
+from mtd import seal, wire
+from tests.property.test_wire_props import REFERENCE
 
 KEY = bytes(range(32))
 #: what a key holder passes (the services hold SealKeys, whose MacKey is prepared once)

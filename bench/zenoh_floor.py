@@ -24,15 +24,15 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import struct  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
+import argparse
+import struct
+import threading
+import time
 
-import zenoh  # noqa: E402
+import zenoh
 
-from services.common import READY_MARKER, Shutdown, zenoh_config  # noqa: E402
-from services.protocol import Inbox  # noqa: E402
+from services.common import READY_MARKER, Shutdown, zenoh_config
+from services.protocol import Inbox
 
 HANDLERS = ("channel", "inbox")
 STOP = b"stop"

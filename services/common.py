@@ -560,7 +560,7 @@ def run_service(main: Callable[[], int | None]) -> NoReturn:
         # names it, exit 2 as for bad usage, no traceback.
         logging.getLogger("mtd").error("cannot start: %s", exc)
         code = 2
-    except Exception:  # noqa: BLE001 - the process boundary: log it, exit non-zero
+    except Exception:
         logging.getLogger("mtd").exception("service crashed")
         code = 1
     sys.stdout.flush()

@@ -216,7 +216,7 @@ def _handler_class() -> type[BaseHTTPRequestHandler]:
         server_version = "mtd-console"
         sys_version = ""
 
-        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the stdlib's name
+        def log_message(self, format: str, *args: Any) -> None:
             log.debug("console.http " + format % args)
 
         # ---- checks ----------------------------------------------------------------------------
@@ -277,7 +277,7 @@ def _handler_class() -> type[BaseHTTPRequestHandler]:
 
         # ---- verbs -----------------------------------------------------------------------------
 
-        def do_GET(self) -> None:  # noqa: N802 - the stdlib's name
+        def do_GET(self) -> None:
             c = self.server.console
             route = urlsplit(self.path).path
             if route in ("/", "/index.html"):
@@ -313,10 +313,10 @@ def _handler_class() -> type[BaseHTTPRequestHandler]:
             else:
                 self._json(HTTPStatus.NOT_FOUND, {"error": "no such route"})
 
-        def do_HEAD(self) -> None:  # noqa: N802
+        def do_HEAD(self) -> None:
             self.do_GET()
 
-        def do_POST(self) -> None:  # noqa: N802
+        def do_POST(self) -> None:
             c = self.server.console
             if not self._admit(post=True):
                 return

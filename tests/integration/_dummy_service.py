@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script from any directory
 
-from services.common import (  # noqa: E402
+from services.common import (
     Shutdown,
     add_common_args,
     announce_ready,

@@ -78,7 +78,7 @@ def test_synthetic_nonce_is_deterministic_and_changes_with_header_or_body() -> N
     """Same header and body: byte-identical (standby schedulers dedupe); any change: a new nonce."""
     a, b = seal.seal(env(), KEY), seal.seal(env(), KEY)
     assert a == b
-    nonce = lambda p: msgpack.unpackb(p, raw=False)["b"]["c"][:12]  # noqa: E731
+    nonce = lambda p: msgpack.unpackb(p, raw=False)["b"]["c"][:12]
     others = [env(seq=8), env(step=41), env(body={"has_u": False, "u": np.zeros(3)}), env(source="fusion")]
     nonces = {nonce(a)} | {nonce(seal.seal(e, KEY)) for e in others}
     assert len(nonces) == 1 + len(others)
