@@ -21,7 +21,7 @@ import numpy as np
 
 from mtd.nodes.protocol import SkipRanges
 
-__all__ = ["save", "load", "SkipRanges", "CheckpointError"]
+__all__ = ["CheckpointError", "SkipRanges", "load", "save"]
 
 _ND = "__ckpt_nd__"
 

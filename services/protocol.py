@@ -44,20 +44,20 @@ from mtd.nodes.protocol import (
 from services.common import log_event
 
 __all__ = [
-    "Keychain",
     "SWITCH_INTERVAL_S",
-    "Topics",
-    "SeqSource",
     "Inbox",
+    "Keychain",
     "Receiver",
+    "SeqSource",
     "SkipRanges",
-    "input_body",
-    "parse_input",
+    "Topics",
     "finite_or_zero",
+    "input_body",
+    "parse_ids",
+    "parse_input",
+    "parse_skipped",
     "raw_header",
     "transducer_id",
-    "parse_ids",
-    "parse_skipped",
 ]
 
 #: GIL switch interval of the services (``sys.setswitchinterval``, set in each service's ``main``).

@@ -42,7 +42,7 @@ from .protocol import (
     parse_skipped,
 )
 
-__all__ = ["FusionNode", "FusionSettings", "ACCEPTED_SENT", "NodeConfigError"]
+__all__ = ["ACCEPTED_SENT", "FusionNode", "FusionSettings", "NodeConfigError"]
 
 NODE = "fusion"
 #: Accepted explanations sent in the fused estimate, at most (a fixed-size array, so that the body's

@@ -32,7 +32,7 @@ from .envelope import (
 )
 from .tags import MacKey, as_mac_key
 
-__all__ = ["encode", "decode", "tagged", "pack", "to_wire", "plain_body", "finish_body"]
+__all__ = ["decode", "encode", "finish_body", "pack", "plain_body", "tagged", "to_wire"]
 
 # --------------------------------------------------------------------------- locations
 #

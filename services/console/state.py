@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Downsampler", "Series", "SensorView", "ConsoleState", "frame_since", "clean", "sig"]
+__all__ = ["ConsoleState", "Downsampler", "SensorView", "Series", "clean", "frame_since", "sig"]
 
 STATUSES = ("trusted", "alarmed", "quarantined")
 MAX_EVENTS = 50
