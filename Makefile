@@ -12,9 +12,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	@# PYTHONWARNINGS: setuptools' editable build warns that a folder is named like the package (mtd/ is
-	@# the package); nothing for a user to act on.
-	PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet -e '.[test,dev]'
+	$(BIN)/python -m pip install --quiet -e '.[test,dev]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
