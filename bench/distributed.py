@@ -712,7 +712,7 @@ SENSORS100_RATE_TARGET_HZ = 100.0
 SENSORS100_P99_TARGET_MS = 10.0
 
 
-def _goal(value: float | int | None, target: float | int, met: bool, **extra: Any) -> dict[str, Any]:
+def _goal(value: float | None, target: float, met: bool, **extra: Any) -> dict[str, Any]:
     if isinstance(value, float) and not math.isfinite(value):
         value = None
     return {"value": value, "target": target, "met": bool(met and value is not None), **extra}

@@ -84,7 +84,7 @@ def _replace_once(text: str, old: str, new: str, what: str) -> str:
 
 def _drop_service(text: str, name: str) -> str:
     """The deploy file without the section ``[services.<name>]`` (up to the next section)."""
-    pattern = re.compile(rf"^\[services\.{re.escape(name)}\]\n(?:(?!^\[).*\n)*", re.M)
+    pattern = re.compile(rf"^\[services\.{re.escape(name)}\]\n(?:(?!^\[).*\n)*", re.MULTILINE)
     text, n = pattern.subn("", text)
     if n != 1:
         raise SoakError(f"deploy/paper.toml has no single [services.{name}] section; update bench/soak.py")

@@ -174,8 +174,8 @@ class Status:
         if rec is None:
             return None
         at = f" (k={self.err_step})" if self.err_step is not None else ""
-        return (f"\r  step {rec['k']:5d}  quarantined {str(rec['quarantined']):18s} "
-                f"fused error {self.err:8.3f}{at:9s} degraded {str(rec['degraded']):5s} "
+        return (f"\r  step {rec['k']:5d}  quarantined {rec['quarantined']!s:18s} "
+                f"fused error {self.err:8.3f}{at:9s} degraded {rec['degraded']!s:5s} "
                 f"missing {len(rec.get('missing', [])):2d}  deadline misses {self.misses}   ")
 
     def close(self) -> None:

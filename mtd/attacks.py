@@ -17,8 +17,9 @@ the compromised sensors' true readings of step k.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 import scipy.linalg as sla

@@ -111,7 +111,7 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
 def _validity(now: _dt.datetime | None, days: int) -> tuple[_dt.datetime, _dt.datetime]:
     if days <= 0:
         raise CertError(f"days must be positive, got {days}")
-    start = (now or _dt.datetime.now(_dt.timezone.utc)) - _dt.timedelta(minutes=5)  # clock skew
+    start = (now or _dt.datetime.now(_dt.UTC)) - _dt.timedelta(minutes=5)  # clock skew
     return start, start + _dt.timedelta(days=days)
 
 

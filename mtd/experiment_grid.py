@@ -21,8 +21,9 @@ J = r^T R^-1 r > chi2.isf(0.05, m - n) under the true H(j).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2

@@ -27,8 +27,9 @@ to set the measured delay against log(1/alpha) / I.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -14,8 +14,9 @@ through (I - Pi_j) a, Pi_j the (R^-1-weighted) projection onto col H(j).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from itertools import combinations
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

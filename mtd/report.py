@@ -89,7 +89,7 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
                                                     else None),
         "identified_by": identified_by,
         "deadline_misses": int(sum(1 for k in fused if fused[k].get("deadline_miss"))),
-        "steps_without_fused_estimate": int(len(set(truth) - set(fused))),
+        "steps_without_fused_estimate": len(set(truth) - set(fused)),
         "degraded_steps": int(sum(1 for k in fused if fused[k].get("degraded"))),
         "rejected_messages": last.get("rejected", {}),
         "meta": meta,

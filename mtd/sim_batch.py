@@ -30,8 +30,8 @@ configurations fall back to :func:`mtd.sim.simulate` per scenario.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import numpy as np
 

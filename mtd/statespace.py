@@ -9,7 +9,8 @@ matrix (:class:`StateSpaceError` subclasses :class:`mtd.model.ModelError`, a ``V
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

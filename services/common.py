@@ -367,7 +367,7 @@ class KeyValueFormatter(logging.Formatter):
         self.node_id = node_id
 
     def format(self, record: logging.LogRecord) -> str:
-        stamp = _dt.datetime.fromtimestamp(record.created, tz=_dt.timezone.utc)
+        stamp = _dt.datetime.fromtimestamp(record.created, tz=_dt.UTC)
         parts = [
             f"time={stamp.isoformat(timespec='milliseconds').replace('+00:00', 'Z')}",
             f"level={record.levelname}",

@@ -135,9 +135,7 @@ class FaultyLinks(Links):
                 return []
             elif isinstance(f, Duplicate) and _on(f.host, src, dst) and self.rng.random() < f.p:
                 n = 2
-            elif isinstance(f, Delay) and _on(f.host, src, dst):
-                delay += f.extra
-            elif isinstance(f, Slow) and f.host in (src, dst):
+            elif isinstance(f, Delay) and _on(f.host, src, dst) or isinstance(f, Slow) and f.host in (src, dst):
                 delay += f.extra
         jitters = [self._jitter(src, dst, now) for _ in range(n)]
         return [delay + j for j in jitters]

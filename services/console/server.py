@@ -34,7 +34,6 @@ import hmac
 import json
 import logging
 import secrets
-import socket
 import threading
 import time
 from collections import Counter
@@ -370,7 +369,7 @@ def _handler_class() -> type[BaseHTTPRequestHandler]:
                         snap = None
                     else:
                         version, snap = new_version, new_snap
-            except (BrokenPipeError, ConnectionResetError, socket.timeout, OSError):
+            except (TimeoutError, BrokenPipeError, ConnectionResetError, OSError):
                 pass  # the page went away or stopped reading
             finally:
                 c.stream_slot(-1)

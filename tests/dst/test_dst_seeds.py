@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-import mtd.dst.deployment as deployment
+from mtd.dst import deployment
 from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build

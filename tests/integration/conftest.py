@@ -244,7 +244,7 @@ def reaper() -> Iterator[ProcessReaper]:
 def _hard_abort(nodeid: str, limit: float) -> None:
     sys.stderr.write(f"\n*** {nodeid}: still running {_HARD_GRACE_S:g} s past its {limit:g} s limit; aborting\n")
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
-    for r in list(_ACTIVE_REAPERS):
+    for r in _ACTIVE_REAPERS:
         r.kill_all()
     sys.stderr.flush()
     os._exit(70)

@@ -27,7 +27,7 @@ from services.recording import AuditLog, JsonlRecorder, read_jsonl
 from tests.integration.conftest import PYTHON, REPO_ROOT, wait_for
 from tests.integration.test_services import SEED, Deployment, world  # noqa: F401 (fixture)
 
-URL_LINE = re.compile(r"^console: (http://127\.0\.0\.1:(\d+)/\?token=([A-Za-z0-9_-]+))$", re.M)
+URL_LINE = re.compile(r"^console: (http://127\.0\.0\.1:(\d+)/\?token=([A-Za-z0-9_-]+))$", re.MULTILINE)
 SCREENSHOT = REPO_ROOT / "runs" / "demo" / "console.png"
 
 

@@ -274,7 +274,7 @@ def test_replicas_substitute_replica_and_name(make_deployment: Callable[..., Dep
         assert Path(dep.pid_path(f"dummy.{i}")).read_text().strip() == str(rows[f"dummy.{i}"].pid)
     # Readiness here is the liveliness token, which the dummy declares just before it prints
     # MTD-READY: the line may land a moment after up() returns (it failed CI once).
-    wait_for(lambda: all(re.search(rf"^dummy\.{i} \| MTD-READY$", dep.logs("dummy"), re.M) for i in range(3)),
+    wait_for(lambda: all(re.search(rf"^dummy\.{i} \| MTD-READY$", dep.logs("dummy"), re.MULTILINE) for i in range(3)),
              timeout=5.0, what="MTD-READY in the combined log of dummy.0..2")
     with pytest.raises(DeployError, match="has 3 instances"):
         dep.kill("dummy")
@@ -479,7 +479,7 @@ def test_cli_detached_up_then_ps_kill_logs_down(tmp_path: Path, router_endpoint:
     reaper.on_cleanup(lambda: (reaper.add_many(state_pids(run_dir / "state.json")), cli("down", str(path))))
     up = cli("up", str(path), "-d")
     assert up.returncode == 0, up.stderr
-    assert re.search(r"^worker\s+\d+\s+alive", up.stdout, re.M), up.stdout
+    assert re.search(r"^worker\s+\d+\s+alive", up.stdout, re.MULTILINE), up.stdout
     state = json.loads((run_dir / "state.json").read_text())
     supervisor = state["supervisor"]["pid"]
     old = state["instances"]["worker"]["pid"]
@@ -564,5 +564,5 @@ def test_cli_foreground_up_multiplexes_logs_and_ctrl_c_downs(
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=15.0)
     assert proc.returncode == 0, err
-    assert re.search(r"^worker +\| MTD-READY$", out, re.M) and re.search(r"^router +\| MTD-READY$", out, re.M)
+    assert re.search(r"^worker +\| MTD-READY$", out, re.MULTILINE) and re.search(r"^router +\| MTD-READY$", out, re.MULTILINE)
     assert not any(pid_running(pid) for pid in pids)

@@ -5,7 +5,7 @@ import inspect
 import numpy as np
 import pytest
 
-import mtd.sim as sim
+from mtd import sim
 from mtd.attacks import AdaptiveAttack, Attacker, ModeBank, PublicKnowledge, make_policy, oracle_attack
 from mtd.experiment_identify import model_variant
 from mtd.model import Model

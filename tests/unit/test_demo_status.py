@@ -27,9 +27,8 @@ def test_tail_keeps_a_partial_line_for_the_next_read(tmp_path):
 def test_status_reports_the_error_at_the_newest_step_both_recorded(tmp_path):
     fusion, plant = tmp_path / "fusion.jsonl", tmp_path / "plant.jsonl"
     with open(fusion, "w") as f:
-        for k in range(3):
-            f.write(json.dumps({"k": k, "x_fused": [float(k), 0.0], "quarantined": [], "degraded": False,
-                                "missing": [], "deadline_miss": k == 1}) + "\n")
+        f.writelines(json.dumps({"k": k, "x_fused": [float(k), 0.0], "quarantined": [], "degraded": False,
+                                "missing": [], "deadline_miss": k == 1}) + "\n" for k in range(3))
     with open(plant, "w") as f:
         for k in range(2):                           # the truth of the newest step is not written yet
             f.write(json.dumps({"k": k, "x": [float(k), 3.0]}) + "\n")
@@ -45,8 +44,7 @@ def _recording(tmp_path, attacked, quarantine_at):
     """A synthetic run folder: plant truth, fusion records with quarantine events, run.json."""
     m = 4
     with open(tmp_path / "plant.jsonl", "w") as f:
-        for k in range(6):
-            f.write(json.dumps({"k": k, "x": [float(k), 1.0]}) + "\n")
+        f.writelines(json.dumps({"k": k, "x": [float(k), 1.0]}) + "\n" for k in range(6))
     with open(tmp_path / "fusion.jsonl", "w") as f:
         f.write(json.dumps({"header": True}) + "\n")
         q: list[int] = []
