@@ -35,7 +35,7 @@ def largest_difference(a, b, skip=("elapsed_s", "time", "cost")) -> float:
     if isinstance(a, (list, tuple)):
         if len(a) != len(b):
             return np.inf
-        return max((largest_difference(u, v, skip) for u, v in zip(a, b)), default=0.0)
+        return max((largest_difference(u, v, skip) for u, v in zip(a, b, strict=True)), default=0.0)
     if isinstance(a, np.ndarray):
         return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(a)), initial=0.0))
     if isinstance(a, float) and isinstance(b, float):

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace, shutdown: Shutdown) -> int:
                 stamps.append(time.perf_counter_ns())
                 msgs = [payload("reading", k) for _ in pub_readings]
                 pub_input.put(payload("input", k))
-                for pub, msg in zip(pub_readings, msgs):
+                for pub, msg in zip(pub_readings, msgs, strict=True):
                     pub.put(msg)
                 while not shutdown.is_set():
                     item = inbox.get(0.05)
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace, shutdown: Shutdown) -> int:
                         del seen[k]
                         msgs = ([payload("estimate", k) * len(ids)] if args.batch
                                 else [payload("estimate", k) for _ in pubs])
-                        for pub, msg in zip(pubs, msgs):
+                        for pub, msg in zip(pubs, msgs, strict=True):
                             pub.put(msg)
                     item = inbox.get_nowait()
         else:

@@ -147,8 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "encode": lambda env=env: wire.encode(env, MAC),
                 "seal": lambda env=env: seal.seal(env, skey),
-                "decode": lambda p=payload, o=options: wire.decode(p, {source: MAC}, **o),
-                "open": lambda p=sealed, o=options: seal.open_sealed(p, {source: skey}, **o),
+                "decode": lambda p=payload, o=options, s=source: wire.decode(p, {s: MAC}, **o),
+                "open": lambda p=sealed, o=options, s=source: seal.open_sealed(p, {s: skey}, **o),
             },
             args.calls,
             args.repeats,

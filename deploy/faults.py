@@ -33,6 +33,7 @@ import subprocess
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -389,7 +390,7 @@ def check_modes_agree(history: History) -> Check:
 def check_estimates_continue(history: History, t_from: float, t_to: float, *, max_gap_s: float = 1.0) -> Check:
     """During [t_from, t_to] fusion kept publishing fresh estimates: no gap longer than ``max_gap_s``."""
     times = sorted(r["t"] for r in _fresh(history) if t_from <= r["t"] <= t_to)
-    gaps = [b - a for a, b in zip([t_from, *times], [*times, t_to])]
+    gaps = [b - a for a, b in zip([t_from, *times], [*times, t_to], strict=True)]
     worst = max(gaps) if gaps else t_to - t_from
     degraded = sum(1 for r in history.fusion if t_from <= r["t"] <= t_to and r["degraded"])
     return Check("fused estimate continues", worst <= max_gap_s,
@@ -464,7 +465,7 @@ def check_quarantine_intact(history: History, t_back: float) -> Check:
 def check_clock_not_stalled(history: History, t_from: float, t_to: float, *, max_gap_s: float = 0.25) -> Check:
     """The plant (the physical clock) kept stepping during [t_from, t_to]: no gap over ``max_gap_s``."""
     times = sorted(r["t"] for r in history.plant if t_from <= r["t"] <= t_to)
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in pairwise(times)]
     worst = max(gaps) if gaps else t_to - t_from
     return Check("plant not stalled", worst <= max_gap_s and len(times) > 1,
                  f"longest gap between plant steps {worst * 1000:.0f} ms during the fault ({len(times)} steps)",

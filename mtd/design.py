@@ -136,7 +136,7 @@ def stealthy_guess(model: Model, sensor: int, true_mode: int, guessed_mode: int,
     e1, e2 = np.linalg.eigvals(A1), np.linalg.eigvals(A2)
     scale = max(float(np.max(np.abs(np.concatenate([e1, e2])))), 1e-300)
     d = np.abs(e1[:, None] - e2[None, :])
-    shared = [(e1[i] + e2[j]) / 2 for i, j in zip(*np.nonzero(d <= rtol * scale))]
+    shared = [(e1[i] + e2[j]) / 2 for i, j in zip(*np.nonzero(d <= rtol * scale), strict=True)]
     if not shared:
         return False, {"shared_eigenvalues": [], "min_distance": float(d.min())}
     found = []

@@ -230,14 +230,14 @@ def supervised_loglik(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int]
 def per_step_modes(steps: np.ndarray, loglik: np.ndarray) -> dict[int, int]:
     """Step -> the most likely mode from that step's traffic alone (predictions nearly independent, so
     the per-step standard error of :func:`score` applies)."""
-    return {int(k): int(np.argmax(row)) for k, row in zip(steps, loglik)}
+    return {int(k): int(np.argmax(row)) for k, row in zip(steps, loglik, strict=True)}
 
 
 def per_epoch_modes(steps: np.ndarray, loglik: np.ndarray, epoch_length: int) -> dict[int, int]:
     """Epoch -> the most likely mode from all of its steps' traffic (the stronger attacker: the epoch
     boundaries are public and the mode is constant over an epoch; score it per epoch)."""
     sums: dict[int, np.ndarray] = {}
-    for k, row in zip(steps, loglik):
+    for k, row in zip(steps, loglik, strict=True):
         e = int(k) // epoch_length
         sums[e] = sums.get(e, 0.0) + row
     return {e: int(np.argmax(v)) for e, v in sums.items()}
@@ -264,7 +264,7 @@ def permutation_pvalue(steps: np.ndarray, X: np.ndarray, truth: Mapping[int, int
     labels = np.array([epoch_mode[e] for e in epochs])
     at_least = np.zeros(2)
     for _ in range(n_perm):
-        perm = dict(zip(epochs, (int(v) for v in rng.permutation(labels))))
+        perm = dict(zip(epochs, (int(v) for v in rng.permutation(labels)), strict=True))
         at_least += np.array(accuracy(perm)) >= np.array(observed)
     p = (1 + at_least) / (1 + n_perm)
     return {"permutations": n_perm, "alpha": ALPHA, "accuracy_step": observed[0], "accuracy_epoch": observed[1],

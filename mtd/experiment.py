@@ -66,7 +66,7 @@ def _one_batch(args: tuple) -> list[dict[str, Any]]:
     recs = simulate_batch(model, modes, seed=plant_seed, attacks=attacks, config=config, reduced=reduced,
                           feedback_gains=gains)
     return [_scenario_result(model, sc, run, kappa, attacked, rec, keep, modes)
-            for (sc, kappa), rec in zip(plan, recs)]
+            for (sc, kappa), rec in zip(plan, recs, strict=True)]
 
 
 def _scenarios(kappas: tuple[float, ...]) -> list[tuple[str, float]]:

@@ -118,6 +118,13 @@ def _first(mask: np.ndarray) -> int | None:
     return int(hit[0]) if hit.size else None
 
 
+def _all_named(flag_unit: dict[int, int], want: list[int], by: int) -> int | None:
+    """The step by which every unit in ``want`` was flagged, or None if one was not flagged by step ``by``."""
+    if not want or any(u not in flag_unit or flag_unit[u] > by for u in want):
+        return None
+    return max(flag_unit[u] for u in want)
+
+
 def _one_run(args) -> dict[str, Any]:
     models, st, run, target, q, units, T = args
     static, switching = models
@@ -135,7 +142,7 @@ def _one_run(args) -> dict[str, Any]:
             ("static", static, np.zeros(T, dtype=int), [("normal", None), ("fdi", 0)]),
             ("switching", switching, modes, [("normal", None), ("fdi_nominal", "nominal"), ("fdi_guess", "guess")])):
         recs = []
-        for name, belief in streams:
+        for _name, belief in streams:
             attack = None
             if belief is not None:
                 b = target["H_nominal"] if belief == "nominal" else belief
@@ -174,10 +181,6 @@ def _one_run(args) -> dict[str, Any]:
             ident_ep = can_name[label].per_epoch(mseq, rec.d, epoch) if attacked else []
             flag_unit = {u: int(ident[i][list(units[u])].max()) for u in id_units}
 
-            def all_named(want: list[int], by: int) -> int | None:
-                if not want or any(u not in flag_unit or flag_unit[u] > by for u in want):
-                    return None
-                return max(flag_unit[u] for u in want)
             det_paper = rec.first_alarm()
             det_ex = None if empty_rej[i] < 0 else int(empty_rej[i])
             out["streams"][f"{label}/{name}"] = {
@@ -190,8 +193,8 @@ def _one_run(args) -> dict[str, Any]:
                 "identifiable_per_epoch": ident_ep,
                 # every unit identifiable within epoch 1 flagged within epoch 1; everything identifiable by
                 # the end flagged by the end (None: not, or nothing identifiable)
-                "identify_identifiable_epoch1": all_named(ident_ep[0], epoch - 1) if ident_ep else None,
-                "identify_identifiable_end": all_named(ident_ep[-1], T - 1) if ident_ep else None,
+                "identify_identifiable_epoch1": _all_named(flag_unit, ident_ep[0], epoch - 1) if ident_ep else None,
+                "identify_identifiable_end": _all_named(flag_unit, ident_ep[-1], T - 1) if ident_ep else None,
                 # the step each unit became identifiable (start of the epoch that broke its tie) -> flagged
                 "identifiable_lag": {str(u): [next(e for e, I in enumerate(ident_ep) if u in I) * epoch,
                                               flag_unit.get(u)] for u in (ident_ep[-1] if ident_ep else [])},

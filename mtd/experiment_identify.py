@@ -158,7 +158,7 @@ def _one_run(args) -> dict[str, Any]:
                            "time_simulation_s": t_sim, "time_exclusion_s": t_bank,
                            "n_candidates": bank.n_candidates, "scenarios": {}}
     honest = [s for s in range(m) if s not in st.attacked]
-    for i, (name, policy, kappa, start) in enumerate(scen):
+    for i, (name, policy, _kappa, start) in enumerate(scen):
         rec = recs[i]
         q_time = np.array([_first(rec.quarantined[:, s]) if rec.quarantined[:, s].any() else -1 for s in range(m)])
         ex_time = ident_time[i]
@@ -296,7 +296,7 @@ def identify_figure(summary: dict[str, Any], path) -> None:
     if not names:
         return
     fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6), sharey=True, squeeze=False)
-    for ax, name in zip(axes[0], names):
+    for ax, name in zip(axes[0], names, strict=True):
         for meth, color in (("paper", "C0"), ("exclusion", "C1"), ("combined", "C2"), ("yardstick", "k")):
             vals = [v for v in dists[name][meth] if v is not None]
             total = len(dists[name][meth])

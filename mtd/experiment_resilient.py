@@ -123,7 +123,7 @@ def _one_run(args) -> dict[str, Any]:
     elapsed = time.perf_counter() - t0
     out: dict[str, Any] = {"run": run, "elapsed_s": elapsed, "steps": st.horizon * len(sims), "scenarios": {}}
     honest = [s for s in range(model.m) if s not in st.attacked]
-    for name, policy, kappa, start, variants in scen:
+    for name, policy, _kappa, start, variants in scen:
         res: dict[str, Any] = {}
         for v in variants:
             rec = sims[(name, v)].rec

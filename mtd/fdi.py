@@ -245,7 +245,7 @@ def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
         skip = len(unit_sets(len(units), qi)) > MAX_EXPLANATIONS
         if skip:
             entry["identifiable_skipped"] = f"over {MAX_EXPLANATIONS} candidate explanations at q = {qi}"
-        for j, rho in zip(true_modes, entry["exposure"]):
+        for j, rho in zip(true_modes, entry["exposure"], strict=True):
             if not skip:
                 ex = exact_explanations(model, units, [(j, a)], qi)
                 entry["explanations"].append(len(ex))

@@ -470,7 +470,7 @@ class CrossCovarianceLedger:
         """out = M X for the block-diagonal M whose blocks of class j are mats[j] (G, r, r)."""
         b = self._blocks
         X3, O3 = X.reshape(b["G"], b["c"], -1), out.reshape(b["G"], b["c"], -1)
-        for cl, M in zip(b["classes"], mats):
+        for cl, M in zip(b["classes"], mats, strict=True):
             rows = slice(cl["o"], cl["o"] + cl["r"])
             np.matmul(M, X3[:, rows], out=O3[:, rows])
         return out
@@ -518,12 +518,12 @@ class CrossCovarianceLedger:
             r0, r1 = g0 * c, g1 * c
             # W = (F Abar)_sl P_{k-1}[sl, :r1], so P_{k-1}[:r1, sl] (F Abar)_sl^T = W^T (P_{k-1} symmetric)
             W = np.empty((g1 - g0, c, r1))
-            for cl, Gm in zip(b["classes"], Gs):
+            for cl, Gm in zip(b["classes"], Gs, strict=True):
                 rows = slice(cl["o"], cl["o"] + cl["r"])
                 np.matmul(Gm[g0:g1], X3[g0:g1, rows, :r1], out=W[:, rows])
             Wt = W.reshape(r1 - r0, r1).T.reshape(g1, c, r1 - r0)
             Z = np.empty((g1, c, r1 - r0))
-            for cl, Gm in zip(b["classes"], Gs):
+            for cl, Gm in zip(b["classes"], Gs, strict=True):
                 rows = slice(cl["o"], cl["o"] + cl["r"])
                 np.matmul(Gm[:g1], Wt[:, rows], out=Z[:, rows])
             Z = Z.reshape(r1, r1 - r0)                                   # (F Abar P (F Abar)^T)[:r1, sl]

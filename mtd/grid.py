@@ -77,7 +77,7 @@ class GridCase:
         return np.array([i for i in range(self.n_bus) if i != self.slack])
 
     def __post_init__(self) -> None:
-        for e, br in enumerate(self.branches):
+        for br in self.branches:
             if not br.x > 0.0 or not np.isfinite(br.x):
                 raise GridError(f"branch {br.name} ({self.bus_names[br.f]}-{self.bus_names[br.t]}) of {self.name} "
                                 f"has reactance {br.x:g} p.u.; the DC model needs a positive one")
@@ -109,7 +109,7 @@ def load_case(name: str) -> GridCase:
             start, stop = spans[table]
             names += [f"{table}{int(i)}" for i in getattr(net, table).index[: stop - start]]
     branches = []
-    for row, nm in zip(br, names):
+    for row, nm in zip(br, names, strict=True):
         if row[10] < 0.5:          # BR_STATUS: out of service
             continue
         tap = row[8] if row[8] != 0 else 1.0
@@ -300,7 +300,7 @@ def grid_model(case: GridCase, dfacts: Sequence[int], perturbations: np.ndarray,
     C = []
     for j, row in enumerate(eta):
         x = x_nom.copy()
-        for e, r in zip(dfacts, row):
+        for e, r in zip(dfacts, row, strict=True):
             x[e] = x_nom[e] * (1.0 + r)
             if not x[e] > 0.0:
                 br = case.branches[e]
@@ -311,7 +311,7 @@ def grid_model(case: GridCase, dfacts: Sequence[int], perturbations: np.ndarray,
         sv = np.linalg.svd(H, compute_uv=False)
         rank = int(np.sum(sv > RANK_RTOL * sv[0]))
         if rank < n:
-            changed = [f"{case.branches[e].name} {r:+g}" for e, r in zip(dfacts, row) if r != 0]
+            changed = [f"{case.branches[e].name} {r:+g}" for e, r in zip(dfacts, row, strict=True) if r != 0]
             raise GridError(f"mode {j} (perturbations {', '.join(changed) or 'none'}) makes the grid unobservable "
                             f"from the {spec.measurements} meters: rank H = {rank} < n = {n} "
                             f"(relative tolerance {RANK_RTOL:g})")

@@ -127,7 +127,7 @@ class LedgerJournal:
         if state.get("base_k") is None:
             self.ledger.restore(ledger_now)
             return
-        for k, mode, prev, mask in zip(state["k"], state["mode"], state["prev"], state["mask"]):
+        for k, mode, prev, mask in zip(state["k"], state["mode"], state["prev"], state["mask"], strict=True):
             self.entries.append((int(k), int(mode), None if int(prev) < 0 else int(prev), np.array(mask, bool)))
         base_k = int(state["base_k"])
         self.snapshots[base_k] = state["base"]

@@ -104,7 +104,7 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
 
     # Extra: distribution of identification steps per kappa.
     fig, ax = plt.subplots(figsize=(7, 4))
-    for i, (kappa, runs) in enumerate(figs["guess"].items()):
+    for kappa, runs in figs["guess"].items():
         vals = np.array([r["identify"] if r["identify"] is not None else np.nan for r in runs], float)
         v = np.sort(vals[np.isfinite(vals)])
         if v.size:

@@ -56,7 +56,7 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
         for s in rec["quarantined"]:
             first_q.setdefault(int(s), k)
         alarm = bool(rec.get("central_alarm")) or any(
-            st > th for st, th in zip(rec["stats"], rec["thresholds"]) if st is not None and th is not None)
+            st > th for st, th in zip(rec["stats"], rec["thresholds"], strict=True) if st is not None and th is not None)
         if detect is None and alarm:
             detect = k
     # The published estimate: the resilient one where fusion recorded it, else the MVUB fusion.

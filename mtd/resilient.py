@@ -135,8 +135,8 @@ def median_decoder(T_blocks: list[np.ndarray], zetas: list[np.ndarray], covs: li
     the sensors whose observed subspace contains e_i (weights 1 / sd); ``fallback`` elsewhere."""
     n = fallback.shape[0]
     x = np.array(fallback, float)
-    local = [T @ z for T, z in zip(T_blocks, zetas)]                        # T_s zeta_s in R^n
-    sd = [np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", T, P, T), 1e-300)) for T, P in zip(T_blocks, covs)]
+    local = [T @ z for T, z in zip(T_blocks, zetas, strict=True)]                        # T_s zeta_s in R^n
+    sd = [np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", T, P, T), 1e-300)) for T, P in zip(T_blocks, covs, strict=True)]
     seen = [np.einsum("ij,ij->i", T, T) > 1 - 1e-9 for T in T_blocks]      # e_i in span(T_s)
     for i in range(n):
         who = [s for s in range(len(T_blocks)) if seen[s][i]]
@@ -161,7 +161,7 @@ def lasso_decoder(T_blocks: list[np.ndarray], zetas: list[np.ndarray], covs: lis
     for _ in range(iterations):
         J = 1e-12 * np.eye(n)
         h = np.zeros(n)
-        for s, (T, z, Wi) in enumerate(zip(T_blocks, zetas, Winv)):
+        for s, (T, z, Wi) in enumerate(zip(T_blocks, zetas, Winv, strict=True)):
             e = z - T.T @ x
             t = float(np.sqrt(max(e @ Wi @ e, 0.0)))
             w = 1.0 if t <= lam[s] else lam[s] / t

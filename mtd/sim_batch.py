@@ -253,7 +253,7 @@ class _Batch:
 
         recs = []
         for i in range(S):
-            col = lambda arr: np.ascontiguousarray(arr[:, i])
+            col = lambda arr, i=i: np.ascontiguousarray(arr[:, i])
             recs.append(Recording(
                 modes=np.asarray(modes), x=col(r_x), x_fused=col(r_xf), x_kf=col(r_xk), tr_fused=col(r_trf),
                 tr_kf=col(r_trk), z=col(r_z), stats=col(r_stats), thresholds=col(r_thr), alarms=col(r_alarms),
@@ -297,7 +297,7 @@ class _Batch:
             r = Y[rows][:, cg.idx] - _mv(cg.C, Xp)
             XK[rows] = Xp + _mv(cg.K, r)
             zs = list(solve_lower(cg.L, r.T).T)
-        for i, z in zip(rows, zs):
+        for i, z in zip(rows, zs, strict=True):
             P_central[i] = cg.P
             alarm, stat, thr = detectors[i].update(z)
             r_calarm[k, i], r_cstat[k, i], r_cthr[k, i] = bool(alarm), stat, thr

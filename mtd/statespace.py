@@ -27,7 +27,7 @@ def _matrices(mode: Any, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
         if len(mode) not in (3, 4):
             raise StateSpaceError(f"mode {j}: a tuple must be (A, B, C) or (A, B, C, D), found {len(mode)} items")
         mats = []
-        for name, M in zip("ABCD", mode):
+        for name, M in zip("ABCD", mode, strict=True):
             try:
                 arr = np.atleast_2d(np.array(M, dtype=float))
             except (TypeError, ValueError) as exc:

@@ -139,7 +139,7 @@ class AttackerNode(Node):
         y = np.array([got[s] for s in self.sensors])
         tampered = self.attacker.tamper(k, y)
         N, names = self.model.epoch_length, self.model.sensor_names
-        for s, value in zip(self.sensors, tampered):
+        for s, value in zip(self.sensors, tampered, strict=True):
             if not np.isfinite(value):
                 # An injection that grew past float64 cannot be sent; the sensor sees no tampered reading.
                 self._log("attacker.nonfinite", logging.WARNING, step=k, sensor=int(s))

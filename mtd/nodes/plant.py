@@ -213,7 +213,7 @@ class PlantNode(Node):
         readings = [seal(wire.Envelope("reading", NODE, self.next_seq(), k, e, {"y": float(y[s])}), self.reading_keys[s])
                     for s in range(self.model.m)]
         self._emit(Publish(self.topics.input, payload, block))
-        self._emit(*(Publish(self.topics.reading(name), r, block) for name, r in zip(self.model.sensor_names, readings)))
+        self._emit(*(Publish(self.topics.reading(name), r, block) for name, r in zip(self.model.sensor_names, readings, strict=True)))
         self._flush_truth()
         self.phase, self.wait_since = "wait", now
         if not self.cfg.lockstep:

@@ -96,7 +96,7 @@ class AuditReader:
         except sqlite3.Error:  # not yet created by fusion, or busy: try again next time
             self.close()
             return []
-        return [dict(zip(_COLUMNS, r)) for r in rows]
+        return [dict(zip(_COLUMNS, r, strict=True)) for r in rows]
 
     def newest(self, limit: int = 100) -> list[dict[str, Any]]:
         """The newest ``limit`` rows, and the newest ``limit`` rows that are not centralized alarms

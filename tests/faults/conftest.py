@@ -79,9 +79,9 @@ def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pyte
     widths = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(heads)]
     tr = terminalreporter
     tr.section("fault-injection results")
-    tr.write_line("  ".join(h.ljust(w) for h, w in zip(heads, widths)))
+    tr.write_line("  ".join(h.ljust(w) for h, w in zip(heads, widths, strict=True)))
     for t in table:
-        tr.write_line("  ".join(c.ljust(w) for c, w in zip(t, widths)))
+        tr.write_line("  ".join(c.ljust(w) for c, w in zip(t, widths, strict=True)))
     tr.write_line("")
     tr.write_line("checked per fault:")
     for r in rows:

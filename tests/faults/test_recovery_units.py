@@ -24,7 +24,7 @@ def model():
 
 
 def _run(ledger, steps, masks, journal=None):
-    for k, mask in zip(range(steps), masks):
+    for k, mask in zip(range(steps), masks, strict=True):
         mode, prev = k // 30 % 7, (k - 1) // 30 % 7 if k else None
         if journal is not None:
             journal.replay()

@@ -309,7 +309,7 @@ def test_crashing_service_is_restarted_on_failure_and_counted(make_deployment: C
     assert len(restarts) == 2 and len({first, *(e.pid for e in restarts)}) == 3
     exits = [e for e in dep.events if e.instance == "crashy" and e.kind == "exit"]
     assert [e.detail for e in exits] == ["code 3"] * 3
-    assert all(x.time <= r.time for x, r in zip(exits, restarts))  # each restart follows an exit
+    assert all(x.time <= r.time for x, r in zip(exits, restarts, strict=False))  # each restart follows an exit
     assert dep.logs("crashy").count("MTD-READY") == 3
     assert dep.supervise_once() == []  # budget used: nothing more happens
     assert {r.instance: r.restarts for r in dep.ps()} == {"crashy": 2, "once": 0}
@@ -543,7 +543,7 @@ def test_cli_up_failure_exits_nonzero_with_log_tail(tmp_path: Path, router_endpo
     assert up.returncode == 1
     assert "'never' was not ready within 1.5 s" in up.stderr and "never ready: waiting until stopped" in up.stderr
     for pid in state_pids(run_dir / "state.json"):
-        wait_for(lambda: not pid_running(pid), 5.0, what=f"pid {pid} to end")
+        wait_for(lambda pid=pid: not pid_running(pid), 5.0, what=f"pid {pid} to end")
 
 
 @pytest.mark.time_limit(30)

@@ -62,7 +62,7 @@ def test_no_nonce_repeats_across_a_sender_restart(values: list[float], restart_r
     first = SeqSource()
     before = [(first.next(), v) for v in values[:half]]
     second = SeqSource()
-    after = [(seq, v + 1.0) for (seq, _), v in zip(before, values[half:])] if restart_reuses_seq \
+    after = [(seq, v + 1.0) for (seq, _), v in zip(before, values[half:], strict=False)] if restart_reuses_seq \
         else [(second.next(), v) for v in values[half:]]
     if not restart_reuses_seq:
         assert min(s for s, _ in after) > max(s for s, _ in before)

@@ -628,11 +628,11 @@ def test_replay_guard_agrees_with_reference(ops: list[tuple[str, str, int, bool,
         payload = f"{kind}/{source}/{n}/{'' if copy or back == 0 else 'other'}".encode()
         if kind == "check":
             env = Envelope("reading", source, n, 0, 0, {})
-            outcomes = [_outcome(lambda g=g: g.check(env, payload)) for g in (new, ref)]
+            outcomes = [_outcome(lambda g=g, e=env, p=payload: g.check(e, p)) for g in (new, ref)]
         else:
             command = payload if copy else None
             outcomes = [
-                _outcome(lambda g=g: g.check_epoch(source, n, n - current, ahead, payload=command))
+                _outcome(lambda g=g, s=source, n=n, back=n - current, a=ahead, c=command: g.check_epoch(s, n, back, a, payload=c))
                 for g in (new, ref)
             ]
         assert outcomes[0] == outcomes[1]

@@ -9,6 +9,7 @@ import socket
 import sqlite3
 import threading
 import time
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -197,7 +198,7 @@ def test_downsampler_pushes_at_most_max_hz_and_never_loses_the_last_change():
         if ds.due(t):
             pushes.append(t)
     assert 29 <= len(pushes) <= 31
-    assert all(b - a >= 0.1 - 1e-9 for a, b in zip(pushes, pushes[1:]))
+    assert all(b - a >= 0.1 - 1e-9 for a, b in pairwise(pushes))
     assert not ds.due(t)            # within the period: not yet
     assert ds.wait_s(t, 1.0) <= 0.1
     assert ds.due(t + 0.1)          # the change of the last step, pushed at the next chance

@@ -52,7 +52,7 @@ def test_prepared_steps_equal_unprepared_steps_exactly(paper, seed):
                 d.readmit(k, 6)
         ra = prepared.step(k, mode, prev, u, est, y, updated=updated)
         rb = plain.step(k, mode, prev, u, est, y, updated=updated)
-        for a, b in zip(_fields(ra), _fields(rb)):
+        for a, b in zip(_fields(ra), _fields(rb), strict=True):
             assert np.array_equal(a, b, equal_nan=True), k
         assert (ra.used, ra.quarantined, ra.degraded, ra.central_alarm) == (
             rb.used, rb.quarantined, rb.degraded, rb.central_alarm)

@@ -147,7 +147,7 @@ def test_shuffle_scorer_equals_refitting_and_the_default_test_can_fail() -> None
     epochs = sorted({k // N for k in truth})
     for trial in range(4):
         labels = rng.permutation([truth[e * N] for e in epochs]) if trial else [truth[e * N] for e in epochs]
-        mapping = dict(zip(epochs, (int(v) for v in labels)))
+        mapping = dict(zip(epochs, (int(v) for v in labels), strict=True))
         t = {k: mapping[k // N] for k in truth}
         scored, loglik = eavesdrop.supervised_loglik(steps, X, t, l, N)
         slow = (eavesdrop.score(eavesdrop.per_step_modes(scored, loglik), t, l)["accuracy"],

@@ -163,6 +163,6 @@ def test_defender_with_matched_test_same_with_or_without_prepare(small_model):
                 d.prepare(int(modes[k + 1]), mode)
         out.append((ratios, tuple(d.quarantine.quarantined)))
     assert len(out[0][0]) == len(out[1][0])
-    for a, b in zip(out[0][0], out[1][0]):
+    for a, b in zip(out[0][0], out[1][0], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     assert out[0][1] == out[1][1]

@@ -25,9 +25,9 @@ def toy_case() -> GridCase:
 def brute_force_H(case: GridCase, x: np.ndarray) -> np.ndarray:
     """Flows and injections from the branch list by finite differences of the power-flow equations."""
     def readings(theta):
-        flows = [(theta[b.f] - theta[b.t]) / xe for b, xe in zip(case.branches, x)]
+        flows = [(theta[b.f] - theta[b.t]) / xe for b, xe in zip(case.branches, x, strict=True)]
         inj = np.zeros(case.n_bus)
-        for b, f in zip(case.branches, flows):
+        for b, f in zip(case.branches, flows, strict=True):
             inj[b.f] += f
             inj[b.t] -= f
         return np.concatenate([flows, inj])

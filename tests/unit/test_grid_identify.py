@@ -88,7 +88,7 @@ def test_identifiable_units_are_attacked_units_for_every_single_state_attack(gri
         if max(map(len, row["exposed_units"])) > 2:
             continue
         checked += 1
-        for D, I in zip(row["exposed_units"], row["identifiable_units"]):
+        for D, I in zip(row["exposed_units"], row["identifiable_units"], strict=True):
             assert set(I) <= set(D) <= set(row["units"])
             if D:
                 a = np.asarray(meta["grid_H_nominal"])[:, row["state"]]

@@ -191,7 +191,7 @@ def test_ledger_matches_frozen_dense_reference(name, form, steps):
     largest entry), at every step, with random modes and update masks; P_k is exactly symmetric."""
     model, reduced = _model(name)
     led, ref = _ledger(model, reduced, form), DenseLedger(model, reduced)
-    for k, (mode, prev, mask) in enumerate(_schedule(model, steps, seed=_seed(name, form))):
+    for mode, prev, mask in _schedule(model, steps, seed=_seed(name, form)):
         P = led.step(mode, prev, mask)
         P_ref = ref.step(mode, prev, mask)
         assert P is led.P and P.shape == (led.size, led.size)
@@ -318,7 +318,7 @@ def test_outputs_are_fresh_and_a_put_back_posterior_replays_identically(form):
     led.P = outs[0][0]                          # an older posterior, no longer among the latest ones
     older = led.step(*sched[1])
     np.testing.assert_array_equal(older, outs[1][0])
-    for (P, g), (Pc, gc) in zip(outs, copies):
+    for (P, g), (Pc, gc) in zip(outs, copies, strict=True):
         np.testing.assert_array_equal(P, Pc)
         np.testing.assert_array_equal(g, gc)
 

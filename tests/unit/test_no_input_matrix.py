@@ -81,7 +81,7 @@ def test_batch_runs_the_error_form_too(no_b):
     attacks = [None, GUESS, AttackSpec("oracle", (5, 6, 7, 8, 9), 2.0)]
     ref = [simulate(model, modes, seed=seed, attack=a) for a in attacks]
     new = simulate_batch(model, modes, seed=seed, attacks=attacks)
-    for r, b in zip(ref, new):
+    for r, b in zip(ref, new, strict=True):
         for f in ("x", "x_fused", "x_kf", "u"):
             a_, b_ = getattr(r, f), getattr(b, f)
             assert np.max(np.abs(a_ - b_) / np.maximum(1.0, np.abs(a_))) <= 1e-9, f

@@ -75,19 +75,19 @@ def test_lasso_decoder_is_the_huber_minimizer_and_bounds_one_outlier():
     T = [np.eye(n)[:, [0, 1]], np.eye(n)[:, [1, 2]], np.eye(n), np.eye(n)[:, [0, 2]]]
     covs = [np.diag(rng.uniform(0.5, 1.5, t.shape[1])) for t in T]
     x = rng.standard_normal(n)
-    z = [t.T @ x + rng.multivariate_normal(np.zeros(t.shape[1]), P) * 0.1 for t, P in zip(T, covs)]
+    z = [t.T @ x + rng.multivariate_normal(np.zeros(t.shape[1]), P) * 0.1 for t, P in zip(T, covs, strict=True)]
     lam = [np.sqrt(chi2.ppf(0.99, t.shape[1])) for t in T]
 
     def huber(xx, zs):
         tot = 0.0
-        for t, zz, P, lm in zip(T, zs, covs, lam):
+        for t, zz, P, lm in zip(T, zs, covs, lam, strict=True):
             e = zz - t.T @ xx
             tt = np.sqrt(e @ np.linalg.solve(P, e))
             tot += 0.5 * tt ** 2 if tt <= lm else lm * tt - 0.5 * lm ** 2
         return tot
 
-    J = sum(t @ np.linalg.inv(P) @ t.T for t, P in zip(T, covs))
-    wls = np.linalg.solve(J, sum(t @ np.linalg.inv(P) @ zz for t, P, zz in zip(T, covs, z)))
+    J = sum(t @ np.linalg.inv(P) @ t.T for t, P in zip(T, covs, strict=True))
+    wls = np.linalg.solve(J, sum(t @ np.linalg.inv(P) @ zz for t, P, zz in zip(T, covs, z, strict=True)))
     np.testing.assert_allclose(lasso_decoder(T, z, covs, np.zeros(n)), wls, atol=1e-9)
     bad = [zz.copy() for zz in z]
     bad[2] = bad[2] + 1e6                                        # one sensor pushed arbitrarily far

@@ -1,3 +1,5 @@
+from itertools import pairwise
+
 import numpy as np
 import pytest
 from scipy.stats import chisquare
@@ -41,7 +43,7 @@ def test_markov_chain_follows_its_transition_matrix():
     s = Schedule(b"m" * 16, 2, 30, 15, transition=P)
     seq = [s.mode_of_epoch(e) for e in range(4000)]
     trans = np.zeros((2, 2))
-    for a, b in zip(seq, seq[1:]):
+    for a, b in pairwise(seq):
         trans[a, b] += 1
     emp = trans / trans.sum(axis=1, keepdims=True)
     np.testing.assert_allclose(emp, P, atol=0.04)

@@ -53,7 +53,7 @@ def test_batch_equals_per_scenario_runs(paper, run):
     new = simulate_batch(paper, modes, seed=plant_seed, attacks=attacks, reduced=reduced,
                          feedback_gains=lqr_gains(paper))
     assert any(r.events for r in ref)              # quarantines happen: the fused sets diverge
-    for r, b in zip(ref, new):
+    for r, b in zip(ref, new, strict=True):
         assert_same_recording(r, b, paper)
 
 
@@ -64,7 +64,7 @@ def test_batch_open_loop_and_policies(paper):
                AttackSpec("bias", (0, 1), 3.0, start=5)]
     ref = [simulate(paper, modes, seed=plant_seed, attack=a, feedback=False) for a in attacks]
     new = simulate_batch(paper, modes, seed=plant_seed, attacks=attacks, feedback=False)
-    for r, b in zip(ref, new):
+    for r, b in zip(ref, new, strict=True):
         assert_same_recording(r, b, paper)
         assert not r.u.any()
 
@@ -76,7 +76,7 @@ def test_batch_with_exclusion_falls_back(paper):
     attacks = [None, AttackSpec("guess", (5,), 2.0)]
     ref = [simulate(paper, modes, seed=plant_seed, attack=a, config=cfg) for a in attacks]
     new = simulate_batch(paper, modes, seed=plant_seed, attacks=attacks, config=cfg)
-    for r, b in zip(ref, new):
+    for r, b in zip(ref, new, strict=True):
         assert_same_recording(r, b, paper)
 
 
@@ -88,7 +88,7 @@ def _assert_same_summary(a, b, skip=("elapsed_s", "time", "cost")):
                 _assert_same_summary(a[k], b[k], skip)
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b)
-        for u, v in zip(a, b):
+        for u, v in zip(a, b, strict=True):
             _assert_same_summary(u, v, skip)
     elif isinstance(a, float):
         assert a == b or abs(a - b) <= TOL * max(1.0, abs(a)), (a, b)
