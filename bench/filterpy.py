@@ -37,15 +37,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from mtd.defender import Defender, DefenderConfig
-from mtd.filters import (
-    CentralKF,
-    ReducedFilter,
-    _gain_and_factor,
-    joseph,
-    predict_cov,
-    predict_mean,
-    reduce_all,
-)
+from mtd.filters import CentralKF, ReducedFilter, _gain_and_factor, joseph, predict_cov, predict_mean, reduce_all
 from mtd.model import Model, paper_model
 from mtd.schedule import Schedule
 from mtd.sim import simulate
@@ -123,8 +115,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5, help="timed passes, best kept (default 5)")
     p.add_argument("--json", help="also write the figures to this JSON file")
     args = p.parse_args(argv)
-    import filterpy
     from filterpy.kalman import KalmanFilter
+    import filterpy
 
     model = paper_model(0)
     T, R = args.steps, args.repeats

@@ -183,13 +183,8 @@ def cmd_experiment_paper(args) -> int:
 
 def cmd_experiment_identify(args) -> int:
     from mtd.experiment import print_progress
-    from mtd.experiment_identify import (
-        IdentifySettings,
-        identify_figure,
-        learning_figure,
-        model_variant,
-        run_identify,
-    )
+    from mtd.experiment_identify import (IdentifySettings, identify_figure, learning_figure, model_variant,
+                                      run_identify)
     from mtd.model import load_model, paper_model
 
     model = load_model(args.model) if args.model else paper_model(args.model_seed)

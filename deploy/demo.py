@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.launcher import DeployError, Deployment
+from deploy.launcher import Deployment, DeployError
 from mtd.keys import default_nodes, init_keys
 from mtd.model import paper_model, save_model
 from mtd.report import report_run

@@ -19,15 +19,8 @@ from .exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
 from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
 from .fusion import EPS_REL, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
-from .resilient import (
-    DefenderEvent,
-    ResilientConfig,
-    enclosing_ball,
-    lasso_decoder,
-    median_decoder,
-    precision_margin,
-    safe_input,
-)
+from .resilient import (DefenderEvent, ResilientConfig, enclosing_ball, lasso_decoder, median_decoder,
+                        precision_margin, safe_input)
 
 
 @dataclass(frozen=True)

@@ -33,11 +33,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from .control import lqr_gains
 from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_modes
-from .filters import reduce_all
 from .model import Model
+from .control import lqr_gains
+from .filters import reduce_all
 from .sim import AttackSpec, error_form, simulate
 from .sim_batch import simulate_batch
 

@@ -39,15 +39,8 @@ from .attacks import Attacker, make_policy
 from .control import lqr_gains
 from .defender import DefenderConfig
 from .detect import CentralDetector, SensorDetectors
-from .filters import (
-    CentralGain,
-    CrossCovarianceLedger,
-    ReducedModel,
-    central_gain,
-    local_gain,
-    reduce_all,
-    with_input,
-)
+from .filters import (CentralGain, CrossCovarianceLedger, ReducedModel, central_gain, local_gain, reduce_all,
+                      with_input)
 from .fusion import GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .linalg import solve_lower
 from .model import Model

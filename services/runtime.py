@@ -29,19 +29,7 @@ from typing import Any
 
 import zenoh
 
-from mtd.nodes.actions import (
-    Action,
-    Audit,
-    Checkpoint,
-    Done,
-    Log,
-    Message,
-    Publish,
-    Query,
-    Record,
-    Reply,
-    Stop,
-)
+from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
 from mtd.nodes.base import Node
 from services import checkpoint
 from services.common import Shutdown, announce_ready, liveliness_key, log_event

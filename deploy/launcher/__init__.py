@@ -39,13 +39,7 @@ from __future__ import annotations
 
 from deploy.launcher.cli import main
 from deploy.launcher.deployment import Deployment, PsRow
-from deploy.launcher.errors import (
-    DeployError,
-    DeployFileError,
-    MissingFilesError,
-    NotReadyError,
-    UnknownHostError,
-)
+from deploy.launcher.errors import DeployError, DeployFileError, MissingFilesError, NotReadyError, UnknownHostError
 from deploy.launcher.executor import LaunchEvent
 from deploy.launcher.plan import DownPlan, Observation, Step, UpPlan, plan_down, plan_up
 from deploy.launcher.preflight import Missing

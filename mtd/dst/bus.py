@@ -28,19 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from mtd.nodes.actions import (
-    Action,
-    Audit,
-    Checkpoint,
-    Done,
-    Log,
-    Message,
-    Publish,
-    Query,
-    Record,
-    Reply,
-    Stop,
-)
+from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
 from mtd.nodes.base import Node
 
 __all__ = ["Bus", "Host", "Links", "key_matches"]

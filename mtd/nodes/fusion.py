@@ -31,16 +31,7 @@ from mtd.seal import seal
 
 from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record, Stop
 from .base import Node, SeqFn
-from .protocol import (
-    Keychain,
-    ModeBook,
-    Topics,
-    finite_or_zero,
-    input_body,
-    ordinal,
-    parse_input,
-    parse_skipped,
-)
+from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input, parse_skipped
 
 __all__ = ["ACCEPTED_SENT", "FusionNode", "FusionSettings", "NodeConfigError"]
 

@@ -46,24 +46,9 @@ Exceptions
 from __future__ import annotations
 
 from .codec import decode, encode
-from .envelope import (
-                       DTYPES,
-                       DUPLICATE_WINDOW,
-                       HEADER_KEYS,
-                       INT64_MAX,
-                       INT64_MIN,
-                       MAX_DEPTH,
-                       MAX_NDIM,
-                       MAX_SOURCE_LEN,
-                       MESSAGE_TYPES,
-                       ND_KEY,
-                       REASONS,
-                       TAG_SIZE,
-                       UINT64_MAX,
-                       VERSION,
-                       Envelope,
-                       WireError,
-)
+from .envelope import (DTYPES, DUPLICATE_WINDOW, HEADER_KEYS, INT64_MAX, INT64_MIN, MAX_DEPTH, MAX_NDIM,
+                       MAX_SOURCE_LEN, MESSAGE_TYPES, ND_KEY, REASONS, TAG_SIZE, UINT64_MAX, VERSION, Envelope,
+                       WireError)
 from .replay import RejectCounter, ReplayGuard
 from .tags import MacKey
 

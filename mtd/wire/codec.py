@@ -9,27 +9,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from .envelope import (DTYPES, HEADER_KEYS, INT64_MAX, INT64_MIN, MAX_DEPTH, MAX_NDIM, MAX_SOURCE_LEN, MESSAGE_TYPES,
+                       ND_KEY, ND_KEYS, TAG_SIZE, UINT64_MAX, VERSION, Envelope, WireError, _check_header_int,
+                       _check_utf8, trusted_envelope)
 from . import tags as _tags
-from .envelope import (
-    DTYPES,
-    HEADER_KEYS,
-    INT64_MAX,
-    INT64_MIN,
-    MAX_DEPTH,
-    MAX_NDIM,
-    MAX_SOURCE_LEN,
-    MESSAGE_TYPES,
-    ND_KEY,
-    ND_KEYS,
-    TAG_SIZE,
-    UINT64_MAX,
-    VERSION,
-    Envelope,
-    WireError,
-    _check_header_int,
-    _check_utf8,
-    trusted_envelope,
-)
 from .tags import MacKey, as_mac_key
 
 __all__ = ["decode", "encode", "finish_body", "pack", "plain_body", "tagged", "to_wire"]

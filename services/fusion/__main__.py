@@ -43,8 +43,8 @@ import zenoh
 from mtd.defender import DefenderConfig
 from mtd.exclusion import ExclusionConfig
 from mtd.filters import reduce_all
-from mtd.grid import unit_candidates, units_of
 from mtd.keys import load_node_keys
+from mtd.grid import unit_candidates, units_of
 from mtd.model import load_metadata, load_model
 from mtd.nodes.fusion import FusionNode, FusionSettings, NodeConfigError
 from mtd.resilient import ResilientConfig

@@ -61,7 +61,6 @@ import zenoh
 
 from mtd import wire
 from mtd.model import load_model
-from mtd.seal import SealKey, seal, seal_switch
 from services.common import (
     Shutdown,
     add_common_args,
@@ -72,6 +71,7 @@ from services.common import (
     run_service,
     setup_logging,
 )
+from mtd.seal import SealKey, seal, seal_switch
 from services.protocol import Topics, transducer_id
 
 KINDS = ("garbage", "noncanonical", "version", "fields", "type", "source", "shape", "nonfinite", "oversize",

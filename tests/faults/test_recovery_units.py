@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from mtd.filters import CrossCovarianceLedger, reduce_all
-from mtd.journal import LedgerJournal
 from mtd.model import paper_model
 from services import checkpoint
 from services.checkpoint import SkipRanges
+from mtd.journal import LedgerJournal
 from services.recording import AuditLog
 
 pytestmark = pytest.mark.faults

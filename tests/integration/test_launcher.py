@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from tests.integration.conftest import PYTHON, REPO_ROOT, ProcessReaper, group_members, pid_running, wait_for
 from deploy.launcher import (
     DeployError,
     DeployFileError,
@@ -30,7 +31,6 @@ from deploy.launcher import (
     main,
     parse_spec,
 )
-from tests.integration.conftest import PYTHON, REPO_ROOT, ProcessReaper, group_members, pid_running, wait_for
 
 pytestmark = pytest.mark.integration
 

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from mtd import wire
+from mtd.seal import SealKey, seal, seal_switch, verify_header
 from mtd.defender import DefenderConfig
 from mtd.keys import load_node_keys, load_root, schedule_secret
 from mtd.model import load_model
 from mtd.schedule import Schedule
-from mtd.seal import SealKey, seal, seal_switch, verify_header
 from mtd.sim import AttackSpec, simulate
 from services.common import READY_MARKER, zenoh_config
 from services.protocol import Topics

@@ -3,15 +3,8 @@ import inspect
 import numpy as np
 import pytest
 
-from mtd.attacks import (
-    Attacker,
-    BiasAttack,
-    PublicKnowledge,
-    ReplayAttack,
-    guess_attack,
-    make_policy,
-    oracle_attack,
-)
+from mtd.attacks import (Attacker, BiasAttack, PublicKnowledge, ReplayAttack, guess_attack, make_policy,
+                         oracle_attack)
 
 
 def test_kappa_sets_the_rms_initial_innovation_ratio(paper):

@@ -1,14 +1,8 @@
 import numpy as np
 import pytest
 
-from mtd.design import (
-    check_theorem_det,
-    design_report,
-    first_identification,
-    stealthy_guess,
-    time_varying_observability,
-    unambiguously_identified,
-)
+from mtd.design import (check_theorem_det, design_report, first_identification, stealthy_guess,
+                        time_varying_observability, unambiguously_identified)
 from mtd.model import Model
 
 

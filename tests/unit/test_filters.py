@@ -1,16 +1,8 @@
 import numpy as np
 import pytest
 
-from mtd.filters import (
-    CentralKF,
-    CrossCovarianceLedger,
-    ReducedFilter,
-    joseph,
-    kf_gain,
-    kf_predict,
-    kf_update,
-    reduce_all,
-)
+from mtd.filters import (CentralKF, CrossCovarianceLedger, ReducedFilter, joseph, kf_gain, kf_predict,
+                         kf_update, reduce_all)
 from mtd.model import Model
 from mtd.plant import Plant
 

@@ -12,15 +12,7 @@ from pathlib import Path
 import pytest
 
 from deploy import netns
-from deploy.launcher import (
-    DeployError,
-    DeployFileError,
-    Deployment,
-    Observation,
-    load_spec,
-    parse_spec,
-    plan_up,
-)
+from deploy.launcher import DeployError, DeployFileError, Deployment, Observation, load_spec, parse_spec, plan_up
 from deploy.launcher.errors import UnknownHostError
 from services.router.__main__ import split_endpoints
 

@@ -11,15 +11,8 @@ from mtd.defender import Defender, DefenderConfig
 from mtd.exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
 from mtd.filters import ReducedFilter, reduce_all
 from mtd.plant import Plant
-from mtd.resilient import (
-    UNIT_ROUNDOFF,
-    ResilientConfig,
-    enclosing_ball,
-    lasso_decoder,
-    precision_margin,
-    safe_input,
-    weighted_median,
-)
+from mtd.resilient import (UNIT_ROUNDOFF, ResilientConfig, enclosing_ball, lasso_decoder, precision_margin,
+                           safe_input, weighted_median)
 from mtd.schedule import Schedule
 from mtd.sim import AttackSpec, Simulation, simulate
 
