@@ -40,28 +40,11 @@ from typing import Any
 from mtd.report import read_jsonl
 
 __all__ = [
+    "Fault", "Action", "History", "Check", "ProcessInjector", "LinkInjector", "NetnsInjector", "MeshInjector",
+    "run_timeline", "load_history", "check_no_honest_quarantine", "check_audit_exactly_once",
+    "check_modes_agree", "check_estimates_continue", "check_recovery", "check_quarantine_intact",
+    "check_clock_not_stalled", "check_schedule_events", "check_rerouted", "check_fused_again", "figures",
     "FAULT_KINDS",
-    "Action",
-    "Check",
-    "Fault",
-    "History",
-    "LinkInjector",
-    "MeshInjector",
-    "NetnsInjector",
-    "ProcessInjector",
-    "check_audit_exactly_once",
-    "check_clock_not_stalled",
-    "check_estimates_continue",
-    "check_fused_again",
-    "check_modes_agree",
-    "check_no_honest_quarantine",
-    "check_quarantine_intact",
-    "check_recovery",
-    "check_rerouted",
-    "check_schedule_events",
-    "figures",
-    "load_history",
-    "run_timeline",
 ]
 
 FAULT_KINDS = ("kill", "stop", "latency", "partition", "netns", "mesh")

@@ -25,7 +25,7 @@ from typing import Any
 
 from deploy.faults import Action
 
-__all__ = ["BINARY", "INSTALL_SCRIPT", "Toxiproxy", "ToxiproxyError", "ToxiproxyServer", "http_executor"]
+__all__ = ["Toxiproxy", "ToxiproxyServer", "ToxiproxyError", "BINARY", "INSTALL_SCRIPT", "http_executor"]
 
 REPO = Path(__file__).resolve().parents[1]
 BINARY = REPO / "tools" / "bin" / "toxiproxy-server"

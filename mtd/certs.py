@@ -41,15 +41,15 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 __all__ = [
-    "CertBundle",
     "CertError",
     "NodeCert",
-    "common_name",
+    "CertBundle",
     "default_cert_names",
-    "make_bundle",
     "make_ca",
     "make_node_cert",
+    "make_bundle",
     "save_certs",
+    "common_name",
 ]
 
 _NAME = re.compile(r"[a-z][a-z0-9]*([-_.][a-z0-9]+)*")

@@ -43,21 +43,8 @@ import numpy as np
 ALPHA = 0.002
 PERMUTATIONS = 999
 
-__all__ = [
-    "ALPHA",
-    "KINDS",
-    "PERMUTATIONS",
-    "Observation",
-    "metadata_features",
-    "observe",
-    "per_epoch_modes",
-    "per_step_modes",
-    "permutation_pvalue",
-    "plaintext_modes",
-    "score",
-    "stream_kind",
-    "supervised_loglik",
-]
+__all__ = ["ALPHA", "PERMUTATIONS", "Observation", "observe", "stream_kind", "plaintext_modes", "metadata_features",
+           "supervised_loglik", "per_step_modes", "per_epoch_modes", "permutation_pvalue", "score", "KINDS"]
 
 #: Stream kinds in feature order (the key expressions of DESIGN section 4).
 KINDS = ("input", "reading", "tampered", "estimate", "control", "fused", "event", "switch", "other")

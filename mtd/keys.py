@@ -67,26 +67,26 @@ from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 __all__ = [
-    "ACCESS",
     "KEY_SIZE",
     "ROLES",
-    "Grant",
+    "ACCESS",
     "KeyFileError",
     "MissingKey",
+    "Grant",
     "NodeKeys",
-    "allowed",
-    "default_nodes",
+    "new_root",
+    "role",
+    "stream_mac_key",
+    "stream_aead_key",
+    "schedule_secret",
     "grants",
+    "allowed",
+    "node_keys",
+    "default_nodes",
     "init_keys",
+    "save_node_keys",
     "load_node_keys",
     "load_root",
-    "new_root",
-    "node_keys",
-    "role",
-    "save_node_keys",
-    "schedule_secret",
-    "stream_aead_key",
-    "stream_mac_key",
 ]
 
 KEY_SIZE = 32

@@ -44,7 +44,7 @@ from .wire import Envelope, MacKey, WireError
 from .wire import codec as _codec
 from .wire.envelope import trusted_envelope
 
-__all__ = ["PAD_BLOCK", "SealKey", "associated_data", "open_sealed", "padded_size", "seal", "verify_header"]
+__all__ = ["PAD_BLOCK", "SealKey", "seal", "open_sealed", "verify_header", "associated_data", "padded_size"]
 
 #: Sealed plaintexts are padded to a multiple of this many bytes.
 PAD_BLOCK = 64

@@ -21,7 +21,7 @@ import numpy as np
 
 from mtd.nodes.protocol import SkipRanges
 
-__all__ = ["CheckpointError", "SkipRanges", "load", "save"]
+__all__ = ["save", "load", "SkipRanges", "CheckpointError"]
 
 _ND = "__ckpt_nd__"
 

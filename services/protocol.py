@@ -44,20 +44,20 @@ from mtd.nodes.protocol import (
 from services.common import log_event
 
 __all__ = [
-    "SWITCH_INTERVAL_S",
-    "Inbox",
     "Keychain",
-    "Receiver",
-    "SeqSource",
-    "SkipRanges",
+    "SWITCH_INTERVAL_S",
     "Topics",
-    "finite_or_zero",
+    "SeqSource",
+    "Inbox",
+    "Receiver",
+    "SkipRanges",
     "input_body",
-    "parse_ids",
     "parse_input",
-    "parse_skipped",
+    "finite_or_zero",
     "raw_header",
     "transducer_id",
+    "parse_ids",
+    "parse_skipped",
 ]
 
 #: GIL switch interval of the services (``sys.setswitchinterval``, set in each service's ``main``).

@@ -22,7 +22,7 @@ import numpy as np
 
 from mtd.report import read_jsonl  # re-exported: the reader of what JsonlRecorder writes
 
-__all__ = ["AuditLog", "JsonlRecorder", "dumps_line", "read_jsonl", "to_jsonable"]
+__all__ = ["JsonlRecorder", "AuditLog", "read_jsonl", "to_jsonable", "dumps_line"]
 
 
 def to_jsonable(value: Any) -> Any:

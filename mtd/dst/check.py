@@ -38,7 +38,7 @@ from .bus import Bus
 from .deployment import ATTACKER, FUSION, PLANT, World
 from .faults import Crash, Fault
 
-__all__ = ["RECOVERY_S", "TOLERANCE", "Verdict", "check"]
+__all__ = ["Verdict", "check", "RECOVERY_S", "TOLERANCE"]
 
 #: Recovery bound: from this long after the last fault healed, every step must be complete.
 RECOVERY_S = 0.6

@@ -30,7 +30,7 @@ from mtd.sim import AttackSpec
 
 from .bus import Bus
 
-__all__ = ["ATTACKER", "FUSION", "PLANT", "SCHEDULER", "World", "build"]
+__all__ = ["World", "build", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
 
 FUSION, PLANT, SCHEDULER, ATTACKER = "fusion", "plant", "scheduler", "attacker"
 

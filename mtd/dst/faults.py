@@ -26,20 +26,8 @@ import numpy as np
 
 from .bus import Bus, Links
 
-__all__ = [
-    "Crash",
-    "Delay",
-    "Duplicate",
-    "Fault",
-    "FaultyLinks",
-    "Forge",
-    "Loss",
-    "Partition",
-    "Slow",
-    "describe",
-    "draw",
-    "install",
-]
+__all__ = ["Loss", "Duplicate", "Delay", "Partition", "Slow", "Forge", "Crash", "Fault", "FaultyLinks", "draw",
+           "install", "describe"]
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from .check import Verdict, check
 from .deployment import ATTACKER, FUSION, PLANT, SCHEDULER, World, build
 from .faults import Crash, Fault, FaultyLinks, describe, draw, install
 
-__all__ = ["Outcome", "base_world", "faults_of", "main", "run_seed", "run_world", "shrink", "small_model", "soak"]
+__all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "soak", "main"]
 
 ROOT = bytes(range(32))
 

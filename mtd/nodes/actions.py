@@ -26,19 +26,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Union
 
-__all__ = [
-    "Action",
-    "Audit",
-    "Checkpoint",
-    "Done",
-    "Log",
-    "Message",
-    "Publish",
-    "Query",
-    "Record",
-    "Reply",
-    "Stop",
-]
+__all__ = ["Message", "Publish", "Query", "Reply", "Done", "Record", "Audit", "Checkpoint", "Log", "Stop",
+           "Action"]
 
 
 @dataclass(frozen=True)

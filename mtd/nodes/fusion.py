@@ -33,7 +33,7 @@ from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record,
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input, parse_skipped
 
-__all__ = ["ACCEPTED_SENT", "FusionNode", "FusionSettings", "NodeConfigError"]
+__all__ = ["FusionNode", "FusionSettings", "ACCEPTED_SENT", "NodeConfigError"]
 
 NODE = "fusion"
 #: Accepted explanations sent in the fused estimate, at most (a fixed-size array, so that the body's

@@ -32,7 +32,7 @@ from .actions import Action, Done, Message, Publish, Record, Reply, Stop
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, Topics, input_body, parse_input
 
-__all__ = ["HISTORY", "STALL_S", "PlantNode", "PlantSettings"]
+__all__ = ["PlantNode", "PlantSettings", "HISTORY", "STALL_S"]
 
 NODE = "plant"
 HISTORY = 4096      # steps of published inputs kept for plant/history/input queries

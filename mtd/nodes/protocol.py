@@ -32,19 +32,8 @@ from mtd.seal import SealKey
 from .actions import Log, Query
 
 __all__ = [
-    "QUERY_RETRY_S",
-    "Keychain",
-    "ModeBook",
-    "Receiver",
-    "SkipRanges",
-    "Topics",
-    "finite_or_zero",
-    "input_body",
-    "key_prefix",
-    "parse_ids",
-    "parse_input",
-    "parse_skipped",
-    "transducer_id",
+    "Topics", "Keychain", "Receiver", "ModeBook", "SkipRanges", "input_body", "parse_input", "finite_or_zero",
+    "parse_skipped", "parse_ids", "transducer_id", "key_prefix", "QUERY_RETRY_S",
 ]
 
 #: A query for a missing epoch or input that got no answer is asked again after this long.

@@ -31,7 +31,7 @@ from .actions import Action, Checkpoint, Message, Publish, Query
 from .base import Node, SeqFn
 from .protocol import Keychain, ModeBook, SkipRanges, Topics, parse_input, transducer_id
 
-__all__ = ["RESYNC_AFTER", "SKIP_REPORT_HORIZON", "SensorHost", "SensorSettings"]
+__all__ = ["SensorHost", "SensorSettings", "SKIP_REPORT_HORIZON", "RESYNC_AFTER"]
 
 #: Skipped steps reported in each estimate: ranges that end within this many steps before it. Fusion
 #: keeps at least this much ledger history (mtd/journal.py) to replay from.

@@ -53,15 +53,15 @@ from .replay import RejectCounter, ReplayGuard
 from .tags import MacKey
 
 __all__ = [
-                       "MESSAGE_TYPES",
-                       "REASONS",
-                       "TAG_SIZE",
-                       "VERSION",
-                       "Envelope",
-                       "MacKey",
-                       "RejectCounter",
-                       "ReplayGuard",
-                       "WireError",
-                       "decode",
-                       "encode",
+    "VERSION",
+    "MESSAGE_TYPES",
+    "REASONS",
+    "TAG_SIZE",
+    "WireError",
+    "Envelope",
+    "MacKey",
+    "encode",
+    "decode",
+    "ReplayGuard",
+    "RejectCounter",
 ]

@@ -15,7 +15,7 @@ from .envelope import (DTYPES, HEADER_KEYS, INT64_MAX, INT64_MIN, MAX_DEPTH, MAX
 from . import tags as _tags
 from .tags import MacKey, as_mac_key
 
-__all__ = ["decode", "encode", "finish_body", "pack", "plain_body", "tagged", "to_wire"]
+__all__ = ["encode", "decode", "tagged", "pack", "to_wire", "plain_body", "finish_body"]
 
 # --------------------------------------------------------------------------- locations
 #

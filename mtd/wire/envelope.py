@@ -10,7 +10,7 @@ import numpy as np
 
 from .tags import TAG_SIZE
 
-__all__ = ["MESSAGE_TYPES", "REASONS", "TAG_SIZE", "VERSION", "Envelope", "WireError", "trusted_envelope"]
+__all__ = ["VERSION", "MESSAGE_TYPES", "REASONS", "TAG_SIZE", "WireError", "Envelope", "trusted_envelope"]
 
 VERSION = 1
 MESSAGE_TYPES = frozenset(

@@ -12,7 +12,7 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-__all__ = ["AuditReader", "JsonlTail"]
+__all__ = ["JsonlTail", "AuditReader"]
 
 MAX_READ = 4 << 20   # bytes read per call: a console started late catches up in steps, never stalls
 

@@ -46,7 +46,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from services.console.state import frame_since
 
-__all__ = ["COOKIE", "STATIC_DIR", "Backend", "ConsoleServer", "Hub", "new_token"]
+__all__ = ["Backend", "Hub", "ConsoleServer", "STATIC_DIR", "new_token", "COOKIE"]
 
 STATIC_DIR = Path(__file__).with_name("static")
 COOKIE = "mtd_console"

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ConsoleState", "Downsampler", "SensorView", "Series", "clean", "frame_since", "sig"]
+__all__ = ["Downsampler", "Series", "SensorView", "ConsoleState", "frame_since", "clean", "sig"]
 
 STATUSES = ("trusted", "alarmed", "quarantined")
 MAX_EVENTS = 50

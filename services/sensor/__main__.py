@@ -38,7 +38,7 @@ from services.common import Shutdown, add_common_args, config_from_args, log_eve
 from services.protocol import SWITCH_INTERVAL_S, Keychain, SeqSource, Topics, parse_ids
 from services.runtime import Runtime, Sinks
 
-__all__ = ["RESYNC_AFTER", "SKIP_REPORT_HORIZON", "SensorConfig", "build_node", "main", "run"]
+__all__ = ["SensorConfig", "build_node", "run", "main", "RESYNC_AFTER", "SKIP_REPORT_HORIZON"]
 
 
 @dataclass(frozen=True)
