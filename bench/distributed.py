@@ -834,7 +834,7 @@ def print_table(r: dict[str, Any]) -> None:
         rows += [
             (f"real time 10 sensors @100 Hz x {rt['steps']}: p50 / p99 [ms]",
              f"{_f(rt['latency_ms']['p50'])} / {_f(rt['latency_ms']['p99'])}"),
-            ("  deadline misses (deadline %g ms)" % rt["deadline_ms"], str(rt["deadline_misses"])),
+            ("  deadline misses (deadline {:g} ms)".format(rt["deadline_ms"]), str(rt["deadline_misses"])),
             ("  goal p99 < 5 ms and no miss", "met" if rt["latency_ms"]["p99"] < 5 and rt["deadline_misses"] == 0
              else "NOT met"),
         ]

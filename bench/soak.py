@@ -248,7 +248,7 @@ def prepare(work: Path, rate: float, minutes: float) -> tuple[Path, Path, int, i
     """Model, keys and the soak's deploy file in ``work``; returns (deploy file, run dir, port, steps)."""
     run_dir = work / "run"
     run_dir.mkdir(parents=True, exist_ok=True)
-    steps = max(1, int(round(rate * minutes * 60)))
+    steps = max(1, round(rate * minutes * 60))
     port = free_port()
     for argv in (("-m", "cli", "model", "generate", "--paper", "--seed", "0", "--out", str(run_dir / "model.npz")),
                  ("-m", "cli", "keys", "init", str(run_dir / "keys"), "--attacker", "5-9")):

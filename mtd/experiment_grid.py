@@ -171,7 +171,7 @@ def _one_run(args) -> dict[str, Any]:
             rec = recs[i]
             attacked = set(K_sens) if belief is not None else set()
             honest = [s for s in range(model.m) if s not in attacked]
-            id_units = sorted(set(int(unit_of[s]) for s in np.flatnonzero(ident[i] >= 0)))
+            id_units = sorted({int(unit_of[s]) for s in np.flatnonzero(ident[i] >= 0)})
             att_units = [u for u in id_units if u in target["units"]]
             D = target["exposed_units"][int(mseq[0])] if label == "switching" else []
             t_att = [int(ident[i][list(units[u])].max()) for u in att_units]
@@ -201,7 +201,7 @@ def _one_run(args) -> dict[str, Any]:
                 "named_not_identifiable": [u for u in id_units if ident_ep and u not in ident_ep[-1]],
                 "honest_flags_exclusion": [s for s in honest if ident[i][s] >= 0],
                 "honest_quarantined_paper": [s for s in rec.honest_quarantined() if s in honest],
-                "attacked_quarantined_paper": sorted(set(int(unit_of[s]) for s in np.flatnonzero(rec.quarantined[-1]))
+                "attacked_quarantined_paper": sorted({int(unit_of[s]) for s in np.flatnonzero(rec.quarantined[-1])}
                                                      & set(target["units"])) if attacked else [],
                 "bdd_rate_first_epoch": float(bdd[i, :epoch].mean()),
                 "err_kf_deg": float(np.degrees(np.sqrt(np.mean(np.sum(rec.err_kf ** 2, axis=1))))),

@@ -231,13 +231,13 @@ def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
         a = belief[:, i]
         scale = np.max(np.abs(a))
         sens = np.flatnonzero(np.abs(a) > 1e-12 * scale)
-        K = sorted(set(int(unit_of[s]) for s in sens))
+        K = sorted({int(unit_of[s]) for s in sens})
         entry: dict[str, Any] = {"state": i, "units": K, "exposure": [], "exposed_units": [],
                                  "identifiable_units": [], "explanations": []}
         for j in true_modes:
             rho = _residual_fraction(W @ model.C[j], W @ a)
             delta = a - model.C[j][:, i]
-            D = sorted(set(int(unit_of[s]) for s in np.flatnonzero(np.abs(delta) > 1e-9 * scale)))
+            D = sorted({int(unit_of[s]) for s in np.flatnonzero(np.abs(delta) > 1e-9 * scale)})
             entry["exposure"].append(rho)
             entry["exposed_units"].append(D if rho > EXPOSE_RTOL else [])
         qi = max((len(D) for D in entry["exposed_units"]), default=0) if q is None else q

@@ -328,7 +328,7 @@ def grid_model(case: GridCase, dfacts: Sequence[int], perturbations: np.ndarray,
                   sensor_names=tuple(names))
     unit = at if spec.group == "bus" else np.arange(m)
     unit_names = [f"bus{b}" for b in case.bus_names] if spec.group == "bus" else list(names)
-    used = sorted(set(int(u) for u in unit))
+    used = sorted({int(u) for u in unit})
     remap = {u: i for i, u in enumerate(used)}
     meta: dict[str, Any] = {
         "kind": "grid/dc",

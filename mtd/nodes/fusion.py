@@ -187,8 +187,8 @@ class FusionNode(Node):
         self.next_k = int(state["next_k"])
         self.last_u = state["last_u"]
         self.applied_through = [int(x) for x in state["applied_through"]]
-        self.future_skips = [set(int(j) for j in js) for js in state["future_skips"]]
-        self.unsynced = set(int(x) for x in state["unsynced"])
+        self.future_skips = [{int(j) for j in js} for js in state["future_skips"]]
+        self.unsynced = {int(x) for x in state["unsynced"]}
         self.late, self.deadline_misses = int(state["late"]), int(state["deadline_misses"])
         self.resumed = True
         self._emit(*(Audit(ev) for ev in state["pending_events"]))

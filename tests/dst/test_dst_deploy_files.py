@@ -79,7 +79,7 @@ def test_deploy_file_under_fault_schedules(name):
     """Seeds of loss, duplication, delay, partition, slow node, forgery and (where the file restarts
     the process) crashes leave every invariant intact for the deploy file's own deployment."""
     for seed in SEEDS:
-        world, restartable, checkpointed = world_of(DEPLOY / f"{name}.toml", seed)
+        world, restartable, _checkpointed = world_of(DEPLOY / f"{name}.toml", seed)
         hosts = ["scheduler", FUSION, "plant", *(h for h, _ in world.sensor_hosts())]
         victims = [h for h in restartable if h != FUSION]
         faults = draw(seed, hosts=hosts, sensor_hosts=victims or ["(none)"], horizon=STEPS / world.rate,

@@ -24,7 +24,7 @@ def test_update_equals_information_form(seed, n, p):
     P_pred, R = _spd(rng, n), _spd(rng, p)
     C = rng.standard_normal((p, n))
     x_pred, y = rng.standard_normal(n), rng.standard_normal(p)
-    x, P, _, z, S = kf_update(x_pred, P_pred, y, C, R)
+    x, P, _, _z, _S = kf_update(x_pred, P_pred, y, C, R)
     info = np.linalg.inv(P_pred) + C.T @ np.linalg.solve(R, C)
     np.testing.assert_allclose(np.linalg.inv(P), info, rtol=1e-6, atol=1e-6 * np.abs(info).max())
     x_info = np.linalg.solve(info, np.linalg.solve(P_pred, x_pred) + C.T @ np.linalg.solve(R, y))

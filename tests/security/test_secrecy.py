@@ -81,7 +81,7 @@ def _run(reaper, world, endpoint: str, case: str, steps: int) -> dict:
     assert codes == {name: 0 for name in codes}, codes
 
     records = [r for r in read_jsonl(record) if "k" in r]
-    model, modes, rec = reference(world, steps, policy)
+    _model, modes, rec = reference(world, steps, policy)
     assert plaintext or all(r["rejected"] == {} for r in records[-1:]), records[-1]["rejected"]
     compare(records, rec, modes, steps)  # the distributed run is exactly the simulated policy
     summary = json.loads(summary_path.read_text())

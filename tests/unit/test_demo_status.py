@@ -30,8 +30,7 @@ def test_status_reports_the_error_at_the_newest_step_both_recorded(tmp_path):
         f.writelines(json.dumps({"k": k, "x_fused": [float(k), 0.0], "quarantined": [], "degraded": False,
                                 "missing": [], "deadline_miss": k == 1}) + "\n" for k in range(3))
     with open(plant, "w") as f:
-        for k in range(2):                           # the truth of the newest step is not written yet
-            f.write(json.dumps({"k": k, "x": [float(k), 3.0]}) + "\n")
+        f.writelines(json.dumps({"k": k, "x": [float(k), 3.0]}) + "\n" for k in range(2))
     status = Status(tmp_path)
     status.update()
     assert status.last["k"] == 2 and status.err_step == 1 and np.isclose(status.err, 3.0)

@@ -67,7 +67,7 @@ def test_central_kf_subset_equals_batch(small_model):
     kf = CentralKF(small_model)
     for k, mode in enumerate(modes):
         est = kf.step(ys[k], mode, modes[k - 1] if k else None, used=np.array([0, 2]))
-    x_b, P_b = batch_estimate(small_model, modes, ys, used=[0, 2])
+    x_b, _P_b = batch_estimate(small_model, modes, ys, used=[0, 2])
     np.testing.assert_allclose(est.x, x_b, rtol=1e-8, atol=1e-9)
 
 

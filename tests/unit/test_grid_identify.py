@@ -98,7 +98,7 @@ def test_identifiable_units_are_attacked_units_for_every_single_state_attack(gri
 
 
 def test_unit_candidates_are_all_unions_of_at_most_q_units(grid):
-    model, meta, units = grid
+    _model, _meta, units = grid
     cand = unit_candidates(units, 2)
     assert len(cand) == sum(comb(len(units), r) for r in range(3)) == 106 and cand[0] == ()
     unit_of = {s: u for u, ss in enumerate(units) for s in ss}
@@ -109,7 +109,7 @@ def test_unit_candidates_are_all_unions_of_at_most_q_units(grid):
 
 
 def test_defender_runs_exclusion_on_the_given_candidates(grid):
-    model, meta, units = grid
+    model, _meta, units = grid
     cand = unit_candidates(units, 1)
     d = Defender(model, DefenderConfig(exclusion=ExclusionConfig(q=1)), candidates=cand)
     assert d.exclusion.candidates == cand and d.exclusion.n_candidates == 15
@@ -174,8 +174,7 @@ def test_bus_map_line_names_buses_and_what_was_identifiable(tmp_path):
     info = json.loads((run / "run.json").read_text())["grid"]
     su = info["sensor_unit"]
     with open(run / "plant.jsonl", "w") as fh:
-        for k in range(52):               # epoch 0 in mode 0, epoch 1 in mode 3: line 2-3 changes
-            fh.write(json.dumps({"k": k, "mode": 0 if k < 26 else 3, "x": [0.0] * 13}) + "\n")
+        fh.writelines(json.dumps({"k": k, "mode": 0 if k < 26 else 3, "x": [0.0] * 13}) + "\n" for k in range(52))
     b3 = info["units"].index("bus3")
     b6 = info["units"].index("bus6")
     quarantined = [s for s in range(len(su)) if su[s] == b3] + [su.index(b6)]

@@ -51,7 +51,7 @@ def test_feedback_does_not_change_estimation_errors(paper):
 
 def test_small_experiment_summary(paper):
     """The experiment's summary has the fields users read, with honest percentiles."""
-    summary, figs = run_paper(paper, PaperSettings(runs=3, horizon=120, workers=1))
+    summary, _figs = run_paper(paper, PaperSettings(runs=3, horizon=120, workers=1))
     for key in ("mse_kf", "mse_fusion", "false_quarantines"):
         assert key in summary["normal"]
     for key in ("error_growth", "alarm_rate_attacked", "alarm_rate_honest"):
