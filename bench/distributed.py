@@ -862,8 +862,8 @@ def print_table(r: dict[str, Any]) -> None:
         ]
         for f in r.get("realtime100", []):
             rows.append((f"  real time {f['rate_hz']:g} Hz x {f['steps']}: p50/p99 [ms], misses",
-                         f"{_f(f['latency_ms']['p50'], '.1f')}/{_f(f['latency_ms']['p99'], '.1f')}, "
-                         f"{f['deadline_misses']}"))
+                         (f"{_f(f['latency_ms']['p50'], '.1f')}/{_f(f['latency_ms']['p99'], '.1f')}, "
+                          f"{f['deadline_misses']}")))
         rows.append(("  highest rate that holds [Hz]", _f(r.get("max_rate100_hz"), "g")))
     for label, value in rows:
         print(f"{label:<58} {value:>12}")

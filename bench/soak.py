@@ -241,7 +241,8 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:
 
 def _cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
-    return subprocess.run([PYTHON, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([PYTHON, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+                          check=False)
 
 
 def prepare(work: Path, rate: float, minutes: float) -> tuple[Path, Path, int, int]:

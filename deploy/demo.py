@@ -257,8 +257,8 @@ def eavesdropper_lines(run_dir: Path) -> list[str]:
     if not path.exists():
         return ["eavesdropper: no verdict (it did not write eavesdropper.json; see its log)"]
     doc = json.loads(path.read_text())
-    out = [f"eavesdropper (no key): {doc['messages']} messages overheard, {doc['sealed']} sealed, "
-           f"{doc['plaintext']} readable"]
+    out = [(f"eavesdropper (no key): {doc['messages']} messages overheard, {doc['sealed']} sealed, "
+            f"{doc['plaintext']} readable")]
     for name, r in doc["inference"].items():
         if not r["steps"]:
             out.append(f"  {name}: nothing to infer from")

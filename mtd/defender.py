@@ -39,7 +39,7 @@ class DefenderConfig:
     exclusion: ExclusionConfig | None = None
     #: resilient estimate and safe control between alarm and identification (needs ``exclusion``;
     #: None: the MVUB fusion is published and used for feedback throughout, as before)
-    resilient: ResilientConfig | None = ResilientConfig()
+    resilient: ResilientConfig | None = field(default_factory=ResilientConfig)
     #: no decision is taken while float64 rounding of an innovation exceeds this many noise standard
     #: deviations (see :func:`mtd.resilient.precision_margin`); None: never checked
     precision_tol: float | None = 1e-7

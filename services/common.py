@@ -43,7 +43,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any, NoReturn, Self
 
 import zenoh
 
@@ -335,7 +335,7 @@ class Shutdown:
             os.close(self._write_fd)  # the relay thread reads EOF and ends
             self._write_fd = -1
 
-    def __enter__(self) -> Shutdown:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -392,7 +392,8 @@ def setup_logging(role: str, node_id: str, level: str = "INFO") -> logging.Logge
     """
     numeric = logging.getLevelName(level.upper()) if isinstance(level, str) else None
     if not isinstance(numeric, int):
-        raise ValueError(f"log level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL; got {level!r}")
+        raise ValueError(  # noqa: TRY004 - a bad --log-level value, as argparse reports it
+            f"log level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL; got {level!r}")
     root = logging.getLogger()
     for handler in list(root.handlers):
         if getattr(handler, "_mtd_handler", False):

@@ -20,7 +20,6 @@ so a run is a pure function of (world, schedule, seed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Union
 
 import numpy as np
 
@@ -87,7 +86,7 @@ class Crash:
     torn: int | None = None
 
 
-Fault = Union[Loss, Duplicate, Delay, Partition, Slow, Forge, Crash]
+Fault = Loss | Duplicate | Delay | Partition | Slow | Forge | Crash
 
 
 def _on(host: str, src: str, dst: str) -> bool:

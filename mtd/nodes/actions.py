@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 
 __all__ = ["Message", "Publish", "Query", "Reply", "Done", "Record", "Audit", "Checkpoint", "Log", "Stop",
            "Action"]
@@ -100,4 +100,4 @@ class Stop:
     code: int = 0
 
 
-Action = Union[Publish, Query, Reply, Done, Record, Audit, Checkpoint, Log, Stop]
+Action = Publish | Query | Reply | Done | Record | Audit | Checkpoint | Log | Stop

@@ -46,7 +46,8 @@ def toxiproxy_binary() -> Path:
     cannot be built here."""
     if not BINARY.exists():
         try:
-            proc = subprocess.run(["sh", str(INSTALL_SCRIPT)], capture_output=True, text=True, timeout=600)
+            proc = subprocess.run(["sh", str(INSTALL_SCRIPT)], capture_output=True, text=True, timeout=600,
+                                  check=False)
         except (OSError, subprocess.TimeoutExpired) as exc:
             pytest.skip(f"cannot build Toxiproxy ({exc}); link-fault tests need it")
         if proc.returncode != 0 or not BINARY.exists():

@@ -96,7 +96,8 @@ class MeshScenario:
         argv = [PYTHON, "-m", "deploy", verb, str(MESH_FILE), "--host", host, "--run-dir", str(self.run_dir)]
         for text in self.sets:
             argv += ["--set", text]
-        return subprocess.run([*argv, *extra], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+        return subprocess.run([*argv, *extra], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT,
+                              check=False)
 
     def register(self) -> None:
         for host in HOST_ORDER:

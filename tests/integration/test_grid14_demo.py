@@ -15,9 +15,9 @@ from tests.integration.conftest import PYTHON, REPO_ROOT, pid_running, wait_for
 @pytest.mark.time_limit(420)
 def test_grid14_demo_identifies_what_the_modes_expose(reaper, tmp_path, router_endpoint):
     run = tmp_path / "grid14"
-    demo = reaper.spawn([PYTHON, "-m", "deploy.demo", "--scenario", "grid14", "--run-dir", str(run),
-                         "--router", router_endpoint, "--timeout", "300"],
-                        cwd=REPO_ROOT, stdout=open(tmp_path / "demo.out", "w"), stderr=open(tmp_path / "demo.err", "w"))
+    with open(tmp_path / "demo.out", "w") as out, open(tmp_path / "demo.err", "w") as err:
+        demo = reaper.spawn([PYTHON, "-m", "deploy.demo", "--scenario", "grid14", "--run-dir", str(run),
+                             "--router", router_endpoint, "--timeout", "300"], cwd=REPO_ROOT, stdout=out, stderr=err)
     try:
         wait_for(lambda: demo.poll() is not None, 400, interval=0.5, what="the grid14 demo finishing")
     finally:

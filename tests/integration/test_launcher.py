@@ -445,7 +445,7 @@ def test_down_leaves_no_process_even_stubborn_stopped_or_forked(make_deployment:
 
 def cli(*args: str, timeout: float = 25.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [PYTHON, "-m", "deploy", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout
+        [PYTHON, "-m", "deploy", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout, check=False
     )
 
 
@@ -511,7 +511,7 @@ def test_cli_detached_up_then_ps_kill_logs_down(tmp_path: Path, router_endpoint:
     reaper.add(third)
     row = {r["instance"]: r for r in json.loads(cli("ps", str(path), "--json").stdout)}["worker"]
     assert (row["pid"], row["status"], row["restarts"]) == (third, "alive", 2)
-    assert open(f"/proc/{third}/stat").read().rsplit(")", 1)[1].split()[1] == str(supervisor)  # its ppid
+    assert Path(f"/proc/{third}/stat").read_text().rsplit(")", 1)[1].split()[1] == str(supervisor)  # its ppid
 
     down = cli("down", str(path), "--timeout", "3")
     assert down.returncode == 0, down.stderr

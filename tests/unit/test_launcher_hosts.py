@@ -180,7 +180,7 @@ def test_spec_problems_names_a_wrong_address(tmp_path) -> None:
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "deploy", *args], capture_output=True, text=True, timeout=60,
-                          cwd=REPO)
+                          cwd=REPO, check=False)
 
 
 def test_cli_refuses_an_unknown_host_and_a_missing_namespace(tmp_path) -> None:

@@ -98,7 +98,7 @@ def test_both_experiments_accept_a_model_without_b(no_b, tmp_path, experiment, a
     out = tmp_path / experiment
     proc = subprocess.run([sys.executable, "-m", "cli", "experiment", experiment, "--model", str(path),
                            "--workers", "1", "--out", str(out), *args], capture_output=True, text=True,
-                          timeout=600)
+                          timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr
     assert "no input matrix" not in proc.stderr
     summary = json.loads((out / "summary.json").read_text())

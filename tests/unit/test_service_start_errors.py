@@ -16,7 +16,8 @@ REPO = Path(__file__).resolve().parents[2]
 def test_missing_model_file_is_one_line_and_exit_2(role, tmp_path):
     extra = ["--ids", "0"] if role == "sensor" else []
     done = subprocess.run([sys.executable, "-m", f"services.{role}", "--model", str(tmp_path / "none.npz"),
-                           "--keys", str(tmp_path), *extra], cwd=REPO, capture_output=True, text=True, timeout=60)
+                           "--keys", str(tmp_path), *extra], cwd=REPO, capture_output=True, text=True, timeout=60,
+                          check=False)
     out = done.stdout + done.stderr
     assert done.returncode == 2, out
     assert "model file not found" in out and "Traceback" not in out

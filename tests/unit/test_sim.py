@@ -65,7 +65,7 @@ def test_cli_generate_check_analyze(tmp_path):
     """mtd model generate, design check (exit 0) and analyze covariance work end to end."""
     model = tmp_path / "m.npz"
     run = lambda *a: subprocess.run([sys.executable, "-m", "cli", *a], capture_output=True, text=True,
-                                    timeout=120)
+                                    timeout=120, check=False)
     assert run("model", "generate", "--paper", "--seed", "0", "--out", str(model)).returncode == 0
     r = run("design", "check", str(model), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["ok"]

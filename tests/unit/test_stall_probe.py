@@ -68,5 +68,5 @@ def test_probe_writes_its_result_on_sigint(tmp_path):
 def test_probe_refuses_a_threshold_below_its_period(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "bench.stall_probe", "--out", str(tmp_path / "x.json"),
                            "--period-ms", "2", "--threshold-ms", "1"], cwd=REPO, capture_output=True, timeout=30,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, check=False)
     assert proc.returncode == 2 and b"--threshold-ms" in proc.stderr
