@@ -148,7 +148,7 @@ class ConsoleServer:
         self.served: Counter[str] = Counter()
         self._lock = threading.Lock()
         self.streams = 0
-        self._httpd = _Server((host, port), _handler_class())
+        self._httpd = _Server((host, port), _Handler)
         self._httpd.console = self
         self.port = int(self._httpd.server_address[1])
         self._thread: threading.Thread | None = None
@@ -209,172 +209,189 @@ def _cookie_token(header: str | None) -> str | None:
     return None
 
 
-def _handler_class() -> type[BaseHTTPRequestHandler]:
-    class Handler(BaseHTTPRequestHandler):
-        server: _Server
-        server_version = "mtd-console"
-        sys_version = ""
+class _Handler(BaseHTTPRequestHandler):
+    """One request: the checks of the module docstring, then the route."""
 
-        def log_message(self, format: str, *args: Any) -> None:
-            log.debug("console.http " + format % args)
+    server: _Server
+    server_version = "mtd-console"
+    sys_version = ""
 
-        # ---- checks ----------------------------------------------------------------------------
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("console.http " + format % args)
 
-        def _admit(self, *, page: bool = False, post: bool = False) -> bool:
-            c = self.server.console
-            client = str(self.client_address[0])
-            path = self.path
-            if client != "127.0.0.1":
-                return self._refuse("address", client)
-            host = self.headers.get("Host", "")
-            if host not in (f"127.0.0.1:{c.port}", f"localhost:{c.port}"):
-                return self._refuse("host", client)
-            query = parse_qs(urlsplit(path).query)
-            header = self.headers.get(TOKEN_HEADER)
-            cookie = _cookie_token(self.headers.get("Cookie"))
-            if post:
-                origin = self.headers.get("Origin")
-                if origin is not None and origin not in (f"http://127.0.0.1:{c.port}", f"http://localhost:{c.port}"):
-                    return self._refuse("origin", client)
-                ok = c.token_ok(header)
-            elif page:
-                ok = c.token_ok((query.get("token") or [None])[0]) or c.token_ok(cookie)
+    # ---- checks --------------------------------------------------------------------------------
+
+    def _admit(self, *, page: bool = False, post: bool = False) -> bool:
+        c = self.server.console
+        client = str(self.client_address[0])
+        if client != "127.0.0.1":
+            return self._refuse("address", client)
+        host = self.headers.get("Host", "")
+        if host not in (f"127.0.0.1:{c.port}", f"localhost:{c.port}"):
+            return self._refuse("host", client)
+        if post:
+            origin = self.headers.get("Origin")
+            if origin is not None and origin not in (f"http://127.0.0.1:{c.port}", f"http://localhost:{c.port}"):
+                return self._refuse("origin", client)
+        if not self._token_ok(c, page=page, post=post):
+            return self._refuse("token", client)
+        return True
+
+    def _token_ok(self, c: ConsoleServer, *, page: bool, post: bool) -> bool:
+        """The POST needs the header; the page may carry it in its query; the rest in header or cookie."""
+        header = self.headers.get(TOKEN_HEADER)
+        if post:
+            return c.token_ok(header)
+        cookie = _cookie_token(self.headers.get("Cookie"))
+        if page:
+            query = parse_qs(urlsplit(self.path).query)
+            return c.token_ok((query.get("token") or [None])[0]) or c.token_ok(cookie)
+        return c.token_ok(header) or c.token_ok(cookie)
+
+    def _refuse(self, reason: str, client: str) -> bool:
+        self.server.console.refuse(reason, client, self.path)
+        self._send(HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain; charset=utf-8")
+        return False
+
+    # ---- responses -----------------------------------------------------------------------------
+
+    def _headers(self, status: int, ctype: str, length: int | None, extra: Mapping[str, str] | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        if length is not None:
+            self.send_header("Content-Length", str(length))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Referrer-Policy", "no-referrer")
+        self.send_header("Content-Security-Policy", _CSP)
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+
+    def _send(self, status: int, body: bytes, ctype: str, extra: Mapping[str, str] | None = None) -> None:
+        self._headers(status, ctype, len(body), extra)
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, status: int, obj: Any) -> None:
+        self._send(status, json.dumps(obj, separators=(",", ":"), allow_nan=False).encode(), "application/json")
+
+    # ---- verbs ---------------------------------------------------------------------------------
+
+    def do_GET(self) -> None:
+        c = self.server.console
+        route = urlsplit(self.path).path
+        if route in ("/", "/index.html"):
+            if self._admit(page=True):
+                self._page(c)
+            return
+        if not self._admit():
+            return
+        if route.startswith("/static/"):
+            self._static(c, route[len("/static/"):])
+        elif route == "/api/info":
+            self._json(HTTPStatus.OK, c.backend.info())
+        elif route == "/api/frame":
+            self._frame(c)
+        elif route == "/api/stream" and c.backend.hub is not None:
+            self._stream(c, c.backend.hub)
+        else:
+            self._json(HTTPStatus.NOT_FOUND, {"error": "no such route"})
+
+    def do_HEAD(self) -> None:
+        self.do_GET()
+
+    def do_POST(self) -> None:
+        c = self.server.console
+        if not self._admit(post=True):
+            return
+        if urlsplit(self.path).path != "/api/readmit":
+            self._json(HTTPStatus.NOT_FOUND, {"error": "no such route"})
+            return
+        req = self._json_body()
+        if req is None:
+            return
+        c.count("readmit")
+        status, body = c.backend.readmit(req.get("sensor"), req.get("operator"))
+        self._json(status, body)
+
+    # ---- routes --------------------------------------------------------------------------------
+
+    def _page(self, c: ConsoleServer) -> None:
+        c.count("page")
+        cookie = f"{COOKIE}={c.token}; HttpOnly; SameSite=Strict; Path=/"
+        self._send(HTTPStatus.OK, c.static["index.html"].read_bytes(), _TYPES[".html"], {"Set-Cookie": cookie})
+
+    def _static(self, c: ConsoleServer, name: str) -> None:
+        path = c.static.get(name)
+        if path is None:
+            self._json(HTTPStatus.NOT_FOUND, {"error": "no such file"})
+            return
+        c.count("static")
+        self._send(HTTPStatus.OK, path.read_bytes(), _TYPES[path.suffix])
+
+    def _frame(self, c: ConsoleServer) -> None:
+        k = (parse_qs(urlsplit(self.path).query).get("k") or [None])[0]
+        try:
+            step = None if k is None else int(k)
+        except ValueError:
+            self._json(HTTPStatus.BAD_REQUEST, {"error": "k must be an integer"})
+            return
+        c.count("frame")
+        self._json(HTTPStatus.OK, c.backend.frame(step))
+
+    def _json_body(self) -> dict[str, Any] | None:
+        """The POST's JSON object, or None after answering 400 for why not."""
+        try:
+            length = int(self.headers.get("Content-Length", "0"))
+        except ValueError:
+            length = -1
+        if not 0 < length <= MAX_BODY:
+            self._json(HTTPStatus.BAD_REQUEST, {"error": f"a JSON body of 1..{MAX_BODY} bytes is expected"})
+            return None
+        try:
+            req = json.loads(self.rfile.read(length))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            self._json(HTTPStatus.BAD_REQUEST, {"error": "the body is not JSON"})
+            return None
+        if not isinstance(req, dict):
+            self._json(HTTPStatus.BAD_REQUEST, {"error": "the body must be a JSON object"})
+            return None
+        return req
+
+    def _stream(self, c: ConsoleServer, hub: Hub) -> None:
+        if not c.stream_slot(+1):
+            self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": "too many open streams"})
+            return
+        try:
+            self.connection.settimeout(SEND_TIMEOUT_S)  # a page that stops reading is dropped
+            self._headers(HTTPStatus.OK, "text/event-stream", None, {"Connection": "close"})
+            self.close_connection = True
+            self._push_frames(hub)
+        except (TimeoutError, BrokenPipeError, ConnectionResetError, OSError):
+            pass  # the page went away or stopped reading
+        finally:
+            c.stream_slot(-1)
+
+    def _push_frames(self, hub: Hub) -> None:
+        """Each newer snapshot as one ``frame`` event (only what the page lacks), a keep-alive otherwise."""
+        since: dict[str, int | None] | None = None
+        version, snap = hub.latest()
+        while not hub.closed:
+            if snap is not None:
+                data = json.dumps(frame_since(snap, since), separators=(",", ":"), allow_nan=False)
+                self.wfile.write(f"event: frame\ndata: {data}\n\n".encode())
+                self.wfile.flush()
+                since = {name: (pts[-1][0] if pts else (since or {}).get(name))
+                         for name, pts in snap["series"].items()}
+                since["audit"] = snap.get("audit_version")
+            new_version, new_snap = hub.wait(version, KEEPALIVE_S)
+            if new_version == version:
+                self.wfile.write(b": keep-alive\n\n")
+                self.wfile.flush()
+                snap = None
             else:
-                ok = c.token_ok(header) or c.token_ok(cookie)
-            if not ok:
-                return self._refuse("token", client)
-            return True
-
-        def _refuse(self, reason: str, client: str) -> bool:
-            self.server.console.refuse(reason, client, self.path)
-            self._send(HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain; charset=utf-8")
-            return False
-
-        # ---- responses -------------------------------------------------------------------------
-
-        def _headers(self, status: int, ctype: str, length: int | None, extra: Mapping[str, str] = {}) -> None:
-            self.send_response(status)
-            self.send_header("Content-Type", ctype)
-            if length is not None:
-                self.send_header("Content-Length", str(length))
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("X-Content-Type-Options", "nosniff")
-            self.send_header("Referrer-Policy", "no-referrer")
-            self.send_header("Content-Security-Policy", _CSP)
-            for k, v in extra.items():
-                self.send_header(k, v)
-            self.end_headers()
-
-        def _send(self, status: int, body: bytes, ctype: str, extra: Mapping[str, str] = {}) -> None:
-            self._headers(status, ctype, len(body), extra)
-            if self.command != "HEAD":
-                self.wfile.write(body)
-
-        def _json(self, status: int, obj: Any) -> None:
-            self._send(status, json.dumps(obj, separators=(",", ":"), allow_nan=False).encode(),
-                       "application/json")
-
-        # ---- verbs -----------------------------------------------------------------------------
-
-        def do_GET(self) -> None:
-            c = self.server.console
-            route = urlsplit(self.path).path
-            if route in ("/", "/index.html"):
-                if not self._admit(page=True):
-                    return
-                c.count("page")
-                cookie = f"{COOKIE}={c.token}; HttpOnly; SameSite=Strict; Path=/"
-                self._send(HTTPStatus.OK, c.static["index.html"].read_bytes(), _TYPES[".html"],
-                           {"Set-Cookie": cookie})
-                return
-            if not self._admit():
-                return
-            if route.startswith("/static/"):
-                path = c.static.get(route[len("/static/"):])
-                if path is None:
-                    self._json(HTTPStatus.NOT_FOUND, {"error": "no such file"})
-                    return
-                c.count("static")
-                self._send(HTTPStatus.OK, path.read_bytes(), _TYPES[path.suffix])
-            elif route == "/api/info":
-                self._json(HTTPStatus.OK, c.backend.info())
-            elif route == "/api/frame":
-                k = (parse_qs(urlsplit(self.path).query).get("k") or [None])[0]
-                try:
-                    step = None if k is None else int(k)
-                except ValueError:
-                    self._json(HTTPStatus.BAD_REQUEST, {"error": "k must be an integer"})
-                    return
-                c.count("frame")
-                self._json(HTTPStatus.OK, c.backend.frame(step))
-            elif route == "/api/stream" and c.backend.hub is not None:
-                self._stream(c)
-            else:
-                self._json(HTTPStatus.NOT_FOUND, {"error": "no such route"})
-
-        def do_HEAD(self) -> None:
-            self.do_GET()
-
-        def do_POST(self) -> None:
-            c = self.server.console
-            if not self._admit(post=True):
-                return
-            if urlsplit(self.path).path != "/api/readmit":
-                self._json(HTTPStatus.NOT_FOUND, {"error": "no such route"})
-                return
-            try:
-                length = int(self.headers.get("Content-Length", "0"))
-            except ValueError:
-                length = -1
-            if not 0 < length <= MAX_BODY:
-                self._json(HTTPStatus.BAD_REQUEST, {"error": f"a JSON body of 1..{MAX_BODY} bytes is expected"})
-                return
-            try:
-                req = json.loads(self.rfile.read(length))
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                self._json(HTTPStatus.BAD_REQUEST, {"error": "the body is not JSON"})
-                return
-            if not isinstance(req, dict):
-                self._json(HTTPStatus.BAD_REQUEST, {"error": "the body must be a JSON object"})
-                return
-            c.count("readmit")
-            status, body = c.backend.readmit(req.get("sensor"), req.get("operator"))
-            self._json(status, body)
-
-        def _stream(self, c: ConsoleServer) -> None:
-            hub = c.backend.hub
-            assert hub is not None
-            if not c.stream_slot(+1):
-                self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": "too many open streams"})
-                return
-            try:
-                self.connection.settimeout(SEND_TIMEOUT_S)  # a page that stops reading is dropped
-                self._headers(HTTPStatus.OK, "text/event-stream", None, {"Connection": "close"})
-                self.close_connection = True
-                since: dict[str, int | None] | None = None
-                version, snap = hub.latest()
-                while not hub.closed:
-                    if snap is not None:
-                        frame = frame_since(snap, since)
-                        data = json.dumps(frame, separators=(",", ":"), allow_nan=False)
-                        self.wfile.write(f"event: frame\ndata: {data}\n\n".encode())
-                        self.wfile.flush()
-                        since = {name: (pts[-1][0] if pts else (since or {}).get(name))
-                                 for name, pts in snap["series"].items()}
-                        since["audit"] = snap.get("audit_version")
-                    new_version, new_snap = hub.wait(version, KEEPALIVE_S)
-                    if new_version == version:
-                        self.wfile.write(b": keep-alive\n\n")
-                        self.wfile.flush()
-                        snap = None
-                    else:
-                        version, snap = new_version, new_snap
-            except (TimeoutError, BrokenPipeError, ConnectionResetError, OSError):
-                pass  # the page went away or stopped reading
-            finally:
-                c.stream_slot(-1)
-
-    return Handler
+                version, snap = new_version, new_snap
 
 
 def make_readmit_validator(m: int) -> Callable[[Any, Any], tuple[int, str] | None]:
