@@ -123,119 +123,151 @@ class LiveBackend:
         return cmd.result
 
 
-def run(cfg: ConsoleConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
-    logger = setup_logging("console", cfg.node_id, cfg.log_level)
-    model = load_model(cfg.model)
-    names = tuple(model.sensor_names) or tuple(f"s{i}" for i in range(model.m))
-    chain = Keychain(load_node_keys(cfg.keys / f"{NODE}.key"))
-    fused_keys, event_keys = chain.ring("fused", "fusion"), chain.ring("event", "fusion")
-    if not chain.holds("admin", "write"):
-        raise SystemExit(f"{cfg.keys / 'console.key'} grants no admin write: run mtd keys init again")
-    topics = Topics(cfg.deployment)
-    receiver = Receiver(logger)
-    state = ConsoleState(names, window=cfg.window, mode="live", deployment=cfg.deployment)
-    hub = Hub()
-    backend = LiveBackend(hub, model.m, names, cfg.deployment)
-    try:
-        server = ConsoleServer(backend, port=cfg.port)
-    except OSError as exc:
-        raise SystemExit(f"console: cannot listen on 127.0.0.1:{cfg.port}: {exc}") from exc
-    record, truth, audit = JsonlTail(cfg.record), JsonlTail(cfg.truth), AuditReader(cfg.audit)
-    sampler = Downsampler(cfg.max_hz)
-    seq = SeqSource()
-    inbox = Inbox()
-    N = model.epoch_length
-    skipped = 0
+class _LiveConsole:
+    """The main thread's state and work: open what arrives, tail the files, send the operator's
+    commands and hand snapshots to the HTTP threads. Zenoh objects come in as arguments."""
 
-    def on_fused(payload: bytes) -> None:
-        nonlocal skipped
-        env = receiver.accept(payload, fused_keys, expect_type="fused", stream="fusion/estimate", source="fusion")
+    def __init__(self, cfg: ConsoleConfig, logger: Any) -> None:
+        self.cfg, self.logger = cfg, logger
+        model = load_model(cfg.model)
+        names = tuple(model.sensor_names) or tuple(f"s{i}" for i in range(model.m))
+        self.chain = Keychain(load_node_keys(cfg.keys / f"{NODE}.key"))
+        self.fused_keys, self.event_keys = self.chain.ring("fused", "fusion"), self.chain.ring("event", "fusion")
+        if not self.chain.holds("admin", "write"):
+            raise SystemExit(f"{cfg.keys / 'console.key'} grants no admin write: run mtd keys init again")
+        self.receiver = Receiver(logger)
+        self.state = ConsoleState(names, window=cfg.window, mode="live", deployment=cfg.deployment)
+        self.hub = Hub()
+        self.backend = LiveBackend(self.hub, model.m, names, cfg.deployment)
+        try:
+            self.server = ConsoleServer(self.backend, port=cfg.port)
+        except OSError as exc:
+            raise SystemExit(f"console: cannot listen on 127.0.0.1:{cfg.port}: {exc}") from exc
+        self.record, self.truth = JsonlTail(cfg.record), JsonlTail(cfg.truth)
+        self.audit = AuditReader(cfg.audit)
+        self.sampler = Downsampler(cfg.max_hz)
+        self.seq = SeqSource()
+        self.epoch_length = model.epoch_length
+        self.skipped = 0
+        self.next_files = self.next_audit = 0.0
+        self.last_rows: list[dict[str, Any]] = []
+
+    def on_fused(self, payload: bytes) -> None:
+        env = self.receiver.accept(payload, self.fused_keys, expect_type="fused", stream="fusion/estimate",
+                                   source="fusion")
         if env is None:
             return
-        if state.step is not None and env.step > state.step + 1:
-            skipped += env.step - state.step - 1
-        state.on_fused(env.step, env.body, time.time())
-        sampler.mark()
+        if self.state.step is not None and env.step > self.state.step + 1:
+            self.skipped += env.step - self.state.step - 1
+        self.state.on_fused(env.step, env.body, time.time())
+        self.sampler.mark()
 
-    def on_event(payload: bytes) -> None:
-        env = receiver.accept(payload, event_keys, expect_type="event", stream="fusion/event", source="fusion")
+    def on_event(self, payload: bytes) -> None:
+        env = self.receiver.accept(payload, self.event_keys, expect_type="event", stream="fusion/event",
+                                   source="fusion")
         if env is None:
             return
-        state.on_event(env.body)
-        log_event(logger, "console.event", step=env.body.get("step"), sensor=env.body.get("sensor"),
+        self.state.on_event(env.body)
+        log_event(self.logger, "console.event", step=env.body.get("step"), sensor=env.body.get("sensor"),
                   action=env.body.get("action"), reason=env.body.get("reason"))
-        sampler.mark()
+        self.sampler.mark()
 
-    def command(cmd: _Command, pub: Any) -> tuple[int, dict[str, Any]]:
-        s = state.sensors[cmd.sensor]
+    def command(self, cmd: _Command, pub: Any) -> tuple[int, dict[str, Any]]:
+        """Seal and send one readmit, if that sensor is quarantined; the HTTP answer either way."""
+        s = self.state.sensors[cmd.sensor]
         if s.status != "quarantined":
             return HTTPStatus.CONFLICT, {"ok": False, "error": f"sensor {cmd.sensor} ({s.name}) is {s.status}, "
                                                                "not quarantined"}
-        k = (state.step or 0) + 1
-        env = wire.Envelope("admin", NODE, seq.next(), k, k // N, {"sensor": cmd.sensor, "operator": cmd.operator})
-        pub.put(chain.seal("admin", env))
-        log_event(logger, "console.readmit", sensor=cmd.sensor, operator=cmd.operator, step=k)
+        k = (self.state.step or 0) + 1
+        env = wire.Envelope("admin", NODE, self.seq.next(), k, k // self.epoch_length,
+                            {"sensor": cmd.sensor, "operator": cmd.operator})
+        pub.put(self.chain.seal("admin", env))
+        log_event(self.logger, "console.readmit", sensor=cmd.sensor, operator=cmd.operator, step=k)
         return HTTPStatus.ACCEPTED, {"ok": True, "sensor": cmd.sensor, "operator": cmd.operator, "step": k,
                                     "requested_by": f"{NODE}:{cmd.operator}"}
 
+    def serve_commands(self, pub: Any) -> None:
+        while True:
+            try:
+                cmd = self.backend.commands.get_nowait()
+            except queue.Empty:
+                return
+            cmd.result = self.command(cmd, pub)
+            cmd.done.set()
+            self.next_audit = 0.0  # show the readmission as soon as fusion audits it
+
+    def poll_files(self, now: float) -> None:
+        """The recording and the truth every FILE_POLL_S, the audit log every AUDIT_POLL_S."""
+        if now >= self.next_files:
+            self.next_files = now + FILE_POLL_S
+            for rec in self.record.read_new():
+                self.state.on_record(rec)
+            for rec in self.truth.read_new():
+                self.state.on_truth(rec)
+            self.sampler.mark()
+        if now >= self.next_audit:
+            self.next_audit = now + (AUDIT_POLL_S if self.cfg.audit else 3600.0)
+            rows = self.audit.newest()
+            if rows != self.last_rows:
+                self.last_rows = rows
+                self.state.set_audit(rows)
+                self.sampler.mark()
+
+    def publish_if_due(self, now: float) -> None:
+        if self.sampler.due(now):
+            self.state.console = {**self.server.counters(), "rejected": self.receiver.rejects.as_dict(),
+                                  "pushes": self.sampler.pushed, "skipped_steps": self.skipped,
+                                  "max_hz": self.cfg.max_hz}
+            self.hub.publish(self.state.snapshot())
+
+    def close(self) -> None:
+        self.server.close()
+        self.record.close()
+        self.truth.close()
+        self.audit.close()
+
+
+def _loop(console: _LiveConsole, inbox: Inbox, fused_sub: Any, pub_admin: Any, shutdown: Shutdown) -> None:
+    """Until shutdown: events (none lost), the newest estimates, commands, files, then a push if due."""
+    while not shutdown.is_set():
+        item = inbox.get(console.sampler.wait_s(time.monotonic(), 0.02))
+        while item is not None:
+            console.on_event(item[2])
+            item = inbox.get_nowait()
+        for _ in range(FUSED_RING):
+            sample = fused_sub.try_recv()
+            if sample is None:
+                break
+            console.on_fused(sample.payload.to_bytes())
+        console.serve_commands(pub_admin)
+        now = time.monotonic()
+        console.poll_files(now)
+        console.publish_if_due(now)
+
+
+def run(cfg: ConsoleConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
+    logger = setup_logging("console", cfg.node_id, cfg.log_level)
+    console = _LiveConsole(cfg, logger)
+    topics = Topics(cfg.deployment)
+    inbox = Inbox()
     with zenoh.open(zconf) as session:
         fused_sub = session.declare_subscriber(topics.fused, zenoh.handlers.RingChannel(FUSED_RING))
         event_sub = inbox.subscribe(session, topics.event, "event")
         # Commands are few and must arrive: BLOCK (the console's own put waits, nobody else does).
         pub_admin = session.declare_publisher(topics.readmit, congestion_control=zenoh.CongestionControl.BLOCK)
         token = session.liveliness().declare_token(liveliness_key(cfg.deployment, "console", cfg.node_id))
-        server.start()
-        log_event(logger, "console.up", port=server.port, record=str(cfg.record or "-"),
+        console.server.start()
+        log_event(logger, "console.up", port=console.server.port, record=str(cfg.record or "-"),
                   truth=str(cfg.truth or "-"), audit=str(cfg.audit or "-"), max_hz=cfg.max_hz)
-        print(f"console: {server.url}", flush=True)
+        print(f"console: {console.server.url}", flush=True)
         announce_ready()
-        next_files = next_audit = 0.0
-        last_rows: list[dict[str, Any]] = []
         try:
-            while not shutdown.is_set():
-                item = inbox.get(sampler.wait_s(time.monotonic(), 0.02))
-                while item is not None:
-                    on_event(item[2])
-                    item = inbox.get_nowait()
-                for _ in range(FUSED_RING):
-                    sample = fused_sub.try_recv()
-                    if sample is None:
-                        break
-                    on_fused(sample.payload.to_bytes())
-                while True:
-                    try:
-                        cmd = backend.commands.get_nowait()
-                    except queue.Empty:
-                        break
-                    cmd.result = command(cmd, pub_admin)
-                    cmd.done.set()
-                    next_audit = 0.0  # show the readmission as soon as fusion audits it
-                now = time.monotonic()
-                if now >= next_files:
-                    next_files = now + FILE_POLL_S
-                    for rec in record.read_new():
-                        state.on_record(rec)
-                    for rec in truth.read_new():
-                        state.on_truth(rec)
-                    sampler.mark()
-                if now >= next_audit:
-                    next_audit = now + (AUDIT_POLL_S if cfg.audit else 3600.0)
-                    rows = audit.newest()
-                    if rows != last_rows:
-                        last_rows = rows
-                        state.set_audit(rows)
-                        sampler.mark()
-                if sampler.due(now):
-                    state.console = {**server.counters(), "rejected": receiver.rejects.as_dict(),
-                                     "pushes": sampler.pushed, "skipped_steps": skipped, "max_hz": cfg.max_hz}
-                    hub.publish(state.snapshot())
+            _loop(console, inbox, fused_sub, pub_admin, shutdown)
         finally:
-            server.close()
-            record.close()
-            truth.close()
-            audit.close()
-        log_event(logger, "console.stopping", received=state.fused_count, skipped_steps=skipped,
-                  pushes=sampler.pushed, refused=dict(server.refused), rejected=receiver.rejects.as_dict())
+            console.close()
+        log_event(logger, "console.stopping", received=console.state.fused_count, skipped_steps=console.skipped,
+                  pushes=console.sampler.pushed, refused=dict(console.server.refused),
+                  rejected=console.receiver.rejects.as_dict())
         token.undeclare()
         event_sub.undeclare()
         fused_sub.undeclare()
