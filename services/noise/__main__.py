@@ -52,8 +52,10 @@ import json
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import msgpack
 import numpy as np
@@ -207,95 +209,130 @@ class Forger:
         return wire.encode(env, self._key() if key is None else key)
 
     def make(self, kind: str, stream: str, key_expr: str) -> bytes | None:
+        """One payload of ``kind`` for ``stream`` (None: nothing captured yet to build it from)."""
+        maker = self._MAKERS.get(kind)
+        if maker is None:
+            raise ValueError(f"unknown kind {kind!r}")
+        return maker(self, stream, key_expr)
+
+    # One method per kind; each draws from ``rng`` in a fixed order, so a seed replays the same run.
+
+    def _garbage(self, stream: str, key_expr: str) -> bytes | None:
         rng = self.rng
-        if kind == "garbage":
-            choice = int(rng.integers(0, 4))
-            if choice == 0:
-                return rng.bytes(int(rng.integers(0, 300)))
-            if choice == 1:
-                whole = self._envelope(stream)
-                return whole[: int(rng.integers(1, len(whole)))]
-            if choice == 2:
-                return _pack([1, "reading", "plant", 1, 2, 3, {}, b"x" * 32])
-            return _pack(int(rng.integers(-5, 5)))
-        if kind == "noncanonical":
-            doc = _parse(self._envelope(stream))
-            assert doc is not None
-            return _pack(dict(reversed(list(doc.items()))))
-        if kind == "version":
-            doc = _header(_STREAM_TYPES[stream][0], "plant", 1, 1, 0, {})
-            doc["v"] = 2
-            doc["tag"] = rng.bytes(32)
-            return _pack(doc)
-        if kind == "fields":
-            doc = _header(_STREAM_TYPES[stream][0], "plant", 1, 1, 0, {})
-            choice = int(rng.integers(0, 4))
-            if choice == 0:
-                doc["seq"] = "one"
-            elif choice == 1:
-                doc["k"] = True
-            elif choice == 2:
-                del doc["e"]
-            else:
-                doc["extra"] = 1
-            doc["tag"] = rng.bytes(32)
-            return _pack(doc)
-        if kind == "type":
-            wrong = "event" if stream != "fused" else "reading"
-            return self._envelope(stream, {"y": 0.0}, t=wrong)
-        if kind == "source":
-            return self._envelope(stream, src=f"intruder-{int(rng.integers(0, 100))}")
-        if kind == "shape":
-            return self._envelope(stream, {**self._body(stream), "zeta": np.zeros(int(rng.integers(1, 50))),
-                                           "u": np.zeros((2, 3)), "x": np.zeros(7)})
-        if kind == "nonfinite":
-            arr = np.full(self.model.n, np.nan)
-            arr[0] = np.inf
-            return self._raw_with_array(stream, arr)
-        if kind == "oversize":
-            return b"\x80" + rng.bytes(70_000)
-        if kind == "bad_tag":
-            captured = self.capture.older_than(key_expr, 0.0)
-            if not captured:
-                return None
-            doc = _parse(captured[int(rng.integers(0, len(captured)))])
-            if doc is None:
-                return None
-            if rng.random() < 0.5:
-                tag = bytearray(doc["tag"])
-                tag[int(rng.integers(0, len(tag)))] ^= 1 << int(rng.integers(0, 8))
-                doc["tag"] = bytes(tag)
-            elif isinstance(doc.get("b"), dict) and isinstance(doc["b"].get("y"), float):
-                doc["b"]["y"] += 1.0
-            else:
-                doc["k"] = doc.get("k", 0) + 1 if isinstance(doc.get("k"), int) else 0
-            return _pack(doc)
-        if kind in ("replay", "epoch_old"):
-            if kind == "epoch_old":
-                captured = self.capture.oldest_switches(self.replay_delay)
-            else:
-                captured = self.capture.older_than(key_expr, self.replay_delay)
-            if not captured:
-                return None
-            return captured[int(rng.integers(0, len(captured)))]
-        if kind == "epoch_forged":
-            newest = max((d.get("e", 0) for d in map(_parse, self.capture.older_than(self.topics.switch, 0.0))
-                          if d is not None and isinstance(d.get("e"), int)), default=0)
-            epoch = newest + int(rng.choice([1, 2, 1000, 10**9]))
-            return seal_switch(epoch=epoch, mode=int(rng.integers(0, self.model.n_modes)), start_step=epoch * self.N,
-                               epoch_length=self.N, key=SealKey(self._key(), self._key()))
-        if kind == "sealed":
-            captured = self.capture.older_than(key_expr, 0.0)
-            doc = _parse(captured[int(rng.integers(0, len(captured)))]) if captured else None
-            if doc is None or not isinstance(doc.get("b"), dict) or not isinstance(doc["b"].get("c"), bytes):
-                return self._envelope(stream)  # a plaintext body where a sealed one belongs
-            c = bytearray(doc["b"]["c"])
-            c[int(rng.integers(0, len(c)))] ^= 1 << int(rng.integers(0, 8))
-            doc["b"]["c"] = bytes(c)
-            return self._retag_raw(_pack({k: v for k, v in doc.items() if k != "tag"}), self._key())
-        if kind == "admin":
-            return self._envelope("readmit", key=self._key(), seq=time.time_ns())
-        raise ValueError(f"unknown kind {kind!r}")
+        choice = int(rng.integers(0, 4))
+        if choice == 0:
+            return rng.bytes(int(rng.integers(0, 300)))
+        if choice == 1:
+            whole = self._envelope(stream)
+            return whole[: int(rng.integers(1, len(whole)))]
+        if choice == 2:
+            return _pack([1, "reading", "plant", 1, 2, 3, {}, b"x" * 32])
+        return _pack(int(rng.integers(-5, 5)))
+
+    def _noncanonical(self, stream: str, key_expr: str) -> bytes | None:
+        doc = _parse(self._envelope(stream))
+        assert doc is not None
+        return _pack(dict(reversed(list(doc.items()))))
+
+    def _version(self, stream: str, key_expr: str) -> bytes | None:
+        doc = _header(_STREAM_TYPES[stream][0], "plant", 1, 1, 0, {})
+        doc["v"] = 2
+        doc["tag"] = self.rng.bytes(32)
+        return _pack(doc)
+
+    def _fields(self, stream: str, key_expr: str) -> bytes | None:
+        doc = _header(_STREAM_TYPES[stream][0], "plant", 1, 1, 0, {})
+        choice = int(self.rng.integers(0, 4))
+        if choice == 0:
+            doc["seq"] = "one"
+        elif choice == 1:
+            doc["k"] = True
+        elif choice == 2:
+            del doc["e"]
+        else:
+            doc["extra"] = 1
+        doc["tag"] = self.rng.bytes(32)
+        return _pack(doc)
+
+    def _type(self, stream: str, key_expr: str) -> bytes | None:
+        wrong = "event" if stream != "fused" else "reading"
+        return self._envelope(stream, {"y": 0.0}, t=wrong)
+
+    def _source(self, stream: str, key_expr: str) -> bytes | None:
+        return self._envelope(stream, src=f"intruder-{int(self.rng.integers(0, 100))}")
+
+    def _shape(self, stream: str, key_expr: str) -> bytes | None:
+        return self._envelope(stream, {**self._body(stream), "zeta": np.zeros(int(self.rng.integers(1, 50))),
+                                       "u": np.zeros((2, 3)), "x": np.zeros(7)})
+
+    def _nonfinite(self, stream: str, key_expr: str) -> bytes | None:
+        arr = np.full(self.model.n, np.nan)
+        arr[0] = np.inf
+        return self._raw_with_array(stream, arr)
+
+    def _oversize(self, stream: str, key_expr: str) -> bytes | None:
+        return b"\x80" + self.rng.bytes(70_000)
+
+    def _bad_tag(self, stream: str, key_expr: str) -> bytes | None:
+        """A captured message with one bit of its tag flipped, its reading changed, or its step moved."""
+        rng = self.rng
+        captured = self.capture.older_than(key_expr, 0.0)
+        if not captured:
+            return None
+        doc = _parse(captured[int(rng.integers(0, len(captured)))])
+        if doc is None:
+            return None
+        if rng.random() < 0.5:
+            tag = bytearray(doc["tag"])
+            tag[int(rng.integers(0, len(tag)))] ^= 1 << int(rng.integers(0, 8))
+            doc["tag"] = bytes(tag)
+        elif isinstance(doc.get("b"), dict) and isinstance(doc["b"].get("y"), float):
+            doc["b"]["y"] += 1.0
+        else:
+            doc["k"] = doc.get("k", 0) + 1 if isinstance(doc.get("k"), int) else 0
+        return _pack(doc)
+
+    def _replay(self, stream: str, key_expr: str) -> bytes | None:
+        return self._pick(self.capture.older_than(key_expr, self.replay_delay))
+
+    def _epoch_old(self, stream: str, key_expr: str) -> bytes | None:
+        return self._pick(self.capture.oldest_switches(self.replay_delay))
+
+    def _pick(self, captured: list[bytes]) -> bytes | None:
+        if not captured:
+            return None
+        return captured[int(self.rng.integers(0, len(captured)))]
+
+    def _epoch_forged(self, stream: str, key_expr: str) -> bytes | None:
+        """A switch for a later epoch than any seen, sealed with a key of its own."""
+        rng = self.rng
+        newest = max((d.get("e", 0) for d in map(_parse, self.capture.older_than(self.topics.switch, 0.0))
+                      if d is not None and isinstance(d.get("e"), int)), default=0)
+        epoch = newest + int(rng.choice([1, 2, 1000, 10**9]))
+        return seal_switch(epoch=epoch, mode=int(rng.integers(0, self.model.n_modes)), start_step=epoch * self.N,
+                           epoch_length=self.N, key=SealKey(self._key(), self._key()))
+
+    def _sealed(self, stream: str, key_expr: str) -> bytes | None:
+        """A captured sealed body with one ciphertext bit flipped (retagged), or a plaintext body."""
+        rng = self.rng
+        captured = self.capture.older_than(key_expr, 0.0)
+        doc = _parse(captured[int(rng.integers(0, len(captured)))]) if captured else None
+        if doc is None or not isinstance(doc.get("b"), dict) or not isinstance(doc["b"].get("c"), bytes):
+            return self._envelope(stream)  # a plaintext body where a sealed one belongs
+        c = bytearray(doc["b"]["c"])
+        c[int(rng.integers(0, len(c)))] ^= 1 << int(rng.integers(0, 8))
+        doc["b"]["c"] = bytes(c)
+        return self._retag_raw(_pack({k: v for k, v in doc.items() if k != "tag"}), self._key())
+
+    def _admin(self, stream: str, key_expr: str) -> bytes | None:
+        return self._envelope("readmit", key=self._key(), seq=time.time_ns())
+
+    _MAKERS: ClassVar[dict[str, Callable[[Forger, str, str], bytes | None]]] = {
+        "garbage": _garbage, "noncanonical": _noncanonical, "version": _version, "fields": _fields,
+        "type": _type, "source": _source, "shape": _shape, "nonfinite": _nonfinite, "oversize": _oversize,
+        "bad_tag": _bad_tag, "replay": _replay, "epoch_old": _epoch_old, "epoch_forged": _epoch_forged,
+        "sealed": _sealed, "admin": _admin,
+    }
 
     def _raw_with_array(self, stream: str, arr: np.ndarray) -> bytes:
         # wire.encode refuses NaN; build the map by hand with the array's wire form.
