@@ -27,7 +27,7 @@ def _matrices(mode: Any, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
         if len(mode) not in (3, 4):
             raise StateSpaceError(f"mode {j}: a tuple must be (A, B, C) or (A, B, C, D), found {len(mode)} items")
         mats = []
-        for name, M in zip("ABCD", mode, strict=True):
+        for name, M in zip("ABCD"[:len(mode)], mode, strict=True):  # D is optional
             try:
                 arr = np.atleast_2d(np.array(M, dtype=float))
             except (TypeError, ValueError) as exc:
@@ -46,7 +46,24 @@ def _matrices(mode: Any, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
             np.atleast_2d(np.asarray(mode.C, float)), np.atleast_2d(np.asarray(mode.D, float)), mode.dt)
 
 
-def discretise(modes: Sequence[Any], dt: float | None = None, method: str = "zoh") -> tuple[list, float | None]:
+def _check_shapes(j: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> None:
+    """Mode ``j``'s matrices agree in size and D is zero (mtd models have no feedthrough)."""
+    if A.shape[0] != A.shape[1]:
+        raise StateSpaceError(f"mode {j}: A must be square, found {A.shape}")
+    n = A.shape[0]
+    if B.shape[0] != n:
+        raise StateSpaceError(f"mode {j}: incompatible dimensions of B; expected ({n}, p) but found {B.shape}")
+    if C.shape[1] != n:
+        raise StateSpaceError(f"mode {j}: incompatible dimensions of C; expected (m, {n}) but found {C.shape}")
+    if D.shape != (C.shape[0], B.shape[1]):
+        raise StateSpaceError(f"mode {j}: incompatible dimensions of D; expected {(C.shape[0], B.shape[1])} "
+                              f"but found {D.shape}")
+    if np.any(D != 0):
+        raise StateSpaceError(f"mode {j}: D is nonzero; mtd models have no feedthrough (y = C x + v)")
+
+
+def discretise(modes: Sequence[Any], dt: float | None = None,
+               method: str = "zoh") -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], float | None]:
     """The modes as discrete (A, B, C, D) with one sampling time; continuous ones through control.c2d."""
     if len(modes) == 0:
         raise StateSpaceError("no modes given")
@@ -54,18 +71,7 @@ def discretise(modes: Sequence[Any], dt: float | None = None, method: str = "zoh
     dts = []
     for j, mode in enumerate(modes):
         A, B, C, D, mdt = _matrices(mode, j)
-        if A.shape[0] != A.shape[1]:
-            raise StateSpaceError(f"mode {j}: A must be square, found {A.shape}")
-        n = A.shape[0]
-        if B.shape[0] != n:
-            raise StateSpaceError(f"mode {j}: incompatible dimensions of B; expected ({n}, p) but found {B.shape}")
-        if C.shape[1] != n:
-            raise StateSpaceError(f"mode {j}: incompatible dimensions of C; expected (m, {n}) but found {C.shape}")
-        if D.shape != (C.shape[0], B.shape[1]):
-            raise StateSpaceError(f"mode {j}: incompatible dimensions of D; expected {(C.shape[0], B.shape[1])} "
-                                  f"but found {D.shape}")
-        if np.any(D != 0):
-            raise StateSpaceError(f"mode {j}: D is nonzero; mtd models have no feedthrough (y = C x + v)")
+        _check_shapes(j, A, B, C, D)
         if mdt == 0:        # continuous
             if dt is None:
                 raise StateSpaceError(f"mode {j} is continuous-time: give the sampling time dt to discretise it")
