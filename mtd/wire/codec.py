@@ -251,6 +251,18 @@ _PLAIN_SCALARS = frozenset({type(None), bool, int, str, bytes})
 _Deferred = tuple[Any, "str | int", _Location, Any]
 
 
+def _canonical_items(obj: dict[Any, Any], at: _Location) -> Any:
+    """The items of a parsed map whose keys are all str and in sorted order."""
+    keys = list(obj)
+    try:
+        "".join(keys)  # raises TypeError unless every key is a str (msgpack keys are str or bytes)
+    except TypeError:
+        raise WireError("field", f"{_where(at)}: map keys must be str") from None
+    if keys != sorted(keys):
+        raise WireError("malformed", f"{_where(at)}: map keys not in canonical (sorted) order")
+    return obj.items()
+
+
 def _check_plain(obj: Any, at: _Location, depth: int, later: list[_Deferred] | None) -> None:
     """Check that the parsed map or list ``obj`` holds only what :func:`encode` writes, with map keys
     in canonical order, depth first; note in ``later`` what the body conversion has to handle.
@@ -259,17 +271,7 @@ def _check_plain(obj: Any, at: _Location, depth: int, later: list[_Deferred] | N
     :func:`_array_from_wire` checks itself (and the conversion does not look into). Values that cannot
     fail a check (scalars, valid array maps, lists of non-float scalars) are passed over without a call.
     """
-    if type(obj) is dict:
-        keys = list(obj)
-        try:
-            "".join(keys)  # raises TypeError unless every key is a str (msgpack keys are str or bytes)
-        except TypeError:
-            raise WireError("field", f"{_where(at)}: map keys must be str") from None
-        if keys != sorted(keys):
-            raise WireError("malformed", f"{_where(at)}: map keys not in canonical (sorted) order")
-        items: Any = obj.items()
-    else:
-        items = enumerate(obj)
+    items: Any = _canonical_items(obj, at) if type(obj) is dict else enumerate(obj)
     if depth >= MAX_DEPTH:
         for k, _ in items:  # the first child is one level too deep
             raise WireError("field", f"{_where((at, k))}: nested deeper than {MAX_DEPTH}")
@@ -380,6 +382,61 @@ _HEADER_KEY_SET = frozenset(HEADER_KEYS)
 _unpackb = msgpack.unpackb
 
 
+def _as_bytes(payload: Any, max_size: int) -> bytes:
+    if type(payload) is not bytes:
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise WireError("malformed", f"payload must be bytes, got {type(payload).__name__}")
+        payload = bytes(payload)
+    if len(payload) > max_size:
+        raise WireError("oversize", f"{len(payload)} bytes > max_size {max_size}")
+    return payload
+
+
+def _parse_map(payload: bytes) -> dict[str, Any]:
+    try:
+        obj = _unpackb(payload, raw=False, use_list=True, strict_map_key=True)
+    except Exception as exc:  # msgpack documents that unpackb may raise more than UnpackException
+        raise WireError("malformed", f"not msgpack: {type(exc).__name__}: {exc}") from exc
+    if type(obj) is not dict:
+        raise WireError("malformed", f"message must be a msgpack map, got {type(obj).__name__}")
+    return obj
+
+
+def _check_header(obj: dict[str, Any], keys_in_order: bool) -> tuple[str, str, int, int, int, dict[str, Any], bytes]:
+    """The header's fields checked in the documented order: (t, src, seq, k, e, b, tag)."""
+    # Version first: a later version may have a different header.
+    if not keys_in_order and "v" not in obj:
+        raise WireError("field", "missing header field 'v'")
+    if type(obj["v"]) is not int or obj["v"] != VERSION:
+        raise WireError("version", f"unsupported version {obj['v']!r:.40}, this is version {VERSION}")
+    if not keys_in_order and obj.keys() != _HEADER_KEY_SET:
+        missing = sorted(set(HEADER_KEYS) - set(obj))
+        extra = sorted(map(repr, set(obj) - set(HEADER_KEYS)))
+        raise WireError("field", f"header fields missing {missing}, unexpected {extra}")
+    msg_type, source, body, tag = obj["t"], obj["src"], obj["b"], obj["tag"]
+    if type(msg_type) is not str:
+        raise WireError("field", "type 't' must be a str")
+    if type(source) is not str or not 0 < len(source) <= MAX_SOURCE_LEN:
+        raise WireError("field", f"source 'src' must be a str of 1..{MAX_SOURCE_LEN} characters")
+    seq, step, epoch = obj["seq"], obj["k"], obj["e"]
+    if not (
+        type(seq) is int
+        and type(step) is int
+        and type(epoch) is int
+        and 0 <= seq <= INT64_MAX
+        and 0 <= step <= INT64_MAX
+        and 0 <= epoch <= INT64_MAX
+    ):  # one is wrong: find the first, in this order
+        seq = _check_header_int("seq", seq)
+        step = _check_header_int("k", step)
+        epoch = _check_header_int("e", epoch)
+    if type(body) is not dict:
+        raise WireError("field", "body 'b' must be a map")
+    if type(tag) is not bytes:
+        raise WireError("field", "tag must be bytes")
+    return msg_type, source, seq, step, epoch, body, tag
+
+
 def decode(
     payload: bytes,
     keys: Mapping[str, bytes | MacKey] | Callable[[str], bytes | MacKey | None],
@@ -416,51 +473,11 @@ def decode(
     TypeError
         If the keyring gives a key that is neither a MacKey nor bytes of at least 16 bytes (a caller's bug).
     """
-    if type(payload) is not bytes:
-        if not isinstance(payload, (bytes, bytearray, memoryview)):
-            raise WireError("malformed", f"payload must be bytes, got {type(payload).__name__}")
-        payload = bytes(payload)
-    if len(payload) > max_size:
-        raise WireError("oversize", f"{len(payload)} bytes > max_size {max_size}")
-    try:
-        obj = _unpackb(payload, raw=False, use_list=True, strict_map_key=True)
-    except Exception as exc:  # msgpack documents that unpackb may raise more than UnpackException
-        raise WireError("malformed", f"not msgpack: {type(exc).__name__}: {exc}") from exc
-    if type(obj) is not dict:
-        raise WireError("malformed", f"message must be a msgpack map, got {type(obj).__name__}")
-
-    # Keys in canonical order imply the two checks of the key set below, which matter only otherwise.
+    payload = _as_bytes(payload, max_size)
+    obj = _parse_map(payload)
+    # Keys in canonical order imply the two checks of the key set, which matter only otherwise.
     keys_in_order = tuple(obj) == HEADER_KEYS
-    # Version first: a later version may have a different header.
-    if not keys_in_order and "v" not in obj:
-        raise WireError("field", "missing header field 'v'")
-    if type(obj["v"]) is not int or obj["v"] != VERSION:
-        raise WireError("version", f"unsupported version {obj['v']!r:.40}, this is version {VERSION}")
-    if not keys_in_order and obj.keys() != _HEADER_KEY_SET:
-        missing = sorted(set(HEADER_KEYS) - set(obj))
-        extra = sorted(map(repr, set(obj) - set(HEADER_KEYS)))
-        raise WireError("field", f"header fields missing {missing}, unexpected {extra}")
-    msg_type, source, body, tag = obj["t"], obj["src"], obj["b"], obj["tag"]
-    if type(msg_type) is not str:
-        raise WireError("field", "type 't' must be a str")
-    if type(source) is not str or not 0 < len(source) <= MAX_SOURCE_LEN:
-        raise WireError("field", f"source 'src' must be a str of 1..{MAX_SOURCE_LEN} characters")
-    seq, step, epoch = obj["seq"], obj["k"], obj["e"]
-    if not (
-        type(seq) is int
-        and type(step) is int
-        and type(epoch) is int
-        and 0 <= seq <= INT64_MAX
-        and 0 <= step <= INT64_MAX
-        and 0 <= epoch <= INT64_MAX
-    ):  # one is wrong: find the first, in this order
-        seq = _check_header_int("seq", seq)
-        step = _check_header_int("k", step)
-        epoch = _check_header_int("e", epoch)
-    if type(body) is not dict:
-        raise WireError("field", "body 'b' must be a map")
-    if type(tag) is not bytes:
-        raise WireError("field", "tag must be bytes")
+    msg_type, source, seq, step, epoch, body, tag = _check_header(obj, keys_in_order)
     if msg_type not in MESSAGE_TYPES:
         raise WireError("type", f"unknown message type {msg_type!r}")
     if expect_type is not None and msg_type != expect_type:
