@@ -49,6 +49,38 @@ from .resilient import UNIT_ROUNDOFF, DefenderEvent
 from .sim import AttackSpec, Recording, error_form, simulate
 
 
+
+def _local_filters(reduced: list[ReducedModel], P_local: list[np.ndarray | None], eyes: list[np.ndarray],
+                   slices: list[slice], mode: int, prev: int | None, a: int, Zeta: np.ndarray,
+                   U: np.ndarray | None, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step of every sensor's reduced filter for all S scenarios at once: the new stacked
+    posteriors (S, ledger size) and normalised innovations (S, m); ``P_local`` is updated in place.
+
+    The gains are shared (data independent; the same function as ReducedFilter.gain: the ledger's
+    diagonal blocks equal them only to rounding, which a filter fed readings of 1e7 sigma (the
+    oracle's) turns into visible differences).
+    """
+    S, m = Y.shape
+    Z = np.empty((S, m))
+    Zeta_new = np.empty_like(Zeta)
+    for s, rm in enumerate(reduced):
+        g = local_gain(rm, P_local[s], mode, prev, eyes[s])
+        sl = slices[s]
+        if P_local[s] is None:
+            Zp = np.repeat(rm.zeta0[None], S, axis=0)
+        else:
+            # zeta^- = A_{k-1,s} zeta + B_{k-1,s} u_{k-1}
+            Zp = _mv(rm.A[a], Zeta[:, sl])
+            if U is not None and rm.B is not None:
+                Zp = Zp + _mv(rm.B[a], U)
+        # r = y - c zeta^- ; zeta = zeta^- + K r ; z = r / sqrt(S)
+        r = Y[:, s] - _dot(Zp, g.c)
+        Zeta_new[:, sl] = Zp + g.K * r[:, None]
+        Z[:, s] = r / np.sqrt(g.S)
+        P_local[s] = g.P
+    return Zeta_new, Z
+
+
 def _mv(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Row i is ``M @ X[i]`` (numpy runs a stacked matmul on a column per row: gemv, as ``M @ x``)."""
     return np.matmul(M, X[..., None])[..., 0]
@@ -111,6 +143,20 @@ class _Batch:
             self.attackers.append(Attacker(policy))
             self.attacked.append(tuple(a.sensors))
 
+    def _tamper(self, k: int, Y: np.ndarray, d: np.ndarray, bmode: np.ndarray, bprob: np.ndarray) -> None:
+        """Each scenario's attack on its readings ``Y`` (S, m) in place; the injected ``d`` and the
+        attacker's belief of the mode, if it has one, into the step's records."""
+        for i, att in enumerate(self.attackers):
+            if att is None:
+                continue
+            K = list(self.attacked[i])
+            true_y = Y[i].copy()
+            Y[i, K] = att.tamper(k, Y[i, K])
+            d[i] = Y[i] - true_y
+            believed = getattr(att.policy, "believed", {}).get(k)
+            if believed is not None:
+                bmode[i], bprob[i] = believed
+
     def run(self) -> list[Recording]:
         model, modes, cfg, reduced = self.model, self.modes, self.cfg, self.reduced
         S, T, n, m, p = len(self.attackers), len(modes), model.n, model.m, model.p
@@ -152,39 +198,11 @@ class _Batch:
             v = self.sq_R @ self.rng.standard_normal(m)
             Y = _mv(model.C[mode], X) + v
             r_x[k] = X
-            for i, att in enumerate(self.attackers):
-                if att is None:
-                    continue
-                K = list(self.attacked[i])
-                true_y = Y[i].copy()
-                Y[i, K] = att.tamper(k, Y[i, K])
-                r_d[k, i] = Y[i] - true_y
-                believed = getattr(att.policy, "believed", {}).get(k)
-                if believed is not None:
-                    r_bmode[k, i], r_bprob[k, i] = believed
+            self._tamper(k, Y, r_d[k], r_bmode[k], r_bprob[k])
             r_y[k] = Y
 
-            # Local filters: gains shared (data independent; the same function as ReducedFilter.gain: the
-            # ledger's diagonal blocks equal them only to rounding, which a filter fed readings of 1e7 sigma
-            # (the oracle's) turns into visible differences), means for all scenarios at once
-            Z = np.empty((S, m))
-            Zeta_new = np.empty_like(Zeta)
-            for s, rm in enumerate(reduced):
-                g = local_gain(rm, P_local[s], mode, prev, eyes[s])
-                sl = slices[s]
-                if P_local[s] is None:
-                    Zp = np.repeat(rm.zeta0[None], S, axis=0)
-                else:
-                    # zeta^- = A_{k-1,s} zeta + B_{k-1,s} u_{k-1}
-                    Zp = _mv(rm.A[a], Zeta[:, sl])
-                    if U is not None and rm.B is not None:
-                        Zp = Zp + _mv(rm.B[a], U)
-                # r = y - c zeta^- ; zeta = zeta^- + K r ; z = r / sqrt(S)
-                r = Y[:, s] - _dot(Zp, g.c)
-                Zeta_new[:, sl] = Zp + g.K * r[:, None]
-                Z[:, s] = r / np.sqrt(g.S)
-                P_local[s] = g.P
-            Zeta = Zeta_new
+            # Local filters, all scenarios at once
+            Zeta, Z = _local_filters(reduced, P_local, eyes, slices, mode, prev, a, Zeta, U, Y)
             # Ledger (data independent, every sensor updated)
             P_led = ledger.step(mode, prev, np.ones(m, bool))
 
