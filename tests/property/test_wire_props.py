@@ -904,7 +904,7 @@ def _ref_lookup_key(keys: Mapping[str, bytes] | Callable[[str], bytes | None], s
     return _ref_check_key(key, f"key for {source!r}")
 
 
-def ref_decode(
+def ref_decode(  # noqa: C901 - the reference decoder: the spec's checks in order, in one place
     payload: bytes,
     keys: Mapping[str, bytes] | Callable[[str], bytes | None],
     *,
