@@ -6,6 +6,8 @@ posterior P_k and the fused estimator's (T P~^-1 T^T)^-1 from the cross-covarian
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from .filters import CentralKF, CrossCovarianceLedger, reduce_all
@@ -13,7 +15,7 @@ from .fusion import fuse_gls, lost_subspace
 from .model import Model, ModelError
 
 
-def covariance_traces(model: Model, modes: np.ndarray) -> dict:
+def covariance_traces(model: Model, modes: np.ndarray) -> dict[str, Any]:
     modes = np.asarray(modes)
     if modes.ndim != 1 or modes.size == 0:
         raise ModelError("the mode sequence must be a non-empty list of mode indices")

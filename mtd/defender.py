@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -133,7 +134,7 @@ class Defender:
         self._central_restarted = False            # the centralized baseline restarted, for the next notice
         self._gain_trouble: str | None = None      # why the fusion gain needed a larger eps, for the next notice
         self._next: _Plan | None = None
-        self._layout_cache: dict[tuple[int, ...], tuple] = {}
+        self._layout_cache: dict[tuple[int, ...], tuple[Any, ...]] = {}
         self.last: StepResult | None = None
         # Resilient estimate / safe control / precision state (issue 10)
         self.resilient_config = config.resilient if self.exclusion is not None else None
@@ -467,7 +468,7 @@ class Defender:
                                                      float(bank.n_candidates), ev)
         return events
 
-    def checkpoint(self) -> dict:
+    def checkpoint(self) -> dict[str, Any]:
         """Everything a restarted fusion needs to resume after the last completed step.
 
         Plain numbers and arrays (the caller chooses the file format): ledger covariance, detector
@@ -485,7 +486,7 @@ class Defender:
                 "resilient": {"active": self._res_active, "clean": self._res_clean, "safe": self._safe_active,
                               "precision_lost": self._precision_lost, "lost_at": self._lost_at}}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.ledger.restore(state["ledger"])
         self.detectors.restore(state["detectors"])
         self.central.restore(state["central"])

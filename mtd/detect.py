@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections import deque
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
@@ -74,10 +75,10 @@ class SensorDetectors:
                 f"{self.window} steps; alpha = {self.alpha:.3g} -> gamma = chi2.isf(alpha, {self.window}) "
                 f"= {self.gamma:.4g}")
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"sq": self._sq.copy(), "count": self._count.copy(), "pos": self._pos.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self._sq = np.array(state["sq"], dtype=float).reshape(self.window, self.m)
         self._count = np.array(state["count"], dtype=int)
         self._pos = np.array(state["pos"], dtype=int)
@@ -102,10 +103,10 @@ class CentralDetector:
         gamma = chi2_threshold(self.alpha, dof)
         return stat > gamma, stat, gamma
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"hist": [list(h) for h in self._hist]}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self._hist = deque(((float(a), int(b)) for a, b in state["hist"]), maxlen=self.window)
 
     def describe(self, m: int) -> str:

@@ -56,6 +56,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from itertools import combinations
 from math import comb
+from typing import Any
 
 import numpy as np
 
@@ -137,14 +138,14 @@ class CovarianceShare:
 
     def __init__(self, keep: int = 4):
         self.keep = keep
-        self._store: dict[tuple, tuple] = {}
-        self._pinned: dict[tuple, tuple] = {}
+        self._store: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+        self._pinned: dict[tuple[Any, ...], tuple[Any, ...]] = {}
 
-    def get(self, key: tuple, base: object) -> tuple | None:
+    def get(self, key: tuple[Any, ...], base: object) -> tuple[Any, ...] | None:
         hit = self._pinned.get(key) or self._store.get(key)
         return hit[1] if hit is not None and hit[0] is base else None
 
-    def put(self, key: tuple, base: object, value: tuple, pinned: bool = False) -> None:
+    def put(self, key: tuple[Any, ...], base: object, value: tuple[Any, ...], pinned: bool = False) -> None:
         if pinned:
             self._pinned[key] = (base, value)
             return
@@ -204,9 +205,9 @@ class ExclusionBank:
         self._whiten = bool(Wg or config.matched)
         self._k = 0                                   # step index of the next advance (epoch position)
         self._ms = _MatchedPlan(model, config, self.member) if config.matched else None
-        self._ms_state: tuple | None = None           # data-independent state of the matched test
-        self._ms_state_before: tuple | None = None
-        self._ms_v: tuple | None = None               # (anchor step, (N, l R, B) sums v since it)
+        self._ms_state: tuple[Any, ...] | None = None           # data-independent state of the matched test
+        self._ms_state_before: tuple[Any, ...] | None = None
+        self._ms_v: tuple[Any, ...] | None = None               # (anchor step, (N, l R, B) sums v since it)
         self.last_matched: np.ndarray | None = None
         self.last_glr: np.ndarray | None = None
         self.last_glr_start: np.ndarray | None = None
@@ -219,7 +220,7 @@ class ExclusionBank:
         self.holdoff = 0
 
     @staticmethod
-    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple:
+    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple[Any, ...]:
         """The per-candidate projected models (data and stream independent; shared through a
         :class:`CovarianceShare` by banks of the same model and candidates)."""
         m, n = model.m, model.n
@@ -358,7 +359,7 @@ class ExclusionBank:
         self.identified[:] = False
         self.holdoff = holdoff
 
-    def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict:
+    def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict[str, Any]:
         """The accepted explanations (up to ``limit``) and how many were rejected, for the audit log."""
         acc = np.flatnonzero(accepted[stream])
         return {"accepted": [list(self.candidates[c]) for c in acc[:limit]], "n_accepted": int(acc.size),
@@ -517,8 +518,8 @@ class _MatchedPlan:
         self.gamma = np.array([chi2_threshold(config.alpha_matched / (l * m), int(r)) for r in self.r])
         self.retains = ~member                                           # (N, m)
 
-    def advance(self, state: tuple | None, k: int, prev_mode: int | None, A: np.ndarray, C: np.ndarray,
-                K: np.ndarray, Wh: np.ndarray, retained: np.ndarray) -> tuple:
+    def advance(self, state: tuple[Any, ...] | None, k: int, prev_mode: int | None, A: np.ndarray, C: np.ndarray,
+                K: np.ndarray, Wh: np.ndarray, retained: np.ndarray) -> tuple[Any, ...]:
         """State after step k: (epoch start, Xi (l, n, R), Gamma (N, n, l R), H (N, m, l R), Ginv per s)."""
         Nc, m, l, R = K.shape[0], self.m, self.l, self.R
         if k % self.N == 0 or state is None or prev_mode is None:
@@ -555,7 +556,7 @@ class _MatchedPlan:
             Ginv.append(np.linalg.inv(np.linalg.cholesky(Gs + delta * np.eye(r))))
         return (start, Xi, Gam, H, blocks, Ginv)
 
-    def statistic(self, state: tuple, v: tuple | None, eps: np.ndarray) -> tuple[np.ndarray, tuple]:
+    def statistic(self, state: tuple[Any, ...], v: tuple[Any, ...] | None, eps: np.ndarray) -> tuple[np.ndarray, tuple[Any, ...]]:
         """Add this step's H^T eps to the sums v = (epoch start, (N, l R, B)) of the same start (else
         start afresh) and return the statistics (N, l, m, B) and the new sums."""
         start, _, _, H, _, Ginv = state

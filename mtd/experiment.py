@@ -45,7 +45,7 @@ def run_secret(seed: int, run: int) -> bytes:
     return ss.generate_state(8, dtype=np.uint32).tobytes()
 
 
-def _one_run(args: tuple) -> dict[str, Any]:
+def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     """One scenario of one run on its own (the reference path, ``reference=True``)."""
     model, scenario, run, seed, horizon, kappa, attacked, start, config, keep = args
     modes, plant_seed = run_modes(model, seed, run, horizon)
@@ -56,7 +56,7 @@ def _one_run(args: tuple) -> dict[str, Any]:
     return _scenario_result(model, scenario, run, kappa, attacked, rec, keep, modes)
 
 
-def _one_batch(args: tuple) -> list[dict[str, Any]]:
+def _one_batch(args: tuple[Any, ...]) -> list[dict[str, Any]]:
     """Every scenario of one run in lockstep (:func:`mtd.sim_batch.simulate_batch`: the same numbers as
     :func:`_one_run` per scenario, the data-independent recursions computed once)."""
     model, run, seed, horizon, kappas, attacked, start, config, keep, reduced, gains = args

@@ -96,7 +96,7 @@ class Identifiable:
 
     def __init__(self, model: Model, units, q: int):
         self.model, self.units, self.q = model, units, q
-        self._cache: dict[frozenset, list[int]] = {}
+        self._cache: dict[frozenset[int], list[int]] = {}
 
     def __call__(self, seen: list[tuple[int, np.ndarray]]) -> list[int]:
         key = frozenset((int(j), np.round(a, 12).tobytes()) for j, a in seen)

@@ -11,6 +11,7 @@ u_{k-1}) and then updates with y_k and C_k; at k = 0 it starts from the prior (x
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -94,10 +95,10 @@ class CentralKF:
         self.P: np.ndarray | None = None
         self._eye = np.eye(model.n)
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"x": None if self.x is None else self.x.copy(), "P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.x = None if state["x"] is None else np.array(state["x"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
@@ -343,12 +344,12 @@ class ReducedFilter:
         self.zeta, self.P = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
         return self.zeta
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         """Checkpoint of the filter (posterior of the last step), for a restart that resumes."""
         return {"zeta": None if self.zeta is None else self.zeta.copy(),
                 "P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.zeta = None if state["zeta"] is None else np.array(state["zeta"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
@@ -389,8 +390,8 @@ class CrossCovarianceLedger:
         self.gains: np.ndarray | None = None                           # (sum r,) stacked K_{k,s}
         self._sigma = np.repeat(np.arange(len(reduced)), self.dims)    # sensor owning each stacked row
         self._cflat = self.Cbar.sum(axis=1)                            # (l, sum r): C_{k,s} on block s
-        self._blocks: dict | None = None                               # constants of the block form
-        self._recent: tuple = ()                                       # last 2 (exactly symmetric) P_k out
+        self._blocks: dict[str, Any] | None = None                               # constants of the block form
+        self._recent: tuple[Any, ...] = ()                                       # last 2 (exactly symmetric) P_k out
 
     @property
     def size(self) -> int:
@@ -434,7 +435,7 @@ class CrossCovarianceLedger:
         P = DP - (DP @ C.T) @ Kbar.T + Kbar @ R @ Kbar.T
         return 0.5 * (P + P.T), g
 
-    def _structure(self) -> dict:
+    def _structure(self) -> dict[str, Any]:
         """Constants of the block form, built once.
 
         The sensors are taken in classes j = 0..p-1, p the period of the sequence of block sizes (the
@@ -540,10 +541,10 @@ class CrossCovarianceLedger:
         self._recent = (P, *self._recent[:1])
         return P, g
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
         self.gains = None
 

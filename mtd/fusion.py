@@ -20,6 +20,7 @@ if it were measured).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -183,7 +184,7 @@ class QuarantineEvent:
     reason: str            # "chi2", "exclusion", "operator", "policy"
     statistic: float
     threshold: float
-    evidence: dict | None = None   # e.g. accepted and rejected explanations for "exclusion"
+    evidence: dict[str, Any] | None = None   # e.g. accepted and rejected explanations for "exclusion"
 
 
 class Quarantine:
@@ -236,16 +237,16 @@ class Quarantine:
                                               float(thresholds[s])))
         return events
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"quarantined": self.quarantined.copy(), "run": self._run.copy(), "clean": self._clean.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.quarantined = np.array(state["quarantined"], dtype=bool)
         self._run = np.array(state["run"], dtype=int)
         self._clean = np.array(state["clean"], dtype=int)
 
     def quarantine(self, step: int, sensor: int, reason: str, statistic: float = np.nan,
-                   threshold: float = np.nan, evidence: dict | None = None) -> list[QuarantineEvent]:
+                   threshold: float = np.nan, evidence: dict[str, Any] | None = None) -> list[QuarantineEvent]:
         if self.quarantined[sensor]:
             return []
         self.quarantined[sensor] = True

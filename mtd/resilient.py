@@ -43,6 +43,7 @@ accepted explanation lies within the radius of x_r).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
@@ -93,7 +94,7 @@ class DefenderEvent:
 
     step: int
     kind: str
-    detail: dict = field(default_factory=dict)
+    detail: dict[str, Any] = field(default_factory=dict)
 
 
 def enclosing_ball(points: np.ndarray, iterations: int = 200) -> tuple[np.ndarray, float]:

@@ -81,7 +81,7 @@ class Recording:
     central_alarm: np.ndarray
     quarantined: np.ndarray     # (T, m) after the step's decisions
     degraded: np.ndarray
-    events: list = field(default_factory=list)
+    events: list[Any] = field(default_factory=list)
     attacked: tuple[int, ...] = ()
     y: np.ndarray | None = None         # (T, m) readings the sensors saw (after the attack)
     d: np.ndarray | None = None         # (T, m) what the attacker changed (tampered - true reading)
@@ -95,7 +95,7 @@ class Recording:
     resilient_radius: np.ndarray | None = None  # (T,) rho (NaN when off)
     safe: np.ndarray | None = None          # (T,) safe policy acting
     precision_lost: np.ndarray | None = None    # (T,)
-    notices: list = field(default_factory=list)
+    notices: list[Any] = field(default_factory=list)
 
     @property
     def err_published(self) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -168,7 +169,7 @@ class _Batch:
         quarantine = Quarantine(S * m, strikes=cfg.strikes, readmit_after=cfg.readmit_after)
         central_detectors = [CentralDetector(cfg.central_window, cfg.central_alpha) for _ in range(S)]
         noise_sd = np.sqrt(np.diag(model.R))
-        layouts: dict[tuple[int, ...], tuple] = {}
+        layouts: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
         # Per-step records, (T, S, ...), split into one Recording per scenario at the end.
         r_x, r_xf, r_xk = (np.zeros((T, S, n)) for _ in range(3))
@@ -179,8 +180,8 @@ class _Batch:
         r_calarm, r_deg, r_lost = (np.zeros((T, S), bool) for _ in range(3))
         r_u = np.zeros((T, S, max(p, 0)))
         r_bmode, r_bprob = np.full((T, S), -1), np.full((T, S), np.nan)
-        events: list[list] = [[] for _ in range(S)]
-        notices: list[list] = [[] for _ in range(S)]
+        events: list[list[Any]] = [[] for _ in range(S)]
+        notices: list[list[Any]] = [[] for _ in range(S)]
 
         X = np.repeat(self.x_init[None], S, axis=0)        # plant states
         Zeta = np.zeros((S, ledger.size))                  # local posteriors, stacked as the ledger's rows
@@ -224,7 +225,7 @@ class _Batch:
             groups: dict[tuple[int, ...], list[int]] = {}
             for i in range(S):
                 groups.setdefault(tuple(int(s) for s in np.flatnonzero(~qmask[i])), []).append(i)
-            central_groups: dict[tuple, tuple[CentralGain, list[int]]] = {}
+            central_groups: dict[tuple[Any, ...], tuple[CentralGain, list[int]]] = {}
             for used, rows in groups.items():
                 fg = self._fusion_gain(P_led, used, layouts)
                 idx = layouts[used][0]
@@ -275,7 +276,7 @@ class _Batch:
                 safe=np.zeros(T, bool), precision_lost=col(r_lost), notices=notices[i]))
         return recs
 
-    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict) -> GlsGain:
+    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict[str, Any]) -> GlsGain:
         """GLS gain of one fused set (as ``Defender._fusion_gain``; layouts cached by set)."""
         if used not in layouts:
             sl = self.slices
@@ -290,7 +291,7 @@ class _Batch:
                         lost=lost, stacked=stacked)
 
     def _central(self, cg: CentralGain, rows: list[int], Y: np.ndarray, XK: np.ndarray, U: np.ndarray | None,
-                 P_central: list, detectors: list[CentralDetector], r_cstat, r_cthr, r_calarm, k: int) -> None:
+                 P_central: list[Any], detectors: list[CentralDetector], r_cstat, r_cthr, r_calarm, k: int) -> None:
         """Finish the centralized filter's step (``CentralKF.apply``) for the scenarios sharing ``cg``."""
         model = self.model
         if P_central[rows[0]] is None:
@@ -314,7 +315,7 @@ class _Batch:
             r_calarm[k, i], r_cstat[k, i], r_cthr[k, i] = bool(alarm), stat, thr
 
     def _precision(self, k: int, mode: int, Y: np.ndarray, pred: np.ndarray | None, active: np.ndarray,
-                   noise_sd: np.ndarray, lost_prev: np.ndarray, notices: list[list]) -> np.ndarray:
+                   noise_sd: np.ndarray, lost_prev: np.ndarray, notices: list[list[Any]]) -> np.ndarray:
         """``Defender._precision`` for every scenario: max_s u (|y_s| + |C^s| |x_ref|) / sigma_s over the
         active sensors against the tolerance (see :func:`mtd.resilient.precision_margin`)."""
         tol = self.cfg.precision_tol

@@ -72,7 +72,7 @@ class Host:
     incarnation: int = 0
     finished: int | None = None
     checkpoint: dict[str, Any] | None = None          # the disk: last checkpoint written
-    audit: dict[tuple, dict[str, Any]] = field(default_factory=dict)
+    audit: dict[tuple[Any, ...], dict[str, Any]] = field(default_factory=dict)
     audit_attempts: list[dict[str, Any]] = field(default_factory=list)
     records: list[dict[str, Any]] = field(default_factory=list)
     logs: list[tuple[float, Log]] = field(default_factory=list)

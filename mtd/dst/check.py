@@ -62,7 +62,7 @@ class Verdict:
             self.violations.append(what)
 
 
-def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, dict, set[int]]:
+def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict[str, Any], dict[str, Any], set[int]]:
     """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
     or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
     wire trace, each opened with the keys its receiver holds; and the sensors that published two
@@ -103,7 +103,7 @@ def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return a["updated"] == b["updated"] and np.array_equal(np.asarray(a["zeta"]), np.asarray(b["zeta"]))
 
 
-def _sensor_actions(model_m: int, steps: int, estimates: dict) -> tuple[np.ndarray, dict[int, set[int]]]:
+def _sensor_actions(model_m: int, steps: int, estimates: dict[str, Any]) -> tuple[np.ndarray, dict[int, set[int]]]:
     """(steps, m) bool: sensor s updated at k (as its estimates and skip reports say), and the steps
     at which each sensor's filter restarted from the prior (its ``since``)."""
     updated = np.ones((steps, model_m), dtype=bool)
@@ -118,9 +118,9 @@ def _sensor_actions(model_m: int, steps: int, estimates: dict) -> tuple[np.ndarr
     return updated, since
 
 
-def _reference_sensors(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list,
-                       readings: dict, updated: np.ndarray, since: dict[int, set[int]], attacked: tuple[int, ...],
-                       estimates: dict, verdict: Verdict) -> None:
+def _reference_sensors(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list[Any],
+                       readings: dict[str, Any], updated: np.ndarray, since: dict[int, set[int]], attacked: tuple[int, ...],
+                       estimates: dict[str, Any], verdict: Verdict) -> None:
     for s in range(world.model.m):
         f = ReducedFilter(reduced[s])
         for k in range(world.steps):
@@ -180,7 +180,7 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
 
 def _check_decisions(bus: Bus, recs: dict[int, dict[str, Any]], attacked: tuple[int, ...], v: Verdict) -> None:
     audit = bus.hosts[FUSION].audit
-    seen: set[tuple] = set()
+    seen: set[tuple[Any, ...]] = set()
     for k, r in sorted(recs.items()):
         honest = sorted(set(r["quarantined"]) - set(attacked))
         if honest:
@@ -194,8 +194,8 @@ def _check_decisions(bus: Bus, recs: dict[int, dict[str, Any]], attacked: tuple[
                 v.fail(f"audit_once: {key} not in the audit log")
 
 
-def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list,
-                      recs: dict[int, dict[str, Any]], estimates: dict, updated: np.ndarray,
+def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list[Any],
+                      recs: dict[int, dict[str, Any]], estimates: dict[str, Any], updated: np.ndarray,
                       v: Verdict) -> None:
     m = world.model.m
     ref = Defender(world.model, world.defender, reduced)
