@@ -6,6 +6,7 @@ posterior P_k and the fused estimator's (T P~^-1 T^T)^-1 from the cross-covarian
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,7 @@ def covariance_traces(model: Model, modes: np.ndarray) -> dict[str, Any]:
             "degraded": bool(lost.shape[1] > 0)}
 
 
-def read_modes(path) -> np.ndarray:
+def read_modes(path: str | Path) -> np.ndarray:
     """A mode file: one 0-based mode index per line (blank lines and # comments ignored)."""
     out = []
     with open(path) as fh:

@@ -46,7 +46,7 @@ def check_disjoint_spectra(model: Model, rtol: float = SPECTRAL_RTOL) -> Check:
     """Recommendation 1: Lambda^i and Lambda^j disjoint for i != j."""
     eig = _eig(model)
     scale = max(float(np.max(np.abs(np.concatenate(eig)))), 1e-300)
-    worst = (np.inf, None)
+    worst: tuple[float, tuple[int, int] | None] = (np.inf, None)
     for i in range(model.n_modes):
         for j in range(i + 1, model.n_modes):
             d = np.abs(eig[i][:, None] - eig[j][None, :])
@@ -155,7 +155,7 @@ def stealthy_guess(model: Model, sensor: int, true_mode: int, guessed_mode: int,
         O = np.vstack([cj @ np.linalg.matrix_power(Aj, k) for k in range(q1 + q2)])
         O1 = O[:, :q1]
         O2 = -O[:, q1:]
-        tol = 1e-8 * max(1.0, np.linalg.norm(O))
+        tol = 1e-8 * max(1.0, float(np.linalg.norm(O)))
         null_joint = q1 + q2 - np.linalg.matrix_rank(O, tol)
         null_1 = q1 - np.linalg.matrix_rank(O1, tol)
         null_2 = q2 - np.linalg.matrix_rank(O2, tol)

@@ -113,9 +113,11 @@ def observe(payload: bytes, key: str, t: float) -> Observation | None:
     body = None if sealed or not isinstance(b, dict) else _plain(b)
     # The body's own size (the ciphertext when sealed): the header's ints grow with the step number,
     # which is public, so the body is where a mode-dependent size would show.
-    body_size = len(b["c"]) if sealed else len(msgpack.packb(b, use_bin_type=True))
-    return Observation(t, stream_kind(key), key, head[0], head[1], head[2], head[3], head[4], len(payload),
-                       body_size, body)
+    body_size = len(b["c"]) if sealed and b is not None else len(msgpack.packb(b, use_bin_type=True))
+    t_, src, seq, k, e = head
+    assert isinstance(t_, str) and isinstance(src, str) and isinstance(seq, int) and isinstance(k, int) \
+        and isinstance(e, int)  # checked above
+    return Observation(t, stream_kind(key), key, t_, src, seq, k, e, len(payload), body_size, body)
 
 
 # --------------------------------------------------------------------------- inference from plaintext

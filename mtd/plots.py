@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 
-def _plt():
+def _plt() -> Any:  # matplotlib.pyplot, imported on first use
     import matplotlib
 
     matplotlib.use("Agg")
@@ -17,7 +17,7 @@ def _plt():
     return plt
 
 
-def finish(fig, ax, path: Path, *, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
+def finish(fig: Any, ax: Any, path: Path, *, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
     """Label, lay out, save (PNG, 120 dpi) and close one figure; returns its path."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

@@ -60,7 +60,8 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
         if detect is None and alarm:
             detect = k
     # The published estimate: the resilient one where fusion recorded it, else the MVUB fusion.
-    pub = lambda rec: rec.get("x_resilient") if rec.get("x_resilient") is not None else rec["x_fused"]
+    def pub(rec: dict[str, Any]) -> Any:
+        return rec.get("x_resilient") if rec.get("x_resilient") is not None else rec["x_fused"]
     err_p = np.array([np.linalg.norm(np.subtract(truth[k]["x"], pub(fused[k]))) for k in steps])
     identified_by: dict[str, str] = {}
     for k in steps:
@@ -120,7 +121,7 @@ def report_run(run_dir: Path) -> list[Path]:
     ax.semilogy(k, ek, color="C0", lw=0.8, label="centralized KF")
     for s, q in summary["quarantine_steps"].items():
         ax.axvline(q, color="C3" if int(s) in attacked else "k", ls="--", lw=0.8)
-        ax.text(q, max(ef) if ef else 1, f" s{s}", fontsize=7, rotation=90, va="top")
+        ax.text(q, float(max(ef)) if ef else 1.0, f" s{s}", fontsize=7, rotation=90, va="top")
     paths.append(finish(fig, ax, run_dir / "error.png",
                         xlabel="step k (dashed: quarantine; red = attacked sensor)",
                         ylabel="||x - x_hat||",

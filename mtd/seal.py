@@ -274,6 +274,6 @@ def switch_mode(env: Envelope) -> tuple[int, int]:
         raise WireError("type", f"expected a switch command, got {env.type!r}")
     body = env.body
     mode, n = body.get("mode"), body.get("n")
-    if set(body) != {"mode", "n"} or not all(type(v) is int for v in (mode, n)) or mode < 0 or n < 1:
+    if set(body) != {"mode", "n"} or type(mode) is not int or type(n) is not int or mode < 0 or n < 1:
         raise WireError("field", f"switch body must be {{mode: int >= 0, n: int >= 1}}, got keys {sorted(body)}")
     return mode, n

@@ -134,8 +134,9 @@ class Bus:
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
-        if host.checkpoint is not None:
-            self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))
+        saved = host.checkpoint
+        if saved is not None:
+            self._run(host, lambda: node.restore(copy.deepcopy(saved)))
         if host.alive:
             self._run(host, lambda: node.start(self.now))
         if host.alive:

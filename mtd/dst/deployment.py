@@ -9,6 +9,7 @@ and the attacker's from ``[1]``. A lockstep run with no faults then reproduces `
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -90,7 +91,7 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
                                   realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
                                   checkpoint=world.checkpoint_sensors)
         chain = Keychain(*(keys[f"sensor-{i}"] for i in ids))
-        bus.add(name, lambda seq, s=settings, c=chain: SensorHost(model, reduced, c, topics, s, seq))
+        bus.add(name, partial(SensorHost, model, reduced, chain, topics, settings))  # (next_seq) -> node
     plant_ss, attack_ss = np.random.SeedSequence(world.seed).spawn(2)
     if world.attack is not None:
         spec = world.attack

@@ -20,6 +20,7 @@ so a run is a pure function of (world, schedule, seed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -150,9 +151,9 @@ def install(bus: Bus, faults: tuple[Fault, ...]) -> None:
         if isinstance(f, Crash):
             name = f.host
             if f.torn is not None:
-                bus.at(f.start, lambda n=name, t=f.torn: bus.crash_torn(n, t))
+                bus.at(f.start, partial(bus.crash_torn, name, f.torn))
             else:
-                bus.at(f.start, lambda n=name: bus.crash(n))
+                bus.at(f.start, partial(bus.crash, name))
 
             def restart(n: str = name, wipe: bool = f.wipe) -> None:
                 host = bus.hosts[n]

@@ -87,11 +87,11 @@ class AttackerNode(Node):
         if s not in self.reading_keys:
             return
         name = self.model.sensor_names[s]
-        env = self.receiver.accept(msg.payload, self.reading_keys[s], expect_type="reading",
+        got = self.receiver.accept(msg.payload, self.reading_keys[s], expect_type="reading",
                                    stream=f"plant/reading/{name}", source="plant")
-        y = env.body.get("y") if env is not None else None
-        if env is not None and isinstance(y, float) and env.step >= self.next_k:
-            self.pending.setdefault(env.step, {})[s] = y
+        y = got.body.get("y") if got is not None else None
+        if got is not None and isinstance(y, float) and got.step >= self.next_k:
+            self.pending.setdefault(got.step, {})[s] = y
 
     def _knows(self, k: int) -> bool:
         """The policy can act at step k: no leaked commands needed, or the ones it needs overheard."""

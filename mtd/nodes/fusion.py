@@ -82,7 +82,7 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (int, np.integer)):
         return int(value)
     if isinstance(value, (float, np.floating)):
-        return _num(value)
+        return _num(float(value))
     return value if value is None or isinstance(value, str) else str(value)
 
 
@@ -325,9 +325,10 @@ class FusionNode(Node):
         env = self.receiver.accept(payload, self.operator_keys, expect_type="admin", stream="admin/readmit")
         if env is None:
             return
-        s, who = env.body.get("sensor"), env.body.get("operator", "")
-        if ordinal(s) is None or not s < self.model.m:
-            self.receiver.reject("field", "admin/readmit", f"bad sensor {s!r}")
+        raw, who = env.body.get("sensor"), env.body.get("operator", "")
+        s = ordinal(raw)
+        if s is None or not s < self.model.m:
+            self.receiver.reject("field", "admin/readmit", f"bad sensor {raw!r}")
             return
         if not isinstance(who, str) or len(who) > 64:
             self.receiver.reject("field", "admin/readmit", "operator must be a str of at most 64 characters")
@@ -539,7 +540,7 @@ class FusionNode(Node):
         }
 
     def stop(self, now: float) -> list[Action]:
-        totals = {"steps_done": self.next_k, "deadline_misses": self.deadline_misses, "late": self.late,
+        totals: dict[str, Any] = {"steps_done": self.next_k, "deadline_misses": self.deadline_misses, "late": self.late,
                   "rejected": self.receiver.rejects.as_dict(), "ledger_replays": self.journal.replays}
         self._log("fusion.stopping", **totals)
         self._emit(Record({"final": True, **totals}))

@@ -127,6 +127,7 @@ class PlantNode(Node):
         elif self.receiver.accept(msg.payload, self.keys.query_key, expect_type="query",
                                   stream="plant/history") is None:
             first, last = 0, -1
+        assert msg.query_id is not None  # a Message from a query carries its id
         for j in range(max(first, 0), min(last, first + HISTORY) + 1):
             if j in self.history:
                 self._emit(Reply(msg.query_id, msg.key, self.history[j]))

@@ -47,7 +47,7 @@ def as_mac_key(key: bytes | MacKey, name: str = "key") -> bytes | MacKey:
 
 def tag(key: bytes | MacKey, data: bytes) -> bytes:
     """HMAC-SHA-256 of ``data`` under ``key``."""
-    if type(key) is MacKey:
+    if isinstance(key, MacKey):
         return key.tag(data)
     return hmac.digest(key, data, "sha256")
 
