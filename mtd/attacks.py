@@ -17,9 +17,9 @@ the compromised sensors' true readings of step k.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg as sla
@@ -83,13 +83,13 @@ class ModeSequenceAttack:
     attacker's own RNG) or, for the oracle, the true schedule handed over explicitly.
     """
 
-    def __init__(self, pub: PublicKnowledge, sensors: tuple[int, ...], mode_source: Callable[[int], int], *,
+    def __init__(self, pub: PublicKnowledge, sensors: Sequence[int], mode_source: Callable[[int], int], *,
                  kappa: float = 2.0, start: int = 0, rng: np.random.Generator):
         self.pub, self.sensors, self.start = pub, tuple(sensors), start
         self._mode_source = mode_source
-        n = pub.A.shape[1]
+        n = int(pub.A.shape[1])
         u = rng.standard_normal(n)
-        u /= np.linalg.norm(u)
+        u = u / np.linalg.norm(u)
         self._mode = mode_source(start // pub.epoch_length)
         self._epoch = start // pub.epoch_length
         self.x_star = attack_scale(pub, self.sensors, self._mode, u, kappa)
@@ -118,7 +118,7 @@ class ModeSequenceAttack:
         return self.pub.C[self._mode][list(self.sensors)] @ self.x_star
 
 
-def guess_attack(pub: PublicKnowledge, sensors, *, kappa: float = 2.0, start: int = 0,
+def guess_attack(pub: PublicKnowledge, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0,
                  rng: np.random.Generator) -> ModeSequenceAttack:
     """The guessing attacker: each epoch's mode drawn from the public mode distribution."""
     guess_rng = np.random.default_rng(rng.integers(2 ** 63))
@@ -127,7 +127,7 @@ def guess_attack(pub: PublicKnowledge, sensors, *, kappa: float = 2.0, start: in
                               kappa=kappa, start=start, rng=rng)
 
 
-def oracle_attack(pub: PublicKnowledge, sensors, leaked_schedule: Callable[[int], int], *,
+def oracle_attack(pub: PublicKnowledge, sensors: Sequence[int], leaked_schedule: Callable[[int], int], *,
                   kappa: float = 2.0, start: int = 0, rng: np.random.Generator) -> ModeSequenceAttack:
     """The leaked-secret attacker: the true mode of each epoch, handed over explicitly."""
     return ModeSequenceAttack(pub, sensors, leaked_schedule, kappa=kappa, start=start, rng=rng)
@@ -141,7 +141,7 @@ def _sigma0(pub: PublicKnowledge, sensors: tuple[int, ...], mode: int = 0) -> np
 class BiasAttack:
     """Constant bias of ``kappa`` initial innovation standard deviations on each attacked sensor."""
 
-    def __init__(self, pub: PublicKnowledge, sensors, *, kappa: float = 2.0, start: int = 0):
+    def __init__(self, pub: PublicKnowledge, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0):
         self.sensors, self.start = tuple(sensors), start
         self.d = kappa * _sigma0(pub, self.sensors)
 
@@ -152,7 +152,8 @@ class BiasAttack:
 class RampAttack:
     """Bias growing by ``kappa`` initial innovation standard deviations per ``period`` steps."""
 
-    def __init__(self, pub: PublicKnowledge, sensors, *, kappa: float = 2.0, start: int = 0, period: int = 10):
+    def __init__(self, pub: PublicKnowledge, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0,
+                 period: int = 10):
         self.sensors, self.start = tuple(sensors), start
         self.slope = kappa * _sigma0(pub, self.sensors) / period
 
@@ -164,7 +165,7 @@ class ReplayAttack:
     """Records its own compromised sensors' readings for ``record`` steps before ``start``, then
     replays them in a loop instead of the live readings (a replacement, not an additive attack)."""
 
-    def __init__(self, sensors, *, start: int, record: int = 30):
+    def __init__(self, sensors: Sequence[int], *, start: int, record: int = 30):
         if record < 1 or start < record:
             raise ValueError("replay needs 1 <= record <= start")
         self.sensors, self.start, self.record = tuple(sensors), start, record
@@ -346,16 +347,16 @@ class AdaptiveAttack:
         A different mode learner (tests use a stub that returns the true mode).
     """
 
-    def __init__(self, pub: PublicKnowledge, sensors, *, kappa: float = 2.0, start: int = 0,
+    def __init__(self, pub: PublicKnowledge, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0,
                  threshold: float = 0.0, input_model: str = "closed_loop", rng: np.random.Generator,
-                 bank=None):
+                 bank: Any = None):
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"threshold must be a probability in [0, 1], found {threshold}")
         self.pub, self.sensors, self.start = pub, tuple(int(s) for s in sensors), start
         self.kappa, self.threshold = kappa, threshold
-        n = pub.A.shape[1]
+        n = int(pub.A.shape[1])
         u = rng.standard_normal(n)                   # the same draw as ModeSequenceAttack's
-        self._direction = u / np.linalg.norm(u)
+        self._direction: np.ndarray = u / np.linalg.norm(u)
         self.bank = bank if bank is not None else ModeBank(pub, self.sensors, input_model=input_model)
         self.x_star: np.ndarray | None = None
         self._k = -1                                 # step of x_star
@@ -399,7 +400,7 @@ class Attacker:
     readings this wrapper ever holds) and returns its injection: y~ = y + policy.inject(k, y).
     """
 
-    def __init__(self, policy):
+    def __init__(self, policy: Any) -> None:  # any of the policies above (they share no base class)
         self.policy = policy
         self.sensors = tuple(policy.sensors)
 
@@ -419,10 +420,10 @@ class Attacker:
 POLICIES = ("guess", "oracle", "bias", "ramp", "replay", "adaptive", "fdi")
 
 
-def make_policy(name: str, model: Model, sensors, *, kappa: float = 2.0, start: int = 0,
+def make_policy(name: str, model: Model, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0,
                 rng: np.random.Generator, leaked_schedule: Callable[[int], int] | None = None,
                 record: int = 30, feedback_gains: np.ndarray | None = None, threshold: float = 0.0,
-                input_model: str = "closed_loop", belief=None):
+                input_model: str = "closed_loop", belief: Any = None) -> Any:
     """Build a policy by name. ``feedback_gains`` (the public feedback design, None without feedback),
     ``threshold`` and ``input_model`` are used by ``adaptive`` only, ``belief`` by ``fdi`` only."""
     pub = PublicKnowledge.of(model, feedback_gains=feedback_gains)

@@ -24,7 +24,7 @@ from .design import design_report
 from .filters import reduce_all
 from .model import Model
 from .schedule import Schedule
-from .sim import AttackSpec, simulate
+from .sim import AttackSpec, Recording, simulate
 from .sim_batch import simulate_batch
 
 
@@ -81,7 +81,7 @@ def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarr
     return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
 
 
-def _scenario_result(model: Model, scenario: str, run: int, kappa: float, attacked: tuple[int, ...], rec,
+def _scenario_result(model: Model, scenario: str, run: int, kappa: float, attacked: tuple[int, ...], rec: Recording,
                      keep: bool, modes: np.ndarray) -> dict[str, Any]:
     ef = np.linalg.norm(rec.err_fused, axis=1)
     ek = np.linalg.norm(rec.err_kf, axis=1)
@@ -177,16 +177,19 @@ def run_paper(model: Model, settings: PaperSettings, *, config: DefenderConfig |
     return _summarize(model, settings, cfg, results, elapsed)
 
 
-def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results, elapsed):
-    by = lambda sc, kappa=None: sorted((r for r in results if r["scenario"] == sc and
-                                        (kappa is None or r["kappa"] == kappa)), key=lambda r: r["run"])
+def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results: list[dict[str, Any]],
+               elapsed: float) -> tuple[dict[str, Any], dict[str, Any]]:
+    def by(sc: str, kappa: float | None = None) -> list[dict[str, Any]]:
+        return sorted((r for r in results if r["scenario"] == sc and (kappa is None or r["kappa"] == kappa)),
+                      key=lambda r: r["run"])
+
     normal = by("normal")
     ef2 = np.array([r["err_fused"] ** 2 for r in normal])
     ek2 = np.array([r["err_kf"] ** 2 for r in normal])
     trf = np.array([r["tr_fused"] for r in normal])
     trk = np.array([r["tr_kf"] for r in normal])
 
-    def consistency(err2, tr):
+    def consistency(err2: np.ndarray, tr: np.ndarray) -> dict[str, Any]:
         # Per run: time-averaged squared error minus time-averaged covariance trace; mean within 2 SE?
         d = err2.mean(axis=1) - tr.mean(axis=1)
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")

@@ -61,7 +61,8 @@ def joseph(P_pred: np.ndarray, K: np.ndarray, C: np.ndarray, R: np.ndarray) -> n
     return 0.5 * (P + P.T)
 
 
-def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarray, R: np.ndarray):
+def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarray,
+              R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update with whitened innovation.
 
     Returns ``(x, P, K, z, S)`` where ``z = L^-1 (y - C x^-)`` with ``S = L L^T`` (Cholesky), so
@@ -128,6 +129,7 @@ class CentralKF:
         # x = x^- + K (y - C x^-) ; z = L^-1 r with S = L L^T
         self.x = x_pred + gain.K @ r
         self.P = gain.P
+        assert gain.L is not None  # a gain with sensors has its factor
         return CentralEstimate(self.x, self.P, solve_lower(gain.L, r), gain.idx)
 
     def step(self, y: np.ndarray, mode: int, prev_mode: int | None = None,
@@ -299,6 +301,7 @@ class ReducedFilter:
         if self.P is None:
             return rm.zeta0.copy()
         Bu = None if (u_prev is None or rm.B is None) else rm.B[prev_mode] @ u_prev
+        assert self.zeta is not None  # set with P
         return predict_mean(self.zeta, rm.A[prev_mode], Bu)
 
     def _cov_pred(self, prev_mode: int) -> np.ndarray:
@@ -470,6 +473,7 @@ class CrossCovarianceLedger:
     def _rowop(self, mats: list[np.ndarray], X: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out = M X for the block-diagonal M whose blocks of class j are mats[j] (G, r, r)."""
         b = self._blocks
+        assert b is not None  # _structure() ran first
         X3, O3 = X.reshape(b["G"], b["c"], -1), out.reshape(b["G"], b["c"], -1)
         for cl, M in zip(b["classes"], mats, strict=True):
             rows = slice(cl["o"], cl["o"] + cl["r"])

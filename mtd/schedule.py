@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import hmac
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -67,7 +66,7 @@ class Schedule:
     state_dim: int | None = None
     transition: np.ndarray | None = None
     allow_short_epochs: bool = False
-    _cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    _cache: dict[int, int] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.secret, (bytes, bytearray)) or len(self.secret) < 16:
@@ -111,10 +110,11 @@ class Schedule:
             cache[0] = uniform_index(self.secret, 0, self.n_modes, b"mtd/mode/markov0")
             start = 0
         mode = cache[start]
+        assert self.transition is not None  # _markov is reached only with a transition matrix
         cum = np.cumsum(self.transition, axis=1)
         for e in range(start + 1, epoch + 1):
             u = uniform_float(self.secret, e, b"mtd/mode/markov")
-            mode = int(min(np.searchsorted(cum[mode], u, side="right"), self.n_modes - 1))
+            mode = min(int(np.searchsorted(cum[mode], u, side="right")), self.n_modes - 1)
             if e % 64 == 0:
                 cache[e] = mode
         cache[epoch] = mode

@@ -29,7 +29,7 @@ import numpy as np
 from .attacks import Attacker, make_policy
 from .defender import Defender, DefenderConfig
 from .exclusion import CovarianceShare
-from .filters import ReducedFilter, reduce_all, with_input
+from .filters import ReducedFilter, ReducedModel, reduce_all, with_input
 from .model import Model
 from .plant import Plant
 
@@ -129,7 +129,8 @@ class Recording:
 
 
 def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
-             config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+             config: DefenderConfig | None = None, feedback: bool = True,
+             reduced: list[ReducedModel] | None = None,
              share: CovarianceShare | None = None) -> Recording:
     """One run of ``len(modes)`` steps.
 
@@ -149,7 +150,8 @@ class Simulation:
     lockstep and share the exclusion bank's data-independent covariances (``share``)."""
 
     def __init__(self, model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
-                 config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+                 config: DefenderConfig | None = None, feedback: bool = True,
+                 reduced: list[ReducedModel] | None = None,
                  share: CovarianceShare | None = None):
         T = len(modes)
         cfg = config or DefenderConfig()
@@ -167,7 +169,7 @@ class Simulation:
         self.defender = Defender(model, cfg, reduced, share=share)
         if gains is not None:
             self.defender.L = gains
-        self.attacker = None
+        self.attacker: Attacker | None = None
         attacked: tuple[int, ...] = ()
         if attack is not None:
             attacked = tuple(attack.sensors)
@@ -193,6 +195,10 @@ class Simulation:
 
     def step(self, k: int) -> None:
         modes, rec, plant, attacked = self.modes, self.rec, self.plant, self.attacked
+        # __init__ gives this Recording every optional array
+        assert rec.y is not None and rec.d is not None and rec.u is not None and rec.believed_mode is not None
+        assert rec.believed_prob is not None and rec.x_resilient is not None and rec.resilient is not None
+        assert rec.resilient_radius is not None and rec.safe is not None and rec.precision_lost is not None
         mode = int(modes[k])
         prev = int(modes[k - 1]) if k else None
         u_prev = self.u_prev
