@@ -18,7 +18,7 @@ from .control import lqr_gains
 from .detect import CentralDetector, SensorDetectors
 from .exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
 from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel, reduce_all
-from .fusion import EPS_REL, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
+from .fusion import EPS_REL, FusedEstimate, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
 from .resilient import (DefenderEvent, ResilientConfig, enclosing_ball, lasso_decoder, median_decoder,
                         precision_margin, safe_input)
@@ -172,6 +172,7 @@ class Defender:
         saved = (ledger.P, ledger.gains)
         try:
             P = ledger.step(mode, prev_mode, updated)
+            assert ledger.gains is not None  # set by step
             return P, ledger.gains
         finally:
             ledger.P, ledger.gains = saved
@@ -310,7 +311,8 @@ class Defender:
             self._precision_lost = lost
         return margin, lost
 
-    def _resilient(self, res: StepResult, fused, estimates, used, prediction_pub, lost: bool,
+    def _resilient(self, res: StepResult, fused: FusedEstimate, estimates: Mapping[int, tuple[np.ndarray, float]],
+                   used: tuple[int, ...], prediction_pub: np.ndarray | None, lost: bool,
                    notices: list[DefenderEvent]) -> np.ndarray | None:
         """Switch the resilient estimate on/off and compute it (see :mod:`mtd.resilient`).
 
@@ -319,6 +321,7 @@ class Defender:
         the bank decides nothing after a restart, and on steps without a complete set of readings.
         Returns the accepted explanations' estimates minus x_resilient (for the safe policy)."""
         cfg, bank = self.resilient_config, self.exclusion
+        assert cfg is not None and bank is not None  # only called with both configured
         acc = self._accepted
         qmask = self.quarantine.quarantined
         k = res.k
@@ -360,6 +363,7 @@ class Defender:
         # Nothing accepted throughout (the true set rejected once by chance, or more than q attacked):
         # the explanations accepted now.
         full = alive if alive.size else A[bank.full[A]]
+        assert bank.x is not None  # a bank that accepted something has its means
         X = bank.x[full, :, 0]
         fallback = prediction_pub if prediction_pub is not None else self.model.x0
         if cfg.method == "centre":
@@ -405,6 +409,7 @@ class Defender:
             rho = res.resilient_radius
             if rho > radius:
                 engaged = True
+                assert res.u is not None and self.L is not None and res.x_resilient is not None  # feedback on
                 res.u = safe_input(cfg.safe_policy, res.u, self.L[mode], res.x_resilient, spread, rho, radius)
                 res.safe = cfg.safe_policy
         if engaged != self._safe_active:
@@ -436,9 +441,10 @@ class Defender:
         self._next = _Plan((next_mode, mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
                            self._central_gain(next_mode, mode, used))
 
-    def _exclusion_step(self, k, mode, prev_mode, u_prev, readings, received, decide: bool = True
-                        ) -> list[QuarantineEvent]:
+    def _exclusion_step(self, k: int, mode: int, prev_mode: int | None, u_prev: np.ndarray | None,
+                        readings: np.ndarray, received: np.ndarray, decide: bool = True) -> list[QuarantineEvent]:
         bank = self.exclusion
+        assert bank is not None  # only called with exclusion configured
         u = None if u_prev is None else np.asarray(u_prev, float)[None]
         prepared, self._prepared = self._prepared, None
         self._accepted_fresh = False
@@ -516,7 +522,7 @@ class Defender:
             x = self.last.x_fused if self.last is not None else self.model.x0
             self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
 
-    def _central_gain(self, mode: int, prev_mode: int | None, used: tuple[int, ...]):
+    def _central_gain(self, mode: int, prev_mode: int | None, used: tuple[int, ...]) -> CentralGain:
         """The centralized baseline's next gain; a covariance that stopped being positive definite
         (nothing fused for long on an unstable mode: it grows like rho(A)^2k until Cholesky fails)
         restarts the baseline from the prior and says so (``central_restart``) instead of ending fusion."""
@@ -532,6 +538,7 @@ class Defender:
         when their numbers fail (e.g. predicted for long with no complete step: every sensor gone);
         the next step's notices say so (``exclusion_restart``). Nothing is decided meanwhile."""
         x = self.last.x_fused if self.last is not None else self.model.x0
+        assert self.exclusion is not None  # only called with exclusion configured
         self.exclusion.restart(x, 100.0 * self.model.P0, 2 * self.model.epoch_length)
         self._prepared = None
         self._bank_restarted = why

@@ -309,6 +309,7 @@ class ExclusionBank:
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
         if self._ms is not None:
+            assert self._Wh is not None  # the matched test whitens
             self._ms_state = self._ms.advance(self._ms_state, k, prev_mode, self.A, C, K, self._Wh, self._retained)
         self._k = k + 1                     # only once the step's covariances exist (a failure counts nothing)
         if self.share is not None:
@@ -351,7 +352,7 @@ class ExclusionBank:
         self.P = self.x = None
         self._sq[:] = 0.0
         self._count = self._pos = 0
-        if self._eps is not None:
+        if self._eps is not None and self._glr_len is not None:
             self._eps[:] = 0.0
             self._glr_len[:] = -1
         self._glr_count = self._glr_pos = 0
@@ -391,10 +392,12 @@ class ExclusionBank:
         # last_ratio: max over this candidate's tests of statistic / threshold (accepted iff <= 1)
         self.last_ratio = np.zeros(sq.shape)
         accepted = self._windows(sq) if self.config.windows else np.ones(sq.shape, dtype=bool)
-        eps = self._Wh @ r if self._whiten else None
+        eps = self._Wh @ r if self._whiten and self._Wh is not None else None
         if self.config.glr_window:
+            assert eps is not None  # the GLR whitens
             accepted &= self._glr(eps)
         if self._ms is not None:
+            assert eps is not None  # the matched test whitens
             accepted &= self._matched(eps)
         return accepted
 
@@ -405,6 +408,7 @@ class ExclusionBank:
         if st is None:                          # no response model (not reached: advance makes one)
             self.last_matched = np.zeros((eps.shape[2], eps.shape[0]))
             return np.ones(self.last_matched.shape, dtype=bool)
+        assert self._ms is not None  # a state comes from a plan
         stat, self._ms_v = self._ms.statistic(st, self._ms_v, eps)
         self.last_matched_stat = stat                                   # (N, l, m, B)
         ratio = stat / self._ms.gamma[None, None, :, None]
@@ -423,7 +427,8 @@ class ExclusionBank:
         """
         # Running sums: slot i holds sum_{i' >= j_i} eps_i' for the change time j_i it was opened at;
         # the slot of the oldest change time is reopened for the newest (k itself).
-        S, n_terms = self._eps, self._glr_len
+        S, n_terms, gamma = self._eps, self._glr_len, self._glr_gamma
+        assert S is not None and n_terms is not None and gamma is not None  # made with glr_window
         W = S.shape[0]
         pos = self._glr_pos
         S[pos] = 0.0
@@ -438,8 +443,8 @@ class ExclusionBank:
         stat = np.take_along_axis(g, j[None], axis=0)[0]
         # change time of the maximizing slot, as steps back from k
         self.last_glr, self.last_glr_start = stat, n_terms[live][j] - 1
-        self.last_ratio = np.maximum(self.last_ratio, stat / self._glr_gamma[None, :])
-        return stat <= self._glr_gamma[None, :]
+        self.last_ratio = np.maximum(self.last_ratio, stat / gamma[None, :])
+        return stat <= gamma[None, :]
 
     def _windows(self, sq: np.ndarray) -> np.ndarray:
         W = self._sq.shape[0]
@@ -561,11 +566,11 @@ class _MatchedPlan:
         start afresh) and return the statistics (N, l, m, B) and the new sums."""
         start, _, _, H, _, Ginv = state
         inc = H.transpose(0, 2, 1) @ eps                                  # (N, l R, B)
-        v = inc if v is None or v[0] != start else v[1] + inc
-        Nc, B = v.shape[0], v.shape[2]
-        vg = v.reshape(Nc, self.l, self.R, B)
+        sums: np.ndarray = inc if v is None or v[0] != start else v[1] + inc
+        Nc, B = sums.shape[0], sums.shape[2]
+        vg = sums.reshape(Nc, self.l, self.R, B)
         stat = np.empty((Nc, self.l, self.m, B))
         for s in range(self.m):
             vs = vg[:, :, self.off[s]:self.off[s + 1], :]                 # (N, l, r_s, B)
             stat[:, :, s, :] = ((Ginv[s] @ vs) ** 2).sum(axis=2)
-        return stat, (start, v)
+        return stat, (start, sums)
