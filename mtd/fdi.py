@@ -16,9 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from itertools import combinations
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only: design and attacks import this module
+    from .attacks import PublicKnowledge
+    from .design import Check
+    from .model import Model
 
 #: Whitened residual fraction ||(I - Pi) a|| / ||a|| above which an attack counts as exposed.
 EXPOSE_RTOL = 1e-6
@@ -42,7 +47,7 @@ def stealthy_direction(H: np.ndarray, sensors: Sequence[int], reference: np.ndar
         raise ValueError(f"no stealthy attack exists on sensors {list(sensors)}: the other sensors' rows of H "
                          "have full column rank (every state change is seen by an honest sensor)")
     c = N @ (N.T @ reference)
-    if np.linalg.norm(c) < 1e-12 * max(1.0, np.linalg.norm(reference)):
+    if np.linalg.norm(c) < 1e-12 * max(1.0, float(np.linalg.norm(reference))):
         c = N[:, 0]
     return c
 
@@ -64,10 +69,10 @@ class FdiAttack:
         Preferred state change c (projected onto the stealthy subspace); default a random direction.
     """
 
-    def __init__(self, pub, sensors, *, belief: Any = None, kappa: float = 10.0, start: int = 0,
+    def __init__(self, pub: PublicKnowledge, sensors: Sequence[int], *, belief: Any = None, kappa: float = 10.0, start: int = 0,
                  rng: np.random.Generator, direction: np.ndarray | None = None):
         self.pub, self.sensors, self.start, self.kappa = pub, tuple(int(s) for s in sensors), start, kappa
-        n = pub.C.shape[2]
+        n = int(pub.C.shape[2])
         self._ref = rng.standard_normal(n) if direction is None else np.asarray(direction, float)
         self._sigma = np.sqrt(np.diag(pub.R))[list(self.sensors)]
         self._guess_rng = np.random.default_rng(rng.integers(2 ** 63))
@@ -80,13 +85,13 @@ class FdiAttack:
             H = np.asarray(belief, float)
             if H.shape != pub.C.shape[1:]:
                 raise ValueError(f"fdi belief matrix must have shape {pub.C.shape[1:]}, found {H.shape}")
-            self._static = H
+            self._static: np.ndarray | None = H
         else:
             self._static = None
         self._epoch = None
         self._a = self._injection_for(self._belief_of(start // pub.epoch_length))
 
-    def _belief_of(self, epoch: int):
+    def _belief_of(self, epoch: int) -> int | str:
         if self._static is not None:
             return "static"
         if self.belief == "guess":
@@ -96,10 +101,13 @@ class FdiAttack:
             return self.guesses[epoch]
         return int(self.belief or 0)
 
-    def matrix(self, which) -> np.ndarray:
-        return self._static if which == "static" else self.pub.C[which]
+    def matrix(self, which: int | str) -> np.ndarray:
+        if isinstance(which, str):
+            assert self._static is not None  # "static" comes from _belief_of only with a matrix
+            return self._static
+        return self.pub.C[which]
 
-    def _injection_for(self, which) -> np.ndarray:
+    def _injection_for(self, which: int | str) -> np.ndarray:
         if which not in self._cache:
             H = self.matrix(which)
             c = stealthy_direction(H, self.sensors, self._ref)
@@ -119,12 +127,12 @@ class FdiAttack:
 
 # --- design checks for a static plant ------------------------------------------------------------
 
-def is_static(model) -> bool:
+def is_static(model: Model) -> bool:
     """Every A(j) is the identity (quasi-static state: x_{k+1} = x_k + w)."""
     return bool(np.allclose(model.A, np.eye(model.n)[None], rtol=0.0, atol=1e-12))
 
 
-def _whitened(model) -> np.ndarray:
+def _whitened(model: Model) -> np.ndarray:
     # W = R^-1/2 (R may be full)
     w, V = np.linalg.eigh(model.R)
     return (V / np.sqrt(w)) @ V.T
@@ -149,7 +157,7 @@ def unit_sets(n_units: int, q: int) -> list[tuple[int, ...]]:
     return [c for r in range(min(q, n_units) + 1) for c in combinations(range(n_units), r)]
 
 
-def exact_explanations(model, units: list[tuple[int, ...]], seen: Sequence[tuple[int, np.ndarray]], q: int,
+def exact_explanations(model: Model, units: list[tuple[int, ...]], seen: Sequence[tuple[int, np.ndarray]], q: int,
                        rtol: float = EXPOSE_RTOL) -> list[tuple[int, ...]]:
     """Unions K' of at most ``q`` units that explain the injections *exactly* over the epochs ``seen``.
 
@@ -203,7 +211,7 @@ def identifiable_units(explanations: Sequence[tuple[int, ...]]) -> list[int]:
     return sorted(common)
 
 
-def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
+def attack_table(model: Model, units: list[tuple[int, ...]], belief: np.ndarray,
                  true_modes: Sequence[int], q: int | None = None) -> list[dict[str, Any]]:
     """For each single-state attack a = H' e_i (H' = ``belief``) and each true mode j: the whitened
     fraction of a outside col H(j) (exposure; 0 = invisible) and the units that can be identified at most.
@@ -254,16 +262,16 @@ def attack_table(model, units: list[tuple[int, ...]], belief: np.ndarray,
     return rows
 
 
-def static_checks(model, meta: dict[str, Any] | None = None, units: list[tuple[int, ...]] | None = None):
+def static_checks(model: Model, meta: dict[str, Any] | None = None,
+                  units: list[tuple[int, ...]] | None = None) -> list[Check]:
     """Checks that replace the spectral ones when every A(j) = I (see the module docstring)."""
-    from .design import Check
-
+    from .design import Check  # design imports this module
     meta = meta or {}
     units = units or [(s,) for s in range(model.m)]
     l, n = model.n_modes, model.n
     checks = []
     # Composite rank: dim(col H(b) ∩ col H(j)) = rank H(b) + rank H(j) - rank [H(b) H(j)]
-    pairs = []
+    pairs: list[dict[str, Any]] = []
     beliefs: list[tuple[str, np.ndarray]] = []
     if "grid_H_nominal" in meta:
         beliefs.append(("nominal", np.asarray(meta["grid_H_nominal"], float)))

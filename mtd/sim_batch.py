@@ -82,6 +82,11 @@ def _local_filters(reduced: list[ReducedModel], P_local: list[np.ndarray | None]
     return Zeta_new, Z
 
 
+def _column(arr: np.ndarray, i: int) -> np.ndarray:
+    """Scenario ``i``'s slice of a (T, S, ...) record."""
+    return np.ascontiguousarray(arr[:, i])
+
+
 def _mv(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Row i is ``M @ X[i]`` (numpy runs a stacked matmul on a column per row: gemv, as ``M @ x``)."""
     return np.matmul(M, X[..., None])[..., 0]
@@ -265,18 +270,17 @@ class _Batch:
 
         recs = []
         for i in range(S):
-            col = lambda arr, i=i: np.ascontiguousarray(arr[:, i])
             recs.append(Recording(
-                modes=np.asarray(modes), x=col(r_x), x_fused=col(r_xf), x_kf=col(r_xk), tr_fused=col(r_trf),
-                tr_kf=col(r_trk), z=col(r_z), stats=col(r_stats), thresholds=col(r_thr), alarms=col(r_alarms),
-                central_stat=col(r_cstat), central_threshold=col(r_cthr), central_alarm=col(r_calarm),
-                quarantined=col(r_q), degraded=col(r_deg), events=events[i], attacked=self.attacked[i],
-                y=col(r_y), d=col(r_d), u=col(r_u), believed_mode=col(r_bmode), believed_prob=col(r_bprob),
-                x_resilient=col(r_xf), resilient=np.zeros(T, bool), resilient_radius=np.full(T, np.nan),
-                safe=np.zeros(T, bool), precision_lost=col(r_lost), notices=notices[i]))
+                modes=np.asarray(modes), x=_column(r_x, i), x_fused=_column(r_xf, i), x_kf=_column(r_xk, i), tr_fused=_column(r_trf, i),
+                tr_kf=_column(r_trk, i), z=_column(r_z, i), stats=_column(r_stats, i), thresholds=_column(r_thr, i), alarms=_column(r_alarms, i),
+                central_stat=_column(r_cstat, i), central_threshold=_column(r_cthr, i), central_alarm=_column(r_calarm, i),
+                quarantined=_column(r_q, i), degraded=_column(r_deg, i), events=events[i], attacked=self.attacked[i],
+                y=_column(r_y, i), d=_column(r_d, i), u=_column(r_u, i), believed_mode=_column(r_bmode, i), believed_prob=_column(r_bprob, i),
+                x_resilient=_column(r_xf, i), resilient=np.zeros(T, bool), resilient_radius=np.full(T, np.nan),
+                safe=np.zeros(T, bool), precision_lost=_column(r_lost, i), notices=notices[i]))
         return recs
 
-    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict[str, Any]) -> GlsGain:
+    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict[tuple[int, ...], tuple[Any, ...]]) -> GlsGain:
         """GLS gain of one fused set (as ``Defender._fusion_gain``; layouts cached by set)."""
         if used not in layouts:
             sl = self.slices
@@ -291,7 +295,8 @@ class _Batch:
                         lost=lost, stacked=stacked)
 
     def _central(self, cg: CentralGain, rows: list[int], Y: np.ndarray, XK: np.ndarray, U: np.ndarray | None,
-                 P_central: list[Any], detectors: list[CentralDetector], r_cstat, r_cthr, r_calarm, k: int) -> None:
+                 P_central: list[Any], detectors: list[CentralDetector], r_cstat: np.ndarray, r_cthr: np.ndarray,
+                 r_calarm: np.ndarray, k: int) -> None:
         """Finish the centralized filter's step (``CentralKF.apply``) for the scenarios sharing ``cg``."""
         model = self.model
         if P_central[rows[0]] is None:
@@ -306,6 +311,7 @@ class _Batch:
             zs = [np.zeros(0)] * len(rows)
         else:
             # r = y - C x^- ; x = x^- + K r ; z = L^-1 r
+            assert cg.C is not None and cg.K is not None and cg.L is not None  # a gain with sensors
             r = Y[rows][:, cg.idx] - _mv(cg.C, Xp)
             XK[rows] = Xp + _mv(cg.K, r)
             zs = list(solve_lower(cg.L, r.T).T)
