@@ -23,6 +23,7 @@ forged copy cannot enter it. Invariants:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,7 +63,11 @@ class Verdict:
             self.violations.append(what)
 
 
-def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict[str, Any], dict[str, Any], set[int]]:
+_Readings = dict[tuple[int, int], float]              # (sensor, step) -> y
+_Estimates = dict[tuple[int, int], Mapping[str, Any]]  # (sensor, step) -> estimate body
+
+
+def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[_Readings, _Estimates, set[int]]:
     """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
     or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
     wire trace, each opened with the keys its receiver holds; and the sensors that published two
@@ -78,7 +83,7 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict[s
     reading_keys = {s: ({transducer_id(model.sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
                         else chains[s].ring(f"transducer/{s}", "plant")) for s in range(model.m)}
     readings: dict[tuple[int, int], float] = {}
-    estimates: dict[tuple[int, int], dict[str, Any]] = {}
+    estimates: _Estimates = {}
     rewritten: set[int] = set()
     for _, src, key, payload in bus.trace:
         short = key.split("/", 1)[1] if key.startswith("mtd/") else key
@@ -99,11 +104,11 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict[s
     return readings, estimates, rewritten
 
 
-def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
+def _same(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
     return a["updated"] == b["updated"] and np.array_equal(np.asarray(a["zeta"]), np.asarray(b["zeta"]))
 
 
-def _sensor_actions(model_m: int, steps: int, estimates: dict[str, Any]) -> tuple[np.ndarray, dict[int, set[int]]]:
+def _sensor_actions(model_m: int, steps: int, estimates: _Estimates) -> tuple[np.ndarray, dict[int, set[int]]]:
     """(steps, m) bool: sensor s updated at k (as its estimates and skip reports say), and the steps
     at which each sensor's filter restarted from the prior (its ``since``)."""
     updated = np.ones((steps, model_m), dtype=bool)
@@ -119,8 +124,8 @@ def _sensor_actions(model_m: int, steps: int, estimates: dict[str, Any]) -> tupl
 
 
 def _reference_sensors(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list[Any],
-                       readings: dict[str, Any], updated: np.ndarray, since: dict[int, set[int]], attacked: tuple[int, ...],
-                       estimates: dict[str, Any], verdict: Verdict) -> None:
+                       readings: _Readings, updated: np.ndarray, since: dict[int, set[int]], attacked: tuple[int, ...],
+                       estimates: _Estimates, verdict: Verdict) -> None:
     for s in range(world.model.m):
         f = ReducedFilter(reduced[s])
         for k in range(world.steps):
@@ -195,7 +200,7 @@ def _check_decisions(bus: Bus, recs: dict[int, dict[str, Any]], attacked: tuple[
 
 
 def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarray, u_prev: list[Any],
-                      recs: dict[int, dict[str, Any]], estimates: dict[str, Any], updated: np.ndarray,
+                      recs: dict[int, dict[str, Any]], estimates: _Estimates, updated: np.ndarray,
                       v: Verdict) -> None:
     m = world.model.m
     ref = Defender(world.model, world.defender, reduced)
@@ -232,7 +237,7 @@ def _check_recovery(world: World, faults: tuple[Fault, ...], recs: dict[int, dic
     last_bad = max(bad, default=None)
     v.recovery_checked = sum(1 for k in recs if truth[k]["t"] >= healed + RECOVERY_S)
     v.recovery_s = 0.0 if last_bad is None else max(0.0, truth[last_bad]["t"] - healed)
-    if v.recovery_s > RECOVERY_S:
+    if last_bad is not None and v.recovery_s > RECOVERY_S:
         v.fail(f"recovered: step {last_bad} incomplete {v.recovery_s:.2f} s after the last fault healed "
                f"(missing {recs[last_bad]['missing']})")
     resynced = set(since)
