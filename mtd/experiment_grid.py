@@ -21,8 +21,9 @@ J = r^T R^-1 r > chi2.isf(0.05, m - n) under the true H(j).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,10 +32,10 @@ from scipy.stats import chi2
 from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_secret
 from .fdi import attack_table, exact_explanations, identifiable_units
-from .grid import build, load_case, unit_candidates, units_of
+from .grid import GridCase, build, load_case, unit_candidates, units_of
 from .model import Model
 from .schedule import Schedule
-from .sim import AttackSpec, simulate
+from .sim import AttackSpec, recorded, simulate
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class GridSettings:
     patterns: str = "random"             # sign patterns of the modes (mtd.grid.sign_patterns)
 
 
-def bank_cost_ms(model: Model, units, q: int, steps: int = 4) -> float:
+def bank_cost_ms(model: Model, units: list[tuple[int, ...]], q: int, steps: int = 4) -> float:
     bank = ExclusionBank(model, ExclusionConfig(q=q), candidates=unit_candidates(units, q), batch=1)
     y = model.C[0] @ model.x0
     t0 = time.perf_counter()
@@ -64,7 +65,7 @@ def bank_cost_ms(model: Model, units, q: int, steps: int = 4) -> float:
     return 1e3 * (time.perf_counter() - t0) / steps
 
 
-def choose_q(model: Model, units, budget_ms: float, q_max: int = 4) -> tuple[int, dict[int, float]]:
+def choose_q(model: Model, units: list[tuple[int, ...]], budget_ms: float, q_max: int = 4) -> tuple[int, dict[int, float]]:
     costs: dict[int, float] = {}
     q = 0
     for cand in range(1, q_max + 1):
@@ -80,7 +81,7 @@ def choose_q(model: Model, units, budget_ms: float, q_max: int = 4) -> tuple[int
     return q, costs
 
 
-def choose_target(model: Model, meta: dict[str, Any], units) -> dict[str, Any]:
+def choose_target(model: Model, meta: dict[str, Any], units: list[tuple[int, ...]]) -> dict[str, Any]:
     rows = attack_table(model, units, np.asarray(meta["grid_H_nominal"], float), list(range(model.n_modes)))
     ok = [r for r in rows if min(r["exposure"]) > 1e-6]
     if not ok:
@@ -94,9 +95,9 @@ class Identifiable:
     units every exact explanation of at most q units contains, given the (true mode, injection) of every
     epoch so far. Cached by that set, which is all the answer depends on."""
 
-    def __init__(self, model: Model, units, q: int):
+    def __init__(self, model: Model, units: list[tuple[int, ...]], q: int) -> None:
         self.model, self.units, self.q = model, units, q
-        self._cache: dict[frozenset[int], list[int]] = {}
+        self._cache: dict[frozenset[tuple[int, bytes]], list[int]] = {}
 
     def __call__(self, seen: list[tuple[int, np.ndarray]]) -> list[int]:
         key = frozenset((int(j), np.round(a, 12).tobytes()) for j, a in seen)
@@ -125,7 +126,7 @@ def _all_named(flag_unit: dict[int, int], want: list[int], by: int) -> int | Non
     return max(flag_unit[u] for u in want)
 
 
-def _one_run(args) -> dict[str, Any]:
+def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     models, st, run, target, q, units, T = args
     static, switching = models
     sched = Schedule(run_secret(st.seed, run), switching.n_modes, switching.epoch_length)
@@ -156,7 +157,7 @@ def _one_run(args) -> dict[str, Any]:
         gamma = chi2.isf(st.bdd_alpha, model.m - model.n)
         Rinv = np.linalg.inv(model.R)
         for k in range(T):
-            y = np.stack([r.y[k] for r in recs])
+            y = np.stack([recorded(r.y)[k] for r in recs])
             t0 = time.perf_counter()
             acc, new = bank.step(int(mseq[k]), int(mseq[k - 1]) if k else None, y)
             t_bank += time.perf_counter() - t0
@@ -178,7 +179,7 @@ def _one_run(args) -> dict[str, Any]:
             t_D = [int(ident[i][list(units[u])].max()) if u in att_units else None for u in D]
             epoch = model.epoch_length
             # What any test can name, epoch by epoch, and when each of those units was flagged.
-            ident_ep = can_name[label].per_epoch(mseq, rec.d, epoch) if attacked else []
+            ident_ep = can_name[label].per_epoch(mseq, recorded(rec.d), epoch) if attacked else []
             flag_unit = {u: int(ident[i][list(units[u])].max()) for u in id_units}
 
             det_paper = rec.first_alarm()
@@ -188,7 +189,8 @@ def _one_run(args) -> dict[str, Any]:
                 "detect_any_first_epoch": bool((det_paper is not None and det_paper < epoch)
                                                or (det_ex is not None and det_ex < epoch)),
                 "identify_first_unit": min(t_att) if t_att else None,
-                "identify_exposed": (max(t_D) if D and all(t is not None for t in t_D) else None),
+                "identify_exposed": (max(t for t in t_D if t is not None) if D and all(t is not None for t in t_D)
+                                     else None),
                 "identified_units": id_units,
                 "identifiable_per_epoch": ident_ep,
                 # every unit identifiable within epoch 1 flagged within epoch 1; everything identifiable by
@@ -211,7 +213,7 @@ def _one_run(args) -> dict[str, Any]:
     return out
 
 
-def prepare(st: GridSettings, case=None) -> dict[str, Any]:
+def prepare(st: GridSettings, case: GridCase | None = None) -> dict[str, Any]:
     case = case if case is not None else load_case(st.case)
     static, _ = build(st.case, modes=0, case=case)
     switching, meta = build(st.case, size=st.size, modes=st.modes, n_dfacts=st.n_dfacts, case=case, seed=st.seed,
@@ -287,13 +289,13 @@ def run_grid(st: GridSettings, progress: Callable[[int, int, float], None] | Non
     return summary
 
 
-def sweep_settings(base: GridSettings, sizes, n_dfacts) -> list[GridSettings]:
+def sweep_settings(base: GridSettings, sizes: Sequence[int], n_dfacts: Sequence[int]) -> list[GridSettings]:
     out = [replace(base, size=s) for s in sizes]
     out += [replace(base, n_dfacts=k) for k in n_dfacts]
     return out
 
 
-def grid_figure(summaries: list[dict[str, Any]], path, key: str) -> None:
+def grid_figure(summaries: list[dict[str, Any]], path: str | Path, key: str) -> None:
     """Detection in the first epoch vs ``key`` (size or n_dfacts), with and without switching."""
     from .plots import _plt
 

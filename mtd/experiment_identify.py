@@ -28,6 +28,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,7 @@ from .experiment import _pctl, run_jobs, run_modes
 from .model import Model
 from .control import lqr_gains
 from .filters import reduce_all
-from .sim import AttackSpec, error_form, simulate
+from .sim import AttackSpec, error_form, recorded, simulate
 from .sim_batch import simulate_batch
 
 
@@ -101,7 +102,7 @@ def _first(mask: np.ndarray) -> int | None:
     return int(hit[0]) if hit.size else None
 
 
-def _one_run(args) -> dict[str, Any]:
+def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     model, st, run, reference, reduced, gains = (*args, False, None, None)[:6]
     modes, plant_seed = run_modes(model, st.seed, run, st.horizon)
     scen = scenarios(st)
@@ -136,10 +137,11 @@ def _one_run(args) -> dict[str, Any]:
     t_cov = t_mean = 0.0
     p = model.p
     for k in range(T):
-        y = np.concatenate([np.stack([r.y[k] for r in recs]), np.stack([recs[i].d[k] for i in attacked_idx])])
+        y = np.concatenate([np.stack([recorded(r.y)[k] for r in recs]),
+                            np.stack([recorded(recs[i].d)[k] for i in attacked_idx])])
         u = None
         if k:
-            u = np.concatenate([np.stack([r.u[k - 1] for r in recs]), np.zeros((len(attacked_idx), p))])
+            u = np.concatenate([np.stack([recorded(r.u)[k - 1] for r in recs]), np.zeros((len(attacked_idx), p))])
         t0 = time.perf_counter()
         bank.advance_covariance(int(modes[k]), int(modes[k - 1]) if k else None)
         t1 = time.perf_counter()
@@ -190,9 +192,9 @@ def _one_run(args) -> dict[str, Any]:
         if policy == "adaptive":
             N = model.epoch_length
             tau = np.arange(T) % N
-            right = rec.believed_mode == modes
+            right = np.asarray(recorded(rec.believed_mode) == modes)
             res["learning"] = [float(np.mean(right[tau == t])) for t in range(N)]
-            res["confidence"] = [float(np.mean(rec.believed_prob[tau == t])) for t in range(N)]
+            res["confidence"] = [float(np.mean(recorded(rec.believed_prob)[tau == t])) for t in range(N)]
             res["right_overall"] = float(np.mean(right))
         out["scenarios"][name] = res
     return out
@@ -233,10 +235,10 @@ def run_identify(model: Model, st: IdentifySettings,
         "elapsed_s": time.perf_counter() - t0,
     }
     for name, policy, kappa, start in scenarios(st):
-        per = {}
+        per: dict[str, Any] = {}
         for meth in ("paper", "exclusion", "combined"):
             rs = [r["scenarios"][name][meth] for r in results]
-            entry = {"honest_flags": int(sum(len(x["honest_flags"]) for x in rs)),
+            entry: dict[str, Any] = {"honest_flags": int(sum(len(x["honest_flags"]) for x in rs)),
                      "runs_with_honest_flag": int(sum(1 for x in rs if x["honest_flags"]))}
             if policy != "none":
                 entry["identify_steps"] = _pctl([x["identify"] for x in rs], st.horizon)
@@ -263,7 +265,7 @@ def run_identify(model: Model, st: IdentifySettings,
     return summary
 
 
-def learning_figure(curves: dict[str, dict[str, Any]], path) -> None:
+def learning_figure(curves: dict[str, dict[str, Any]], path: str | Path) -> None:
     """P(the adaptive attacker's mode is right) vs steps into the epoch, one line per entry of
     ``curves`` (label -> a scenario's ``learning`` summary)."""
     from .plots import _plt
@@ -287,7 +289,7 @@ def learning_figure(curves: dict[str, dict[str, Any]], path) -> None:
     plt.close(fig)
 
 
-def identify_figure(summary: dict[str, Any], path) -> None:
+def identify_figure(summary: dict[str, Any], path: str | Path) -> None:
     from .plots import _plt, finish
 
     plt = _plt()
@@ -309,5 +311,5 @@ def identify_figure(summary: dict[str, Any], path) -> None:
         ax.set_xlabel("steps after attack start")
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("fraction of runs identified")
-    finish(fig, axes[0][-1], path, xlabel="steps after attack start", ylabel="",
+    finish(fig, axes[0][-1], Path(path), xlabel="steps after attack start", ylabel="",
            title=axes[0][-1].get_title(), legend=True)

@@ -35,12 +35,12 @@ import numpy as np
 
 from .defender import DefenderConfig
 from .exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
-from .experiment import _pctl, run_jobs
-from .experiment_identify import _first, run_modes
+from .experiment import _pctl, run_jobs, run_modes
+from .experiment_identify import _first
 from .filters import reduce_all
 from .model import Model
 from .resilient import ResilientConfig
-from .sim import AttackSpec, Simulation
+from .sim import AttackSpec, Simulation, recorded
 
 
 def variant_config(name: str, glr_window: int = 30, alpha: float = 1e-6, matched: bool = False) -> DefenderConfig:
@@ -92,7 +92,7 @@ def scenarios(st: ResilientSettings) -> list[tuple[str, str, float, int, tuple[s
     return out
 
 
-def _one_run(args) -> dict[str, Any]:
+def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     model, st, run = args
     modes, plant_seed = run_modes(model, st.seed, run, st.horizon)
     reduced = reduce_all(model)
@@ -118,7 +118,7 @@ def _one_run(args) -> dict[str, Any]:
             sim.step(k)
         if info_bank is not None:
             info_bank.advance_covariance(int(modes[k]), int(modes[k - 1]) if k else None)
-            info_bank.update_means(sims[info_key].rec.d[k][None], None, np.zeros(1))
+            info_bank.update_means(recorded(sims[info_key].rec.d)[k][None], None, np.zeros(1))
             energy[k] = info_bank.last_sq[0]
     elapsed = time.perf_counter() - t0
     out: dict[str, Any] = {"run": run, "elapsed_s": elapsed, "steps": st.horizon * len(sims), "scenarios": {}}
@@ -130,31 +130,31 @@ def _one_run(args) -> dict[str, Any]:
             err = np.linalg.norm(rec.err_published, axis=1)
             xn = np.linalg.norm(rec.x, axis=1)
             q_time = {s: _first(rec.quarantined[:, s]) for s in range(model.m)}
-            by = {}
+            by: dict[str, Any] = {}
             for e in rec.events:
                 if e.action == "quarantine":
                     by.setdefault(e.sensor, e.reason)
-            on = rec.resilient.astype(int)
+            on = recorded(rec.resilient).astype(int)
             entry: dict[str, Any] = {
                 "honest_flags": [s for s in honest if q_time[s] is not None],
                 "activations": int(np.sum(np.diff(np.r_[0, on]) == 1)),
                 "resilient_steps": int(on.sum()),
-                "safe_steps": int(rec.safe.sum()),
-                "precision_lost_steps": int(rec.precision_lost.sum()),
+                "safe_steps": int(recorded(rec.safe).sum()),
+                "precision_lost_steps": int(recorded(rec.precision_lost).sum()),
                 "err_sq_mean": float(np.mean(err ** 2)),
                 "err_median": float(np.median(err)),
                 "state_median": float(np.median(xn)),
             }
             if policy != "none":
                 att = [q_time[s] for s in st.attacked]
-                ident = max(att) if all(t is not None for t in att) else None
+                ident = max(t for t in att if t is not None) if all(t is not None for t in att) else None
                 entry["identify"] = None if ident is None else int(ident - start)
                 entry["identified_by"] = {str(s): by.get(s) for s in st.attacked}
                 entry["peak_error"] = float(err[start:].max())
                 entry["peak_state"] = float(xn[start:].max())
                 entry["median_error_after_identification"] = (float(np.median(err[ident + 1:]))
                                                               if ident is not None and ident + 1 < st.horizon else None)
-                if (name, v) == info_key and ident is not None:
+                if (name, v) == info_key and ident is not None and info_bank is not None:
                     comp = ~np.all(info_bank.member[:, list(st.attacked)], axis=1)
                     acc_e = energy[start:ident + 1][:, comp].sum(axis=0)
                     # The competitor with the least bias energy by identification is the binding one.

@@ -62,6 +62,13 @@ class AttackSpec:
     input_model: str = "closed_loop"
 
 
+def recorded(values: np.ndarray | None) -> np.ndarray:
+    """An optional array of a :class:`Recording` that the run filled (every simulate path fills them)."""
+    if values is None:
+        raise ValueError("this recording does not hold that array (a Recording built by hand?)")
+    return values
+
+
 @dataclass
 class Recording:
     """Per-step history of one run (arrays indexed by step)."""
