@@ -49,33 +49,33 @@ _BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREA
 for _var, _value in _BLAS_ENV.items():
     os.environ.setdefault(_var, _value)
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import shutil  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import FrameType  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import math
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
 
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
+import numpy as np
+import zenoh
 
-from bench import zenoh_floor  # noqa: E402
-from mtd.defender import DefenderConfig  # noqa: E402
-from mtd.keys import load_root, schedule_secret  # noqa: E402
-from mtd.model import Model, paper_model, save_model  # noqa: E402
-from mtd.schedule import Schedule  # noqa: E402
-from mtd.sim import simulate  # noqa: E402
-from services.common import READY_MARKER, zenoh_config  # noqa: E402
-from services.protocol import Topics, raw_header  # noqa: E402
-from services.recording import read_jsonl  # noqa: E402
+from bench import zenoh_floor
+from mtd.defender import DefenderConfig
+from mtd.keys import load_root, schedule_secret
+from mtd.model import Model, paper_model, save_model
+from mtd.schedule import Schedule
+from mtd.sim import simulate
+from services.common import READY_MARKER, zenoh_config
+from services.protocol import Topics, raw_header
+from services.recording import read_jsonl
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
@@ -263,7 +263,7 @@ def make_world(work: Path, groups: int) -> World:
     save_model(model, path)
     keys = work / f"keys-{model.m}"
     if not keys.exists():
-        subprocess.run([PYTHON, "-m", "mtd.cli", "keys", "init", str(keys), "--sensors", str(model.m)],
+        subprocess.run([PYTHON, "-m", "cli", "keys", "init", str(keys), "--sensors", str(model.m)],
                        check=True, cwd=REPO_ROOT, capture_output=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
     return World(path, keys, model)
@@ -712,7 +712,7 @@ SENSORS100_RATE_TARGET_HZ = 100.0
 SENSORS100_P99_TARGET_MS = 10.0
 
 
-def _goal(value: float | int | None, target: float | int, met: bool, **extra: Any) -> dict[str, Any]:
+def _goal(value: float | None, target: float, met: bool, **extra: Any) -> dict[str, Any]:
     if isinstance(value, float) and not math.isfinite(value):
         value = None
     return {"value": value, "target": target, "met": bool(met and value is not None), **extra}
@@ -834,7 +834,7 @@ def print_table(r: dict[str, Any]) -> None:
         rows += [
             (f"real time 10 sensors @100 Hz x {rt['steps']}: p50 / p99 [ms]",
              f"{_f(rt['latency_ms']['p50'])} / {_f(rt['latency_ms']['p99'])}"),
-            ("  deadline misses (deadline %g ms)" % rt["deadline_ms"], str(rt["deadline_misses"])),
+            ("  deadline misses (deadline {:g} ms)".format(rt["deadline_ms"]), str(rt["deadline_misses"])),
             ("  goal p99 < 5 ms and no miss", "met" if rt["latency_ms"]["p99"] < 5 and rt["deadline_misses"] == 0
              else "NOT met"),
         ]
@@ -862,8 +862,8 @@ def print_table(r: dict[str, Any]) -> None:
         ]
         for f in r.get("realtime100", []):
             rows.append((f"  real time {f['rate_hz']:g} Hz x {f['steps']}: p50/p99 [ms], misses",
-                         f"{_f(f['latency_ms']['p50'], '.1f')}/{_f(f['latency_ms']['p99'], '.1f')}, "
-                         f"{f['deadline_misses']}"))
+                         (f"{_f(f['latency_ms']['p50'], '.1f')}/{_f(f['latency_ms']['p99'], '.1f')}, "
+                          f"{f['deadline_misses']}")))
         rows.append(("  highest rate that holds [Hz]", _f(r.get("max_rate100_hz"), "g")))
     for label, value in rows:
         print(f"{label:<58} {value:>12}")

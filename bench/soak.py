@@ -38,27 +38,27 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"  # before numpy: many small matrices, several processes on two cores
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import re  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import FrameType  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
 
-import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
+import numpy as np
+import zenoh
 
-from bench.distributed import free_port, stall_figures  # noqa: E402
-from services.common import zenoh_config  # noqa: E402
-from services.protocol import raw_header  # noqa: E402
-from services.recording import read_jsonl  # noqa: E402
+from bench.distributed import free_port, stall_figures
+from services.common import zenoh_config
+from services.protocol import raw_header
+from services.recording import read_jsonl
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
@@ -84,7 +84,7 @@ def _replace_once(text: str, old: str, new: str, what: str) -> str:
 
 def _drop_service(text: str, name: str) -> str:
     """The deploy file without the section ``[services.<name>]`` (up to the next section)."""
-    pattern = re.compile(rf"^\[services\.{re.escape(name)}\]\n(?:(?!^\[).*\n)*", re.M)
+    pattern = re.compile(rf"^\[services\.{re.escape(name)}\]\n(?:(?!^\[).*\n)*", re.MULTILINE)
     text, n = pattern.subn("", text)
     if n != 1:
         raise SoakError(f"deploy/paper.toml has no single [services.{name}] section; update bench/soak.py")
@@ -241,17 +241,18 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:
 
 def _cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
-    return subprocess.run([PYTHON, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([PYTHON, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+                          check=False)
 
 
 def prepare(work: Path, rate: float, minutes: float) -> tuple[Path, Path, int, int]:
     """Model, keys and the soak's deploy file in ``work``; returns (deploy file, run dir, port, steps)."""
     run_dir = work / "run"
     run_dir.mkdir(parents=True, exist_ok=True)
-    steps = max(1, int(round(rate * minutes * 60)))
+    steps = max(1, round(rate * minutes * 60))
     port = free_port()
-    for argv in (("-m", "mtd.cli", "model", "generate", "--paper", "--seed", "0", "--out", str(run_dir / "model.npz")),
-                 ("-m", "mtd.cli", "keys", "init", str(run_dir / "keys"), "--attacker", "5-9")):
+    for argv in (("-m", "cli", "model", "generate", "--paper", "--seed", "0", "--out", str(run_dir / "model.npz")),
+                 ("-m", "cli", "keys", "init", str(run_dir / "keys"), "--attacker", "5-9")):
         done = _cli(*argv)
         if done.returncode != 0:
             raise SoakError(f"{' '.join(argv[2:5])} failed: {done.stderr.strip()[-500:]}")

@@ -27,15 +27,15 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from mtd import seal, wire  # noqa: E402
-from tests.property.test_wire_props import REFERENCE  # noqa: E402
+from mtd import seal, wire
+from tests.property.test_wire_props import REFERENCE
 
 KEY = bytes(range(32))
 #: what a key holder passes (the services hold SealKeys, whose MacKey is prepared once)
@@ -147,8 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "encode": lambda env=env: wire.encode(env, MAC),
                 "seal": lambda env=env: seal.seal(env, skey),
-                "decode": lambda p=payload, o=options: wire.decode(p, {source: MAC}, **o),
-                "open": lambda p=sealed, o=options: seal.open_sealed(p, {source: skey}, **o),
+                "decode": lambda p=payload, o=options, s=source: wire.decode(p, {s: MAC}, **o),
+                "open": lambda p=sealed, o=options, s=source: seal.open_sealed(p, {s: skey}, **o),
             },
             args.calls,
             args.repeats,

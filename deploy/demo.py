@@ -174,8 +174,8 @@ class Status:
         if rec is None:
             return None
         at = f" (k={self.err_step})" if self.err_step is not None else ""
-        return (f"\r  step {rec['k']:5d}  quarantined {str(rec['quarantined']):18s} "
-                f"fused error {self.err:8.3f}{at:9s} degraded {str(rec['degraded']):5s} "
+        return (f"\r  step {rec['k']:5d}  quarantined {rec['quarantined']!s:18s} "
+                f"fused error {self.err:8.3f}{at:9s} degraded {rec['degraded']!s:5s} "
                 f"missing {len(rec.get('missing', [])):2d}  deadline misses {self.misses}   ")
 
     def close(self) -> None:
@@ -257,8 +257,8 @@ def eavesdropper_lines(run_dir: Path) -> list[str]:
     if not path.exists():
         return ["eavesdropper: no verdict (it did not write eavesdropper.json; see its log)"]
     doc = json.loads(path.read_text())
-    out = [f"eavesdropper (no key): {doc['messages']} messages overheard, {doc['sealed']} sealed, "
-           f"{doc['plaintext']} readable"]
+    out = [(f"eavesdropper (no key): {doc['messages']} messages overheard, {doc['sealed']} sealed, "
+            f"{doc['plaintext']} readable")]
     for name, r in doc["inference"].items():
         if not r["steps"]:
             out.append(f"  {name}: nothing to infer from")

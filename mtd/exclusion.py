@@ -56,6 +56,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from itertools import combinations
 from math import comb
+from typing import Any
 
 import numpy as np
 
@@ -137,14 +138,14 @@ class CovarianceShare:
 
     def __init__(self, keep: int = 4):
         self.keep = keep
-        self._store: dict[tuple, tuple] = {}
-        self._pinned: dict[tuple, tuple] = {}
+        self._store: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+        self._pinned: dict[tuple[Any, ...], tuple[Any, ...]] = {}
 
-    def get(self, key: tuple, base: object) -> tuple | None:
+    def get(self, key: tuple[Any, ...], base: object) -> tuple[Any, ...] | None:
         hit = self._pinned.get(key) or self._store.get(key)
         return hit[1] if hit is not None and hit[0] is base else None
 
-    def put(self, key: tuple, base: object, value: tuple, pinned: bool = False) -> None:
+    def put(self, key: tuple[Any, ...], base: object, value: tuple[Any, ...], pinned: bool = False) -> None:
         if pinned:
             self._pinned[key] = (base, value)
             return
@@ -204,9 +205,9 @@ class ExclusionBank:
         self._whiten = bool(Wg or config.matched)
         self._k = 0                                   # step index of the next advance (epoch position)
         self._ms = _MatchedPlan(model, config, self.member) if config.matched else None
-        self._ms_state: tuple | None = None           # data-independent state of the matched test
-        self._ms_state_before: tuple | None = None
-        self._ms_v: tuple | None = None               # (anchor step, (N, l R, B) sums v since it)
+        self._ms_state: tuple[Any, ...] | None = None           # data-independent state of the matched test
+        self._ms_state_before: tuple[Any, ...] | None = None
+        self._ms_v: tuple[Any, ...] | None = None               # (anchor step, (N, l R, B) sums v since it)
         self.last_matched: np.ndarray | None = None
         self.last_glr: np.ndarray | None = None
         self.last_glr_start: np.ndarray | None = None
@@ -219,7 +220,7 @@ class ExclusionBank:
         self.holdoff = 0
 
     @staticmethod
-    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple:
+    def _static(model: Model, candidates: list[tuple[int, ...]]) -> tuple[Any, ...]:
         """The per-candidate projected models (data and stream independent; shared through a
         :class:`CovarianceShare` by banks of the same model and candidates)."""
         m, n = model.m, model.n
@@ -308,6 +309,7 @@ class ExclusionBank:
         self._K, self._Sinv, self._Cm = K, Sinv, C
         self._mode, self._prev = mode, prev_mode
         if self._ms is not None:
+            assert self._Wh is not None  # the matched test whitens
             self._ms_state = self._ms.advance(self._ms_state, k, prev_mode, self.A, C, K, self._Wh, self._retained)
         self._k = k + 1                     # only once the step's covariances exist (a failure counts nothing)
         if self.share is not None:
@@ -350,7 +352,7 @@ class ExclusionBank:
         self.P = self.x = None
         self._sq[:] = 0.0
         self._count = self._pos = 0
-        if self._eps is not None:
+        if self._eps is not None and self._glr_len is not None:
             self._eps[:] = 0.0
             self._glr_len[:] = -1
         self._glr_count = self._glr_pos = 0
@@ -358,7 +360,7 @@ class ExclusionBank:
         self.identified[:] = False
         self.holdoff = holdoff
 
-    def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict:
+    def evidence(self, accepted: np.ndarray, stream: int = 0, limit: int = 8) -> dict[str, Any]:
         """The accepted explanations (up to ``limit``) and how many were rejected, for the audit log."""
         acc = np.flatnonzero(accepted[stream])
         return {"accepted": [list(self.candidates[c]) for c in acc[:limit]], "n_accepted": int(acc.size),
@@ -390,10 +392,12 @@ class ExclusionBank:
         # last_ratio: max over this candidate's tests of statistic / threshold (accepted iff <= 1)
         self.last_ratio = np.zeros(sq.shape)
         accepted = self._windows(sq) if self.config.windows else np.ones(sq.shape, dtype=bool)
-        eps = self._Wh @ r if self._whiten else None
+        eps = self._Wh @ r if self._whiten and self._Wh is not None else None
         if self.config.glr_window:
+            assert eps is not None  # the GLR whitens
             accepted &= self._glr(eps)
         if self._ms is not None:
+            assert eps is not None  # the matched test whitens
             accepted &= self._matched(eps)
         return accepted
 
@@ -404,6 +408,7 @@ class ExclusionBank:
         if st is None:                          # no response model (not reached: advance makes one)
             self.last_matched = np.zeros((eps.shape[2], eps.shape[0]))
             return np.ones(self.last_matched.shape, dtype=bool)
+        assert self._ms is not None  # a state comes from a plan
         stat, self._ms_v = self._ms.statistic(st, self._ms_v, eps)
         self.last_matched_stat = stat                                   # (N, l, m, B)
         ratio = stat / self._ms.gamma[None, None, :, None]
@@ -422,7 +427,8 @@ class ExclusionBank:
         """
         # Running sums: slot i holds sum_{i' >= j_i} eps_i' for the change time j_i it was opened at;
         # the slot of the oldest change time is reopened for the newest (k itself).
-        S, n_terms = self._eps, self._glr_len
+        S, n_terms, gamma = self._eps, self._glr_len, self._glr_gamma
+        assert S is not None and n_terms is not None and gamma is not None  # made with glr_window
         W = S.shape[0]
         pos = self._glr_pos
         S[pos] = 0.0
@@ -437,8 +443,8 @@ class ExclusionBank:
         stat = np.take_along_axis(g, j[None], axis=0)[0]
         # change time of the maximizing slot, as steps back from k
         self.last_glr, self.last_glr_start = stat, n_terms[live][j] - 1
-        self.last_ratio = np.maximum(self.last_ratio, stat / self._glr_gamma[None, :])
-        return stat <= self._glr_gamma[None, :]
+        self.last_ratio = np.maximum(self.last_ratio, stat / gamma[None, :])
+        return stat <= gamma[None, :]
 
     def _windows(self, sq: np.ndarray) -> np.ndarray:
         W = self._sq.shape[0]
@@ -517,8 +523,8 @@ class _MatchedPlan:
         self.gamma = np.array([chi2_threshold(config.alpha_matched / (l * m), int(r)) for r in self.r])
         self.retains = ~member                                           # (N, m)
 
-    def advance(self, state: tuple | None, k: int, prev_mode: int | None, A: np.ndarray, C: np.ndarray,
-                K: np.ndarray, Wh: np.ndarray, retained: np.ndarray) -> tuple:
+    def advance(self, state: tuple[Any, ...] | None, k: int, prev_mode: int | None, A: np.ndarray, C: np.ndarray,
+                K: np.ndarray, Wh: np.ndarray, retained: np.ndarray) -> tuple[Any, ...]:
         """State after step k: (epoch start, Xi (l, n, R), Gamma (N, n, l R), H (N, m, l R), Ginv per s)."""
         Nc, m, l, R = K.shape[0], self.m, self.l, self.R
         if k % self.N == 0 or state is None or prev_mode is None:
@@ -555,16 +561,16 @@ class _MatchedPlan:
             Ginv.append(np.linalg.inv(np.linalg.cholesky(Gs + delta * np.eye(r))))
         return (start, Xi, Gam, H, blocks, Ginv)
 
-    def statistic(self, state: tuple, v: tuple | None, eps: np.ndarray) -> tuple[np.ndarray, tuple]:
+    def statistic(self, state: tuple[Any, ...], v: tuple[Any, ...] | None, eps: np.ndarray) -> tuple[np.ndarray, tuple[Any, ...]]:
         """Add this step's H^T eps to the sums v = (epoch start, (N, l R, B)) of the same start (else
         start afresh) and return the statistics (N, l, m, B) and the new sums."""
         start, _, _, H, _, Ginv = state
         inc = H.transpose(0, 2, 1) @ eps                                  # (N, l R, B)
-        v = inc if v is None or v[0] != start else v[1] + inc
-        Nc, B = v.shape[0], v.shape[2]
-        vg = v.reshape(Nc, self.l, self.R, B)
+        sums: np.ndarray = inc if v is None or v[0] != start else v[1] + inc
+        Nc, B = sums.shape[0], sums.shape[2]
+        vg = sums.reshape(Nc, self.l, self.R, B)
         stat = np.empty((Nc, self.l, self.m, B))
         for s in range(self.m):
             vs = vg[:, :, self.off[s]:self.off[s + 1], :]                 # (N, l, r_s, B)
             stat[:, :, s, :] = ((Ginv[s] @ vs) ** 2).sum(axis=2)
-        return stat, (start, v)
+        return stat, (start, sums)

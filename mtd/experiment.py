@@ -12,8 +12,9 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from .design import design_report
 from .filters import reduce_all
 from .model import Model
 from .schedule import Schedule
-from .sim import AttackSpec, simulate
+from .sim import AttackSpec, Recording, simulate
 from .sim_batch import simulate_batch
 
 
@@ -44,7 +45,7 @@ def run_secret(seed: int, run: int) -> bytes:
     return ss.generate_state(8, dtype=np.uint32).tobytes()
 
 
-def _one_run(args: tuple) -> dict[str, Any]:
+def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     """One scenario of one run on its own (the reference path, ``reference=True``)."""
     model, scenario, run, seed, horizon, kappa, attacked, start, config, keep = args
     modes, plant_seed = run_modes(model, seed, run, horizon)
@@ -55,7 +56,7 @@ def _one_run(args: tuple) -> dict[str, Any]:
     return _scenario_result(model, scenario, run, kappa, attacked, rec, keep, modes)
 
 
-def _one_batch(args: tuple) -> list[dict[str, Any]]:
+def _one_batch(args: tuple[Any, ...]) -> list[dict[str, Any]]:
     """Every scenario of one run in lockstep (:func:`mtd.sim_batch.simulate_batch`: the same numbers as
     :func:`_one_run` per scenario, the data-independent recursions computed once)."""
     model, run, seed, horizon, kappas, attacked, start, config, keep, reduced, gains = args
@@ -65,7 +66,7 @@ def _one_batch(args: tuple) -> list[dict[str, Any]]:
     recs = simulate_batch(model, modes, seed=plant_seed, attacks=attacks, config=config, reduced=reduced,
                           feedback_gains=gains)
     return [_scenario_result(model, sc, run, kappa, attacked, rec, keep, modes)
-            for (sc, kappa), rec in zip(plan, recs)]
+            for (sc, kappa), rec in zip(plan, recs, strict=True)]
 
 
 def _scenarios(kappas: tuple[float, ...]) -> list[tuple[str, float]]:
@@ -80,7 +81,7 @@ def run_modes(model: Model, seed: int, run: int, horizon: int) -> tuple[np.ndarr
     return sched.modes(horizon), int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
 
 
-def _scenario_result(model: Model, scenario: str, run: int, kappa: float, attacked: tuple[int, ...], rec,
+def _scenario_result(model: Model, scenario: str, run: int, kappa: float, attacked: tuple[int, ...], rec: Recording,
                      keep: bool, modes: np.ndarray) -> dict[str, Any]:
     ef = np.linalg.norm(rec.err_fused, axis=1)
     ek = np.linalg.norm(rec.err_kf, axis=1)
@@ -176,16 +177,19 @@ def run_paper(model: Model, settings: PaperSettings, *, config: DefenderConfig |
     return _summarize(model, settings, cfg, results, elapsed)
 
 
-def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results, elapsed):
-    by = lambda sc, kappa=None: sorted((r for r in results if r["scenario"] == sc and
-                                        (kappa is None or r["kappa"] == kappa)), key=lambda r: r["run"])
+def _summarize(model: Model, st: PaperSettings, cfg: DefenderConfig, results: list[dict[str, Any]],
+               elapsed: float) -> tuple[dict[str, Any], dict[str, Any]]:
+    def by(sc: str, kappa: float | None = None) -> list[dict[str, Any]]:
+        return sorted((r for r in results if r["scenario"] == sc and (kappa is None or r["kappa"] == kappa)),
+                      key=lambda r: r["run"])
+
     normal = by("normal")
     ef2 = np.array([r["err_fused"] ** 2 for r in normal])
     ek2 = np.array([r["err_kf"] ** 2 for r in normal])
     trf = np.array([r["tr_fused"] for r in normal])
     trk = np.array([r["tr_kf"] for r in normal])
 
-    def consistency(err2, tr):
+    def consistency(err2: np.ndarray, tr: np.ndarray) -> dict[str, Any]:
         # Per run: time-averaged squared error minus time-averaged covariance trace; mean within 2 SE?
         d = err2.mean(axis=1) - tr.mean(axis=1)
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")

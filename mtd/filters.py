@@ -11,6 +11,7 @@ u_{k-1}) and then updates with y_k and C_k; at k = 0 it starts from the prior (x
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -60,7 +61,8 @@ def joseph(P_pred: np.ndarray, K: np.ndarray, C: np.ndarray, R: np.ndarray) -> n
     return 0.5 * (P + P.T)
 
 
-def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarray, R: np.ndarray):
+def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarray,
+              R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update with whitened innovation.
 
     Returns ``(x, P, K, z, S)`` where ``z = L^-1 (y - C x^-)`` with ``S = L L^T`` (Cholesky), so
@@ -94,10 +96,10 @@ class CentralKF:
         self.P: np.ndarray | None = None
         self._eye = np.eye(model.n)
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"x": None if self.x is None else self.x.copy(), "P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.x = None if state["x"] is None else np.array(state["x"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
@@ -127,6 +129,7 @@ class CentralKF:
         # x = x^- + K (y - C x^-) ; z = L^-1 r with S = L L^T
         self.x = x_pred + gain.K @ r
         self.P = gain.P
+        assert gain.L is not None  # a gain with sensors has its factor
         return CentralEstimate(self.x, self.P, solve_lower(gain.L, r), gain.idx)
 
     def step(self, y: np.ndarray, mode: int, prev_mode: int | None = None,
@@ -298,6 +301,7 @@ class ReducedFilter:
         if self.P is None:
             return rm.zeta0.copy()
         Bu = None if (u_prev is None or rm.B is None) else rm.B[prev_mode] @ u_prev
+        assert self.zeta is not None  # set with P
         return predict_mean(self.zeta, rm.A[prev_mode], Bu)
 
     def _cov_pred(self, prev_mode: int) -> np.ndarray:
@@ -343,12 +347,12 @@ class ReducedFilter:
         self.zeta, self.P = self.predict(prev_mode if prev_mode is not None else mode, u_prev)
         return self.zeta
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         """Checkpoint of the filter (posterior of the last step), for a restart that resumes."""
         return {"zeta": None if self.zeta is None else self.zeta.copy(),
                 "P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.zeta = None if state["zeta"] is None else np.array(state["zeta"], dtype=float)
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
@@ -389,8 +393,8 @@ class CrossCovarianceLedger:
         self.gains: np.ndarray | None = None                           # (sum r,) stacked K_{k,s}
         self._sigma = np.repeat(np.arange(len(reduced)), self.dims)    # sensor owning each stacked row
         self._cflat = self.Cbar.sum(axis=1)                            # (l, sum r): C_{k,s} on block s
-        self._blocks: dict | None = None                               # constants of the block form
-        self._recent: tuple = ()                                       # last 2 (exactly symmetric) P_k out
+        self._blocks: dict[str, Any] | None = None                               # constants of the block form
+        self._recent: tuple[Any, ...] = ()                                       # last 2 (exactly symmetric) P_k out
 
     @property
     def size(self) -> int:
@@ -434,7 +438,7 @@ class CrossCovarianceLedger:
         P = DP - (DP @ C.T) @ Kbar.T + Kbar @ R @ Kbar.T
         return 0.5 * (P + P.T), g
 
-    def _structure(self) -> dict:
+    def _structure(self) -> dict[str, Any]:
         """Constants of the block form, built once.
 
         The sensors are taken in classes j = 0..p-1, p the period of the sequence of block sizes (the
@@ -469,8 +473,9 @@ class CrossCovarianceLedger:
     def _rowop(self, mats: list[np.ndarray], X: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out = M X for the block-diagonal M whose blocks of class j are mats[j] (G, r, r)."""
         b = self._blocks
+        assert b is not None  # _structure() ran first
         X3, O3 = X.reshape(b["G"], b["c"], -1), out.reshape(b["G"], b["c"], -1)
-        for cl, M in zip(b["classes"], mats):
+        for cl, M in zip(b["classes"], mats, strict=True):
             rows = slice(cl["o"], cl["o"] + cl["r"])
             np.matmul(M, X3[:, rows], out=O3[:, rows])
         return out
@@ -518,12 +523,12 @@ class CrossCovarianceLedger:
             r0, r1 = g0 * c, g1 * c
             # W = (F Abar)_sl P_{k-1}[sl, :r1], so P_{k-1}[:r1, sl] (F Abar)_sl^T = W^T (P_{k-1} symmetric)
             W = np.empty((g1 - g0, c, r1))
-            for cl, Gm in zip(b["classes"], Gs):
+            for cl, Gm in zip(b["classes"], Gs, strict=True):
                 rows = slice(cl["o"], cl["o"] + cl["r"])
                 np.matmul(Gm[g0:g1], X3[g0:g1, rows, :r1], out=W[:, rows])
             Wt = W.reshape(r1 - r0, r1).T.reshape(g1, c, r1 - r0)
             Z = np.empty((g1, c, r1 - r0))
-            for cl, Gm in zip(b["classes"], Gs):
+            for cl, Gm in zip(b["classes"], Gs, strict=True):
                 rows = slice(cl["o"], cl["o"] + cl["r"])
                 np.matmul(Gm[:g1], Wt[:, rows], out=Z[:, rows])
             Z = Z.reshape(r1, r1 - r0)                                   # (F Abar P (F Abar)^T)[:r1, sl]
@@ -540,10 +545,10 @@ class CrossCovarianceLedger:
         self._recent = (P, *self._recent[:1])
         return P, g
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         return {"P": None if self.P is None else self.P.copy()}
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
         self.gains = None
 

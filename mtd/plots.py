@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 
-def _plt():
+def _plt() -> Any:  # matplotlib.pyplot, imported on first use
     import matplotlib
 
     matplotlib.use("Agg")
@@ -17,7 +17,7 @@ def _plt():
     return plt
 
 
-def finish(fig, ax, path: Path, *, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
+def finish(fig: Any, ax: Any, path: Path, *, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
     """Label, lay out, save (PNG, 120 dpi) and close one figure; returns its path."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -104,7 +104,7 @@ def paper_figures(figs: dict[str, Any], out: Path) -> list[Path]:
 
     # Extra: distribution of identification steps per kappa.
     fig, ax = plt.subplots(figsize=(7, 4))
-    for i, (kappa, runs) in enumerate(figs["guess"].items()):
+    for kappa, runs in figs["guess"].items():
         vals = np.array([r["identify"] if r["identify"] is not None else np.nan for r in runs], float)
         v = np.sort(vals[np.isfinite(vals)])
         if v.size:

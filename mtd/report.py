@@ -56,11 +56,12 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
         for s in rec["quarantined"]:
             first_q.setdefault(int(s), k)
         alarm = bool(rec.get("central_alarm")) or any(
-            st > th for st, th in zip(rec["stats"], rec["thresholds"]) if st is not None and th is not None)
+            st > th for st, th in zip(rec["stats"], rec["thresholds"], strict=True) if st is not None and th is not None)
         if detect is None and alarm:
             detect = k
     # The published estimate: the resilient one where fusion recorded it, else the MVUB fusion.
-    pub = lambda rec: rec.get("x_resilient") if rec.get("x_resilient") is not None else rec["x_fused"]
+    def pub(rec: dict[str, Any]) -> Any:
+        return rec.get("x_resilient") if rec.get("x_resilient") is not None else rec["x_fused"]
     err_p = np.array([np.linalg.norm(np.subtract(truth[k]["x"], pub(fused[k]))) for k in steps])
     identified_by: dict[str, str] = {}
     for k in steps:
@@ -89,7 +90,7 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
                                                     else None),
         "identified_by": identified_by,
         "deadline_misses": int(sum(1 for k in fused if fused[k].get("deadline_miss"))),
-        "steps_without_fused_estimate": int(len(set(truth) - set(fused))),
+        "steps_without_fused_estimate": len(set(truth) - set(fused)),
         "degraded_steps": int(sum(1 for k in fused if fused[k].get("degraded"))),
         "rejected_messages": last.get("rejected", {}),
         "meta": meta,
@@ -120,7 +121,7 @@ def report_run(run_dir: Path) -> list[Path]:
     ax.semilogy(k, ek, color="C0", lw=0.8, label="centralized KF")
     for s, q in summary["quarantine_steps"].items():
         ax.axvline(q, color="C3" if int(s) in attacked else "k", ls="--", lw=0.8)
-        ax.text(q, max(ef) if ef else 1, f" s{s}", fontsize=7, rotation=90, va="top")
+        ax.text(q, float(max(ef)) if ef else 1.0, f" s{s}", fontsize=7, rotation=90, va="top")
     paths.append(finish(fig, ax, run_dir / "error.png",
                         xlabel="step k (dashed: quarantine; red = attacked sensor)",
                         ylabel="||x - x_hat||",

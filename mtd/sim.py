@@ -29,7 +29,7 @@ import numpy as np
 from .attacks import Attacker, make_policy
 from .defender import Defender, DefenderConfig
 from .exclusion import CovarianceShare
-from .filters import ReducedFilter, reduce_all, with_input
+from .filters import ReducedFilter, ReducedModel, reduce_all, with_input
 from .model import Model
 from .plant import Plant
 
@@ -62,6 +62,13 @@ class AttackSpec:
     input_model: str = "closed_loop"
 
 
+def recorded(values: np.ndarray | None) -> np.ndarray:
+    """An optional array of a :class:`Recording` that the run filled (every simulate path fills them)."""
+    if values is None:
+        raise ValueError("this recording does not hold that array (a Recording built by hand?)")
+    return values
+
+
 @dataclass
 class Recording:
     """Per-step history of one run (arrays indexed by step)."""
@@ -81,7 +88,7 @@ class Recording:
     central_alarm: np.ndarray
     quarantined: np.ndarray     # (T, m) after the step's decisions
     degraded: np.ndarray
-    events: list = field(default_factory=list)
+    events: list[Any] = field(default_factory=list)
     attacked: tuple[int, ...] = ()
     y: np.ndarray | None = None         # (T, m) readings the sensors saw (after the attack)
     d: np.ndarray | None = None         # (T, m) what the attacker changed (tampered - true reading)
@@ -95,7 +102,7 @@ class Recording:
     resilient_radius: np.ndarray | None = None  # (T,) rho (NaN when off)
     safe: np.ndarray | None = None          # (T,) safe policy acting
     precision_lost: np.ndarray | None = None    # (T,)
-    notices: list = field(default_factory=list)
+    notices: list[Any] = field(default_factory=list)
 
     @property
     def err_published(self) -> np.ndarray:
@@ -129,7 +136,8 @@ class Recording:
 
 
 def simulate(model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
-             config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+             config: DefenderConfig | None = None, feedback: bool = True,
+             reduced: list[ReducedModel] | None = None,
              share: CovarianceShare | None = None) -> Recording:
     """One run of ``len(modes)`` steps.
 
@@ -149,7 +157,8 @@ class Simulation:
     lockstep and share the exclusion bank's data-independent covariances (``share``)."""
 
     def __init__(self, model: Model, modes: np.ndarray, *, seed: int, attack: AttackSpec | None = None,
-                 config: DefenderConfig | None = None, feedback: bool = True, reduced=None,
+                 config: DefenderConfig | None = None, feedback: bool = True,
+                 reduced: list[ReducedModel] | None = None,
                  share: CovarianceShare | None = None):
         T = len(modes)
         cfg = config or DefenderConfig()
@@ -167,7 +176,7 @@ class Simulation:
         self.defender = Defender(model, cfg, reduced, share=share)
         if gains is not None:
             self.defender.L = gains
-        self.attacker = None
+        self.attacker: Attacker | None = None
         attacked: tuple[int, ...] = ()
         if attack is not None:
             attacked = tuple(attack.sensors)
@@ -193,6 +202,10 @@ class Simulation:
 
     def step(self, k: int) -> None:
         modes, rec, plant, attacked = self.modes, self.rec, self.plant, self.attacked
+        # __init__ gives this Recording every optional array
+        assert rec.y is not None and rec.d is not None and rec.u is not None and rec.believed_mode is not None
+        assert rec.believed_prob is not None and rec.x_resilient is not None and rec.resilient is not None
+        assert rec.resilient_radius is not None and rec.safe is not None and rec.precision_lost is not None
         mode = int(modes[k])
         prev = int(modes[k - 1]) if k else None
         u_prev = self.u_prev

@@ -30,8 +30,9 @@ configurations fall back to :func:`mtd.sim.simulate` per scenario.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +48,43 @@ from .model import Model
 from .plant import _sqrt_psd
 from .resilient import UNIT_ROUNDOFF, DefenderEvent
 from .sim import AttackSpec, Recording, error_form, simulate
+
+
+
+def _local_filters(reduced: list[ReducedModel], P_local: list[np.ndarray | None], eyes: list[np.ndarray],
+                   slices: list[slice], mode: int, prev: int | None, a: int, Zeta: np.ndarray,
+                   U: np.ndarray | None, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step of every sensor's reduced filter for all S scenarios at once: the new stacked
+    posteriors (S, ledger size) and normalised innovations (S, m); ``P_local`` is updated in place.
+
+    The gains are shared (data independent; the same function as ReducedFilter.gain: the ledger's
+    diagonal blocks equal them only to rounding, which a filter fed readings of 1e7 sigma (the
+    oracle's) turns into visible differences).
+    """
+    S, m = Y.shape
+    Z = np.empty((S, m))
+    Zeta_new = np.empty_like(Zeta)
+    for s, rm in enumerate(reduced):
+        g = local_gain(rm, P_local[s], mode, prev, eyes[s])
+        sl = slices[s]
+        if P_local[s] is None:
+            Zp = np.repeat(rm.zeta0[None], S, axis=0)
+        else:
+            # zeta^- = A_{k-1,s} zeta + B_{k-1,s} u_{k-1}
+            Zp = _mv(rm.A[a], Zeta[:, sl])
+            if U is not None and rm.B is not None:
+                Zp = Zp + _mv(rm.B[a], U)
+        # r = y - c zeta^- ; zeta = zeta^- + K r ; z = r / sqrt(S)
+        r = Y[:, s] - _dot(Zp, g.c)
+        Zeta_new[:, sl] = Zp + g.K * r[:, None]
+        Z[:, s] = r / np.sqrt(g.S)
+        P_local[s] = g.P
+    return Zeta_new, Z
+
+
+def _column(arr: np.ndarray, i: int) -> np.ndarray:
+    """Scenario ``i``'s slice of a (T, S, ...) record."""
+    return np.ascontiguousarray(arr[:, i])
 
 
 def _mv(M: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -111,6 +149,20 @@ class _Batch:
             self.attackers.append(Attacker(policy))
             self.attacked.append(tuple(a.sensors))
 
+    def _tamper(self, k: int, Y: np.ndarray, d: np.ndarray, bmode: np.ndarray, bprob: np.ndarray) -> None:
+        """Each scenario's attack on its readings ``Y`` (S, m) in place; the injected ``d`` and the
+        attacker's belief of the mode, if it has one, into the step's records."""
+        for i, att in enumerate(self.attackers):
+            if att is None:
+                continue
+            K = list(self.attacked[i])
+            true_y = Y[i].copy()
+            Y[i, K] = att.tamper(k, Y[i, K])
+            d[i] = Y[i] - true_y
+            believed = getattr(att.policy, "believed", {}).get(k)
+            if believed is not None:
+                bmode[i], bprob[i] = believed
+
     def run(self) -> list[Recording]:
         model, modes, cfg, reduced = self.model, self.modes, self.cfg, self.reduced
         S, T, n, m, p = len(self.attackers), len(modes), model.n, model.m, model.p
@@ -122,7 +174,7 @@ class _Batch:
         quarantine = Quarantine(S * m, strikes=cfg.strikes, readmit_after=cfg.readmit_after)
         central_detectors = [CentralDetector(cfg.central_window, cfg.central_alpha) for _ in range(S)]
         noise_sd = np.sqrt(np.diag(model.R))
-        layouts: dict[tuple[int, ...], tuple] = {}
+        layouts: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
         # Per-step records, (T, S, ...), split into one Recording per scenario at the end.
         r_x, r_xf, r_xk = (np.zeros((T, S, n)) for _ in range(3))
@@ -133,8 +185,8 @@ class _Batch:
         r_calarm, r_deg, r_lost = (np.zeros((T, S), bool) for _ in range(3))
         r_u = np.zeros((T, S, max(p, 0)))
         r_bmode, r_bprob = np.full((T, S), -1), np.full((T, S), np.nan)
-        events: list[list] = [[] for _ in range(S)]
-        notices: list[list] = [[] for _ in range(S)]
+        events: list[list[Any]] = [[] for _ in range(S)]
+        notices: list[list[Any]] = [[] for _ in range(S)]
 
         X = np.repeat(self.x_init[None], S, axis=0)        # plant states
         Zeta = np.zeros((S, ledger.size))                  # local posteriors, stacked as the ledger's rows
@@ -152,39 +204,11 @@ class _Batch:
             v = self.sq_R @ self.rng.standard_normal(m)
             Y = _mv(model.C[mode], X) + v
             r_x[k] = X
-            for i, att in enumerate(self.attackers):
-                if att is None:
-                    continue
-                K = list(self.attacked[i])
-                true_y = Y[i].copy()
-                Y[i, K] = att.tamper(k, Y[i, K])
-                r_d[k, i] = Y[i] - true_y
-                believed = getattr(att.policy, "believed", {}).get(k)
-                if believed is not None:
-                    r_bmode[k, i], r_bprob[k, i] = believed
+            self._tamper(k, Y, r_d[k], r_bmode[k], r_bprob[k])
             r_y[k] = Y
 
-            # Local filters: gains shared (data independent; the same function as ReducedFilter.gain: the
-            # ledger's diagonal blocks equal them only to rounding, which a filter fed readings of 1e7 sigma
-            # (the oracle's) turns into visible differences), means for all scenarios at once
-            Z = np.empty((S, m))
-            Zeta_new = np.empty_like(Zeta)
-            for s, rm in enumerate(reduced):
-                g = local_gain(rm, P_local[s], mode, prev, eyes[s])
-                sl = slices[s]
-                if P_local[s] is None:
-                    Zp = np.repeat(rm.zeta0[None], S, axis=0)
-                else:
-                    # zeta^- = A_{k-1,s} zeta + B_{k-1,s} u_{k-1}
-                    Zp = _mv(rm.A[a], Zeta[:, sl])
-                    if U is not None and rm.B is not None:
-                        Zp = Zp + _mv(rm.B[a], U)
-                # r = y - c zeta^- ; zeta = zeta^- + K r ; z = r / sqrt(S)
-                r = Y[:, s] - _dot(Zp, g.c)
-                Zeta_new[:, sl] = Zp + g.K * r[:, None]
-                Z[:, s] = r / np.sqrt(g.S)
-                P_local[s] = g.P
-            Zeta = Zeta_new
+            # Local filters, all scenarios at once
+            Zeta, Z = _local_filters(reduced, P_local, eyes, slices, mode, prev, a, Zeta, U, Y)
             # Ledger (data independent, every sensor updated)
             P_led = ledger.step(mode, prev, np.ones(m, bool))
 
@@ -206,7 +230,7 @@ class _Batch:
             groups: dict[tuple[int, ...], list[int]] = {}
             for i in range(S):
                 groups.setdefault(tuple(int(s) for s in np.flatnonzero(~qmask[i])), []).append(i)
-            central_groups: dict[tuple, tuple[CentralGain, list[int]]] = {}
+            central_groups: dict[tuple[Any, ...], tuple[CentralGain, list[int]]] = {}
             for used, rows in groups.items():
                 fg = self._fusion_gain(P_led, used, layouts)
                 idx = layouts[used][0]
@@ -246,18 +270,17 @@ class _Batch:
 
         recs = []
         for i in range(S):
-            col = lambda arr: np.ascontiguousarray(arr[:, i])
             recs.append(Recording(
-                modes=np.asarray(modes), x=col(r_x), x_fused=col(r_xf), x_kf=col(r_xk), tr_fused=col(r_trf),
-                tr_kf=col(r_trk), z=col(r_z), stats=col(r_stats), thresholds=col(r_thr), alarms=col(r_alarms),
-                central_stat=col(r_cstat), central_threshold=col(r_cthr), central_alarm=col(r_calarm),
-                quarantined=col(r_q), degraded=col(r_deg), events=events[i], attacked=self.attacked[i],
-                y=col(r_y), d=col(r_d), u=col(r_u), believed_mode=col(r_bmode), believed_prob=col(r_bprob),
-                x_resilient=col(r_xf), resilient=np.zeros(T, bool), resilient_radius=np.full(T, np.nan),
-                safe=np.zeros(T, bool), precision_lost=col(r_lost), notices=notices[i]))
+                modes=np.asarray(modes), x=_column(r_x, i), x_fused=_column(r_xf, i), x_kf=_column(r_xk, i), tr_fused=_column(r_trf, i),
+                tr_kf=_column(r_trk, i), z=_column(r_z, i), stats=_column(r_stats, i), thresholds=_column(r_thr, i), alarms=_column(r_alarms, i),
+                central_stat=_column(r_cstat, i), central_threshold=_column(r_cthr, i), central_alarm=_column(r_calarm, i),
+                quarantined=_column(r_q, i), degraded=_column(r_deg, i), events=events[i], attacked=self.attacked[i],
+                y=_column(r_y, i), d=_column(r_d, i), u=_column(r_u, i), believed_mode=_column(r_bmode, i), believed_prob=_column(r_bprob, i),
+                x_resilient=_column(r_xf, i), resilient=np.zeros(T, bool), resilient_radius=np.full(T, np.nan),
+                safe=np.zeros(T, bool), precision_lost=_column(r_lost, i), notices=notices[i]))
         return recs
 
-    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict) -> GlsGain:
+    def _fusion_gain(self, P: np.ndarray, used: tuple[int, ...], layouts: dict[tuple[int, ...], tuple[Any, ...]]) -> GlsGain:
         """GLS gain of one fused set (as ``Defender._fusion_gain``; layouts cached by set)."""
         if used not in layouts:
             sl = self.slices
@@ -272,7 +295,8 @@ class _Batch:
                         lost=lost, stacked=stacked)
 
     def _central(self, cg: CentralGain, rows: list[int], Y: np.ndarray, XK: np.ndarray, U: np.ndarray | None,
-                 P_central: list, detectors: list[CentralDetector], r_cstat, r_cthr, r_calarm, k: int) -> None:
+                 P_central: list[Any], detectors: list[CentralDetector], r_cstat: np.ndarray, r_cthr: np.ndarray,
+                 r_calarm: np.ndarray, k: int) -> None:
         """Finish the centralized filter's step (``CentralKF.apply``) for the scenarios sharing ``cg``."""
         model = self.model
         if P_central[rows[0]] is None:
@@ -287,16 +311,17 @@ class _Batch:
             zs = [np.zeros(0)] * len(rows)
         else:
             # r = y - C x^- ; x = x^- + K r ; z = L^-1 r
+            assert cg.C is not None and cg.K is not None and cg.L is not None  # a gain with sensors
             r = Y[rows][:, cg.idx] - _mv(cg.C, Xp)
             XK[rows] = Xp + _mv(cg.K, r)
             zs = list(solve_lower(cg.L, r.T).T)
-        for i, z in zip(rows, zs):
+        for i, z in zip(rows, zs, strict=True):
             P_central[i] = cg.P
             alarm, stat, thr = detectors[i].update(z)
             r_calarm[k, i], r_cstat[k, i], r_cthr[k, i] = bool(alarm), stat, thr
 
     def _precision(self, k: int, mode: int, Y: np.ndarray, pred: np.ndarray | None, active: np.ndarray,
-                   noise_sd: np.ndarray, lost_prev: np.ndarray, notices: list[list]) -> np.ndarray:
+                   noise_sd: np.ndarray, lost_prev: np.ndarray, notices: list[list[Any]]) -> np.ndarray:
         """``Defender._precision`` for every scenario: max_s u (|y_s| + |C^s| |x_ref|) / sigma_s over the
         active sensors against the tolerance (see :func:`mtd.resilient.precision_margin`)."""
         tol = self.cfg.precision_tol

@@ -43,7 +43,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any, NoReturn, Self
 
 import zenoh
 
@@ -335,7 +335,7 @@ class Shutdown:
             os.close(self._write_fd)  # the relay thread reads EOF and ends
             self._write_fd = -1
 
-    def __enter__(self) -> Shutdown:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -367,7 +367,7 @@ class KeyValueFormatter(logging.Formatter):
         self.node_id = node_id
 
     def format(self, record: logging.LogRecord) -> str:
-        stamp = _dt.datetime.fromtimestamp(record.created, tz=_dt.timezone.utc)
+        stamp = _dt.datetime.fromtimestamp(record.created, tz=_dt.UTC)
         parts = [
             f"time={stamp.isoformat(timespec='milliseconds').replace('+00:00', 'Z')}",
             f"level={record.levelname}",
@@ -392,7 +392,8 @@ def setup_logging(role: str, node_id: str, level: str = "INFO") -> logging.Logge
     """
     numeric = logging.getLevelName(level.upper()) if isinstance(level, str) else None
     if not isinstance(numeric, int):
-        raise ValueError(f"log level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL; got {level!r}")
+        raise ValueError(  # noqa: TRY004 - a bad --log-level value, as argparse reports it
+            f"log level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL; got {level!r}")
     root = logging.getLogger()
     for handler in list(root.handlers):
         if getattr(handler, "_mtd_handler", False):
@@ -560,7 +561,7 @@ def run_service(main: Callable[[], int | None]) -> NoReturn:
         # names it, exit 2 as for bad usage, no traceback.
         logging.getLogger("mtd").error("cannot start: %s", exc)
         code = 2
-    except Exception:  # noqa: BLE001 - the process boundary: log it, exit non-zero
+    except Exception:
         logging.getLogger("mtd").exception("service crashed")
         code = 1
     sys.stdout.flush()

@@ -72,7 +72,7 @@ class Host:
     incarnation: int = 0
     finished: int | None = None
     checkpoint: dict[str, Any] | None = None          # the disk: last checkpoint written
-    audit: dict[tuple, dict[str, Any]] = field(default_factory=dict)
+    audit: dict[tuple[Any, ...], dict[str, Any]] = field(default_factory=dict)
     audit_attempts: list[dict[str, Any]] = field(default_factory=list)
     records: list[dict[str, Any]] = field(default_factory=list)
     logs: list[tuple[float, Log]] = field(default_factory=list)
@@ -134,8 +134,9 @@ class Bus:
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
-        if host.checkpoint is not None:
-            self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))
+        saved = host.checkpoint
+        if saved is not None:
+            self._run(host, lambda: node.restore(copy.deepcopy(saved)))
         if host.alive:
             self._run(host, lambda: node.start(self.now))
         if host.alive:

@@ -20,7 +20,7 @@ so a run is a pure function of (world, schedule, seed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Union
+from functools import partial
 
 import numpy as np
 
@@ -87,7 +87,7 @@ class Crash:
     torn: int | None = None
 
 
-Fault = Union[Loss, Duplicate, Delay, Partition, Slow, Forge, Crash]
+Fault = Loss | Duplicate | Delay | Partition | Slow | Forge | Crash
 
 
 def _on(host: str, src: str, dst: str) -> bool:
@@ -123,9 +123,7 @@ class FaultyLinks(Links):
                 return []
             elif isinstance(f, Duplicate) and _on(f.host, src, dst) and self.rng.random() < f.p:
                 n = 2
-            elif isinstance(f, Delay) and _on(f.host, src, dst):
-                delay += f.extra
-            elif isinstance(f, Slow) and f.host in (src, dst):
+            elif isinstance(f, Delay) and _on(f.host, src, dst) or isinstance(f, Slow) and f.host in (src, dst):
                 delay += f.extra
         jitters = [self._jitter(src, dst, now) for _ in range(n)]
         return [delay + j for j in jitters]
@@ -153,9 +151,9 @@ def install(bus: Bus, faults: tuple[Fault, ...]) -> None:
         if isinstance(f, Crash):
             name = f.host
             if f.torn is not None:
-                bus.at(f.start, lambda n=name, t=f.torn: bus.crash_torn(n, t))
+                bus.at(f.start, partial(bus.crash_torn, name, f.torn))
             else:
-                bus.at(f.start, lambda n=name: bus.crash(n))
+                bus.at(f.start, partial(bus.crash, name))
 
             def restart(n: str = name, wipe: bool = f.wipe) -> None:
                 host = bus.hosts[n]

@@ -134,6 +134,7 @@ class PlantNode(Node):
         elif self.receiver.accept(msg.payload, self.keys.query_key, expect_type="query",
                                   stream="plant/history") is None:
             first, last = 0, -1
+        assert msg.query_id is not None  # a Message from a query carries its id
         for j in range(max(first, 0), min(last, first + HISTORY) + 1):
             if j in self.history:
                 self._emit(Reply(msg.query_id, msg.key, self.history[j]))
@@ -219,7 +220,7 @@ class PlantNode(Node):
         readings = [seal(wire.Envelope("reading", NODE, self.next_seq(), k, e, {"y": float(y[s])}), self.reading_keys[s])
                     for s in range(self.model.m)]
         self._emit(Publish(self.topics.input, payload, block))
-        self._emit(*(Publish(self.topics.reading(name), r, block) for name, r in zip(self.model.sensor_names, readings)))
+        self._emit(*(Publish(self.topics.reading(name), r, block) for name, r in zip(self.model.sensor_names, readings, strict=True)))
         self._flush_truth()
         self.phase, self.wait_since = "wait", now
         if not self.cfg.lockstep:

@@ -274,7 +274,7 @@ def test_replicas_substitute_replica_and_name(make_deployment: Callable[..., Dep
         assert Path(dep.pid_path(f"dummy.{i}")).read_text().strip() == str(rows[f"dummy.{i}"].pid)
     # Readiness here is the liveliness token, which the dummy declares just before it prints
     # MTD-READY: the line may land a moment after up() returns (it failed CI once).
-    wait_for(lambda: all(re.search(rf"^dummy\.{i} \| MTD-READY$", dep.logs("dummy"), re.M) for i in range(3)),
+    wait_for(lambda: all(re.search(rf"^dummy\.{i} \| MTD-READY$", dep.logs("dummy"), re.MULTILINE) for i in range(3)),
              timeout=5.0, what="MTD-READY in the combined log of dummy.0..2")
     with pytest.raises(DeployError, match="has 3 instances"):
         dep.kill("dummy")
@@ -309,7 +309,7 @@ def test_crashing_service_is_restarted_on_failure_and_counted(make_deployment: C
     assert len(restarts) == 2 and len({first, *(e.pid for e in restarts)}) == 3
     exits = [e for e in dep.events if e.instance == "crashy" and e.kind == "exit"]
     assert [e.detail for e in exits] == ["code 3"] * 3
-    assert all(x.time <= r.time for x, r in zip(exits, restarts))  # each restart follows an exit
+    assert all(x.time <= r.time for x, r in zip(exits, restarts, strict=False))  # each restart follows an exit
     assert dep.logs("crashy").count("MTD-READY") == 3
     assert dep.supervise_once() == []  # budget used: nothing more happens
     assert {r.instance: r.restarts for r in dep.ps()} == {"crashy": 2, "once": 0}
@@ -445,7 +445,7 @@ def test_down_leaves_no_process_even_stubborn_stopped_or_forked(make_deployment:
 
 def cli(*args: str, timeout: float = 25.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [PYTHON, "-m", "deploy", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout
+        [PYTHON, "-m", "deploy", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout, check=False
     )
 
 
@@ -479,7 +479,7 @@ def test_cli_detached_up_then_ps_kill_logs_down(tmp_path: Path, router_endpoint:
     reaper.on_cleanup(lambda: (reaper.add_many(state_pids(run_dir / "state.json")), cli("down", str(path))))
     up = cli("up", str(path), "-d")
     assert up.returncode == 0, up.stderr
-    assert re.search(r"^worker\s+\d+\s+alive", up.stdout, re.M), up.stdout
+    assert re.search(r"^worker\s+\d+\s+alive", up.stdout, re.MULTILINE), up.stdout
     state = json.loads((run_dir / "state.json").read_text())
     supervisor = state["supervisor"]["pid"]
     old = state["instances"]["worker"]["pid"]
@@ -511,7 +511,7 @@ def test_cli_detached_up_then_ps_kill_logs_down(tmp_path: Path, router_endpoint:
     reaper.add(third)
     row = {r["instance"]: r for r in json.loads(cli("ps", str(path), "--json").stdout)}["worker"]
     assert (row["pid"], row["status"], row["restarts"]) == (third, "alive", 2)
-    assert open(f"/proc/{third}/stat").read().rsplit(")", 1)[1].split()[1] == str(supervisor)  # its ppid
+    assert Path(f"/proc/{third}/stat").read_text().rsplit(")", 1)[1].split()[1] == str(supervisor)  # its ppid
 
     down = cli("down", str(path), "--timeout", "3")
     assert down.returncode == 0, down.stderr
@@ -543,7 +543,7 @@ def test_cli_up_failure_exits_nonzero_with_log_tail(tmp_path: Path, router_endpo
     assert up.returncode == 1
     assert "'never' was not ready within 1.5 s" in up.stderr and "never ready: waiting until stopped" in up.stderr
     for pid in state_pids(run_dir / "state.json"):
-        wait_for(lambda: not pid_running(pid), 5.0, what=f"pid {pid} to end")
+        wait_for(lambda pid=pid: not pid_running(pid), 5.0, what=f"pid {pid} to end")
 
 
 @pytest.mark.time_limit(30)
@@ -564,5 +564,5 @@ def test_cli_foreground_up_multiplexes_logs_and_ctrl_c_downs(
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=15.0)
     assert proc.returncode == 0, err
-    assert re.search(r"^worker +\| MTD-READY$", out, re.M) and re.search(r"^router +\| MTD-READY$", out, re.M)
+    assert re.search(r"^worker +\| MTD-READY$", out, re.MULTILINE) and re.search(r"^router +\| MTD-READY$", out, re.MULTILINE)
     assert not any(pid_running(pid) for pid in pids)

@@ -81,7 +81,7 @@ def test_batch_runs_the_error_form_too(no_b):
     attacks = [None, GUESS, AttackSpec("oracle", (5, 6, 7, 8, 9), 2.0)]
     ref = [simulate(model, modes, seed=seed, attack=a) for a in attacks]
     new = simulate_batch(model, modes, seed=seed, attacks=attacks)
-    for r, b in zip(ref, new):
+    for r, b in zip(ref, new, strict=True):
         for f in ("x", "x_fused", "x_kf", "u"):
             a_, b_ = getattr(r, f), getattr(b, f)
             assert np.max(np.abs(a_ - b_) / np.maximum(1.0, np.abs(a_))) <= 1e-9, f
@@ -96,9 +96,9 @@ def test_both_experiments_accept_a_model_without_b(no_b, tmp_path, experiment, a
     """`mtd experiment paper|identify --model FILE` with no B: runs (error form), numbers finite."""
     path, _ = no_b
     out = tmp_path / experiment
-    proc = subprocess.run([sys.executable, "-m", "mtd.cli", "experiment", experiment, "--model", str(path),
+    proc = subprocess.run([sys.executable, "-m", "cli", "experiment", experiment, "--model", str(path),
                            "--workers", "1", "--out", str(out), *args], capture_output=True, text=True,
-                          timeout=600)
+                          timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr
     assert "no input matrix" not in proc.stderr
     summary = json.loads((out / "summary.json").read_text())

@@ -51,7 +51,7 @@ def test_feedback_does_not_change_estimation_errors(paper):
 
 def test_small_experiment_summary(paper):
     """The experiment's summary has the fields users read, with honest percentiles."""
-    summary, figs = run_paper(paper, PaperSettings(runs=3, horizon=120, workers=1))
+    summary, _figs = run_paper(paper, PaperSettings(runs=3, horizon=120, workers=1))
     for key in ("mse_kf", "mse_fusion", "false_quarantines"):
         assert key in summary["normal"]
     for key in ("error_growth", "alarm_rate_attacked", "alarm_rate_honest"):
@@ -64,8 +64,8 @@ def test_small_experiment_summary(paper):
 def test_cli_generate_check_analyze(tmp_path):
     """mtd model generate, design check (exit 0) and analyze covariance work end to end."""
     model = tmp_path / "m.npz"
-    run = lambda *a: subprocess.run([sys.executable, "-m", "mtd.cli", *a], capture_output=True, text=True,
-                                    timeout=120)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "cli", *a], capture_output=True, text=True,
+                                    timeout=120, check=False)
     assert run("model", "generate", "--paper", "--seed", "0", "--out", str(model)).returncode == 0
     r = run("design", "check", str(model), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["ok"]
