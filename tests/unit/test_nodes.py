@@ -203,5 +203,5 @@ def test_a_realtime_plant_says_when_it_holds_an_input_older_than_one_step(setup)
     assert [ages[k] for k in range(7)] == [0, 0, 1, 2, 3, 4, 0], ages
     assert events == [("plant.stale_input", {"step": 2 + STALE_AGE, "age": 2, "input_of": 1}),
                       ("plant.input_fresh", {"step": 6, "stale_steps": 3})]
-    stop = [a.fields for a in node.stop(t) if isinstance(a, Log) and a.event == "plant.stopping"][0]
+    stop = next(a.fields for a in node.stop(t) if isinstance(a, Log) and a.event == "plant.stopping")
     assert stop["input_ages"]["older"] == 3 and stop["input_ages"]["0"] >= 3
