@@ -9,11 +9,14 @@ from typing import Any
 from .actions import Action, Log, Message
 from .protocol import Receiver
 
-__all__ = ["Node", "SeqFn"]
+__all__ = ["Node", "SeqFn", "TIMER_ROUNDING_S"]
 
 #: Sequence numbers of one node: strictly increasing, also across restarts (the Zenoh runtime passes
 #: ``max(last + 1, time.time_ns())``, the in-memory bus a counter on its virtual clock).
 SeqFn = Callable[[], int]
+#: A timer in ``wait_s`` this far past still counts (as "now"): a deadline test ``now - t0 >= d`` and
+#: its timer ``t0 + d - now`` can disagree in the last bit. One further past was acted on already.
+TIMER_ROUNDING_S = 1e-9
 
 
 class Node:

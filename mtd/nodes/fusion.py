@@ -30,7 +30,7 @@ from mtd.model import Model
 from mtd.seal import seal
 
 from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record, Stop
-from .base import Node, SeqFn
+from .base import TIMER_ROUNDING_S, Node, SeqFn
 from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input, parse_skipped
 
 __all__ = ["FusionNode", "FusionSettings", "ACCEPTED_SENT", "NodeConfigError"]
@@ -361,7 +361,10 @@ class FusionNode(Node):
             if started:
                 timers.append(min(started) + self.cfg.deadline_s - now)
             timers += [t - now for t in self.input_asked.values()]
-        return max(0.0, min(timers))
+        # Only timers not yet past (within float rounding: "now - t0 >= d" and "t0 + d - now <= 0" can
+        # disagree in the last bit): one that passed earlier was acted on by the last due(), and a step
+        # that waits for its mode must not make the runtime poll without pause.
+        return max(0.0, min(t for t in timers if t > -TIMER_ROUNDING_S))
 
     def _input_or_wait(self, k: int, now: float) -> bool:
         """Realtime, input k missing at k's deadline: ask the plant's history (at most every 0.2 s) and

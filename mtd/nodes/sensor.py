@@ -28,7 +28,7 @@ from mtd.model import Model
 from mtd.seal import seal
 
 from .actions import Action, Checkpoint, Message, Publish, Query
-from .base import Node, SeqFn
+from .base import TIMER_ROUNDING_S, Node, SeqFn
 from .protocol import Keychain, ModeBook, SkipRanges, Topics, parse_input, transducer_id
 
 __all__ = ["SensorHost", "SensorSettings", "SKIP_REPORT_HORIZON", "RESYNC_AFTER"]
@@ -195,7 +195,10 @@ class SensorHost(Node):
     # ------------------------------------------------------------------ steps
     def wait_s(self, now: float) -> float:
         """Until a reading may be taken as lost (the grace after a later input), or the next query of
-        a lost input may go; else 50 ms."""
+        a lost input may go; else 50 ms. Only timers not yet past count (``TIMER_ROUNDING_S``): one that
+        passed earlier was acted on by the :meth:`due` that ran before this call (a grace that ran out
+        while the step waits for a lost input's reply must not make the runtime poll without pause
+        until the next query)."""
         timers = [0.05]
         for i in self.ids:
             later = [t for j, t in self.input_seen.items() if j > self.next_k[i]]
@@ -203,7 +206,7 @@ class SensorHost(Node):
                 timers.append(min(later) + self.cfg.skip_grace_s - now)
         if any(k not in self.inputs and self.newest_input > k for k in self.next_k.values()):
             timers.append(self.next_query - now)
-        return max(0.0, min(timers))
+        return max(0.0, min(t for t in timers if t > -TIMER_ROUNDING_S))
 
     def _reading_lost(self, i: int, k: int, now: float) -> bool:
         """Reading k of sensor i will never come: one key keeps its order, so a reading of a later step
