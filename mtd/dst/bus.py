@@ -107,6 +107,10 @@ class Bus:
         self._queries: dict[int, _Query] = {}
         self._qids = itertools.count(1)
         self.delivered = 0
+        # key -> [(live subscriber, tag)] and [(live queryable host, name)], in host order; cleared
+        # whenever a host starts or dies (the only times subscriptions or liveness change)
+        self._routes: dict[str, list[tuple[Host, str]]] = {}
+        self._answerers: dict[str, list[tuple[Host, str]]] = {}
         #: every publication: (virtual time, source host, key, payload), for the checker
         self.trace: list[tuple[float, str, str, bytes]] = []
 
@@ -134,6 +138,8 @@ class Bus:
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
+        self._routes.clear()
+        self._answerers.clear()
         if host.checkpoint is not None:
             self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))
         if host.alive:
@@ -153,6 +159,8 @@ class Bus:
         host = self.hosts[name]
         host.alive = False
         host.node = None
+        self._routes.clear()
+        self._answerers.clear()
 
     # ---- the clock
     def at(self, t: float, what: Callable[[], None]) -> None:
@@ -221,14 +229,12 @@ class Bus:
         if isinstance(a, Publish):
             self.trace.append((self.now, host.name, a.key, a.payload))
             forge = getattr(self.links, "forge", None)
-            for dst in self.hosts.values():
-                tag = next((tag for pat, tag in dst.subs if key_matches(pat, a.key)), None) if dst.alive else None
-                if tag is not None:
-                    for delay in self.links.copies(host.name, dst.name, a.key, self.now):
-                        self._deliver(dst, Message(tag, a.key, a.payload), delay)
-                        bad = forge(host.name, dst.name, a.payload, self.now) if forge is not None else None
-                        if bad is not None:
-                            self._deliver(dst, Message(tag, a.key, bad), delay)
+            for dst, tag in self._subscribers(a.key):
+                for delay in self.links.copies(host.name, dst.name, a.key, self.now):
+                    self._deliver(dst, Message(tag, a.key, a.payload), delay)
+                    bad = forge(host.name, dst.name, a.payload, self.now) if forge is not None else None
+                    if bad is not None:
+                        self._deliver(dst, Message(tag, a.key, bad), delay)
         elif isinstance(a, Query):
             self._query(host, a)
         elif isinstance(a, Reply):
@@ -251,15 +257,30 @@ class Bus:
         elif not isinstance(a, Done):
             raise TypeError(f"not an action: {a!r}")
 
+    def _subscribers(self, key: str) -> list[tuple[Host, str]]:
+        """Live hosts subscribed to ``key``, each with the tag of its first matching subscription."""
+        got = self._routes.get(key)
+        if got is None:
+            got = self._routes[key] = [
+                (dst, tag) for dst in self.hosts.values() if dst.alive
+                for tag in [next((tag for pat, tag in dst.subs if key_matches(pat, key)), None)] if tag is not None]
+        return got
+
+    def _answering(self, key: str) -> list[tuple[Host, str]]:
+        """Live hosts with a queryable matching ``key``, each with its first matching queryable's name."""
+        got = self._answerers.get(key)
+        if got is None:
+            got = self._answerers[key] = [
+                (dst, names[0]) for dst in self.hosts.values() if dst.alive
+                for names in [[name for pat, name in dst.queryables if key_matches(pat, key)]] if names]
+        return got
+
     def _query(self, host: Host, q: Query) -> None:
-        for dst in self.hosts.values():
-            names = [name for pat, name in dst.queryables if key_matches(pat, q.key)] if dst.alive else []
-            if not names:
-                continue
+        for dst, name in self._answering(q.key):
             qid = next(self._qids)
             self._queries[qid] = _Query(host.name, host.incarnation, q.tag, self.now + q.timeout)
             for delay in self.links.copies(host.name, dst.name, q.key, self.now)[:1]:
-                self._deliver(dst, Message(f"query:{names[0]}", q.key, q.payload or b"", qid), delay)
+                self._deliver(dst, Message(f"query:{name}", q.key, q.payload or b"", qid), delay)
 
     def _reply(self, host: Host, r: Reply) -> None:
         q = self._queries.get(r.query_id)

@@ -23,6 +23,7 @@ forged copy cannot enter it. Invariants:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,7 +33,7 @@ from mtd.defender import Defender
 from mtd.filters import ReducedFilter, ReducedModel
 from mtd.keys import default_nodes, node_keys
 from mtd.nodes.protocol import Keychain, parse_skipped, transducer_id
-from mtd.seal import open_sealed
+from mtd.seal import SealKey, open_sealed
 
 from .bus import Bus
 from .deployment import ATTACKER, FUSION, PLANT, World
@@ -62,6 +63,19 @@ class Verdict:
             self.violations.append(what)
 
 
+@functools.lru_cache(maxsize=16)
+def _reference_keys(root: bytes, sensor_names: tuple[str, ...], attacked: tuple[int, ...]
+                    ) -> tuple[Keychain, dict[int, dict[str, SealKey]]]:
+    """The reference's own keys, derived from the root secret (once per process: the same for every
+    seed): fusion's, to open estimates, and each sensor's transducer keys, to open its readings."""
+    m = len(sensor_names)
+    nodes = default_nodes(m, attacker=bool(attacked))
+    chains = {s: Keychain(node_keys(root, f"sensor-{s}", nodes, attacked=attacked)) for s in range(m)}
+    reading_keys = {s: ({transducer_id(sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
+                        else chains[s].ring(f"transducer/{s}", "plant")) for s in range(m)}
+    return Keychain(node_keys(root, "fusion", nodes, attacked=attacked)), reading_keys
+
+
 def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, dict, set[int]]:
     """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
     or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
@@ -69,14 +83,10 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, 
     different estimates for one step (restarted from nothing before they re-synchronise, they skip
     from step 0 again and so rewrite their history)."""
     model = world.model
-    nodes = default_nodes(model.m, attacker=bool(attacked))
-    fusion_keys = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked))
+    fusion_keys, reading_keys = _reference_keys(world.root, model.sensor_names, attacked)
     names = {f"dst/plant/reading/{name}": s for s, name in enumerate(model.sensor_names)}
     tampered = {f"dst/tampered/{name}": s for s, name in enumerate(model.sensor_names)}
     est_names = {f"dst/sensor/{name}/estimate": s for s, name in enumerate(model.sensor_names)}
-    chains = {s: Keychain(node_keys(world.root, f"sensor-{s}", nodes, attacked=attacked)) for s in range(model.m)}
-    reading_keys = {s: ({transducer_id(model.sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
-                        else chains[s].ring(f"transducer/{s}", "plant")) for s in range(model.m)}
     readings: dict[tuple[int, int], float] = {}
     estimates: dict[tuple[int, int], dict[str, Any]] = {}
     rewritten: set[int] = set()

@@ -8,6 +8,7 @@ and the attacker's from ``[1]``. A lockstep run with no faults then reproduces `
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +17,7 @@ from mtd.attacks import Attacker, make_policy
 from mtd.control import lqr_gains
 from mtd.defender import DefenderConfig
 from mtd.filters import ReducedModel, reduce_all
-from mtd.keys import default_nodes, node_keys, schedule_secret
+from mtd.keys import NodeKeys, default_nodes, node_keys, schedule_secret
 from mtd.model import Model
 from mtd.nodes.attacker import AttackerNode, AttackerSettings
 from mtd.nodes.fusion import FusionNode, FusionSettings
@@ -69,13 +70,20 @@ class World:
         return self.schedule().modes(self.steps)
 
 
+@functools.lru_cache(maxsize=16)
+def _node_keys(root: bytes, m: int, attacked: tuple[int, ...]) -> dict[str, NodeKeys]:
+    """Every node's keys (HKDF from ``root``): the same for every seed of one deployment, so derived
+    once per process. NodeKeys are frozen; callers must not change the dict."""
+    nodes = default_nodes(m, attacker=bool(attacked))
+    return {name: node_keys(root, name, nodes, attacked=attacked) for name in nodes}
+
+
 def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> None:
     """Add every process of ``world`` to ``bus`` (started in dependency order, the plant last)."""
     model = world.model
     reduced = reduced if reduced is not None else reduce_all(model)
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
-    nodes = default_nodes(model.m, attacker=bool(attacked))
-    keys = {name: node_keys(world.root, name, nodes, attacked=attacked) for name in nodes}
+    keys = _node_keys(world.root, model.m, attacked)
     topics = Topics("dst")
     schedule = world.schedule()
     N = model.epoch_length
