@@ -13,8 +13,10 @@ log). The bus executes a node's actions as ``services.runtime`` does over Zenoh:
 - ``Checkpoint``, ``Audit`` (exactly once by (step, sensor, action, reason), as the SQLite index),
   ``Record``, ``Log``: kept by the host; ``Stop``: the node is done.
 
-A node that raises is recorded in ``Host.crashes`` and treated as a process that died (no restart
-unless the fault schedule restarts it): the checker reports it.
+A node that raises is recorded in ``Host.crashes`` and treated as a process that exited with code 1:
+the checker reports it, and ``Bus.on_exit`` (the virtual supervisor of :mod:`mtd.dst.supervisor`,
+when one watches) decides whether it restarts. Every start and every such exit is kept
+(``Host.starts``, ``Host.exits``) for the checker.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import copy
 import functools
 import heapq
 import itertools
+import math
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -82,6 +85,9 @@ class Host:
     tick_at: float | None = None
     last_seq: int = 0
     torn: int | None = None          # crash after this many actions of the next action list
+    fails_until: float = -math.inf   # every start before this virtual time exits at once (a crash loop)
+    starts: list[float] = field(default_factory=list)               # virtual times of every start
+    exits: list[tuple[float, int, str]] = field(default_factory=list)  # (time, code, why) of its own exits
 
     def events(self, name: str) -> list[tuple[float, Log]]:
         return [(t, log) for t, log in self.logs if log.event == name]
@@ -113,6 +119,8 @@ class Bus:
         self._answerers: dict[str, list[tuple[Host, str]]] = {}
         #: every publication: (virtual time, source host, key, payload), for the checker
         self.trace: list[tuple[float, str, str, bytes]] = []
+        #: called with (host, exit code) when a process exits by itself (see :meth:`exit`)
+        self.on_exit: Callable[[Host, int], None] | None = None
 
     # ---- hosts
     def add(self, name: str, factory: Callable[[Callable[[], int]], Node], *, start: bool = True) -> Host:
@@ -135,6 +143,10 @@ class Bus:
         host.incarnation += 1
         host.finished = None
         host.tick_at = None
+        host.starts.append(self.now)
+        if self.now < host.fails_until:
+            self.exit(name, 1, "exits on start (crash loop)")
+            return
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
@@ -153,6 +165,14 @@ class Bus:
         host = self.hosts[name]
         if host.alive:
             host.torn = after
+
+    def exit(self, name: str, code: int, why: str) -> None:
+        """The process of ``name`` exits by itself with ``code``: as :meth:`crash`, then ``on_exit``."""
+        host = self.hosts[name]
+        host.exits.append((self.now, code, why))
+        self.crash(name)
+        if self.on_exit is not None:
+            self.on_exit(host, code)
 
     def crash(self, name: str) -> None:
         """Kill a host's process: its node and everything in flight to it are gone; its disk stays."""
@@ -213,7 +233,7 @@ class Bus:
             actions = call()
         except Exception:  # noqa: BLE001 - a node that raises is a process that died: record it
             host.crashes.append(f"t={self.now:.6f}\n{traceback.format_exc()}")
-            self.crash(host.name)
+            self.exit(host.name, 1, "raised")
             return
         if host.torn is not None and actions:
             cut = min(host.torn, len(actions) - 1)

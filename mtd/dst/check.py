@@ -18,7 +18,14 @@ forged copy cannot enter it. Invariants:
   reason) is made once and is in the audit log;
 - ``finished``: fusion processed every step;
 - ``recovered``: from ``RECOVERY_S`` after the last fault healed, every step is complete (every
-  sensor not resynced delivered in time, the input there).
+  sensor not resynced delivered in time, the input there; a crash loop heals when its host runs
+  again, and the sensors of a host the supervisor gave up on are not expected);
+- ``supervised``: the virtual supervisor did what the launcher's policy says, re-derived from the
+  bus's own record of every start and exit: each exit the policy restarts is restarted at the first
+  poll ``backoff_s`` after it (unless started by hand before), each other exit is reported once at
+  the next poll (mode "no": silently) and never started again, and nothing else happened;
+- ``crash_loop_reported``: a host in a crash loop for good is restarted exactly ``max_restarts``
+  times, then reported and left down; one whose loop ended before that runs again, unreported.
 """
 
 from __future__ import annotations
@@ -37,7 +44,8 @@ from mtd.seal import SealKey, open_sealed
 
 from .bus import Bus
 from .deployment import ATTACKER, FUSION, PLANT, World
-from .faults import Crash, Fault
+from .faults import Crash, CrashLoop, Fault
+from .supervisor import SupervisorEvent, VirtualSupervisor, poll_after
 
 __all__ = ["Verdict", "check", "RECOVERY_S", "TOLERANCE"]
 
@@ -160,9 +168,14 @@ def _records(bus: Bus, verdict: Verdict) -> dict[int, dict[str, Any]]:
     return recs
 
 
-def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[ReducedModel]) -> Verdict:
-    """The verdict on one finished run of ``world`` under ``faults`` on ``bus``."""
+def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[ReducedModel],
+          supervisor: VirtualSupervisor | None = None) -> Verdict:
+    """The verdict on one finished run of ``world`` under ``faults`` on ``bus`` (and its supervisor)."""
     v = Verdict(ok=True)
+    given_up: set[str] = set()
+    if supervisor is not None:
+        given_up = _check_supervisor(bus, supervisor, v)
+        _check_crash_loops(bus, supervisor, faults, v)
     for host in bus.hosts.values():
         for crash in host.crashes:
             v.fail(f"no_raise: {host.name} raised at {crash.splitlines()[0]}: {crash.strip().splitlines()[-1]}")
@@ -184,8 +197,69 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
     updated, since = _sensor_actions(world.model.m, world.steps, estimates)
     _reference_sensors(world, reduced, modes, u_prev, readings, updated, since, attacked, estimates, v)
     _reference_fusion(world, reduced, modes, u_prev, recs, estimates, updated, v)
-    _check_recovery(world, faults, recs, truth, since, v)
+    _check_recovery(world, faults, recs, truth, since, v, bus, given_up)
     return v
+
+
+def _check_supervisor(bus: Bus, sup: VirtualSupervisor, v: Verdict) -> set[str]:
+    """Re-derive the supervisor's history from the policy and the bus's starts and exits, compare it
+    with what the supervisor recorded; the hosts it gave up on."""
+    expected: list[SupervisorEvent] = []
+    given_up: set[str] = set()
+    for name, policy in sup.policies.items():
+        host = bus.hosts[name]
+        count = 0
+        for t, code, why in host.exits:
+            if name in given_up:
+                break             # no longer supervised: its exits are not the supervisor's business
+            if not policy.should_restart(code, count):
+                given_up.add(name)
+                if policy.mode != "no":
+                    expected.append(SupervisorEvent(poll_after(t, sup.poll_s), name, "skip", count,
+                                                    f"not restarted: {policy.max_restarts} restarts used"))
+                continue
+            at = poll_after(t + policy.backoff_s, sup.poll_s)
+            if any(t < s < at for s in host.starts):
+                continue      # started by hand before the backoff ended: the supervisor leaves it
+            count += 1
+            expected.append(SupervisorEvent(at, name, "restart", count))
+            if not any(abs(s - at) < 1e-9 for s in host.starts):
+                v.fail(f"supervised: {name} exited at {t:.3f} ({why}) and was not started at {at:.3f}")
+        if policy.max_restarts is not None and count > policy.max_restarts:
+            v.fail(f"supervised: {name} restarted {count} times, more than {policy.max_restarts}")
+    got = sorted(sup.events, key=lambda e: (e.host, e.t))
+    want = sorted(expected, key=lambda e: (e.host, e.t))
+    if [(e.host, e.kind, e.count, e.detail) for e in got] != [(e.host, e.kind, e.count, e.detail) for e in want] \
+            or any(abs(a.t - b.t) > 1e-9 for a, b in zip(got, want)):
+        v.fail(f"supervised: the supervisor did {_brief(got)}, the policy says {_brief(want)}")
+    return given_up
+
+
+def _brief(events: list[SupervisorEvent]) -> str:
+    return "[" + ", ".join(f"{e.host} {e.kind} #{e.count} at {e.t:.2f}" for e in events) + "]"
+
+
+def _check_crash_loops(bus: Bus, sup: VirtualSupervisor, faults: tuple[Fault, ...], v: Verdict) -> None:
+    for f in faults:
+        if not isinstance(f, CrashLoop) or f.host not in sup.policies:
+            continue
+        policy, host = sup.policies[f.host], bus.hosts[f.host]
+        reports = sup.reported(f.host)
+        if f.end == float("inf"):
+            if policy.mode == "no" or policy.max_restarts is None:
+                continue          # never reported (mode "no"), or restarted forever by the file's choice
+            if host.alive or len(reports) != 1 or sup.restarts[f.host] != policy.max_restarts:
+                v.fail(f"crash_loop_reported: {f.host} in a crash loop from {f.start:.3f}: alive={host.alive}, "
+                       f"{len(reports)} reports after {sup.restarts[f.host]} restarts "
+                       f"(policy: {policy.max_restarts})")
+                continue
+            by_hand = {g.end for g in faults if isinstance(g, Crash) and g.host == f.host}
+            later = [s for s in host.starts if s > reports[0].t and s not in by_hand]
+            if later:
+                v.fail(f"crash_loop_reported: {f.host} reported at {reports[0].t:.3f} but started at {later[0]:.3f}")
+        elif policy.mode != "no" and (reports or not host.alive):
+            v.fail(f"crash_loop_reported: {f.host}'s crash loop ended at {f.end:.3f} but the host is "
+                   f"{'reported' if reports else 'down'} at the end")
 
 
 def _check_decisions(bus: Bus, recs: dict[int, dict[str, Any]], attacked: tuple[int, ...], v: Verdict) -> None:
@@ -233,12 +307,24 @@ def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarr
             return
 
 
+def _healed_at(f: Fault, bus: Bus) -> float:
+    """When a fault stops acting: its end; a crash loop's when its host runs again (a loop for good:
+    its start, from when the rest goes on without that host)."""
+    if not isinstance(f, CrashLoop):
+        return f.end
+    host = bus.hosts[f.host]
+    back = [s for s in host.starts if s >= f.end]
+    return back[-1] if back and host.alive else f.start
+
+
 def _check_recovery(world: World, faults: tuple[Fault, ...], recs: dict[int, dict[str, Any]],
-                    truth: dict[int, dict[str, Any]], since: dict[int, set[int]], v: Verdict) -> None:
-    healed = max((f.end for f in faults), default=0.0)
+                    truth: dict[int, dict[str, Any]], since: dict[int, set[int]], v: Verdict,
+                    bus: Bus, given_up: set[str]) -> None:
+    healed = max((_healed_at(f, bus) for f in faults), default=0.0)
     wiped = {f.host for f in faults if isinstance(f, Crash) and f.wipe}
+    gone = {s for name, ids in world.sensor_hosts() if name in given_up for s in ids}
     bad = [k for k, r in sorted(recs.items())
-           if truth[k]["t"] >= healed and (r["missing"] or r["input_missing"])]
+           if truth[k]["t"] >= healed and (set(r["missing"]) - gone or r["input_missing"])]
     last_bad = max(bad, default=None)
     v.recovery_checked = sum(1 for k in recs if truth[k]["t"] >= healed + RECOVERY_S)
     v.recovery_s = 0.0 if last_bad is None else max(0.0, truth[last_bad]["t"] - healed)

@@ -10,15 +10,21 @@ Faults (each a frozen value with its virtual start and end, seconds):
   network attacker or a noisy link: nothing must fuse it, and the original still arrives);
 - :class:`Crash`: ``host`` dies at ``start`` and restarts at ``end``; ``wipe`` loses its disk
   (a restart without checkpoint); ``torn`` cuts the action list it is executing after that many
-  actions (a crash between the checkpoint and the audit rows or the publications).
+  actions (a crash between the checkpoint and the audit rows or the publications);
+- :class:`CrashLoop`: ``host`` exits (code 1) at ``start`` and at every start before ``end`` (inf:
+  for good), as a process that dies on start-up; the virtual supervisor (:mod:`mtd.dst.supervisor`)
+  restarts it under the launcher's policy until that gives up and reports it.
 
 :func:`draw` makes a schedule from a seed for a given deployment; :class:`FaultyLinks` is the
 :class:`mtd.dst.bus.Links` model that applies it with its own generator (seeded from the same seed),
-so a run is a pure function of (world, schedule, seed).
+so a run is a pure function of (world, schedule, seed). :func:`draw_crash_loop` adds a crash loop
+to one seed in ``CRASH_LOOP_EVERY`` from its own stream, so the other faults of a seed are the same
+with or without it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Union
 
@@ -26,8 +32,8 @@ import numpy as np
 
 from .bus import Bus, Links
 
-__all__ = ["Loss", "Duplicate", "Delay", "Partition", "Slow", "Forge", "Crash", "Fault", "FaultyLinks", "draw",
-           "install", "describe"]
+__all__ = ["Loss", "Duplicate", "Delay", "Partition", "Slow", "Forge", "Crash", "CrashLoop", "Fault", "FaultyLinks",
+           "draw", "draw_crash_loop", "install", "describe", "CRASH_LOOP_EVERY"]
 
 
 @dataclass(frozen=True)
@@ -87,7 +93,14 @@ class Crash:
     torn: int | None = None
 
 
-Fault = Union[Loss, Duplicate, Delay, Partition, Slow, Forge, Crash]
+@dataclass(frozen=True)
+class CrashLoop:
+    host: str
+    start: float
+    end: float = math.inf
+
+
+Fault = Union[Loss, Duplicate, Delay, Partition, Slow, Forge, Crash, CrashLoop]
 
 
 def _on(host: str, src: str, dst: str) -> bool:
@@ -148,9 +161,16 @@ class FaultyLinks(Links):
 
 
 def install(bus: Bus, faults: tuple[Fault, ...]) -> None:
-    """Schedule the process faults (crashes, restarts) of ``faults`` on ``bus``."""
+    """Schedule the process faults (crashes, restarts, crash loops) of ``faults`` on ``bus``."""
     for f in faults:
-        if isinstance(f, Crash):
+        if isinstance(f, CrashLoop):
+            def loop(n: str = f.host, end: float = f.end) -> None:
+                host = bus.hosts[n]
+                host.fails_until = end
+                if host.alive:
+                    bus.exit(n, 1, "crash loop")
+            bus.at(f.start, loop)
+        elif isinstance(f, Crash):
             name = f.host
             if f.torn is not None:
                 bus.at(f.start, lambda n=name, t=f.torn: bus.crash_torn(n, t))
@@ -209,6 +229,26 @@ def draw(seed: int, *, hosts: list[str], sensor_hosts: list[str], horizon: float
                     and bool(rng.random() < 0.25))
             out.append(Crash(victim, start, end, wipe=wipe, torn=torn))
     return tuple(out)
+
+
+#: One seed in this many gets a crash loop on a sensor host (:func:`draw_crash_loop`).
+CRASH_LOOP_EVERY = 10
+
+
+def draw_crash_loop(seed: int, *, sensor_hosts: list[str], horizon: float, backoff_s: float) -> tuple[Fault, ...]:
+    """For one seed in ``CRASH_LOOP_EVERY``, a crash loop of one sensor host, drawn from the seed's own
+    stream: half of them for good (from 5 % to 40 % of the ``horizon``; the supervisor gives up after
+    its restarts, later than the run's last step, and the run goes on until it has), half ending
+    before the first restart (from 5 % to 15 % of the horizon, for less than ``backoff_s``), so the
+    host runs again after one failed start, before half the horizon as every other fault heals."""
+    if seed % CRASH_LOOP_EVERY != CRASH_LOOP_EVERY // 2 or not sensor_hosts:
+        return ()
+    rng = np.random.default_rng([seed, 3])
+    host = str(rng.choice(sensor_hosts))
+    if rng.random() < 0.5:
+        return (CrashLoop(host, float(rng.uniform(0.05, 0.4) * horizon)),)
+    start = float(rng.uniform(0.05, 0.15) * horizon)
+    return (CrashLoop(host, start, start + float(rng.uniform(0.05, 0.95) * backoff_s)),)
 
 
 def describe(faults: tuple[Fault, ...]) -> str:

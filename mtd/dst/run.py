@@ -4,6 +4,9 @@
     python -m mtd.dst --seeds 20000 --first 1000   # a longer soak
     python -m mtd.dst --seed 123 --shrink     # reproduce one seed bit for bit and shrink its faults
 
+Seeds are independent, so :func:`soak` spreads them over ``jobs`` worker processes (default: the
+CPUs this process may use); a seed's outcome does not depend on where or beside what it ran.
+
 A seed fixes everything: the plant's noise (``World.seed``), the fault schedule (:func:`faults.draw`)
 and the links' own draws (loss, duplication, jitter, forgery). :func:`shrink` removes faults one at a
 time while the run still fails (and halves the horizon while it still fails), so a failure ends as a
@@ -15,9 +18,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
+import multiprocessing
+import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +36,11 @@ from mtd.sim import AttackSpec
 from .bus import Bus
 from .check import Verdict, check
 from .deployment import ATTACKER, FUSION, PLANT, SCHEDULER, World, build
-from .faults import Crash, Fault, FaultyLinks, describe, draw, install
+from .faults import Crash, CrashLoop, Fault, FaultyLinks, describe, draw, draw_crash_loop, install
+from .supervisor import BACKOFF_S, Policy, RestartPolicy, VirtualSupervisor
 
-__all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "soak", "main"]
+__all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "outcomes", "soak",
+           "default_jobs", "main"]
 
 ROOT = bytes(range(32))
 
@@ -81,8 +90,10 @@ def faults_of(seed: int, world: World) -> tuple[Fault, ...]:
     hosts = [SCHEDULER, FUSION, PLANT, *(name for name, _ in world.sensor_hosts())]
     if world.attack is not None:
         hosts.append(ATTACKER)
-    return draw(seed, hosts=hosts, sensor_hosts=[name for name, _ in world.sensor_hosts()],
-                horizon=world.steps / world.rate)
+    sensor_hosts = [name for name, _ in world.sensor_hosts()]
+    horizon = world.steps / world.rate
+    return (draw(seed, hosts=hosts, sensor_hosts=sensor_hosts, horizon=horizon)
+            + draw_crash_loop(seed, sensor_hosts=sensor_hosts, horizon=horizon, backoff_s=BACKOFF_S))
 
 
 @dataclass
@@ -94,22 +105,28 @@ class Outcome:
     virtual_s: float
 
 
-def run_world(world: World, faults: tuple[Fault, ...], seed: int) -> tuple[Bus, Verdict]:
+def run_world(world: World, faults: tuple[Fault, ...], seed: int,
+              policies: Mapping[str, Policy] | None = None) -> tuple[Bus, Verdict]:
     """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
 
-    Of the processes the world checkpoints, only those the schedule crashes write checkpoints (the
-    others never read one back, and copying the defender's state every step is most of a short run's
-    cost)."""
+    ``policies``: each supervised host's restart policy (default: every host "on-failure" with the
+    launcher's defaults); the run goes on until fusion and the plant are done and the supervisor has
+    decided on every exit. Of the processes the world checkpoints, only those the schedule crashes
+    write checkpoints (the others never read one back, and copying the defender's state every step
+    is most of a short run's cost)."""
     reduced = _reduced(world.model)
-    crashed = {f.host for f in faults if isinstance(f, Crash)}
+    crashed = {f.host for f in faults if isinstance(f, (Crash, CrashLoop))}
     world = dataclasses.replace(world, checkpoint_fusion=world.checkpoint_fusion and FUSION in crashed,
                                 checkpoint_sensors=world.checkpoint_sensors and bool(crashed - {FUSION}))
     bus = Bus(FaultyLinks(faults=faults, seed=seed))
     build(bus, world, reduced)
+    supervisor = VirtualSupervisor(bus, policies if policies is not None
+                                   else {name: RestartPolicy() for name in bus.hosts})
     install(bus, faults)
     limit = world.steps / world.rate + 5.0
-    bus.run(limit, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None)
-    return bus, check(bus, world, faults, reduced)
+    bus.run(limit, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None
+            and supervisor.settled())
+    return bus, check(bus, world, faults, reduced, supervisor)
 
 
 def run_seed(seed: int, *, steps: int = 40) -> Outcome:
@@ -142,11 +159,49 @@ def shrink(world: World, faults: tuple[Fault, ...], seed: int,
     return world, faults
 
 
-def soak(seeds: range, *, steps: int = 40, progress: Callable[[Outcome], None] | None = None) -> list[Outcome]:
-    """Run every seed; the failing ones are returned (all, when ``progress`` wants to see each)."""
+#: Seeds per task sent to a worker (amortises the round trip; small enough to balance two workers).
+CHUNK = 20
+
+
+def default_jobs() -> int:
+    """The CPUs this process may run on (``MTD_DST_JOBS`` overrides)."""
+    env = os.environ.get("MTD_DST_JOBS")
+    if env is not None:
+        jobs = int(env)
+        if jobs < 1:
+            raise ValueError(f"MTD_DST_JOBS must be >= 1, got {env!r}")
+        return jobs
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _run_chunk(seeds: list[int], steps: int) -> list[Outcome]:
+    return [run_seed(seed, steps=steps) for seed in seeds]
+
+
+def outcomes(seeds: range, *, steps: int = 40, jobs: int = 1) -> Iterator[Outcome]:
+    """Every seed's outcome, in seed order; with ``jobs`` > 1 computed by that many spawned worker
+    processes (spawned, not forked: the caller may hold threads, e.g. a test's Zenoh session).
+    BLAS is pinned to one thread in the workers unless the environment says otherwise."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs == 1 or len(seeds) <= CHUNK:
+        for seed in seeds:
+            yield run_seed(seed, steps=steps)
+        return
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")      # read by the workers' numpy when they import it
+    chunks = [list(seeds[i:i + CHUNK]) for i in range(0, len(seeds), CHUNK)]
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for chunk in pool.map(_run_chunk, chunks, itertools.repeat(steps)):
+            yield from chunk
+
+
+def soak(seeds: range, *, steps: int = 40, progress: Callable[[Outcome], None] | None = None,
+         jobs: int = 1) -> list[Outcome]:
+    """Run every seed (over ``jobs`` processes); the failing ones are returned (all, when
+    ``progress`` wants to see each)."""
     failed = []
-    for seed in seeds:
-        out = run_seed(seed, steps=steps)
+    for out in outcomes(seeds, steps=steps, jobs=jobs):
         if progress is not None:
             progress(out)
         if not out.verdict.ok:
@@ -163,7 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=40, help="steps per run (default 40, 2 s at 20 Hz)")
     p.add_argument("--seed", type=int, default=None, help="run this one seed, print its faults and verdict")
     p.add_argument("--shrink", action="store_true", help="with --seed: shrink a failure to a short fault schedule")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes for the seeds (default: the usable CPUs, or MTD_DST_JOBS); "
+                        "results do not depend on it")
     a = p.parse_args(argv)
+    jobs = a.jobs if a.jobs is not None else default_jobs()
+    if jobs < 1 or a.seeds < 0 or a.steps < 1:
+        p.error("--jobs and --steps must be >= 1 and --seeds >= 0")
     if a.seed is not None:
         out = run_seed(a.seed, steps=a.steps)
         print(f"seed {a.seed}: {'ok' if out.verdict.ok else 'FAILED'} ({out.wall_s:.2f} s wall, "
@@ -177,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if out.verdict.ok else 1
     t0 = time.perf_counter()
     seen: list[Outcome] = []
-    failed = soak(range(a.first, a.first + a.seeds), steps=a.steps, progress=seen.append)
+    failed = soak(range(a.first, a.first + a.seeds), steps=a.steps, progress=seen.append, jobs=jobs)
     dt = time.perf_counter() - t0
     compared = sum(o.verdict.compared_steps for o in seen)
     judged = sum(o.verdict.recovery_checked for o in seen)
@@ -188,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     for o in seen:
         for f in o.faults:
             kinds[type(f).__name__] = kinds.get(type(f).__name__, 0) + 1
+    cpu = sum(o.wall_s for o in seen)
     print(f"{a.seeds} seeds from {a.first}: {a.seeds - len(failed)} passed, {len(failed)} failed in {dt:.1f} s "
-          f"({dt / max(a.seeds, 1) * 1000:.0f} ms a seed; {attacked} under attack); {compared} fused steps "
+          f"on {jobs} worker(s) ({dt / max(a.seeds, 1) * 1000:.0f} ms a seed; {cpu / max(a.seeds, 1) * 1000:.0f} ms "
+          f"a seed in one worker; {attacked} under attack); {compared} fused steps "
           f"compared with the reference ({skipped} seeds not compared); "
           f"{judged} steps judged after the recovery bound, longest recovery after the last fault "
           f"{recovery:.2f} s; faults drawn: "
