@@ -64,6 +64,7 @@ class Verdict:
     recovery_s: float | None = None
     recovery_checked: int = 0        # steps judged complete-or-not after the recovery bound
     reference: str = "compared"       # or why the reference comparison was skipped
+    reported: int = 0                # hosts the supervisor gave up on and reported (crash loops)
 
     def fail(self, what: str) -> None:
         self.ok = False
@@ -175,6 +176,7 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
     given_up: set[str] = set()
     if supervisor is not None:
         given_up = _check_supervisor(bus, supervisor, v)
+        v.reported = sum(e.kind == "skip" for e in supervisor.events)
         _check_crash_loops(bus, supervisor, faults, v)
     for host in bus.hosts.values():
         for crash in host.crashes:

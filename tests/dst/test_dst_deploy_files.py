@@ -6,7 +6,9 @@ sensors, checkpoints, deadline, detectors, rate and attack; a process is crashed
 gives it a restart policy, and restarts with its checkpoint only if the file gives it one (none of
 the four checkpoints its sensors: a restarted sensor host starts from nothing, and before step 50
 it skips from step 0 again, a second history of the same steps that mtd.dst.check then does not
-compare with its reference; the other invariants are judged).
+compare with its reference; the other invariants are judged). The virtual supervisor applies each
+process's restart policy as the launcher parses it from the file (``deploy.launcher.spec``), and a
+crash loop of a restartable sensor host must end reported after the file's number of restarts.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
+from deploy.launcher.spec import load_spec
 from mtd.dst.deployment import FUSION, World
-from mtd.dst.faults import draw
+from mtd.dst.faults import CrashLoop, draw
 from mtd.dst.run import ROOT, run_world
 from mtd.model import paper_model
 from mtd.sim import AttackSpec
@@ -74,6 +77,12 @@ def _paper():
     return _MODEL[0]
 
 
+def policies_of(path: Path, world: World) -> dict:
+    """The launcher's own RestartPolicy of every simulated process, parsed from the deploy file."""
+    hosts = {"scheduler", FUSION, "plant", "attacker", *(h for h, _ in world.sensor_hosts())}
+    return {inst.name: inst.restart for inst in load_spec(path).instances() if inst.name in hosts}
+
+
 @pytest.mark.parametrize("name", ["paper", "clean", "oracle", "secure"])
 def test_deploy_file_under_fault_schedules(name):
     """Seeds of loss, duplication, delay, partition, slow node, forgery and (where the file restarts
@@ -85,6 +94,21 @@ def test_deploy_file_under_fault_schedules(name):
         faults = draw(seed, hosts=hosts, sensor_hosts=victims or ["(none)"], horizon=STEPS / world.rate,
                       crash_fusion=FUSION in restartable)
         faults = tuple(f for f in faults if getattr(f, "host", "") != "(none)")
-        bus, verdict = run_world(dataclasses.replace(world), faults, seed)
+        bus, verdict = run_world(dataclasses.replace(world), faults, seed, policies_of(DEPLOY / f"{name}.toml", world))
         assert verdict.ok, (name, seed, faults, verdict.violations)
         assert bus.hosts[FUSION].finished == 0
+
+
+@pytest.mark.parametrize("name", ["paper", "clean", "oracle", "secure"])
+def test_deploy_file_crash_loop_is_reported_after_its_restarts(name):
+    """A restartable sensor host of the file that dies on every start from 0.2 s: the launcher's
+    policy from the file restarts it max_restarts times, then reports it; fusion (which these files
+    do not restart) goes on to the last step without its sensors."""
+    world, restartable, _ = world_of(DEPLOY / f"{name}.toml", 0)
+    policies = policies_of(DEPLOY / f"{name}.toml", world)
+    victim = sorted(h for h in restartable if h != FUSION)[0]
+    bus, verdict = run_world(world, (CrashLoop(victim, 0.2),), 0, policies)
+    assert verdict.ok, (name, victim, verdict.violations)
+    assert not bus.hosts[victim].alive
+    assert len(bus.hosts[victim].starts) == 1 + policies[victim].max_restarts
+    assert bus.hosts[FUSION].finished == 0

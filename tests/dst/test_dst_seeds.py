@@ -21,7 +21,7 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import ROOT, _reduced, base_world, faults_of, run_seed, run_world, shrink, small_model
+from mtd.dst.run import ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_world, shrink, small_model
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
@@ -30,21 +30,28 @@ SEEDS = int(os.environ.get("MTD_DST_SEEDS", "300"))
 
 def test_every_seed_of_the_default_run_passes_the_checker():
     """Each seed's faults (loss, duplication, delay, partition, slow node, forged copies, crash and
-    torn crash with restart) leave every invariant of mtd.dst.check intact."""
+    torn crash with restart, crash loops under the launcher's restart policy) leave every invariant
+    of mtd.dst.check intact. Seeds run over ``MTD_DST_JOBS`` worker processes (default: the CPUs)."""
+    jobs = default_jobs()
     t0 = time.perf_counter()
     failed = []
-    compared = recovery_checked = 0
-    for seed in range(SEEDS):
-        out = run_seed(seed)
+    compared = recovery_checked = reported = 0
+    one_worker = 0.0
+    for out in outcomes(range(SEEDS), jobs=jobs):
         compared += out.verdict.compared_steps
         recovery_checked += out.verdict.recovery_checked
+        reported += out.verdict.reported
+        one_worker += out.wall_s
         if not out.verdict.ok:
-            failed.append((seed, out.verdict.violations[:2]))
+            failed.append((out.seed, out.verdict.violations[:2]))
     dt = time.perf_counter() - t0
-    print(f"\n{SEEDS} seeds in {dt:.1f} s ({dt / SEEDS * 1000:.0f} ms a seed), {compared} fused steps compared, "
-          f"{recovery_checked} steps judged after the recovery bound")
+    print(f"\n{SEEDS} seeds in {dt:.1f} s on {jobs} worker(s) ({dt / SEEDS * 1000:.0f} ms a seed; "
+          f"{one_worker / SEEDS * 1000:.0f} ms a seed in one worker), {compared} fused steps compared, "
+          f"{recovery_checked} steps judged after the recovery bound, {reported} crash loops reported")
     assert failed == [], failed[:5]
     assert compared > SEEDS * 5 and recovery_checked > SEEDS   # neither comparison is vacuous
+    if SEEDS >= 100:
+        assert reported > 0                                   # some crash loop ran to its report
 
 
 def _records(bus: Bus) -> list[dict]:
