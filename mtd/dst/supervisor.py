@@ -29,8 +29,16 @@ from typing import Protocol
 
 from .bus import Bus, Host
 
-__all__ = ["MAX_RESTARTS", "BACKOFF_S", "POLL_S", "Policy", "RestartPolicy", "SupervisorEvent",
-           "VirtualSupervisor", "poll_after"]
+__all__ = [
+    "BACKOFF_S",
+    "MAX_RESTARTS",
+    "POLL_S",
+    "Policy",
+    "RestartPolicy",
+    "SupervisorEvent",
+    "VirtualSupervisor",
+    "poll_after",
+]
 
 #: deploy.launcher.spec.DEFAULT_MAX_RESTARTS
 MAX_RESTARTS = 5

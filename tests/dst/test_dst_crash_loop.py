@@ -12,7 +12,6 @@ import pytest
 from deploy.launcher.deployment import Deployment
 from deploy.launcher.spec import DEFAULT_BACKOFF_S, DEFAULT_MAX_RESTARTS
 from deploy.launcher.spec import RestartPolicy as LauncherPolicy
-from mtd.dst import supervisor as sup_module
 from mtd.dst.bus import Bus
 from mtd.dst.deployment import FUSION
 from mtd.dst.faults import CRASH_LOOP_EVERY, Crash, CrashLoop, draw_crash_loop
@@ -177,6 +176,6 @@ def test_a_crash_by_hand_during_a_crash_loop(monkeypatch):
     the supervisor still gives up after five automatic restarts."""
     world = base_world(0)
     faults = (CrashLoop("sensors_b", 0.2), Crash("sensors_b", 0.25, 0.4))
-    bus, verdict, sup = _supervisor_of(world, faults, 0, monkeypatch=monkeypatch)
+    _, verdict, sup = _supervisor_of(world, faults, 0, monkeypatch=monkeypatch)
     assert verdict.ok, verdict.violations
     assert sup.restarts["sensors_b"] == 5 and len(sup.reported("sensors_b")) == 1

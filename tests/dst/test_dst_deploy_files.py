@@ -106,7 +106,7 @@ def test_deploy_file_crash_loop_is_reported_after_its_restarts(name):
     do not restart) goes on to the last step without its sensors."""
     world, restartable, _ = world_of(DEPLOY / f"{name}.toml", 0)
     policies = policies_of(DEPLOY / f"{name}.toml", world)
-    victim = sorted(h for h in restartable if h != FUSION)[0]
+    victim = min(h for h in restartable if h != FUSION)
     bus, verdict = run_world(world, (CrashLoop(victim, 0.2),), 0, policies)
     assert verdict.ok, (name, victim, verdict.violations)
     assert not bus.hosts[victim].alive
