@@ -21,11 +21,12 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_world, shrink, small_model
+from mtd.dst.run import (ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_seed, run_world, shrink,
+                         small_model)
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
-SEEDS = int(os.environ.get("MTD_DST_SEEDS", "300"))
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "800"))
 
 
 def test_every_seed_of_the_default_run_passes_the_checker():
@@ -158,3 +159,17 @@ def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
     bus, verdict = run_world(world, faults, 864)
     assert bus.hosts[FUSION].incarnation == 2
     assert verdict.ok, verdict.violations
+
+
+def test_seeds_give_the_same_outcomes_in_worker_processes(monkeypatch):
+    """A seed's outcome does not depend on the process it ran in: two workers, three chunks, equal
+    verdicts and schedules to running each seed here."""
+    monkeypatch.setattr("mtd.dst.run.CHUNK", 2)
+    seeds = range(20, 26)
+    parallel = list(outcomes(seeds, jobs=2))
+    assert [o.seed for o in parallel] == list(seeds)
+    for out in parallel:
+        here = run_seed(out.seed)
+        assert out.faults == here.faults
+        assert dataclasses.asdict(out.verdict) == dataclasses.asdict(here.verdict)
+        assert out.virtual_s == here.virtual_s
