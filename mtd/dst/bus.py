@@ -170,6 +170,7 @@ class Bus:
         """The process of ``name`` exits by itself with ``code``: as :meth:`crash`, then ``on_exit``."""
         host = self.hosts[name]
         host.exits.append((self.now, code, why))
+        host.torn = None          # a torn crash armed for this process has nothing left to cut
         self.crash(name)
         if self.on_exit is not None:
             self.on_exit(host, code)

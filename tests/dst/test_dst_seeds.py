@@ -1,8 +1,9 @@
 """Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
 
-The default run covers ``MTD_DST_SEEDS`` seeds (300 unless set: about 85 s on the idle 2-core machine,
-so the whole suite stays well under 15 minutes; the issue's 1,000 seeds take 282 s there, see
-docs/faults.md); ``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
+The default run covers ``MTD_DST_SEEDS`` seeds (800 unless set) over ``MTD_DST_JOBS`` worker
+processes (default: every CPU): what fits in 2 minutes on the idle 2-core machine by this branch's
+measurements, not the issue's 1,000 (docs/faults.md "Deterministic simulation" gives the numbers);
+``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
 ``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
 the protocol is wrong, and a failing seed shrinks to a short fault schedule.
 """
