@@ -167,10 +167,9 @@ def default_jobs() -> int:
     """The CPUs this process may run on (``MTD_DST_JOBS`` overrides)."""
     env = os.environ.get("MTD_DST_JOBS")
     if env is not None:
-        jobs = int(env)
-        if jobs < 1:
-            raise ValueError(f"MTD_DST_JOBS must be >= 1, got {env!r}")
-        return jobs
+        if not env.strip().isdigit() or int(env) < 1:
+            raise ValueError(f"MTD_DST_JOBS must be an integer >= 1, got {env!r}")
+        return int(env)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
@@ -222,7 +221,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="worker processes for the seeds (default: the usable CPUs, or MTD_DST_JOBS); "
                         "results do not depend on it")
     a = p.parse_args(argv)
-    jobs = a.jobs if a.jobs is not None else default_jobs()
+    try:
+        jobs = a.jobs if a.jobs is not None else default_jobs()
+    except ValueError as err:
+        p.error(str(err))
     if jobs < 1 or a.seeds < 0 or a.steps < 1:
         p.error("--jobs and --steps must be >= 1 and --seeds >= 0")
     if a.seed is not None:

@@ -179,3 +179,12 @@ def test_a_crash_by_hand_during_a_crash_loop(monkeypatch):
     _, verdict, sup = _supervisor_of(world, faults, 0, monkeypatch=monkeypatch)
     assert verdict.ok, verdict.violations
     assert sup.restarts["sensors_b"] == 5 and len(sup.reported("sensors_b")) == 1
+
+
+def test_an_exit_drops_a_torn_crash_armed_for_the_process():
+    """A torn crash armed, then the process exits by itself: its next incarnation is not cut."""
+    bus = Bus()
+    host = bus.add("idle", _Idle)
+    bus.crash_torn("idle", 1)
+    bus.exit("idle", 1, "test")
+    assert host.torn is None and not host.alive and host.exits == [(0.0, 1, "test")]
