@@ -13,8 +13,10 @@ log). The bus executes a node's actions as ``services.runtime`` does over Zenoh:
 - ``Checkpoint``, ``Audit`` (exactly once by (step, sensor, action, reason), as the SQLite index),
   ``Record``, ``Log``: kept by the host; ``Stop``: the node is done.
 
-A node that raises is recorded in ``Host.crashes`` and treated as a process that died (no restart
-unless the fault schedule restarts it): the checker reports it.
+A node that raises is recorded in ``Host.crashes`` and treated as a process that exited with code 1:
+the checker reports it, and ``Bus.on_exit`` (the virtual supervisor of :mod:`mtd.dst.supervisor`,
+when one watches) decides whether it restarts. Every start and every such exit is kept
+(``Host.starts``, ``Host.exits``) for the checker.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import copy
 import functools
 import heapq
 import itertools
+import math
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -82,6 +85,9 @@ class Host:
     tick_at: float | None = None
     last_seq: int = 0
     torn: int | None = None          # crash after this many actions of the next action list
+    fails_until: float = -math.inf   # every start before this virtual time exits at once (a crash loop)
+    starts: list[float] = field(default_factory=list)               # virtual times of every start
+    exits: list[tuple[float, int, str]] = field(default_factory=list)  # (time, code, why) of its own exits
 
     def events(self, name: str) -> list[tuple[float, Log]]:
         return [(t, log) for t, log in self.logs if log.event == name]
@@ -107,8 +113,14 @@ class Bus:
         self._queries: dict[int, _Query] = {}
         self._qids = itertools.count(1)
         self.delivered = 0
+        # key -> [(live subscriber, tag)] and [(live queryable host, name)], in host order; cleared
+        # whenever a host starts or dies (the only times subscriptions or liveness change)
+        self._routes: dict[str, list[tuple[Host, str]]] = {}
+        self._answerers: dict[str, list[tuple[Host, str]]] = {}
         #: every publication: (virtual time, source host, key, payload), for the checker
         self.trace: list[tuple[float, str, str, bytes]] = []
+        #: called with (host, exit code) when a process exits by itself (see :meth:`exit`)
+        self.on_exit: Callable[[Host, int], None] | None = None
 
     # ---- hosts
     def add(self, name: str, factory: Callable[[Callable[[], int]], Node], *, start: bool = True) -> Host:
@@ -131,9 +143,15 @@ class Bus:
         host.incarnation += 1
         host.finished = None
         host.tick_at = None
+        host.starts.append(self.now)
+        if self.now < host.fails_until:
+            self.exit(name, 1, "exits on start (crash loop)")
+            return
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
+        self._routes.clear()
+        self._answerers.clear()
         saved = host.checkpoint
         if saved is not None:
             self._run(host, lambda: node.restore(copy.deepcopy(saved)))
@@ -149,11 +167,22 @@ class Bus:
         if host.alive:
             host.torn = after
 
+    def exit(self, name: str, code: int, why: str) -> None:
+        """The process of ``name`` exits by itself with ``code``: as :meth:`crash`, then ``on_exit``."""
+        host = self.hosts[name]
+        host.exits.append((self.now, code, why))
+        host.torn = None          # a torn crash armed for this process has nothing left to cut
+        self.crash(name)
+        if self.on_exit is not None:
+            self.on_exit(host, code)
+
     def crash(self, name: str) -> None:
         """Kill a host's process: its node and everything in flight to it are gone; its disk stays."""
         host = self.hosts[name]
         host.alive = False
         host.node = None
+        self._routes.clear()
+        self._answerers.clear()
 
     # ---- the clock
     def at(self, t: float, what: Callable[[], None]) -> None:
@@ -206,7 +235,7 @@ class Bus:
             actions = call()
         except Exception:  # noqa: BLE001 - a node that raises is a process that died: record it
             host.crashes.append(f"t={self.now:.6f}\n{traceback.format_exc()}")
-            self.crash(host.name)
+            self.exit(host.name, 1, "raised")
             return
         if host.torn is not None and actions:
             cut = min(host.torn, len(actions) - 1)
@@ -222,14 +251,12 @@ class Bus:
         if isinstance(a, Publish):
             self.trace.append((self.now, host.name, a.key, a.payload))
             forge = getattr(self.links, "forge", None)
-            for dst in self.hosts.values():
-                tag = next((tag for pat, tag in dst.subs if key_matches(pat, a.key)), None) if dst.alive else None
-                if tag is not None:
-                    for delay in self.links.copies(host.name, dst.name, a.key, self.now):
-                        self._deliver(dst, Message(tag, a.key, a.payload), delay)
-                        bad = forge(host.name, dst.name, a.payload, self.now) if forge is not None else None
-                        if bad is not None:
-                            self._deliver(dst, Message(tag, a.key, bad), delay)
+            for dst, tag in self._subscribers(a.key):
+                for delay in self.links.copies(host.name, dst.name, a.key, self.now):
+                    self._deliver(dst, Message(tag, a.key, a.payload), delay)
+                    bad = forge(host.name, dst.name, a.payload, self.now) if forge is not None else None
+                    if bad is not None:
+                        self._deliver(dst, Message(tag, a.key, bad), delay)
         elif isinstance(a, Query):
             self._query(host, a)
         elif isinstance(a, Reply):
@@ -252,15 +279,30 @@ class Bus:
         elif not isinstance(a, Done):
             raise TypeError(f"not an action: {a!r}")
 
+    def _subscribers(self, key: str) -> list[tuple[Host, str]]:
+        """Live hosts subscribed to ``key``, each with the tag of its first matching subscription."""
+        got = self._routes.get(key)
+        if got is None:
+            got = self._routes[key] = [
+                (dst, tag) for dst in self.hosts.values() if dst.alive
+                for tag in [next((tag for pat, tag in dst.subs if key_matches(pat, key)), None)] if tag is not None]
+        return got
+
+    def _answering(self, key: str) -> list[tuple[Host, str]]:
+        """Live hosts with a queryable matching ``key``, each with its first matching queryable's name."""
+        got = self._answerers.get(key)
+        if got is None:
+            got = self._answerers[key] = [
+                (dst, names[0]) for dst in self.hosts.values() if dst.alive
+                for names in [[name for pat, name in dst.queryables if key_matches(pat, key)]] if names]
+        return got
+
     def _query(self, host: Host, q: Query) -> None:
-        for dst in self.hosts.values():
-            names = [name for pat, name in dst.queryables if key_matches(pat, q.key)] if dst.alive else []
-            if not names:
-                continue
+        for dst, name in self._answering(q.key):
             qid = next(self._qids)
             self._queries[qid] = _Query(host.name, host.incarnation, q.tag, self.now + q.timeout)
             for delay in self.links.copies(host.name, dst.name, q.key, self.now)[:1]:
-                self._deliver(dst, Message(f"query:{names[0]}", q.key, q.payload or b"", qid), delay)
+                self._deliver(dst, Message(f"query:{name}", q.key, q.payload or b"", qid), delay)
 
     def _reply(self, host: Host, r: Reply) -> None:
         q = self._queries.get(r.query_id)

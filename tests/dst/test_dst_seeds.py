@@ -1,8 +1,9 @@
 """Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
 
-The default run covers ``MTD_DST_SEEDS`` seeds (300 unless set: about 85 s on the idle 2-core machine,
-so the whole suite stays well under 15 minutes; the issue's 1,000 seeds take 282 s there, see
-docs/faults.md); ``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
+The default run covers ``MTD_DST_SEEDS`` seeds (800 unless set) over ``MTD_DST_JOBS`` worker
+processes (default: every CPU): what fits in 2 minutes on the idle 2-core machine by this branch's
+measurements, not the issue's 1,000 (docs/faults.md "Deterministic simulation" gives the numbers);
+``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
 ``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
 the protocol is wrong, and a failing seed shrinks to a short fault schedule.
 """
@@ -21,30 +22,38 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import ROOT, _reduced, base_world, faults_of, run_seed, run_world, shrink, small_model
+from mtd.dst.run import (ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_seed, run_world, shrink,
+                         small_model)
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
-SEEDS = int(os.environ.get("MTD_DST_SEEDS", "300"))
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "800"))
 
 
 def test_every_seed_of_the_default_run_passes_the_checker():
     """Each seed's faults (loss, duplication, delay, partition, slow node, forged copies, crash and
-    torn crash with restart) leave every invariant of mtd.dst.check intact."""
+    torn crash with restart, crash loops under the launcher's restart policy) leave every invariant
+    of mtd.dst.check intact. Seeds run over ``MTD_DST_JOBS`` worker processes (default: the CPUs)."""
+    jobs = default_jobs()
     t0 = time.perf_counter()
     failed = []
-    compared = recovery_checked = 0
-    for seed in range(SEEDS):
-        out = run_seed(seed)
+    compared = recovery_checked = reported = 0
+    one_worker = 0.0
+    for out in outcomes(range(SEEDS), jobs=jobs):
         compared += out.verdict.compared_steps
         recovery_checked += out.verdict.recovery_checked
+        reported += out.verdict.reported
+        one_worker += out.wall_s
         if not out.verdict.ok:
-            failed.append((seed, out.verdict.violations[:2]))
+            failed.append((out.seed, out.verdict.violations[:2]))
     dt = time.perf_counter() - t0
-    print(f"\n{SEEDS} seeds in {dt:.1f} s ({dt / SEEDS * 1000:.0f} ms a seed), {compared} fused steps compared, "
-          f"{recovery_checked} steps judged after the recovery bound")
+    print(f"\n{SEEDS} seeds in {dt:.1f} s on {jobs} worker(s) ({dt / SEEDS * 1000:.0f} ms a seed; "
+          f"{one_worker / SEEDS * 1000:.0f} ms a seed in one worker), {compared} fused steps compared, "
+          f"{recovery_checked} steps judged after the recovery bound, {reported} crash loops reported")
     assert failed == [], failed[:5]
     assert compared > SEEDS * 5 and recovery_checked > SEEDS   # neither comparison is vacuous
+    if SEEDS >= 100:
+        assert reported > 0                                   # some crash loop ran to its report
 
 
 def _records(bus: Bus) -> list[dict]:
@@ -151,3 +160,17 @@ def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
     bus, verdict = run_world(world, faults, 864)
     assert bus.hosts[FUSION].incarnation == 2
     assert verdict.ok, verdict.violations
+
+
+def test_seeds_give_the_same_outcomes_in_worker_processes(monkeypatch):
+    """A seed's outcome does not depend on the process it ran in: two workers, three chunks, equal
+    verdicts and schedules to running each seed here."""
+    monkeypatch.setattr("mtd.dst.run.CHUNK", 2)
+    seeds = range(20, 26)
+    parallel = list(outcomes(seeds, jobs=2))
+    assert [o.seed for o in parallel] == list(seeds)
+    for out in parallel:
+        here = run_seed(out.seed)
+        assert out.faults == here.faults
+        assert dataclasses.asdict(out.verdict) == dataclasses.asdict(here.verdict)
+        assert out.virtual_s == here.virtual_s
