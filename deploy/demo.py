@@ -34,16 +34,43 @@ from mtd.model import paper_model, save_model
 from mtd.report import report_run
 
 SCENARIOS = {"paper": (5, 6, 7, 8, 9), "oracle": (5, 6, 7, 8, 9), "clean": (), "grid14": None}
+#: The sensor hosts of the paper-style deploy files (paper, clean, oracle, secure, mesh): two processes.
+PAPER_HOSTS = {"c1": (0, 1, 2, 3, 4), "c2": (5, 6, 7, 8, 9)}
 #: Grid scenarios: the case, and q of exclusion (units) that the deploy file's fusion runs with.
 GRID = {"grid14": ("case14", 2)}
 
 
-def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int) -> None:
+def deploy_hosts(path: Path) -> dict[str, tuple[int, ...]]:
+    """The sensor hosts of a deploy file: ``--host`` -> ``--ids`` of each ``services.sensor`` command
+    (a command without ``--host`` hosts its one sensor, named by its index), for the key files."""
+    import tomllib
+
+    from services.protocol import parse_ids
+
+    hosts: dict[str, tuple[int, ...]] = {}
+    for name, svc in tomllib.loads(Path(path).read_text())["services"].items():
+        cmd = [str(x) for x in svc["command"]]
+        if "services.sensor" not in cmd:
+            continue
+        flag = {f: cmd[cmd.index(f) + 1] for f in ("--host", "--ids") if f in cmd}
+        ids = parse_ids(flag.get("--ids", ""))
+        if not ids:
+            raise ValueError(f"{path}: services.{name} must name its sensors with --ids")
+        hosts[flag.get("--host", str(ids[0]))] = ids
+    return hosts
+
+
+def prepare(run_dir: Path, attacked: tuple[int, ...], model_seed: int,
+            hosts: dict[str, tuple[int, ...]] | None = None) -> None:
+    """Model and key files of a paper scenario; ``hosts``: the deploy file's sensor hosts (default
+    :data:`PAPER_HOSTS`)."""
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
     save_model(paper_model(model_seed), run_dir / "model.npz")
-    init_keys(run_dir / "keys", default_nodes(10, attacker=bool(attacked)), attacked=attacked)
+    hosts = PAPER_HOSTS if hosts is None else hosts
+    init_keys(run_dir / "keys", default_nodes(10, attacker=bool(attacked), hosts=hosts), attacked=attacked,
+              hosts=hosts)
     (run_dir / "run.json").write_text(json.dumps({"attacked": list(attacked), "model_seed": model_seed}))
 
 
@@ -63,7 +90,9 @@ def prepare_grid(run_dir: Path, case: str, q: int) -> tuple[int, ...]:
     target = choose_target(model, meta, units)
     attacked = tuple(sorted(s for u in target["units"] for s in units[u]))
     save_model_atomic(model, run_dir / "model.npz", meta)
-    init_keys(run_dir / "keys", default_nodes(model.m, attacker=True), attacked=attacked)
+    # One sensor host per unit (bus b's RTU, named as the unit: deploy/grid14.toml's --host).
+    hosts = {str(meta["units"][u]): tuple(ids) for u, ids in enumerate(units)}
+    init_keys(run_dir / "keys", default_nodes(model.m, attacker=True, hosts=hosts), attacked=attacked, hosts=hosts)
     (run_dir / "run.json").write_text(json.dumps({
         "attacked": list(attacked), "grid": {
             "case": case, "q": q, "units": [str(u) for u in meta["units"]],
@@ -188,7 +217,7 @@ def run(scenario: str, run_dir: Path, timeout: float, model_seed: int, overrides
     if scenario in GRID:
         prepare_grid(run_dir, *GRID[scenario])
     else:
-        prepare(run_dir, SCENARIOS[scenario], model_seed)
+        prepare(run_dir, SCENARIOS[scenario], model_seed, hosts=deploy_hosts(deploy_file))
     dep = Deployment.from_file(deploy_file, run_dir=run_dir, overrides=overrides)
     print(f"starting {deploy_file} (run folder {run_dir}) ...", flush=True)
     status = Status(run_dir)

@@ -357,19 +357,42 @@ def cmd_keys(args) -> int:
     from .keys import default_nodes, init_keys
 
     attacked = parse_index_list(args.attacker) if args.attacker else ()
+    hosts = parse_hosts(args.host) if args.host else None
+    m = sum(map(len, hosts.values())) if hosts else (10 if args.sensors is None else args.sensors)
+    if hosts and args.sensors is not None and args.sensors != m:
+        raise SystemExit(f"mtd keys init: --sensors {args.sensors} but the --host layout owns {m} sensors")
     if args.nodes:
         nodes = args.nodes.split(",") + (["attacker"] if attacked and "attacker" not in args.nodes.split(",") else [])
     else:
-        nodes = default_nodes(args.sensors, attacker=bool(attacked))
+        try:
+            nodes = default_nodes(m, attacker=bool(attacked), hosts=hosts)
+        except ValueError as exc:
+            raise SystemExit(f"mtd keys init: {exc}") from exc
     try:
-        paths = init_keys(Path(args.dir), nodes, attacked=attacked, overwrite=args.force)
+        paths = init_keys(Path(args.dir), nodes, attacked=attacked, overwrite=args.force, hosts=hosts)
     except ValueError as exc:
         raise SystemExit(f"mtd keys init: {exc}") from exc
     print(f"wrote {len(paths)} key files to {args.dir} (mode 0600); give each service only its own file")
+    if hosts:
+        print("sensor hosts (one key file each): " + "; ".join(f"sensor-{h}.key owns {','.join(map(str, ids))}"
+                                                             for h, ids in hosts.items()))
     if attacked:
         print(f"attacker.key holds the transducer keys of sensors {','.join(map(str, attacked))} (the scenario's "
               "compromise) and nothing else")
     return 0
+
+
+def parse_hosts(values: list[str]) -> dict[str, tuple[int, ...]]:
+    """``["c1=0-4", "c2=5-9"]`` -> ``{"c1": (0, ..., 4), "c2": (5, ..., 9)}``; a clear error otherwise."""
+    hosts: dict[str, tuple[int, ...]] = {}
+    for value in values:
+        name, eq, ids = value.partition("=")
+        if not eq or not name or not ids.strip():
+            raise SystemExit(f"--host {value!r}: use NAME=SENSORS, e.g. --host c1=0-4")
+        if name in hosts:
+            raise SystemExit(f"--host {name!r} given twice")
+        hosts[name] = parse_index_list(ids)
+    return hosts
 
 
 def parse_index_list(text: str) -> tuple[int, ...]:
@@ -571,7 +594,12 @@ def build_parser() -> argparse.ArgumentParser:
     keys = sub.add_parser("keys", help="key material").add_subparsers(dest="sub", required=True)
     k = keys.add_parser("init", help="create the root secret and one key file per node (mode 0600)")
     k.add_argument("dir")
-    k.add_argument("--sensors", type=int, default=10, help="number of sensor nodes (default 10)")
+    k.add_argument("--sensors", type=int, default=None,
+                   help="number of sensors, each its own host sensor-<i> (default 10; with --host, what the hosts own)")
+    k.add_argument("--host", action="append", metavar="NAME=SENSORS",
+                   help="a sensor process (the trust unit) and the sensors it hosts, e.g. --host c1=0-4 --host "
+                        "c2=5-9: writes sensor-NAME.key with one estimates key and those transducers; repeat for "
+                        "every host (they must own 0..m-1 once each). Default: one host per sensor")
     k.add_argument("--nodes", help="comma-separated node ids instead of the default set")
     k.add_argument("--attacker", metavar="SENSORS",
                    help="also write attacker.key with the transducer keys of these sensors (e.g. 5-9): the "

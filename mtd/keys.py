@@ -20,11 +20,12 @@ the keys are made, since a compromise is a fact of the scenario, not of a role):
 ==================  ==============================================  =================================
 stream              topics                                          grants
 ==================  ==============================================  =================================
-``transducer/<i>``  ``plant/reading/<name_i>``, ``tampered/<name_i>``  plant W, sensor-i R, attacker RW
-                                                                    (only for the sensors it owns)
+``transducer/<i>``  ``plant/reading/<name_i>``, ``tampered/<name_i>``  plant W, the host of sensor i R,
+                                                                    attacker RW (only the sensors it owns)
 ``input``           ``plant/input``, its history replies            plant W, sensors R, fusion R,
                                                                     scheduler V
-``estimate/<i>``    ``sensor/<name_i>/estimate``                    sensor-i W, fusion R
+``estimates/<h>``   ``sensor/<h>/estimates``                        sensor-<h> W, fusion R (both grants
+                                                                    list the sensors host h owns)
 ``control``         ``fusion/control`` (the input for the plant)    fusion W, plant R
 ``fused``           ``fusion/estimate``                             fusion W, observer R, console R
 ``event``           ``fusion/event``                                fusion W, observer R, console R
@@ -33,6 +34,13 @@ stream              topics                                          grants
 ``admin``           ``admin/**``                                    operator W, console W, fusion R
 ``query/<node>``    the node's queries (epochs, input history)      that node W, scheduler R, plant R
 ==================  ==============================================  =================================
+
+Sensor hosts (DESIGN section 4, amended): a sensor *process* is the trust unit. Host ``h`` is node
+``sensor-<h>`` and holds one key file with the transducer keys of the sensors it hosts and the write
+key of its one estimates stream ``estimates/<h>``; the ``sensors`` of that grant (in its file and in
+fusion's) are the sensors it owns, so fusion refuses an entry for any other. The layout is a fact of
+the deployment, given when the keys are made (``hosts``: ``{"c1": (0, 1, 2, 3, 4), ...}``); without
+one every sensor is its own host, named by its index (``sensor-3`` hosts sensor 3).
 
 A node's role is the part of its id before the first ``"-"`` (``"sensor-3"`` has role ``"sensor"``).
 The only file functions are the explicit :func:`init_keys`, :func:`save_node_keys`,
@@ -83,6 +91,9 @@ __all__ = [
     "allowed",
     "node_keys",
     "default_nodes",
+    "default_hosts",
+    "host_of",
+    "sensor_hosts",
     "init_keys",
     "save_node_keys",
     "load_node_keys",
@@ -94,7 +105,7 @@ ROOT_FILE = "root.key"
 ROOT_FORMAT = "mtd-root-key"
 NODE_FORMAT = "mtd-node-key"
 ROOT_VERSION = 1
-FILE_VERSION = 2
+FILE_VERSION = 3   # 3: one estimates stream per sensor host (its grant lists the sensors)
 MAX_FILE_SIZE = 1 << 20
 
 ROLES = frozenset({"plant", "sensor", "fusion", "scheduler", "operator", "observer", "console", "attacker"})
@@ -149,10 +160,66 @@ def role(node_id: str) -> str:
     return name
 
 
-def _sensor_index(node_id: str) -> int | None:
-    """``3`` for ``sensor-3``; None for a sensor id without a plain index."""
-    tail = node_id.split("-", 1)[1] if "-" in node_id else ""
-    return int(tail) if tail.isdigit() else None
+def host_of(node_id: str) -> str:
+    """The host name of a sensor node: ``"c1"`` for ``sensor-c1``, ``"3"`` for ``sensor-3``.
+
+    Raises
+    ------
+    ValueError
+        If ``node_id`` is not a sensor node with a host name.
+    """
+    if role(node_id) != "sensor" or "-" not in node_id:
+        raise ValueError(f"sensor node {node_id!r} must be sensor-<host>, e.g. sensor-c1 or sensor-3")
+    return node_id.split("-", 1)[1]
+
+
+def default_hosts(n_sensors: int) -> dict[str, tuple[int, ...]]:
+    """One host per sensor, named by its index: ``{"0": (0,), "1": (1,), ...}``."""
+    return {str(i): (i,) for i in range(n_sensors)}
+
+
+def _check_hosts(hosts: Mapping[str, Sequence[int]]) -> dict[str, tuple[int, ...]]:
+    """``hosts`` with its sensors as sorted tuples; refused unless the hosts partition 0..m-1."""
+    out: dict[str, tuple[int, ...]] = {}
+    for host, ids in hosts.items():
+        role(f"sensor-{host}")  # a host name is one or more lowercase chunks: c1, rtu-7, 3
+        ids = tuple(sorted(ids))
+        if not ids or any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in ids):
+            raise ValueError(f"host {host!r} must own at least one sensor index >= 0, got {ids}")
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"host {host!r} lists a sensor twice: {ids}")
+        out[host] = ids
+    owned = sorted(i for ids in out.values() for i in ids)
+    if owned != list(range(len(owned))):
+        twice = sorted({i for i in owned if owned.count(i) > 1})
+        raise ValueError(f"the hosts must own each of the sensors 0..m-1 exactly once; "
+                         f"{f'owned twice: {twice}' if twice else f'got {owned}'}")
+    return out
+
+
+def sensor_hosts(nodes: Sequence[str], hosts: Mapping[str, Sequence[int]] | None = None) -> dict[str, tuple[int, ...]]:
+    """The sensor hosts of a deployment of ``nodes``: host name -> the sensors it owns.
+
+    Without ``hosts`` every sensor node must be ``sensor-<i>`` (one host per sensor, i = 0..m-1).
+    With it, the sensor nodes must be exactly ``sensor-<h>`` for its hosts.
+
+    Raises
+    ------
+    ValueError
+        If the sensor nodes and the layout disagree, or the hosts do not own 0..m-1 once each.
+    """
+    names = [host_of(n) for n in nodes if role(n) == "sensor"]
+    if hosts is None:
+        idx = sorted(int(h) for h in names if h.isdigit())
+        if len(idx) != len(names) or idx != list(range(len(idx))):
+            raise ValueError(f"sensor nodes must be sensor-0 .. sensor-<m-1> unless a host layout is given, got "
+                             f"{['sensor-' + h for h in names]}")
+        return default_hosts(len(idx))
+    layout = _check_hosts(hosts)
+    if sorted(names) != sorted(layout):
+        raise ValueError(f"sensor nodes {sorted('sensor-' + h for h in names)} do not match the hosts "
+                         f"{sorted('sensor-' + h for h in layout)}")
+    return layout
 
 
 def _derive(root: bytes, info: bytes) -> bytes:
@@ -191,7 +258,7 @@ def schedule_secret(root: bytes) -> bytes:
 
 
 def grants(node: str, *, n_sensors: int, attacked: Collection[int] = (),
-           askers: Iterable[str] = ()) -> dict[str, str]:
+           askers: Iterable[str] = (), hosts: Mapping[str, Sequence[int]] | None = None) -> dict[str, str]:
     """The row of the role x stream table for ``node``: stream -> access.
 
     Parameters
@@ -204,22 +271,27 @@ def grants(node: str, *, n_sensors: int, attacked: Collection[int] = (),
         The sensors whose transducers the attacker owns (only the ``attacker`` row uses it).
     askers : Iterable of str, optional
         Node ids whose queries the scheduler and the plant answer (they read ``query/<asker>``).
+    hosts : Mapping of str to sequence of int, optional
+        The sensor hosts (host name -> its sensors; default :func:`default_hosts`); the sensors of an
+        ``estimates/<h>`` grant are ``hosts[h]`` (:func:`node_keys` puts them in the grant).
     """
     mine = role(node)
     m = n_sensors
+    layout = default_hosts(m) if hosts is None else _check_hosts(hosts)
     if mine == "plant":
         row = {f"transducer/{i}": "write" for i in range(m)}
         row |= {"input": "write", "control": "read", "switch": "read", "query/plant": "write"}
         row |= {f"query/{a}": "read" for a in askers if a != node and role(a) in ("sensor", "fusion")}
         return row
     if mine == "sensor":
-        i = _sensor_index(node)
-        if i is None or not 0 <= i < m:
-            raise ValueError(f"sensor node {node!r} must be sensor-<index> with index < {m}")
-        return {f"transducer/{i}": "read", "input": "read", f"estimate/{i}": "write", "switch": "read",
-                f"query/{node}": "write"}
+        host = host_of(node)
+        if host not in layout or max(layout[host]) >= m:
+            raise ValueError(f"sensor node {node!r} is no host of this deployment of {m} sensors "
+                             f"(hosts: {', '.join(sorted(layout))})")
+        row = {f"transducer/{i}": "read" for i in layout[host]}
+        return row | {"input": "read", f"estimates/{host}": "write", "switch": "read", f"query/{node}": "write"}
     if mine == "fusion":
-        row = {f"estimate/{i}": "read" for i in range(m)}
+        row = {f"estimates/{h}": "read" for h in layout}
         return row | {"input": "read", "control": "write", "fused": "write", "event": "write",
                       "switch": "read", "admin": "read", f"query/{node}": "write"}
     if mine == "scheduler":
@@ -254,12 +326,14 @@ def allowed(node: str, stream: str, access: str) -> bool:
             return True
         return mine == "plant" and access == "read" and arg.split("-", 1)[0] in ("sensor", "fusion")
     if mine == "sensor":
-        own = str(_sensor_index(node))
-        return {("transducer", own): "read", ("estimate", own): "write", ("input", ""): "read",
+        if kind == "transducer":  # which ones: load_node_keys checks them against the estimates grant
+            return arg.isdigit() and access == "read"
+        return {("estimates", host_of(node)): "write", ("input", ""): "read",
                 ("switch", ""): "read"}.get((kind, arg)) == access
-    if kind in ("transducer", "estimate"):
-        expected = {("plant", "transducer"): "write", ("fusion", "estimate"): "read"}.get((mine, kind))
-        return arg.isdigit() and expected == access
+    if kind == "transducer":
+        return arg.isdigit() and mine == "plant" and access == "write"
+    if kind == "estimates":
+        return bool(arg) and mine == "fusion" and access == "read"
     fixed = {
         "plant": {"input": "write", "control": "read", "switch": "read"},
         "fusion": {"input": "read", "control": "write", "fused": "write", "event": "write",
@@ -276,18 +350,21 @@ def allowed(node: str, stream: str, access: str) -> bool:
 class Grant:
     """One stream's keys as a node holds them. ``repr`` shows no key material.
 
-    ``aead`` is None for a ``verify`` grant (header only).
+    ``aead`` is None for a ``verify`` grant (header only). ``sensors``: for an ``estimates/<h>``
+    grant, the sensors host h owns (sorted); empty for every other stream.
     """
 
     access: str
     mac: bytes = field(repr=False)
     aead: bytes | None = field(repr=False, default=None)
+    sensors: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.access not in ACCESS:
             raise ValueError(f"access must be one of {sorted(ACCESS)}, got {self.access!r}")
         if (self.aead is None) != (self.access == "verify"):
             raise ValueError("a verify grant holds the MAC key only; every other grant both keys")
+        object.__setattr__(self, "sensors", tuple(self.sensors))
 
     @property
     def can_write(self) -> bool:
@@ -342,9 +419,9 @@ class NodeKeys:
         return g
 
 
-def _grant(root: bytes, stream: str, access: str) -> Grant:
+def _grant(root: bytes, stream: str, access: str, sensors: Sequence[int] = ()) -> Grant:
     aead = None if access == "verify" else stream_aead_key(root, stream)
-    return Grant(access, stream_mac_key(root, stream), aead)
+    return Grant(access, stream_mac_key(root, stream), aead, tuple(sensors))
 
 
 def _check_nodes(nodes: Sequence[str]) -> list[str]:
@@ -356,15 +433,12 @@ def _check_nodes(nodes: Sequence[str]) -> list[str]:
     return nodes
 
 
-def _n_sensors(nodes: Sequence[str]) -> int:
-    idx = sorted(i for n in nodes if role(n) == "sensor" and (i := _sensor_index(n)) is not None)
-    if idx != list(range(len(idx))) or len(idx) != sum(role(n) == "sensor" for n in nodes):
-        raise ValueError(f"sensor nodes must be sensor-0 .. sensor-<m-1>, got {[n for n in nodes if role(n) == 'sensor']}")
-    return len(idx)
+def _n_sensors(nodes: Sequence[str], hosts: Mapping[str, Sequence[int]] | None = None) -> int:
+    return sum(len(ids) for ids in sensor_hosts(nodes, hosts).values())
 
 
 def node_keys(root: bytes, node: str, nodes: Sequence[str], *, attacked: Collection[int] = (),
-              n_sensors: int | None = None) -> NodeKeys:
+              n_sensors: int | None = None, hosts: Mapping[str, Sequence[int]] | None = None) -> NodeKeys:
     """Derive the keys that ``node`` holds in a deployment of ``nodes``.
 
     Parameters
@@ -379,7 +453,10 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str], *, attacked: Collect
     attacked : Collection of int, optional
         Sensors whose transducers the ``attacker`` node owns.
     n_sensors : int, optional
-        m, when the deployment lists no sensor nodes (defaults to the count of ``sensor-<i>``).
+        m, when the deployment lists no sensor nodes (defaults to the sensors the hosts own).
+    hosts : Mapping of str to sequence of int, optional
+        The sensor hosts, host name -> its sensors (see :func:`sensor_hosts`); the sensor nodes of
+        ``nodes`` are then ``sensor-<h>``. Default: one host per sensor, ``sensor-<i>``.
 
     Returns
     -------
@@ -388,25 +465,40 @@ def node_keys(root: bytes, node: str, nodes: Sequence[str], *, attacked: Collect
     nodes = _check_nodes(nodes)
     if node not in nodes:
         raise ValueError(f"node {node!r} is not in {nodes}")
-    m = _n_sensors(nodes) if n_sensors is None else n_sensors
+    has_sensors = any(role(n) == "sensor" for n in nodes)
+    layout = sensor_hosts(nodes, hosts) if has_sensors or hosts is not None else None
+    m = sum(len(ids) for ids in layout.values()) if layout is not None and has_sensors else n_sensors
+    if n_sensors is not None and has_sensors and n_sensors != m:
+        raise ValueError(f"n_sensors={n_sensors} but the sensor hosts own {m} sensors")
+    m = 0 if m is None else m
     askers = [n for n in nodes if role(n) in QUERY_ROLES]
-    row = grants(node, n_sensors=m, attacked=attacked, askers=askers)
+    row = grants(node, n_sensors=m, attacked=attacked, askers=askers, hosts=layout)
+    layout = layout if layout is not None else default_hosts(m)
+
+    def owned(stream: str) -> tuple[int, ...]:
+        kind, _, host = stream.partition("/")
+        return layout[host] if kind == "estimates" else ()
+
     return NodeKeys(
         node=node,
-        streams={stream: _grant(root, stream, access) for stream, access in row.items()},
+        streams={stream: _grant(root, stream, access, owned(stream)) for stream, access in row.items()},
         schedule_secret=schedule_secret(root) if role(node) in SECRET_ROLES else None,
     )
 
 
-def default_nodes(n_sensors: int, *, attacker: bool = False) -> list[str]:
-    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, console, sensor-0...
+def default_nodes(n_sensors: int, *, attacker: bool = False,
+                  hosts: Mapping[str, Sequence[int]] | None = None) -> list[str]:
+    """Node ids of the standard deployment: plant, fusion, scheduler, operator, observer, console, the
+    sensor hosts (``sensor-0 ...`` one per sensor, or ``sensor-<h>`` for each of ``hosts``).
 
     With ``attacker`` the list ends with ``"attacker"`` (the scenario's compromised transducers).
     """
     if isinstance(n_sensors, bool) or not isinstance(n_sensors, int) or n_sensors < 1:
         raise ValueError(f"n_sensors must be an int >= 1, got {n_sensors!r}")
-    nodes = ["plant", "fusion", "scheduler", "operator", "observer", "console"] + [
-        f"sensor-{i}" for i in range(n_sensors)]
+    layout = default_hosts(n_sensors) if hosts is None else _check_hosts(hosts)
+    if sum(map(len, layout.values())) != n_sensors:
+        raise ValueError(f"the hosts own {sum(map(len, layout.values()))} sensors, not n_sensors={n_sensors}")
+    nodes = ["plant", "fusion", "scheduler", "operator", "observer", "console"] + [f"sensor-{h}" for h in layout]
     return nodes + (["attacker"] if attacker else [])
 
 
@@ -443,6 +535,13 @@ def _private_dir(directory: Path) -> None:
         raise KeyFileError(directory, f"key directory has mode {mode:04o}; run chmod 700 on it")
 
 
+def _grant_doc(stream: str, g: Grant) -> dict[str, Any]:
+    doc: dict[str, Any] = {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex()}
+    if stream.startswith("estimates/"):
+        doc["sensors"] = list(g.sensors)
+    return doc
+
+
 def save_node_keys(path: Path, keys: NodeKeys, *, overwrite: bool = False) -> Path:
     """Write one node's keys to ``path`` (JSON, mode 0600).
 
@@ -456,10 +555,7 @@ def save_node_keys(path: Path, keys: NodeKeys, *, overwrite: bool = False) -> Pa
         "format": NODE_FORMAT,
         "version": FILE_VERSION,
         "node": keys.node,
-        "streams": {
-            stream: {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex()}
-            for stream, g in sorted(keys.streams.items())
-        },
+        "streams": {stream: _grant_doc(stream, g) for stream, g in sorted(keys.streams.items())},
         "schedule_secret": None if keys.schedule_secret is None else keys.schedule_secret.hex(),
     }
     _write_private(path, (json.dumps(doc, indent=2) + "\n").encode(), overwrite=overwrite)
@@ -467,7 +563,7 @@ def save_node_keys(path: Path, keys: NodeKeys, *, overwrite: bool = False) -> Pa
 
 
 def init_keys(directory: Path, nodes: Sequence[str], *, attacked: Collection[int] = (),
-              overwrite: bool = False) -> list[Path]:
+              overwrite: bool = False, hosts: Mapping[str, Sequence[int]] | None = None) -> list[Path]:
     """Create a root secret and one key file per node.
 
     Parameters
@@ -481,6 +577,8 @@ def init_keys(directory: Path, nodes: Sequence[str], *, attacked: Collection[int
     overwrite : bool, optional
         Replace existing files (atomically, each one). Without it nothing is written if any of the
         files exists.
+    hosts : Mapping of str to sequence of int, optional
+        The sensor hosts (see :func:`node_keys`); default one host per sensor.
 
     Returns
     -------
@@ -497,7 +595,7 @@ def init_keys(directory: Path, nodes: Sequence[str], *, attacked: Collection[int
     nodes = _check_nodes(nodes)
     if attacked and "attacker" not in nodes:
         raise ValueError("attacked sensors given but no 'attacker' node in the list")
-    m = _n_sensors(nodes)
+    m = _n_sensors(nodes, hosts)
     directory = Path(directory)
     _private_dir(directory)
     paths = [directory / ROOT_FILE] + [directory / f"{node}.key" for node in nodes]
@@ -507,7 +605,7 @@ def init_keys(directory: Path, nodes: Sequence[str], *, attacked: Collection[int
             raise KeyFileError(directory, f"key files already exist: {existing}; refusing to overwrite")
     root = new_root()
     # Validate every row before writing anything (nothing half-written on bad input).
-    rows = [node_keys(root, node, nodes, attacked=attacked, n_sensors=m) for node in nodes]
+    rows = [node_keys(root, node, nodes, attacked=attacked, n_sensors=m, hosts=hosts) for node in nodes]
     doc = {"format": ROOT_FORMAT, "version": ROOT_VERSION, "root": root.hex()}
     _write_private(paths[0], (json.dumps(doc, indent=2) + "\n").encode(), overwrite=overwrite)
     for keys, path in zip(rows, paths[1:], strict=True):
@@ -576,8 +674,10 @@ def load_root(path: Path) -> bytes:
 
 def _load_grant(path: Path, node: str, stream: str, value: object) -> Grant:
     where = f"streams.{stream}"
-    if not isinstance(value, dict) or set(value) != {"access", "mac", "aead"}:
-        raise KeyFileError(path, f"field {where!r} must be an object with access, mac, aead")
+    hosted = stream.startswith("estimates/")
+    fields = {"access", "mac", "aead"} | ({"sensors"} if hosted else set())
+    if not isinstance(value, dict) or set(value) != fields:
+        raise KeyFileError(path, f"field {where!r} must be an object with {', '.join(sorted(fields))}")
     try:
         _check_stream(stream)
     except ValueError as exc:
@@ -588,7 +688,28 @@ def _load_grant(path: Path, node: str, stream: str, value: object) -> Grant:
     if (value["aead"] is None) != (access == "verify"):
         raise KeyFileError(path, f"field {where}.aead must be {'null' if access == 'verify' else 'a key'}")
     aead = None if value["aead"] is None else _key_field(path, value["aead"], f"{where}.aead")
-    return Grant(access, _key_field(path, value["mac"], f"{where}.mac"), aead)
+    sensors: tuple[int, ...] = ()
+    if hosted:
+        ids = value["sensors"]
+        if (not isinstance(ids, list) or not ids or len(ids) > 65536
+                or any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in ids) or ids != sorted(set(ids))):
+            raise KeyFileError(path, f"field {where}.sensors must be a non-empty sorted list of distinct sensor "
+                                     "indices >= 0")
+        sensors = tuple(ids)
+    return Grant(access, _key_field(path, value["mac"], f"{where}.mac"), aead, sensors)
+
+
+def _check_host_file(path: Path, node: str, streams: Mapping[str, Grant]) -> None:
+    """A sensor host's file holds its one estimates grant and exactly the transducers of its sensors."""
+    mine = f"estimates/{host_of(node)}"
+    if mine not in streams:
+        raise KeyFileError(path, f"field 'streams' holds no {mine!r} grant (a key file of an older release: "
+                                 "run mtd keys init --force)")
+    owned = {f"transducer/{i}" for i in streams[mine].sensors}
+    held = {s for s in streams if s.startswith("transducer/")}
+    if held != owned:
+        raise KeyFileError(path, f"field 'streams': transducers {sorted(held)} are not those of the sensors the host "
+                                 f"owns ({mine}.sensors: {list(streams[mine].sensors)})")
 
 
 def load_node_keys(path: Path) -> NodeKeys:
@@ -611,6 +732,8 @@ def load_node_keys(path: Path) -> NodeKeys:
     if not isinstance(doc["streams"], dict):
         raise KeyFileError(path, "field 'streams' must be an object of stream -> grant")
     streams = {stream: _load_grant(path, node, stream, value) for stream, value in doc["streams"].items()}
+    if mine == "sensor":
+        _check_host_file(path, node, streams)
     secret = doc["schedule_secret"]
     if (mine in SECRET_ROLES) != (secret is not None):
         need = "is required" if mine in SECRET_ROLES else "must be null"

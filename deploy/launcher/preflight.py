@@ -6,7 +6,8 @@ Inferred from each instance's command after placeholder expansion, by flag, not 
 flag           must exist                              created by
 =============  ======================================  ==================================================
 ``--model P``  file ``P``                              ``mtd model generate --paper --seed 0 --out P``
-``--keys D``   directory ``D``, not empty              ``mtd keys init D``
+``--keys D``   directory ``D``, not empty              ``mtd keys init D`` (with ``--host NAME=IDS`` for
+                                                       each sensor host whose command names both)
 ``--tls-dir``  directory ``D``, not empty; ``ca.pem``  ``mtd keys certs D``
                and, with ``--tls-name N``,
                ``N.pem`` and ``N-key.pem`` in it
@@ -106,10 +107,21 @@ def _attacked(argv: Sequence[str]) -> str | None:
     return sensors[0] if sensors else None
 
 
-def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = (), attacked: str | None = None) -> list[Requirement]:
+def _host(argv: Sequence[str]) -> str | None:
+    """``NAME=IDS`` of a sensor host's command that names its host and sensors (``--host``, ``--ids``),
+    for the key command's ``--host`` (hosts are fixed when the keys are made)."""
+    if "services.sensor" not in argv:
+        return None
+    host, ids = _flag_values(argv, "--host"), _flag_values(argv, "--ids")
+    return f"{host[0]}={ids[0]}" if host and ids else None
+
+
+def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = (), attacked: str | None = None,
+                 hosts: Iterable[str] = ()) -> list[Requirement]:
     """What ``inst``'s command reads (pure: looks only at the argv). ``tls_names``: every
     ``--tls-name`` of the deployment, for the certificate command's ``--names``; ``attacked``: the
-    sensors of the deployment's transducer attacker, for the key command's ``--attacker``."""
+    sensors of the deployment's transducer attacker, for the key command's ``--attacker``; ``hosts``:
+    the ``NAME=IDS`` of its sensor hosts, for the key command's ``--host``."""
     out = []
     resolve = inst.cwd.joinpath
     for value in _flag_values(inst.argv, "--model"):
@@ -118,11 +130,13 @@ def requirements(inst: InstanceSpec, *, tls_names: Iterable[str] = (), attacked:
                                f"mtd model generate --paper --seed 0 --out {_show(path)}"))
     for value in _flag_values(inst.argv, "--keys"):
         path = resolve(value)
-        fix = f"mtd keys init {_show(path)}" + (f" --attacker {attacked}" if attacked else "")
+        fix = (f"mtd keys init {_show(path)}" + "".join(f" --host {h}" for h in hosts)
+               + (f" --attacker {attacked}" if attacked else ""))
         out.append(Requirement("key directory", "dir", path, inst.name, fix))
         if _attacked(inst.argv) is not None:  # the compromise is written by the key command, on request
             out.append(Requirement("attacker key file", "file", path / "attacker.key", inst.name,
-                                   f"mtd keys init {_show(path)} --force --attacker {attacked}", parent=path))
+                                   f"mtd keys init {_show(path)} --force" + "".join(f" --host {h}" for h in hosts)
+                                   + f" --attacker {attacked}", parent=path))
     names = _flag_values(inst.argv, "--tls-name")
     for value in _flag_values(inst.argv, "--tls-dir"):
         path = resolve(value)
@@ -153,9 +167,10 @@ def check(
     instances = list(instances)
     tls_names = {n for inst in instances for n in _flag_values(inst.argv, "--tls-name")}
     attacked = next((a for inst in instances if (a := _attacked(inst.argv)) is not None), None)
+    hosts = list(dict.fromkeys(h for inst in instances if (h := _host(inst.argv)) is not None))
     found: dict[Path, tuple[Requirement, str, list[str]]] = {}
     for inst in instances:
-        for req in requirements(inst, tls_names=tls_names, attacked=attacked):
+        for req in requirements(inst, tls_names=tls_names, attacked=attacked, hosts=hosts):
             if req.parent is not None and req.parent in found:
                 continue  # the whole directory is missing: reported once
             if req.path in found:

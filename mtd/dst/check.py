@@ -33,6 +33,7 @@ from mtd.filters import ReducedFilter, ReducedModel
 from mtd.keys import default_nodes, node_keys
 from mtd.nodes.protocol import Keychain, parse_skipped, transducer_id
 from mtd.seal import open_sealed
+from mtd.wire.estimates import HostLayout, parse_estimates
 
 from .bus import Bus
 from .deployment import ATTACKER, FUSION, PLANT, World
@@ -62,21 +63,25 @@ class Verdict:
             self.violations.append(what)
 
 
-def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, dict, set[int]]:
+def _open_all(bus: Bus, world: World, attacked: tuple[int, ...],
+              reduced: list[ReducedModel]) -> tuple[dict, dict, set[int]]:
     """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
     or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
     wire trace, each opened with the keys its receiver holds; and the sensors that published two
     different estimates for one step (restarted from nothing before they re-synchronise, they skip
     from step 0 again and so rewrite their history)."""
     model = world.model
-    nodes = default_nodes(model.m, attacker=bool(attacked))
-    fusion_keys = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked))
+    hosts = world.key_hosts()
+    nodes = default_nodes(model.m, attacker=bool(attacked), hosts=hosts)
+    fusion_keys = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked, hosts=hosts))
     names = {f"dst/plant/reading/{name}": s for s, name in enumerate(model.sensor_names)}
     tampered = {f"dst/tampered/{name}": s for s, name in enumerate(model.sensor_names)}
-    est_names = {f"dst/sensor/{name}/estimate": s for s, name in enumerate(model.sensor_names)}
-    chains = {s: Keychain(node_keys(world.root, f"sensor-{s}", nodes, attacked=attacked)) for s in range(model.m)}
-    reading_keys = {s: ({transducer_id(model.sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
-                        else chains[s].ring(f"transducer/{s}", "plant")) for s in range(model.m)}
+    est_hosts = {f"dst/sensor/{h}/estimates": h for h in hosts}
+    layouts = {h: HostLayout(ids, tuple(reduced[i].dim for i in ids)) for h, ids in hosts.items()}
+    chains = {h: Keychain(node_keys(world.root, f"sensor-{h}", nodes, attacked=attacked, hosts=hosts)) for h in hosts}
+    chain_of = {s: chains[h] for h, ids in hosts.items() for s in ids}
+    reading_keys = {s: ({transducer_id(model.sensor_names[s]): chain_of[s].key(f"transducer/{s}")} if s in attacked
+                        else chain_of[s].ring(f"transducer/{s}", "plant")) for s in range(model.m)}
     readings: dict[tuple[int, int], float] = {}
     estimates: dict[tuple[int, int], dict[str, Any]] = {}
     rewritten: set[int] = set()
@@ -90,12 +95,16 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[dict, 
             s = tampered[short]
             env = open_sealed(payload, reading_keys[s], expect_type="tampered")
             readings[(s, env.step)] = env.body["y"]
-        elif short in est_names:
-            s = est_names[short]
-            env = open_sealed(payload, fusion_keys.ring(f"estimate/{s}", f"sensor-{s}"), expect_type="estimate")
-            first = estimates.setdefault((s, env.step), env.body)
-            if first is not env.body and not _same(first, env.body):
-                rewritten.add(s)
+        elif short in est_hosts:
+            h = est_hosts[short]
+            env = open_sealed(payload, fusion_keys.ring(f"estimates/{h}", f"sensor-{h}"), expect_type="estimate")
+            entries, _ = parse_estimates(env.body, env.step, layouts[h])
+            for e in entries:
+                body = {"zeta": e.zeta, "z": e.z, "y": e.y, "updated": e.updated, "since": e.since,
+                        "skipped": [list(r) for r in e.skipped]}
+                first = estimates.setdefault((e.sensor, env.step), body)
+                if first is not body and not _same(first, body):
+                    rewritten.add(e.sensor)
     return readings, estimates, rewritten
 
 
@@ -167,7 +176,7 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
         return v
     modes = world.modes()
     u_prev = [None] + [truth[k]["u"] for k in range(world.steps - 1)]
-    readings, estimates, rewritten = _open_all(bus, world, attacked)
+    readings, estimates, rewritten = _open_all(bus, world, attacked, reduced)
     if rewritten:
         v.reference = f"skipped: sensors {sorted(rewritten)} published two histories"
         return v

@@ -30,7 +30,7 @@ from mtd.sim import AttackSpec
 
 from .bus import Bus
 
-__all__ = ["World", "build", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
+__all__ = ["World", "build", "host_name", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
 
 FUSION, PLANT, SCHEDULER, ATTACKER = "fusion", "plant", "scheduler", "attacker"
 
@@ -62,6 +62,10 @@ class World:
         half = (m + 1) // 2
         return (("sensors_a", tuple(range(half))), ("sensors_b", tuple(range(half, m))))
 
+    def key_hosts(self) -> dict[str, tuple[int, ...]]:
+        """The sensor hosts as the keys know them: :func:`host_name` of each process -> its sensors."""
+        return {host_name(name): ids for name, ids in self.sensor_hosts()}
+
     def schedule(self) -> Schedule:
         return Schedule(schedule_secret(self.root), self.model.n_modes, self.model.epoch_length, self.model.n)
 
@@ -69,13 +73,20 @@ class World:
         return self.schedule().modes(self.steps)
 
 
+def host_name(process: str) -> str:
+    """The key-file host name of a sensor process on the bus (``sensors_a`` -> ``sensors-a``, node
+    ``sensor-sensors-a``): a host name is dash-separated lowercase chunks."""
+    return process.replace("_", "-").lower()
+
+
 def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> None:
     """Add every process of ``world`` to ``bus`` (started in dependency order, the plant last)."""
     model = world.model
     reduced = reduced if reduced is not None else reduce_all(model)
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
-    nodes = default_nodes(model.m, attacker=bool(attacked))
-    keys = {name: node_keys(world.root, name, nodes, attacked=attacked) for name in nodes}
+    hosts = world.key_hosts()
+    nodes = default_nodes(model.m, attacker=bool(attacked), hosts=hosts)
+    keys = {name: node_keys(world.root, name, nodes, attacked=attacked, hosts=hosts) for name in nodes}
     topics = Topics("dst")
     schedule = world.schedule()
     N = model.epoch_length
@@ -86,10 +97,10 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
                                      steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion)
     bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
     for name, ids in world.sensor_hosts():
-        settings = SensorSettings(ids=ids, tampered=tuple(i for i in ids if i in attacked), lead=world.lead,
-                                  realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
+        settings = SensorSettings(ids=ids, host=host_name(name), tampered=tuple(i for i in ids if i in attacked),
+                                  lead=world.lead, realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
                                   checkpoint=world.checkpoint_sensors)
-        chain = Keychain(*(keys[f"sensor-{i}"] for i in ids))
+        chain = Keychain(keys[f"sensor-{host_name(name)}"])
         bus.add(name, lambda seq, s=settings, c=chain: SensorHost(model, reduced, c, topics, s, seq))
     plant_ss, attack_ss = np.random.SeedSequence(world.seed).spawn(2)
     if world.attack is not None:

@@ -1,6 +1,7 @@
 """Fusion as a node: collects each step's estimates, detects, quarantines, fuses, controls; no I/O.
 
-For step k it collects ``sensor/<s>/estimate`` from the m sensors and ``plant/input`` k, until all
+For step k it collects the entries of the sensor hosts' ``sensor/<h>/estimates`` messages (one per
+host and step, :mod:`mtd.wire.estimates`) for the m sensors and ``plant/input`` k, until all
 arrived (lockstep) or ``deadline_s`` after the first message of step k (realtime: a deadline miss;
 the missing sensors are absent for the defender, which keeps the covariance bookkeeping equal to an
 in-process run fed the same delivered data). Then ``Defender.step`` and, in this order: the
@@ -11,6 +12,12 @@ lockstep), ``fusion/estimate``, ``fusion/event``, the next step's data-independe
 Missing things become queries and the node waits in state: the mode of a step (``sched/epoch/<e>``,
 retried every 0.5 s) and, in realtime, a lost input (``plant/history/input``, waited for at most
 ``INPUT_WAIT_S``; without it the step uses fusion's own last u, as a deadline miss).
+
+A host message authenticates all its entries with the host's one key; fusion's key file says which
+sensors each host owns (:meth:`Keychain.hosts`). An entry for a sensor the host does not own (or one
+named twice) is refused: counted as ``unknown_source``, logged, and audited (action ``refused``,
+reason ``not_owned`` or ``repeated``, the host in the detail); the host's other entries stand. The
+replay window is the host's stream (``sensor/<h>``).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from mtd.filters import ReducedModel
 from mtd.journal import LedgerJournal
 from mtd.model import Model
 from mtd.seal import seal
+from mtd.wire.estimates import HostLayout, parse_estimates
 
 from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record, Stop
 from .base import Node, SeqFn
@@ -116,10 +124,13 @@ class FusionNode(Node):
         super().__init__(next_seq)
         self.model, self.reduced, self.topics, self.cfg = model, reduced, topics, settings
         m = model.m
-        missing = [i for i in range(m) if not keys.holds(f"estimate/{i}")]
-        if missing:
-            raise NodeConfigError(f"fusion.key holds no key for the estimates of sensors {missing}: run mtd keys "
-                                  f"init for a deployment of {m} sensors")
+        hosts = keys.hosts("read")
+        owner = {s: h for h, ids in hosts.items() for s in ids}
+        missing = [i for i in range(m) if i not in owner]
+        if missing or len(owner) != sum(map(len, hosts.values())) or max(owner, default=-1) >= m:
+            raise NodeConfigError(f"fusion.key does not give each of the {m} sensors exactly one host (no host for "
+                                  f"{missing}; hosts {dict(sorted(hosts.items()))}): run mtd keys init for a "
+                                  f"deployment of {m} sensors")
         self.keys = keys
         #: first step of the current stretch of non-finite estimates (None: the last one was finite)
         self.nonfinite_since: int | None = None
@@ -131,12 +142,15 @@ class FusionNode(Node):
         self.book = ModeBook(keys, self.receiver, epoch_length=model.epoch_length, lead=settings.lead,
                              n_modes=model.n_modes, topics=topics, sign_query=self._epoch_query)
         self.index = {name: i for i, name in enumerate(model.sensor_names)}
-        self.sensor_keys = {i: keys.ring(f"estimate/{i}", f"sensor-{i}") for i in range(m)}
+        # One key, layout (owned sensors, body shapes) and replay window per sensor host.
+        self.hosts = hosts
+        self.host_keys = {h: keys.ring(f"estimates/{h}", f"sensor-{h}") for h in hosts}
+        self.layouts = {h: HostLayout(ids, tuple(reduced[i].dim for i in ids)) for h, ids in hosts.items()}
+        self.host_shapes = {h: lay.shapes() for h, lay in self.layouts.items()}
         self.plant_keys = keys.ring("input", "plant")
         # The operator's commands come from the operator's tool or from the console acting on its behalf.
         self.operator_keys = {who: keys.key("admin") for who in ("operator", "console")}
         self.fused_key, self.control_key, self.event_key = (keys.key(s, "write") for s in ("fused", "control", "event"))
-        self.shapes = {i: {"zeta": (reduced[i].dim,)} for i in range(m)}
         # Collected messages, by step.
         self.estimates: dict[int, dict[int, tuple[np.ndarray, float, float, bool]]] = {}
         self.inputs: dict[int, np.ndarray | None] = {}
@@ -265,38 +279,45 @@ class FusionNode(Node):
 
     def _on_estimate(self, key: str, payload: bytes, now: float) -> None:
         parts = key.split("/")
-        s = self.index.get(parts[-2]) if len(parts) >= 2 else None
-        if s is None:
-            self.receiver.reject("unknown_source", key, "estimate for an unknown sensor")
+        host = parts[-2] if len(parts) >= 2 else None
+        if host not in self.layouts:
+            self.receiver.reject("unknown_source", key, "estimates of an unknown sensor host")
             return
-        stream = f"sensor/{self.model.sensor_names[s]}"
-        env = self.receiver.accept(payload, self.sensor_keys[s], expect_type="estimate", stream=stream,
-                                   shapes=self.shapes[s], source=f"sensor-{s}")
+        stream = f"sensor/{host}"
+        env = self.receiver.accept(payload, self.host_keys[host], expect_type="estimate", stream=stream,
+                                   shapes=self.host_shapes[host], source=f"sensor-{host}")
         if env is None:
             return
-        z, y, updated = env.body.get("z"), env.body.get("y"), env.body.get("updated", True)
-        since = ordinal(env.body.get("since", 0))
-        if since is None:
-            self.receiver.reject("field", stream, "since must be an int >= 0")
-            return
-        if since > 0 and s not in self.unsynced:
-            # The sensor's filter restarted from the prior (a restart without checkpoint, or it
-            # diverged): its cross-covariances with the others are unknown, so it is not fused again.
-            self.unsynced.add(s)
-            self._log("fusion.unsynced", logging.ERROR, sensor=s, step=env.step, since=since,
-                      why="the sensor restarted from its prior")
         try:
-            if not isinstance(z, float) or not isinstance(y, float) or not isinstance(updated, bool):
-                raise wire.WireError("field", "z and y must be floats, updated a bool")
-            ranges = parse_skipped(env.body.get("skipped", []))
+            entries, refused = parse_estimates(env.body, env.step, self.layouts[host])
         except wire.WireError as err:
-            self.receiver.reject("field", stream, str(err))
+            self.receiver.reject(err.reason, stream, str(err))
             return
-        self._learn_skips(s, env.step, updated, ranges)
-        if self._seen(env.step, now):
-            self.estimates.setdefault(env.step, {})[s] = (np.array(env.body["zeta"]), z, y, updated)
-        else:
-            self.late_from.append([env.step, s])
+        for s, why in refused:
+            self._refuse(env.step, host, s, why)
+        seen = bool(entries) and self._seen(env.step, now)
+        for e in entries:
+            s = e.sensor
+            if e.since > 0 and s not in self.unsynced:
+                # The sensor's filter restarted from the prior (a restart without checkpoint, or it
+                # diverged): its cross-covariances with the others are unknown, so it is not fused again.
+                self.unsynced.add(s)
+                self._log("fusion.unsynced", logging.ERROR, sensor=s, step=env.step, since=e.since,
+                          why="the sensor restarted from its prior")
+            self._learn_skips(s, env.step, e.updated, e.skipped)
+            if seen:
+                self.estimates.setdefault(env.step, {})[s] = (np.array(e.zeta), e.z, e.y, e.updated)
+            else:
+                self.late_from.append([env.step, s])
+
+    def _refuse(self, k: int, host: str, s: int, why: str) -> None:
+        """An authenticated host message names sensor ``s`` it does not own (or twice): the entry is
+        refused, counted, logged and audited (once per step, sensor and reason: the audit log's index)."""
+        detail = f"host {host} sent an entry for sensor {s} ({why})"
+        self.receiver.reject("unknown_source", f"sensor/{host}", detail)
+        sensor = s if 0 <= s < self.model.m else None
+        self._emit(Audit({"step": k, "sensor": sensor, "action": "refused", "reason": why, "statistic": None,
+                          "threshold": None, "detail": json.dumps({"host": host, "sensor": s}, separators=(",", ":"))}))
 
     def _learn_skips(self, s: int, k: int, updated: bool, ranges: list[tuple[int, int]]) -> None:
         """What sensor s says it did: at step k (``updated``) and in the ``skipped`` ranges."""

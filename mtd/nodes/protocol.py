@@ -88,12 +88,13 @@ class Topics:
     def input(self) -> str:
         return f"{self.prefix}/plant/input"
 
-    def estimate(self, sensor: str) -> str:
-        return f"{self.prefix}/sensor/{sensor}/estimate"
+    def estimates_of(self, host: str) -> str:
+        """Sensor host ``host``'s one estimates stream (every hosted sensor's estimate of a step)."""
+        return f"{self.prefix}/sensor/{host}/estimates"
 
     @property
     def estimates(self) -> str:
-        return f"{self.prefix}/sensor/*/estimate"
+        return f"{self.prefix}/sensor/*/estimates"
 
     @property
     def fused(self) -> str:
@@ -139,9 +140,9 @@ class Topics:
 class Keychain:
     """A node's stream keys as :class:`mtd.seal.SealKey` objects, prepared once per stream.
 
-    Takes one or more :class:`mtd.keys.NodeKeys` (a sensor process holds one file per hosted sensor;
-    streams they share, ``input`` and ``switch``, must carry the same keys). ``plaintext`` (INSECURE,
-    benchmarks only) leaves bodies in the clear, tagged only.
+    Takes one or more :class:`mtd.keys.NodeKeys` (a node holds one file; tests may merge several,
+    whose shared streams then carry the same keys). ``plaintext`` (INSECURE, benchmarks only) leaves
+    bodies in the clear, tagged only.
     """
 
     def __init__(self, *node_keys: NodeKeys, plaintext: bool = False) -> None:
@@ -172,6 +173,18 @@ class Keychain:
             got = self._cache[(stream, use)] = SealKey(g.mac, None if use == "verify" else g.aead, self.plaintext)
             return got
         raise errors[0]
+
+    def hosts(self, use: str = "read") -> dict[str, tuple[int, ...]]:
+        """Sensor host -> the sensors it owns, for every ``estimates/<host>`` stream held for ``use``
+        (fusion reads every host's; a host writes its own). The key file is the trusted statement of
+        who owns which sensor."""
+        out: dict[str, tuple[int, ...]] = {}
+        for nk in self.nodes:
+            for stream, g in nk.streams.items():
+                kind, _, host = stream.partition("/")
+                if kind == "estimates" and (g.can_read if use == "read" else g.can_write):
+                    out.setdefault(host, g.sensors)
+        return out
 
     def ring(self, stream: str, source: str, use: str = "read") -> dict[str, SealKey]:
         """``{source: key}`` for :meth:`Receiver.accept` on ``stream``."""

@@ -1,5 +1,10 @@
 """A sensor host as a node: any number of sensors, each running its reduced-order Kalman filter; no I/O.
 
+The host is the trust unit (DESIGN section 4, amended): host ``h`` (node ``sensor-<h>``) holds one
+key file, and publishes for each step k **one** message on ``sensor/<h>/estimates`` with an entry per
+hosted sensor (:mod:`mtd.wire.estimates`, a body of a size fixed by the host), sealed with its one
+estimates key. Transducer readings stay one stream per sensor.
+
 Sensor i reads ``plant/reading/<name_i>`` (source ``plant``), or ``tampered/<name_i>`` when it is
 tampered (source ``transducer-<name_i>``), both under its transducer key, plus ``plant/input`` and
 ``sched/switch``. Messages are buffered by step; when reading k and input k are there and steps
@@ -9,9 +14,12 @@ here for ``skip_grace_s``) is skipped: ``ReducedFilter.skip`` and ``updated: fal
 estimate carries the ``skipped`` ranges. A lost input is asked of the plant's history. The rules are
 docs/services.md "sensor".
 
-One round computes every estimate that can be computed, then returns the checkpoint followed by the
-estimates' publications (:meth:`SensorHost._publish_round`, the one place that shapes messages: a
-host that sends one message per step for all its sensors changes only that method).
+One call of :meth:`SensorHost.due` computes every estimate that can be computed, then returns the
+checkpoint followed by one message per step it computed (:meth:`SensorHost._publish`): normally one,
+with every hosted sensor. A sensor that finishes step k after its host's step-k message went out (its
+reading came late, or was given up on after the grace) goes out in a further step-k message, with the
+entries already sent marked not present, so the host's healthy sensors never wait on a silent
+transducer.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from mtd import wire
 from mtd.filters import ReducedFilter, ReducedModel
 from mtd.model import Model
 from mtd.seal import seal
+from mtd.wire.estimates import SKIP_HORIZON, HostLayout, estimates_body
 
 from .actions import Action, Checkpoint, Message, Publish, Query
 from .base import Node, SeqFn
@@ -35,7 +44,7 @@ __all__ = ["SensorHost", "SensorSettings", "SKIP_REPORT_HORIZON", "RESYNC_AFTER"
 
 #: Skipped steps reported in each estimate: ranges that end within this many steps before it. Fusion
 #: keeps at least this much ledger history (mtd/journal.py) to replay from.
-SKIP_REPORT_HORIZON = 512
+SKIP_REPORT_HORIZON = SKIP_HORIZON
 #: A sensor without a checkpoint whose first reading is beyond this step joined a run under way: it
 #: starts there from the prior (and fusion stops fusing it) instead of predicting through every step
 #: it missed. Below it, it skips the few missed steps as it would any lost reading.
@@ -47,6 +56,9 @@ INPUT_QUERY_EVERY_S = 0.2
 @dataclass(frozen=True, kw_only=True)
 class SensorSettings:
     ids: tuple[int, ...]
+    #: the host's name: node ``sensor-<host>``, key expression ``sensor/<host>/estimates``; default one
+    #: sensor's own host, named by its index
+    host: str | None = None
     tampered: tuple[int, ...] = ()
     lead: int = 2
     realtime: bool = False
@@ -66,15 +78,27 @@ class SensorHost(Node):
         for i in ids:
             if not 0 <= i < model.m:
                 raise ValueError(f"sensor index {i} out of range 0..{model.m - 1}")
+        if settings.host is None and len(ids) != 1:
+            raise ValueError(f"a host of several sensors {ids} needs a host name (its key file sensor-<host>.key)")
+        self.host = settings.host if settings.host is not None else str(ids[0])
         self.model, self.reduced, self.keys, self.topics, self.cfg = model, reduced, keys, topics, settings
         self.ids = ids
-        self.asker = f"sensor-{ids[0]}"      # queries go out under the first hosted sensor's query key
+        self.node = f"sensor-{self.host}"    # the envelope source and the query key of the whole host
+        self.asker = self.node
+        owned = keys.hosts("write").get(self.host)
+        if owned is None or set(owned) != set(ids):
+            raise ValueError(f"the key file of host {self.host!r} " + (
+                "grants no estimates stream of that host" if owned is None else
+                f"owns sensors {list(owned)}, not {sorted(ids)}") + ": hosts are fixed when the keys are made "
+                f"(mtd keys init --host {self.host}={','.join(map(str, sorted(ids)))} ...)")
         names = model.sensor_names
         self.book = ModeBook(keys, self.receiver, epoch_length=model.epoch_length, lead=settings.lead,
                              n_modes=model.n_modes, topics=topics,
                              sign_query=lambda e, _r: self._query_payload(e * model.epoch_length))
         self.plant_keys = keys.ring("input", "plant")
-        self.estimate_keys = {i: keys.key(f"estimate/{i}", "write") for i in ids}
+        self.layout = HostLayout(tuple(owned), tuple(reduced[i].dim for i in owned))
+        self.estimate_key = keys.key(f"estimates/{self.host}", "write")
+        self.estimates_topic = topics.estimates_of(self.host)
         self.transducer_keys = {i: ({transducer_id(names[i]): keys.key(f"transducer/{i}")} if i in settings.tampered
                                     else keys.ring(f"transducer/{i}", "plant")) for i in ids}
         self.filters = {i: ReducedFilter(reduced[i]) for i in ids}
@@ -228,14 +252,17 @@ class SensorHost(Node):
         self._log("sensor.inputs_asked", first=wanted[0], last=wanted[-1])
 
     def due(self, now: float) -> list[Action]:
+        by_step: dict[int, dict[int, dict[str, Any]]] = {}
         progress = True
         while progress:
             out = [est for i in self.ids if (est := self._advance(i, now)) is not None]
             progress = bool(out)
-            real = [(i, k, body) for i, k, body in out if body is not None]
-            if real:
-                self._publish_round(real)
+            for i, k, body in out:
+                if body is not None:
+                    by_step.setdefault(k, {})[i] = body
             self._forget()
+        if by_step:
+            self._publish(by_step)
         # Off the critical path (every estimate that could be computed is out): the next step's gains,
         # which need only the modes of k+1 and k.
         for i, k in self.to_prepare:
@@ -285,17 +312,17 @@ class SensorHost(Node):
         self.to_prepare.append((i, k))
         return i, k, body
 
-    def _publish_round(self, out: list[tuple[int, int, dict[str, Any]]]) -> None:
+    def _publish(self, by_step: dict[int, dict[int, dict[str, Any]]]) -> None:
         """Checkpoint first, then publish: a crash in between loses messages fusion never saw (it assumes
-        "updated", which the checkpoint says too), never a state it used. All of a round's estimates
-        go out in one burst (a put that finds Zenoh's transmit thread asleep wakes it; measured 30-40 us
-        per isolated put against 3-6 us per put in a burst)."""
-        N, names = self.model.epoch_length, self.model.sensor_names
+        "updated", which the checkpoint says too), never a state it used. One message per step, with
+        an entry for each hosted sensor (those without an estimate of that step here: not present),
+        sealed with the host's one estimates key."""
+        N = self.model.epoch_length
         msgs = []
-        for i, k, body in out:
-            env = wire.Envelope("estimate", f"sensor-{i}", self.next_seq(), k, k // N, body)
-            msgs.append(Publish(self.topics.estimate(names[i]), seal(env, self.estimate_keys[i]),
-                                block=not self.cfg.realtime))
+        for k in sorted(by_step):
+            body = estimates_body(self.layout, k, by_step[k])
+            env = wire.Envelope("estimate", self.node, self.next_seq(), k, k // N, body)
+            msgs.append(Publish(self.estimates_topic, seal(env, self.estimate_key), block=not self.cfg.realtime))
         if self.cfg.checkpoint:
             self._emit(Checkpoint(self.checkpoint_state()))
         self._emit(*msgs)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy import faults as F
-from deploy.demo import prepare
+from deploy.demo import deploy_hosts, prepare
 from deploy.launcher import Deployment
 from services.recording import read_jsonl
 from tests.integration.conftest import ProcessReaper, wait_for
@@ -30,7 +30,7 @@ class Scenario:
         self.name = name
         self.run_dir = run_dir
         self.reaper = reaper
-        prepare(run_dir, ATTACKED, 0)
+        prepare(run_dir, ATTACKED, 0, hosts=deploy_hosts(DEPLOY_FILE))
         self.dep = Deployment.from_file(DEPLOY_FILE, run_dir=run_dir,
                                         overrides={"deployment": {"router": router}, **(overrides or {})})
         self.history = F.History(attacked=ATTACKED, epoch_length=30)

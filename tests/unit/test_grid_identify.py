@@ -163,7 +163,8 @@ def test_grid14_deploy_file_matches_the_model(tmp_path):
     assert "--exclusion-units" in fus and "--no-feedback" in fus and int(_arg(fus, "--exclusion-q")) == info["q"]
     assert set(spec["plant"]["depends_on"]) >= set(sensors) | {"fusion", "attacker"}
     keys = {p.name for p in (tmp_path / "run" / "keys").iterdir()}
-    assert {f"sensor-{s}.key" for s in range(34)} <= keys and "attacker.key" in keys
+    assert {f"sensor-{name}.key" for name in info["units"]} <= keys and "attacker.key" in keys
+    assert not any(k.startswith("sensor-") and k[len("sensor-"):-len(".key")].isdigit() for k in keys)
 
 
 def test_bus_map_line_names_buses_and_what_was_identifiable(tmp_path):

@@ -17,6 +17,7 @@ from mtd.nodes.fusion import FusionNode, FusionSettings
 from mtd.nodes.protocol import Keychain, Topics, input_body
 from mtd.nodes.sensor import SensorHost, SensorSettings
 from mtd.seal import seal, seal_switch
+from mtd.wire.estimates import HostLayout, estimates_body
 
 TOPICS = Topics("t")
 
@@ -44,9 +45,11 @@ def _input(keys, step: int, p: int) -> bytes:
 
 
 def _estimate(keys, model, reduced, s: int, step: int) -> bytes:
-    body = {"zeta": np.zeros(reduced[s].dim), "z": 0.1, "y": 0.2, "updated": True, "skipped": [], "since": 0}
+    """Host ``s`` (sensor s alone, the default layout) publishing its step's message."""
+    entry = {"zeta": np.zeros(reduced[s].dim), "z": 0.1, "y": 0.2, "updated": True, "skipped": [], "since": 0}
+    body = estimates_body(HostLayout((s,), (reduced[s].dim,)), step, {s: entry})
     env = wire.Envelope("estimate", f"sensor-{s}", 100 + step, step, 0, body)
-    return seal(env, keys[f"sensor-{s}"].key(f"estimate/{s}", "write"))
+    return seal(env, keys[f"sensor-{s}"].key(f"estimates/{s}", "write"))
 
 
 def _fusion(setup, *, checkpoint: bool = False) -> FusionNode:
@@ -58,8 +61,8 @@ def _fusion(setup, *, checkpoint: bool = False) -> FusionNode:
 def _deliver_step0(node: FusionNode, setup) -> None:
     model, reduced, keys = setup
     node.on_message(Message("input", TOPICS.input, _input(keys, 0, model.p)), 0.0)
-    for s, name in enumerate(model.sensor_names):
-        node.on_message(Message("estimate", TOPICS.estimate(name), _estimate(keys, model, reduced, s, 0)), 0.0)
+    for s in range(model.m):
+        node.on_message(Message("estimate", TOPICS.estimates_of(str(s)), _estimate(keys, model, reduced, s, 0)), 0.0)
 
 
 def test_a_missing_mode_is_a_query_and_the_step_waits_for_its_reply(setup):
@@ -104,31 +107,141 @@ def test_fusion_checkpoints_before_it_audits_or_publishes_a_step(setup):
 
 
 def test_a_forged_estimate_is_rejected_and_never_collected(setup):
-    """An estimate tagged with another sensor's key is refused (counted, logged) and not collected."""
+    """An estimate tagged with another host's key is refused (counted, logged) and not collected."""
     model, reduced, keys = setup
     node = _fusion(setup)
-    forged = _estimate(keys, model, reduced, 1, 0)                      # sensor 1's bytes on sensor 0's key
-    out = node.on_message(Message("estimate", TOPICS.estimate(model.sensor_names[0]), forged), 0.0)
-    assert [a.fields["stream"] for a in out if isinstance(a, Log)] == [f"sensor/{model.sensor_names[0]}"]
+    forged = _estimate(keys, model, reduced, 1, 0)                      # host 1's bytes on host 0's key expression
+    out = node.on_message(Message("estimate", TOPICS.estimates_of("0"), forged), 0.0)
+    assert [a.fields["stream"] for a in out if isinstance(a, Log)] == ["sensor/0"]
     assert node.estimates == {} and node.receiver.rejects.total == 1
 
 
-def test_a_sensor_host_checkpoints_then_publishes_its_round(setup):
-    """One round: a Checkpoint first, then one estimate per hosted sensor that could step."""
-    model, _, keys = setup
-    chain = Keychain(node_keys(ROOT, "sensor-0", default_nodes(model.m)),
-                     node_keys(ROOT, "sensor-1", default_nodes(model.m)))
-    host = SensorHost(model, reduce_all(model), chain, TOPICS, SensorSettings(ids=(0, 1), checkpoint=True), _seq())
-    host.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), 0.0)
-    host.on_message(Message("input", TOPICS.input, _input(keys, 0, model.p)), 0.0)
-    for s in (0, 1):
-        env = wire.Envelope("reading", "plant", 20 + s, 0, 0, {"y": 0.5})
+HOSTS = {"ab": (0, 1), "c": (2,)}
+
+
+@pytest.fixture(scope="module")
+def hosted(setup):
+    """The small model's sensors in two hosts, ab = {0, 1} and c = {2}, keys from one root."""
+    model, reduced, _ = setup
+    nodes = default_nodes(model.m, hosts=HOSTS)
+    return {n: Keychain(node_keys(ROOT, n, nodes, hosts=HOSTS)) for n in nodes}
+
+
+def _host_ab(setup, hosted, **settings) -> SensorHost:
+    model, reduced, _ = setup
+    return SensorHost(model, reduced, hosted["sensor-ab"], TOPICS, SensorSettings(ids=(0, 1), host="ab", **settings),
+                      _seq())
+
+
+def _feed(host: SensorHost, keys, model, step: int, sensors=(0, 1), now: float = 0.0) -> None:
+    if step == 0:
+        host.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), now)
+    host.on_message(Message("input", TOPICS.input, _input(keys, step, model.p)), now)
+    for s in sensors:
+        env = wire.Envelope("reading", "plant", 20 + 10 * step + s, step, 0, {"y": 0.5 + s})
         host.on_message(Message(f"reading:{s}", TOPICS.reading(model.sensor_names[s]),
-                                seal(env, keys["plant"].key(f"transducer/{s}", "write"))), 0.0)
+                                seal(env, keys["plant"].key(f"transducer/{s}", "write"))), now)
+
+
+def test_a_sensor_host_checkpoints_then_publishes_one_message_for_all_its_sensors(setup, hosted):
+    """One step of a two-sensor host: a Checkpoint, then ONE message on sensor/ab/estimates whose
+    entries are both sensors' estimates, equal to the filters run directly."""
+    from mtd.filters import ReducedFilter
+    from mtd.seal import open_sealed
+    from mtd.wire.estimates import parse_estimates
+
+    model, reduced, keys = setup
+    host = _host_ab(setup, hosted, checkpoint=True)
+    _feed(host, keys, model, 0)
     out = [a for a in host.due(0.01) if isinstance(a, (Checkpoint, Publish))]
     assert isinstance(out[0], Checkpoint)
-    assert [a.key for a in out[1:]] == [TOPICS.estimate(model.sensor_names[s]) for s in (0, 1)]
+    assert [a.key for a in out[1:]] == [TOPICS.estimates_of("ab")]
+    env = open_sealed(out[1].payload, hosted["fusion"].ring("estimates/ab", "sensor-ab"), expect_type="estimate")
+    layout = HostLayout((0, 1), (reduced[0].dim, reduced[1].dim))
+    entries, refused = parse_estimates(env.body, 0, layout)
+    assert refused == [] and [e.sensor for e in entries] == [0, 1] and env.source == "sensor-ab"
+    for e in entries:
+        ref = ReducedFilter(reduced[e.sensor]).step(0.5 + e.sensor, 0, None, None)
+        np.testing.assert_allclose(e.zeta, ref.zeta, rtol=0, atol=1e-12)
+        assert e.z == pytest.approx(float(ref.z), abs=1e-12) and e.updated and e.skipped == []
     assert host.next_k == {0: 1, 1: 1}
+
+
+def test_a_host_sends_a_late_sensor_in_a_second_message_of_the_step(setup, hosted):
+    """Realtime: sensor 1's reading of step 0 comes after the host's step-0 message went out; it goes
+    in a second step-0 message where sensor 0's entry is not present, and fusion gets both once."""
+    from mtd.seal import open_sealed
+    from mtd.wire.estimates import parse_estimates
+
+    model, reduced, keys = setup
+    host = _host_ab(setup, hosted, realtime=True)
+    _feed(host, keys, model, 0, sensors=(0,))
+    first = [a for a in host.due(0.0) if isinstance(a, Publish)]
+    env = wire.Envelope("reading", "plant", 99, 0, 0, {"y": 1.5})
+    host.on_message(Message("reading:1", TOPICS.reading(model.sensor_names[1]),
+                            seal(env, keys["plant"].key("transducer/1", "write"))), 0.001)
+    second = [a for a in host.due(0.001) if isinstance(a, Publish)]
+    layout = HostLayout((0, 1), (reduced[0].dim, reduced[1].dim))
+    ring = hosted["fusion"].ring("estimates/ab", "sensor-ab")
+    got = [[e.sensor for e in parse_estimates(open_sealed(a.payload, ring).body, 0, layout)[0]]
+           for a in first + second]
+    assert got == [[0], [1]]
+    assert len(first[0].payload) == len(second[0].payload)      # the same size, whoever is present
+
+
+def test_fusion_refuses_and_audits_an_entry_for_a_sensor_the_host_does_not_own(setup, hosted):
+    """A validly sealed message of host c that carries an entry for sensor 0 (host ab's): that entry is
+    refused (counted unknown_source, audited as refused/not_owned with the host), c's own entry stands."""
+    model, reduced, keys = setup
+    node = FusionNode(model, reduced, hosted["fusion"], TOPICS, FusionSettings(defender=DefenderConfig(feedback=True)),
+                      _seq())
+    # Host c owns sensor 2 only; a compromised c sends a body of c's shape whose entry names sensor 0.
+    entry = {"z": 0.1, "y": 0.2, "updated": True, "skipped": [], "since": 0}
+    own = HostLayout((2,), (reduced[2].dim,))
+    body = estimates_body(own, 0, {2: {**entry, "zeta": np.zeros(reduced[2].dim)}})
+    body["ids"] = np.array([0])
+    env = wire.Envelope("estimate", "sensor-c", 5, 0, 0, body)
+    out = node.on_message(Message("estimate", TOPICS.estimates_of("c"),
+                                  seal(env, hosted["sensor-c"].key("estimates/c", "write"))), 0.0)
+    audits = [a.row for a in out if isinstance(a, Audit)]
+    assert [(r_["sensor"], r_["action"], r_["reason"]) for r_ in audits] == [(0, "refused", "not_owned")]
+    assert '"host":"c"' in audits[0]["detail"]
+    assert node.receiver.rejects.as_dict() == {"unknown_source": 1} and node.estimates == {}
+    # A well-formed message of c is taken.
+    good = estimates_body(own, 0, {2: {**entry, "zeta": np.zeros(reduced[2].dim)}})
+    env = wire.Envelope("estimate", "sensor-c", 6, 0, 0, good)
+    node.on_message(Message("estimate", TOPICS.estimates_of("c"),
+                            seal(env, hosted["sensor-c"].key("estimates/c", "write"))), 0.0)
+    assert list(node.estimates[0]) == [2]
+
+
+def test_host_replay_windows_are_per_host(setup, hosted):
+    """Host ab's message replayed is dropped; host c's own sequence numbers are judged on c's window."""
+    model, reduced, keys = setup
+    node = FusionNode(model, reduced, hosted["fusion"], TOPICS, FusionSettings(defender=DefenderConfig(feedback=True)),
+                      _seq())
+    entry = {"z": 0.1, "y": 0.2, "updated": True, "skipped": [], "since": 0}
+
+    def msg(h: str, ids, seq: int, step: int) -> Message:
+        lay = HostLayout(ids, tuple(reduced[i].dim for i in ids))
+        body = estimates_body(lay, step, {i: {**entry, "zeta": np.zeros(reduced[i].dim)} for i in ids})
+        env = wire.Envelope("estimate", f"sensor-{h}", seq, step, 0, body)
+        return Message("estimate", TOPICS.estimates_of(h), seal(env, hosted[f"sensor-{h}"].key(f"estimates/{h}", "write")))
+
+    node.on_message(msg("ab", (0, 1), 50, 1), 0.0)
+    node.on_message(msg("c", (2,), 10, 1), 0.0)          # lower seq than ab's: another host, another window
+    node.on_message(msg("ab", (0, 1), 40, 2), 0.0)       # older than ab's last: a replay
+    assert node.receiver.rejects.as_dict() == {"replay": 1}
+    assert sorted(node.estimates[1]) == [0, 1, 2] and 2 not in node.estimates
+
+
+def test_a_host_key_file_must_own_the_hosted_sensors(setup, hosted):
+    """A host started with sensors its key file does not own is refused, naming the fix."""
+    model, reduced, _ = setup
+    with pytest.raises(ValueError, match="owns sensors \\[0, 1\\], not \\[0, 2\\].*mtd keys init --host ab=0,2"):
+        SensorHost(model, reduced, hosted["sensor-ab"], TOPICS, SensorSettings(ids=(0, 2), host="ab"), _seq())
+    with pytest.raises(ValueError, match="needs a host name"):
+        SensorHost(model, reduced, hosted["sensor-ab"], TOPICS, SensorSettings(ids=(0, 1)), _seq())
 
 
 def test_a_plant_whose_state_overflowed_says_so_and_stops_with_code_4(setup):
