@@ -254,19 +254,26 @@ class World:
     model_path: Path
     keys: Path
     model: Model
+    per_process: int        # sensors per sensor process: one host (one key file, one message per step) each
 
 
-def make_world(work: Path, groups: int) -> World:
+def hosts_of(m: int, per_process: int) -> list[tuple[str, int, int]]:
+    """``(host, first, last)`` of the sensor processes: ``h<first>`` hosts sensors first..last."""
+    return [(f"h{lo}", lo, min(m, lo + per_process) - 1) for lo in range(0, m, per_process)]
+
+
+def make_world(work: Path, groups: int, per_process: int = 5) -> World:
     model = paper_model(0, sensor_groups=groups)
     work.mkdir(parents=True, exist_ok=True)
     path = work / f"model-{model.m}.npz"
     save_model(model, path)
-    keys = work / f"keys-{model.m}"
+    keys = work / f"keys-{model.m}-{per_process}"
     if not keys.exists():
-        subprocess.run([PYTHON, "-m", "mtd.cli", "keys", "init", str(keys), "--sensors", str(model.m)],
+        hosts = [arg for h, lo, hi in hosts_of(model.m, per_process) for arg in ("--host", f"{h}={lo}-{hi}")]
+        subprocess.run([PYTHON, "-m", "mtd.cli", "keys", "init", str(keys), *hosts],
                        check=True, cwd=REPO_ROOT, capture_output=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
-    return World(path, keys, model)
+    return World(path, keys, model, per_process)
 
 
 @dataclass
@@ -309,11 +316,13 @@ def run_topology(cluster: Cluster, session: zenoh.Session, endpoint: str, world:
             fusion_args += ["--deadline-ms", f"{deadline_ms:g}"]
         fusion = cluster.spawn(f"{name}.fusion", ["-m", "services.fusion", "--model", m, "--keys", k,
                                                   *fusion_args, *common])
+        if per_process != world.per_process:
+            raise BenchError(f"the keys of this world are for hosts of {world.per_process} sensors, not {per_process}")
         sensors = []
-        for lo in range(0, world.model.m, per_process):
-            hi = min(world.model.m, lo + per_process) - 1
+        for host, lo, hi in hosts_of(world.model.m, per_process):
             sensors.append(cluster.spawn(f"{name}.sensors-{lo}-{hi}", ["-m", "services.sensor", "--model", m,
-                                                                       "--keys", k, "--ids", f"{lo}-{hi}", *common]))
+                                                                       "--keys", k, "--host", host,
+                                                                       "--ids", f"{lo}-{hi}", *common]))
         started += [fusion, *sensors]
         cluster.wait_ready([fusion, *sensors])
         if streams == "full":
@@ -489,8 +498,13 @@ def lockstep_figures(res: RunResult, m: int, skip: int) -> dict[str, Any]:
     first, last = min(fused[ks[0]]), min(fused[ks[-1]])
     steps_per_s = (len(ks) - 1) / ((last - first) / 1e9) if len(ks) > 1 else math.nan
     window_steps = res.wall_s * steps_per_s  # steps inside the CPU sampling window
-    messages = 2 * m + 2  # input, m readings, m estimates, fused (+ the observer's copies)
+    # Estimate messages per step as the observer counted them (one per sensor host since issue 11, one
+    # per sensor before); a light observer does not take them, so it is None there.
+    est_msgs = float(np.mean([len(ests[k]) for k in ks])) if ests and ks else None
+    # input, m readings, the estimate messages, fused (+ the observer's copies)
+    messages = m + (est_msgs if est_msgs is not None else math.nan) + 2
     return {"steps": len(res.records), "measured_steps": len(ks), "steps_per_s": steps_per_s,
+            "estimate_messages_per_step": est_msgs,
             "step_ms": 1e3 / steps_per_s if steps_per_s else math.nan,
             "split_ms": {key: summary_ms(v) for key, v in split.items()},
             "cpu_cores": cpu_share(res), "wall_s": res.wall_s, "messages_per_step": messages,
@@ -676,7 +690,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 result["max_rate10_hz"] = max(held) if held else None
 
             if plan.lock100_steps:
-                w100 = make_world(work, 20)
+                w100 = make_world(work, 20, per_process=25)
                 print(f"lockstep, 100 sensors (4 processes of 25): {plan.lock100_steps} steps", flush=True)
                 res = run_topology(cluster, session, endpoint, w100, name="lock100", mode="lockstep",
                                    steps=plan.lock100_steps, per_process=25, timeout_s=900)
@@ -828,6 +842,8 @@ def print_table(r: dict[str, Any]) -> None:
         ("  fused -> next reading p50 [ms]", _f(sp["fused_to_next_reading"]["p50"], ".3f")),
         ("  CPU ms per step: fusion / sensors / plant / router",
          " / ".join(_f(lock["cpu_ms_per_step"].get(k), ".2f") for k in ("fusion", "sensors-0-4", "plant", "router"))),
+        ("  messages per step: estimates (counted) / all", f"{_f(lock.get('estimate_messages_per_step'), '.2f')} / "
+                                                          f"{_f(lock.get('messages_per_step'), '.2f')}"),
     ]
     rt = r.get("realtime10")
     if rt:

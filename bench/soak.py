@@ -251,7 +251,8 @@ def prepare(work: Path, rate: float, minutes: float) -> tuple[Path, Path, int, i
     steps = max(1, int(round(rate * minutes * 60)))
     port = free_port()
     for argv in (("-m", "mtd.cli", "model", "generate", "--paper", "--seed", "0", "--out", str(run_dir / "model.npz")),
-                 ("-m", "mtd.cli", "keys", "init", str(run_dir / "keys"), "--attacker", "5-9")):
+                 ("-m", "mtd.cli", "keys", "init", str(run_dir / "keys"), "--host", "c1=0-4", "--host", "c2=5-9",
+                  "--attacker", "5-9")):
         done = _cli(*argv)
         if done.returncode != 0:
             raise SoakError(f"{' '.join(argv[2:5])} failed: {done.stderr.strip()[-500:]}")

@@ -68,7 +68,8 @@ class Observation:
 
 
 def stream_kind(key: str) -> str:
-    """``"estimate"`` for ``.../sensor/s3/estimate`` and so on; ``"other"`` for anything unknown."""
+    """``"estimate"`` for a sensor host's ``.../sensor/c1/estimates`` and so on; ``"other"`` for anything
+    unknown (the per-sensor ``sensor/<name>/estimate`` of earlier releases included, which no one sends)."""
     parts = key.split("/")
     tail = parts[2:] if len(parts) > 2 and parts[0] == "mtd" else parts
     path = "/".join(tail)
@@ -76,7 +77,7 @@ def stream_kind(key: str) -> str:
         return "reading"
     if path.startswith("tampered/"):
         return "tampered"
-    if path.startswith("sensor/") and path.endswith("/estimate"):
+    if path.startswith("sensor/") and path.endswith("/estimates") and path.count("/") == 2:
         return "estimate"
     return {"plant/input": "input", "fusion/control": "control", "fusion/estimate": "fused",
             "fusion/event": "event", "sched/switch": "switch"}.get(path, "other")

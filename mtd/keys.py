@@ -677,7 +677,8 @@ def _load_grant(path: Path, node: str, stream: str, value: object) -> Grant:
     hosted = stream.startswith("estimates/")
     fields = {"access", "mac", "aead"} | ({"sensors"} if hosted else set())
     if not isinstance(value, dict) or set(value) != fields:
-        raise KeyFileError(path, f"field {where!r} must be an object with {', '.join(sorted(fields))}")
+        listed = "access, mac, aead" + (", sensors" if hosted else "")
+        raise KeyFileError(path, f"field {where!r} must be an object with {listed}")
     try:
         _check_stream(stream)
     except ValueError as exc:

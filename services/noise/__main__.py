@@ -92,6 +92,7 @@ class NoiseConfig:
     seed: int
     replay_delay: float
     summary: Path | None
+    hosts: tuple[str, ...]
     node_id: str
     deployment: str
     log_level: str
@@ -102,8 +103,9 @@ class NoiseConfig:
             raise SystemExit(f"--rate must be in (0, 5000] messages per second, got {a.rate}")
         if a.count < 0 or a.duration <= 0:
             raise SystemExit("--count must be >= 0 and --duration > 0")
+        hosts = tuple(h.strip() for h in (a.hosts or "").split(",") if h.strip())
         return cls(Path(a.model), a.rate, a.count, a.duration, a.seed, a.replay_delay,
-                   Path(a.summary) if a.summary else None, a.id, a.deployment, a.log_level)
+                   Path(a.summary) if a.summary else None, hosts, a.id, a.deployment, a.log_level)
 
 
 class Capture:
@@ -188,7 +190,10 @@ class Forger:
     def _body(self, stream: str) -> dict:
         n, p = self.model.n, self.model.p
         if stream == "estimate":
-            return {"zeta": np.zeros(n), "z": 0.0, "y": 0.0, "updated": True, "skipped": []}
+            m = self.model.m
+            return {"ids": np.arange(m), "present": np.ones(m, dtype=bool), "updated": np.ones(m, dtype=bool),
+                    "zeta": np.zeros((m, n)), "z": np.zeros(m), "y": np.zeros(m), "since": np.zeros(m, dtype=np.int64),
+                    "skipped": np.zeros((m, 65), dtype=np.uint8), "skip_from": np.full(m, -1)}
         if stream == "input":
             return {"has_u": True, "u": np.zeros(p)}
         if stream == "fused":
@@ -316,14 +321,17 @@ class Forger:
         return _pack(doc)
 
 
-def streams(topics: Topics, names: tuple[str, ...]) -> list[tuple[str, str]]:
-    """``(stream, key expression)`` for every key the deployment's services listen on."""
+def streams(topics: Topics, names: tuple[str, ...], hosts: tuple[str, ...] = ()) -> list[tuple[str, str]]:
+    """``(stream, key expression)`` for every key the deployment's services listen on: ``hosts`` are
+    the sensor hosts' names (default: one per sensor, named by its index, as ``mtd keys init`` makes
+    them without ``--host``)."""
     out = [("input", topics.input), ("fused", topics.fused), ("switch", topics.switch),
            ("readmit", topics.readmit), ("admin_other", f"{topics.prefix}/admin/shutdown")]
     for name in names:
-        out += [("reading", topics.reading(name)), ("estimate", topics.estimate(name)),
-                ("tampered", topics.tampered(name))]
-    out.append(("estimate", topics.estimate("nobody")))
+        out += [("reading", topics.reading(name)), ("tampered", topics.tampered(name))]
+    for host in hosts or tuple(str(i) for i in range(len(names))):
+        out.append(("estimate", topics.estimates_of(host)))
+    out.append(("estimate", topics.estimates_of("nobody")))
     return out
 
 
@@ -347,7 +355,8 @@ def run(cfg: NoiseConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     rng = np.random.default_rng(cfg.seed)
     capture = Capture()
     forger = Forger(rng, model, capture, topics, cfg.replay_delay)
-    plan = [(kind, stream, key) for stream, key in streams(topics, model.sensor_names) for kind in _kinds_for(stream)]
+    plan = [(kind, stream, key) for stream, key in streams(topics, model.sensor_names, cfg.hosts)
+            for kind in _kinds_for(stream)]
     sent: collections.Counter[str] = collections.Counter()
     by_key: collections.Counter[str] = collections.Counter()
     skipped = 0
@@ -419,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay-delay", type=float, default=1.0,
                    help="replay captured messages at least this many seconds after they were seen (default 1)")
     p.add_argument("--summary", help="write a JSON summary of what was sent to this file")
+    p.add_argument("--hosts", default="", help="sensor host names, comma-separated (their estimates streams "
+                   "sensor/<host>/estimates); default one host per sensor index, as mtd keys init makes them")
     p.add_argument("--id", default="noise", help="liveliness id (default noise)")
     add_common_args(p)
     return p

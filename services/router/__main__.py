@@ -20,11 +20,11 @@ and a restarted router is joined again by its peers. ``--listen`` also takes a c
 Transport security (docs/security.md): ``--tls-dir DIR`` (the files of ``mtd keys certs DIR``) makes
 the router listen with its certificate ``DIR/router.pem`` and require a client certificate signed
 by ``DIR/ca.pem`` from every session (mTLS; listen on ``tls/127.0.0.1:PORT``). ``--acl-sensors
-NAME=s0,s1,...`` (repeatable, one per sensor process certificate) turns on the access-control list
+NAME=HOST`` (repeatable, one per sensor process certificate: its sensor host) turns on the access-control list
 of :func:`deployment_acl`: default deny, every session may subscribe, query and declare liveliness
 under ``mtd/<deployment>/**``, and each certificate common name may publish only its own keys (plant
 ``plant/**``, scheduler ``sched/switch``, fusion ``fusion/**``, a sensor process only
-``sensor/<its sensors>/estimate``, the attacker only ``tampered/**``, the operator only
+``sensor/<its host>/estimates``, the attacker only ``tampered/**``, the operator only
 ``admin/**``). Zenoh drops a denied put silently at the router. ``--acl FILE`` takes a hand-written
 ``access_control`` object (JSON) instead.
 """
@@ -81,7 +81,7 @@ def deployment_acl(
     plant           ``plant/input``, ``plant/reading/*``; replies under ``plant/history/**``
     scheduler(s)    ``sched/switch``; replies under ``sched/epoch/*``
     fusion          ``fusion/control``, ``fusion/estimate``, ``fusion/event``
-    sensor process  ``sensor/<name>/estimate`` of its own sensors only
+    sensor process  ``sensor/<host>/estimates`` of its own host only (one stream per host)
     attacker        ``tampered/**`` (its role: the compromised transducer wires)
     operator        ``admin/**``
     console         ``admin/**`` (the operator's commands, sealed on the operator's behalf)
@@ -124,10 +124,10 @@ def deployment_acl(
     grant("plant", plants, ["plant/input", "plant/reading/*"], ["plant/history/**"])
     grant("scheduler", schedulers, ["sched/switch"], ["sched/epoch/*"])
     grant("fusion", fusions, ["fusion/control", "fusion/estimate", "fusion/event"])
-    for process, names in sensor_processes.items():
-        if not names:
-            raise ValueError(f"sensor process {process!r} lists no sensor names")
-        grant(f"sensors:{process}", [process], [f"sensor/{name}/estimate" for name in names])
+    for process, hosts in sensor_processes.items():
+        if not hosts:
+            raise ValueError(f"sensor process {process!r} lists no sensor host")
+        grant(f"sensors:{process}", [process], [f"sensor/{host}/estimates" for host in hosts])
     grant("attacker", attackers, ["tampered/**"])
     grant("operator", operators, ["admin/**"])
     grant("console", consoles, ["admin/**"])
@@ -138,13 +138,14 @@ def deployment_acl(
 
 
 def parse_acl_sensors(items: Sequence[str]) -> dict[str, list[str]]:
-    """``["sensors-a=s0,s1", ...]`` -> ``{"sensors-a": ["s0", "s1"], ...}``."""
+    """``["sensors-a=c1", ...]`` -> ``{"sensors-a": ["c1"], ...}``: certificate name -> the sensor
+    host(s) whose estimates stream it may publish."""
     out: dict[str, list[str]] = {}
     for item in items:
         process, sep, names = item.partition("=")
         listed = [n.strip() for n in names.split(",") if n.strip()]
         if not sep or not process or not listed:
-            raise ValueError(f"--acl-sensors wants NAME=s0,s1,..., got {item!r}")
+            raise ValueError(f"--acl-sensors wants NAME=HOST (certificate name = sensor host), got {item!r}")
         out[process] = listed
     return out
 
@@ -227,9 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="routers of other hosts to connect to, comma-separated (repeatable; an empty value "
                            "adds none); the same as --connect for each, and what a deploy file's {peers} gives")
     sec = parser.add_argument_group("access control")
-    sec.add_argument("--acl-sensors", action="append", default=[], metavar="NAME=s0,s1,...",
+    sec.add_argument("--acl-sensors", action="append", default=[], metavar="NAME=HOST",
                      help="enable the deployment ACL (services.router.deployment_acl); one per sensor process: "
-                          "its certificate name and the sensor names it may publish estimates for")
+                          "its certificate name and the sensor host whose sensor/HOST/estimates it may publish")
     sec.add_argument("--acl", metavar="FILE", help="an access_control object (JSON) instead of the generated one")
     return parser
 

@@ -44,8 +44,8 @@ def start_realtime(dep: Deployment, *, steps: int, rate: int) -> dict:
               "--truth", str(run / "plant.jsonl"), "--audit", str(run / "audit.sqlite"))
     found = URL_LINE.search((run / "console.out").read_text())
     assert found, (run / "console.out").read_text()
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4", "--realtime")
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9", "--realtime")
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4", "--realtime")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--tampered", "5-9", "--realtime")
     dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", "5-9",
               "--seed", str(SEED))
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),

@@ -57,7 +57,7 @@ def world(tmp_path: Path) -> dict:
     model_path = tmp_path / "model.npz"
     _mtd("model", "generate", "--paper", "--seed", "0", "--out", str(model_path))
     keys = tmp_path / "keys"
-    _mtd("keys", "init", str(keys), "--sensors", "10", "--attacker", "5-9")
+    _mtd("keys", "init", str(keys), "--host", "a=0-4", "--host", "b=5-9", "--attacker", "5-9")
     return {"model": model_path, "keys": keys, "dir": tmp_path}
 
 
@@ -119,8 +119,8 @@ def start_lockstep(dep: Deployment, steps: int, *, attacker: bool = True, policy
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
               "--record", str(record), "--audit", str(w["dir"] / "audit.sqlite"), *fusion_args)
     tampered = ",".join(map(str, ATTACKED)) if attacker else ""
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0,1,2,3,4")
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5,6,7,8,9", "--tampered", tampered)
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0,1,2,3,4")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5,6,7,8,9", "--tampered", tampered)
     if attacker:
         leaked = ["--leaked-keys", str(w["keys"] / "scheduler.key")] if policy == "oracle" else []
         dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", policy, "--sensors", "5,6,7,8,9",
@@ -199,8 +199,8 @@ def test_forged_and_replayed_switch_commands_are_rejected(reaper, world, router_
         m, k = str(world["model"]), str(world["keys"])
         dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
         dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--record", str(record))
-        dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
-        dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
+        dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4")
+        dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--tampered", "5-9")
         dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
         wait_for(lambda: any(switch_epoch(c, world["keys"]) == 0 for c in list(captured)), 10,
                  what="epoch 0 command captured")
@@ -245,8 +245,8 @@ def test_realtime_run_identifies_the_attacker(reaper, world, router_endpoint):
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k)
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "realtime", "--deadline-ms", "40",
               "--record", str(record), "--audit", str(world["dir"] / "audit.sqlite"))
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--tampered", "5-9")
     dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", "5-9", "--seed", str(SEED))
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", str(steps),
               "--mode", "realtime", "--rate", "40")
@@ -391,8 +391,8 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_not_fused_again(re
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k)
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "realtime", "--deadline-ms", "40",
               "--record", str(record))
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4", "--realtime")
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--realtime")
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4", "--realtime")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--realtime")
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", "400",
               "--mode", "realtime", "--rate", "40")
 
@@ -403,7 +403,7 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_not_fused_again(re
     os.killpg(dep.procs["sensors-a"].pid, signal.SIGKILL)
     dep.procs["sensors-a"].wait(timeout=10)
     del dep.procs["sensors-a"]
-    dep.start("sensors-a2", "sensor", "--model", m, "--keys", k, "--ids", "0-4", "--realtime")
+    dep.start("sensors-a2", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4", "--realtime")
     joined = steps()
     wait_for(lambda: steps() > joined + 60, 40, interval=0.2, what="60 more steps after the restart")
     assert dep.procs["sensors-a2"].poll() is None and dep.procs["fusion"].poll() is None

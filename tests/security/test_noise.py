@@ -43,7 +43,7 @@ def test_noise_attacker_changes_nothing(reaper, world, router_endpoint):
     def start(name, module, *args, ready=True):
         if name == "plant":  # noise runs from before the first step to after the last
             original_start("noise", "noise", "--model", str(world["model"]), "--rate", "300", "--count", "6000",
-                           "--duration", "40", "--seed", "7", "--summary", str(summary_path))
+                           "--duration", "40", "--seed", "7", "--summary", str(summary_path), "--hosts", "a,b")
         return original_start(name, module, *args, ready=ready)
 
     dep.start = start  # type: ignore[method-assign]

@@ -58,8 +58,8 @@ def _run(reaper, world, endpoint: str, case: str, steps: int) -> dict:
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2")
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
               "--record", str(record), "--audit", str(run_dir / "audit.sqlite"))
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", "0-4")
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", "5-9", "--tampered", "5-9")
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4")
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--tampered", "5-9")
     policy = "oracle" if leaked else "guess"
     plaintext = case == "plaintext"
     dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", policy, "--sensors", "5-9",

@@ -3,8 +3,8 @@
 - a short lockstep run with every service on ``tls/127.0.0.1`` (mTLS) behind the deployment ACL gives
   the simulation's estimates and quarantines the attacked sensors;
 - during it, a session with the attacker's certificate publishing on ``sched/switch`` and
-  ``sensor/<x>/estimate``, and one with a sensor process's certificate publishing another process's
-  sensor, are dropped by the router: nothing reaches fusion or the sensors (no rejection counted), while
+  ``sensor/<host>/estimates``, and one with a sensor process's certificate publishing another host's
+  stream, are dropped by the router: nothing reaches fusion or the sensors (no rejection counted), while
   a forged command the operator's certificate *may* publish is delivered and counted (``tag``);
 - a client without a certificate, with one from another CA, or over plain TCP cannot connect.
 """
@@ -62,15 +62,12 @@ def test_mtls_acl_run_and_denied_publishers(reaper, world, certs, free_ports):
     def tls(name: str) -> list[str]:
         return ["--tls-dir", str(certs), "--tls-name", name]
 
-    names_a = ",".join(f"s{i}" for i in range(5))
-    names_b = ",".join(f"s{i}" for i in range(5, 10))
-    dep.start("router", "router", *tls("router"), "--acl-sensors", f"sensors-a={names_a}",
-              "--acl-sensors", f"sensors-b={names_b}")
+    dep.start("router", "router", *tls("router"), "--acl-sensors", "sensors-a=a", "--acl-sensors", "sensors-b=b")
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k, "--lead", "2", *tls("scheduler"))
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "lockstep", "--feedback",
               "--record", str(record), "--audit", str(world["dir"] / "audit.sqlite"), *tls("fusion"))
-    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--ids", SENSORS_A, *tls("sensors-a"))
-    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--ids", SENSORS_B, "--tampered", SENSORS_B,
+    dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", SENSORS_A, *tls("sensors-a"))
+    dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", SENSORS_B, "--tampered", SENSORS_B,
               *tls("sensors-b"))
     dep.start("attacker", "attacker", "--model", m, "--keys", k, "--policy", "guess", "--sensors", SENSORS_B, "--kappa", "2",
               "--start", "0", "--seed", str(SEED), *tls("attacker"))
@@ -83,13 +80,13 @@ def test_mtls_acl_run_and_denied_publishers(reaper, world, certs, free_ports):
                   "--mode", "lockstep", "--record", str(world["dir"] / "truth.jsonl"), *tls("plant"))
         wait_for(lambda: record.exists() and len(read_jsonl(record)) > 20, 30, what="20 steps")
         forged_switch = seal_switch(epoch=1, mode=0, start_step=N, epoch_length=N, key=random_key())
-        forged_estimate = seal(wire.Envelope("estimate", "sensor-5", time.time_ns(), 30, 0,
+        forged_estimate = seal(wire.Envelope("estimate", "sensor-b", time.time_ns(), 30, 0,
                                              {"zeta": np.zeros(3), "z": 0.0, "y": 0.0}), random_key())
         for _ in range(5):
             attacker.put(topics.switch, forged_switch)
-            attacker.put(topics.estimate("s0"), forged_estimate)
-            attacker.put(topics.estimate("s5"), forged_estimate)
-            sensors_a.put(topics.estimate("s5"), forged_estimate)  # another process's sensor
+            attacker.put(topics.estimates_of("a"), forged_estimate)
+            attacker.put(topics.estimates_of("b"), forged_estimate)
+            sensors_a.put(topics.estimates_of("b"), forged_estimate)  # another process's stream
             sensors_a.put(topics.switch, forged_switch)
         forged_admin = seal(wire.Envelope("admin", "operator", time.time_ns(), 0, 0, {"sensor": 5}), random_key())
         operator.put(topics.readmit, forged_admin)  # allowed by the ACL, refused by its tag: counted
@@ -115,7 +112,7 @@ def test_clients_without_a_valid_certificate_cannot_connect(reaper, world, certs
     port = free_ports(1)[0]
     endpoint = f"tls/127.0.0.1:{port}"
     dep = Deployment(reaper, world, endpoint, deployment="sec")
-    dep.start("router", "router", "--tls-dir", str(certs), "--tls-name", "router", "--acl-sensors", "sensors-a=s0")
+    dep.start("router", "router", "--tls-dir", str(certs), "--tls-name", "router", "--acl-sensors", "sensors-a=a")
     other = world["dir"] / "other-ca"
     save_certs(other, make_bundle(["attacker"]))
     attempts = {

@@ -362,7 +362,7 @@ def test_router_acl_lets_the_console_put_admin_commands_only():
     from mtd.certs import default_cert_names
     from services.router.__main__ import deployment_acl
 
-    acl = deployment_acl("demo", {"sensors-a": ["s0"]})
+    acl = deployment_acl("demo", {"sensors-a": ["a"]})
     subject = next(s for s in acl["subjects"] if s["id"] == "console")
     assert subject["cert_common_names"] == ["console"]
     own = next(p for p in acl["policies"] if p["id"] == "console/own")

@@ -97,9 +97,10 @@ def test_observe_reads_headers_and_only_plaintext_bodies() -> None:
     assert sealed.body_size == len(msgpack.unpackb(seal(env, KEY), raw=False)["b"]["c"])
     assert plain.body == {"y": 1.5}
     assert eavesdrop.observe(b"\xc1garbage", "mtd/x/plant/input", 1.0) is None
-    assert [eavesdrop.stream_kind(k) for k in ("mtd/d/sensor/s1/estimate", "mtd/d/fusion/control",
-                                               "mtd/d/tampered/s5", "mtd/d/admin/readmit")] == \
-        ["estimate", "control", "tampered", "other"]
+    assert [eavesdrop.stream_kind(k) for k in ("mtd/d/sensor/c1/estimates", "mtd/d/fusion/control",
+                                               "mtd/d/tampered/s5", "mtd/d/admin/readmit",
+                                               "mtd/d/sensor/s1/estimate")] == \
+        ["estimate", "control", "tampered", "other", "other"]
 
 
 def test_score_bound() -> None:

@@ -68,7 +68,7 @@ ROWS = {
     "plant": {"transducer/0": "write", "transducer/1": "write", "transducer/2": "write", "input": "write",
               "control": "read", "switch": "read", "query/plant": "write", "query/fusion": "read",
               "query/sensor-0": "read", "query/sensor-1": "read", "query/sensor-2": "read"},
-    "fusion": {"estimate/0": "read", "estimate/1": "read", "estimate/2": "read", "input": "read",
+    "fusion": {"estimates/0": "read", "estimates/1": "read", "estimates/2": "read", "input": "read",
                "control": "write", "fused": "write", "event": "write", "switch": "read", "admin": "read",
                "query/fusion": "write"},
     "scheduler": {"switch": "write", "input": "verify", "query/plant": "read", "query/fusion": "read",
@@ -76,7 +76,7 @@ ROWS = {
     "operator": {"admin": "write"},
     "observer": {"fused": "read", "event": "read"},
     "console": {"fused": "read", "event": "read", "admin": "write"},
-    "sensor-1": {"transducer/1": "read", "input": "read", "estimate/1": "write", "switch": "read",
+    "sensor-1": {"transducer/1": "read", "input": "read", "estimates/1": "write", "switch": "read",
                  "query/sensor-1": "write"},
     "attacker": {"transducer/1": "readwrite", "transducer/2": "readwrite"},
 }
@@ -149,8 +149,8 @@ def test_only_the_scheduler_holds_the_schedule_secret() -> None:
 
 def test_missing_grant_names_node_stream_and_use() -> None:
     """Asking for a grant not held raises MissingKey with what was asked."""
-    with pytest.raises(keys.MissingKey, match="'sensor-1' holds no key for stream 'estimate/2'"):
-        held("sensor-1").grant("estimate/2", "write")
+    with pytest.raises(keys.MissingKey, match="'sensor-1' holds no key for stream 'estimates/2'"):
+        held("sensor-1").grant("estimates/2", "write")
     with pytest.raises(keys.MissingKey, match="only verify access"):
         held("scheduler").grant("input", "read")
 
@@ -249,9 +249,10 @@ def good_doc(node: str = "observer") -> dict[str, object]:
     got = held(node)
     return {
         "format": "mtd-node-key",
-        "version": 2,
+        "version": 3,
         "node": node,
-        "streams": {s: {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex()}
+        "streams": {s: {"access": g.access, "mac": g.mac.hex(), "aead": None if g.aead is None else g.aead.hex(),
+                        **({"sensors": list(g.sensors)} if s.startswith("estimates/") else {})}
                     for s, g in got.streams.items()},
         "schedule_secret": None if got.schedule_secret is None else got.schedule_secret.hex(),
     }
@@ -264,7 +265,7 @@ GRANT = {"access": "read", "mac": "ab" * 32, "aead": "cd" * 32}
     ("change", "match"),
     [
         ({"format": "other"}, "'format'"),
-        ({"version": 1}, "'version' must be 2"),
+        ({"version": 2}, "'version' must be 3.*mtd keys init --force"),
         ({"streams": {"fused": {**GRANT, "mac": "zz" * 32}}}, "'streams.fused.mac' is not hex"),
         ({"streams": {"fused": {**GRANT, "mac": "ab" * 16}}}, "'streams.fused.mac' must be 64 hex"),
         ({"node": "Bad Node"}, "'node'"),
@@ -287,7 +288,8 @@ def test_load_validates_content(tmp_path: Path, change: dict[str, object], match
 
 @pytest.mark.parametrize(("node", "stream", "access"), [
     ("sensor-1", "transducer/2", "read"),       # another sensor's transducer
-    ("sensor-1", "estimate/1", "read"),         # only fusion reads estimates
+    ("sensor-1", "estimates/1", "read"),        # only fusion reads estimates
+    ("sensor-1", "estimates/2", "write"),       # another host's stream
     ("attacker", "input", "read"),              # the attacker owns transducers, nothing else
     ("attacker", "transducer/1", "read"),       # ... read and write, as a whole
     ("scheduler", "input", "read"),             # header only
@@ -297,9 +299,11 @@ def test_load_validates_content(tmp_path: Path, change: dict[str, object], match
 def test_load_refuses_grants_outside_the_role(tmp_path: Path, node: str, stream: str, access: str) -> None:
     """A file that grants a stream its role must not hold is refused, whatever the deployment."""
     doc = good_doc(node)
-    doc["streams"][stream] = {"access": access, "mac": "ab" * 32, "aead": None if access == "verify" else "cd" * 32}
+    doc["streams"][stream] = {"access": access, "mac": "ab" * 32, "aead": None if access == "verify" else "cd" * 32,
+                              **({"sensors": [1]} if stream.startswith("estimates/") else {})}
     path = write_doc(tmp_path / f"{node}.key", doc)
-    with pytest.raises(KeyFileError, match="may not hold"):
+    # (a host's transducer of a sensor it does not own: refused against its estimates grant's sensors)
+    with pytest.raises(KeyFileError, match="may not hold|are not those of the sensors the host owns"):
         keys.load_node_keys(path)
 
 
@@ -316,3 +320,77 @@ def test_load_refuses_non_json(tmp_path: Path) -> None:
         keys.load_node_keys(write_doc(tmp_path / "a.key", "{nope"))
     with pytest.raises(KeyFileError, match="not a JSON object"):
         keys.load_node_keys(write_doc(tmp_path / "b.key", "[1]"))
+
+
+# --------------------------------------------------------------------------- sensor hosts
+
+HOSTS = {"c1": (0, 1), "c2": (2,)}
+HOST_NODES = keys.default_nodes(3, attacker=True, hosts=HOSTS)
+
+
+def test_a_host_holds_one_estimates_key_and_its_transducers() -> None:
+    """Host c1 (sensors 0, 1) holds its transducers, one estimates stream naming what it owns, and the
+    shared streams; fusion holds every host's estimates stream with the same ownership."""
+    c1 = keys.node_keys(ROOT, "sensor-c1", HOST_NODES, attacked=ATTACKED, hosts=HOSTS)
+    assert {s: g.access for s, g in c1.streams.items()} == {
+        "transducer/0": "read", "transducer/1": "read", "input": "read", "estimates/c1": "write", "switch": "read",
+        "query/sensor-c1": "write"}
+    assert c1.streams["estimates/c1"].sensors == (0, 1)
+    fusion = keys.node_keys(ROOT, "fusion", HOST_NODES, attacked=ATTACKED, hosts=HOSTS)
+    assert {s: g.sensors for s, g in fusion.streams.items() if s.startswith("estimates/")} == {
+        "estimates/c1": (0, 1), "estimates/c2": (2,)}
+    assert fusion.streams["estimates/c1"].mac == c1.streams["estimates/c1"].mac == keys.stream_mac_key(ROOT, "estimates/c1")
+    assert HOST_NODES[6:8] == ["sensor-c1", "sensor-c2"]
+
+
+@pytest.mark.parametrize(("hosts", "match"), [
+    ({"c1": (0, 1), "c2": (1, 2)}, "owned twice: \\[1\\]"),
+    ({"c1": (0, 1), "c2": (3,)}, "exactly once"),
+    ({"C1": (0, 1, 2)}, "node id"),
+    ({"c1": ()}, "at least one sensor"),
+])
+def test_a_host_layout_must_partition_the_sensors(hosts, match) -> None:
+    """Hosts own each sensor 0..m-1 exactly once, under valid names; anything else is refused."""
+    with pytest.raises(ValueError, match=match):
+        keys.default_nodes(3, hosts=hosts)
+
+
+def test_host_key_files_round_trip_and_list_the_owned_sensors(tmp_path: Path) -> None:
+    """init_keys with a layout writes sensor-<host>.key files; loading gives back the same keys, sensors included."""
+    directory = tmp_path / "keys"
+    keys.init_keys(directory, HOST_NODES, attacked=ATTACKED, hosts=HOSTS)
+    root = keys.load_root(directory / "root.key")
+    for node in HOST_NODES:
+        assert keys.load_node_keys(directory / f"{node}.key") == keys.node_keys(root, node, HOST_NODES,
+                                                                                attacked=ATTACKED, hosts=HOSTS)
+    assert not (directory / "sensor-0.key").exists()
+
+
+def test_a_host_file_with_a_transducer_it_does_not_own_is_refused(tmp_path: Path) -> None:
+    """A host file whose transducers are not those its estimates grant owns is refused, naming both."""
+    c2 = keys.node_keys(ROOT, "sensor-c2", HOST_NODES, attacked=ATTACKED, hosts=HOSTS)
+    path = keys.save_node_keys(tmp_path / "sensor-c2.key", c2)
+    doc = json.loads(path.read_text())
+    doc["streams"]["transducer/0"] = {"access": "read", "mac": "ab" * 32, "aead": "cd" * 32}
+    with pytest.raises(KeyFileError, match="transducers .*transducer/0.* are not those of the sensors the host owns"):
+        keys.load_node_keys(write_doc(tmp_path / "bad.key", doc))
+    doc = json.loads(path.read_text())
+    doc["streams"]["estimates/c2"]["sensors"] = [2, 2]
+    with pytest.raises(KeyFileError, match="sensors must be a non-empty sorted list"):
+        keys.load_node_keys(write_doc(tmp_path / "bad2.key", doc))
+    doc = json.loads(path.read_text())
+    del doc["streams"]["estimates/c2"]["sensors"]
+    with pytest.raises(KeyFileError, match="access, mac, aead, sensors"):
+        keys.load_node_keys(write_doc(tmp_path / "bad3.key", doc))
+
+
+def test_cli_keys_init_takes_a_host_layout(tmp_path: Path) -> None:
+    """mtd keys init --host NAME=IDS writes one file per host; a layout that does not partition is refused."""
+    from mtd.cli import main
+
+    assert main(["keys", "init", str(tmp_path / "k"), "--host", "c1=0-1", "--host", "c2=2", "--attacker", "2"]) == 0
+    assert keys.load_node_keys(tmp_path / "k" / "sensor-c1.key").streams["estimates/c1"].sensors == (0, 1)
+    with pytest.raises(SystemExit, match="owned twice"):
+        main(["keys", "init", str(tmp_path / "k2"), "--host", "c1=0-1", "--host", "c2=1-2"])
+    with pytest.raises(SystemExit, match="use NAME=SENSORS"):
+        main(["keys", "init", str(tmp_path / "k3"), "--host", "c1"])
