@@ -36,7 +36,7 @@ def test_lockstep_zenoh_run_equals_the_in_memory_run(reaper, world, router_endpo
     model = load_model(world["model"])
     sim = World(model=model, root=load_root(world["keys"] / "root.key"), seed=SEED, steps=STEPS,
                 attack=AttackSpec("guess", ATTACKED, 2.0, 0),
-                hosts=(("sensors-a", (0, 1, 2, 3, 4)), ("sensors-b", ATTACKED)))
+                hosts=(("a", (0, 1, 2, 3, 4)), ("b", ATTACKED)))
     bus = Bus()
     build(bus, sim)
     bus.run(60.0, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None)
