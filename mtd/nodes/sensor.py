@@ -14,12 +14,15 @@ here for ``skip_grace_s``) is skipped: ``ReducedFilter.skip`` and ``updated: fal
 estimate carries the ``skipped`` ranges. A lost input is asked of the plant's history. The rules are
 docs/services.md "sensor".
 
-One call of :meth:`SensorHost.due` computes every estimate that can be computed, then returns the
-checkpoint followed by one message per step it computed (:meth:`SensorHost._publish`): normally one,
-with every hosted sensor. A sensor that finishes step k after its host's step-k message went out (its
-reading came late, or was given up on after the grace) goes out in a further step-k message, with the
-entries already sent marked not present, so the host's healthy sensors never wait on a silent
-transducer.
+:meth:`SensorHost.due` computes every estimate that can be computed and holds each step's estimates
+until every hosted sensor has settled that step (computed it, or passed it: a restart, a divergence);
+then it returns the checkpoint followed by the step's one message (:meth:`SensorHost._publish`). The
+readings of one step arrive one by one, so without the hold a host would send a message per partial
+set. In realtime the hold ends after ``batch_wait_s`` (a sensor whose reading is late must not hold
+back its host's healthy sensors, nor wait for its own skip grace): what is there goes out, and a
+sensor that finishes step k afterwards goes in a further step-k message, with the entries already
+sent marked not present. In lockstep every reading comes, so there is exactly one message per host
+and step.
 """
 
 from __future__ import annotations
@@ -63,6 +66,8 @@ class SensorSettings:
     lead: int = 2
     realtime: bool = False
     skip_grace_s: float = 0.05
+    #: realtime: how long a step's estimates wait for the host's other sensors before they go out
+    batch_wait_s: float = 0.002
     checkpoint: bool = False     # emit a Checkpoint before each round's publications
 
 
@@ -119,6 +124,8 @@ class SensorHost(Node):
         self.newest_input = -1
         self.next_query = -float("inf")
         self.to_prepare: list[tuple[int, int]] = []  # (sensor, step) published since the last prepare
+        self.held: dict[int, dict[int, dict[str, Any]]] = {}   # step -> sensor -> estimate not yet sent
+        self.held_since: dict[int, float] = {}                 # step -> when its first estimate was held
 
     def _query_payload(self, step: int) -> bytes:
         return self.keys.sealed_query(self.asker, self.next_seq(), step, step // self.model.epoch_length)
@@ -227,6 +234,8 @@ class SensorHost(Node):
                 timers.append(min(later) + self.cfg.skip_grace_s - now)
         if any(k not in self.inputs and self.newest_input > k for k in self.next_k.values()):
             timers.append(self.next_query - now)
+        if self.cfg.realtime:
+            timers += [t + self.cfg.batch_wait_s - now for t in self.held_since.values()]
         return max(0.0, min(timers))
 
     def _reading_lost(self, i: int, k: int, now: float) -> bool:
@@ -252,17 +261,23 @@ class SensorHost(Node):
         self._log("sensor.inputs_asked", first=wanted[0], last=wanted[-1])
 
     def due(self, now: float) -> list[Action]:
-        by_step: dict[int, dict[int, dict[str, Any]]] = {}
         progress = True
         while progress:
             out = [est for i in self.ids if (est := self._advance(i, now)) is not None]
             progress = bool(out)
             for i, k, body in out:
                 if body is not None:
-                    by_step.setdefault(k, {})[i] = body
+                    self.held.setdefault(k, {})[i] = body
+                    self.held_since.setdefault(k, now)
             self._forget()
-        if by_step:
-            self._publish(by_step)
+        # A step goes out once every hosted sensor has settled it (realtime: or it waited batch_wait_s).
+        ready = {k: self.held.pop(k) for k in sorted(self.held)
+                 if all(i in self.held[k] or self.next_k[i] > k for i in self.ids)
+                 or (self.cfg.realtime and now - self.held_since[k] >= self.cfg.batch_wait_s)}
+        for k in ready:
+            del self.held_since[k]
+        if ready:
+            self._publish(ready)
         # Off the critical path (every estimate that could be computed is out): the next step's gains,
         # which need only the modes of k+1 and k.
         for i, k in self.to_prepare:

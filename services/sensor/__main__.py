@@ -13,8 +13,9 @@ it owns; ``--ids`` may repeat them as a check. For each hosted sensor i:
 - buffers by step (any arrival order) and, when reading k and input k are both present and steps
   0..k-1 are done, runs ``ReducedFilter.step(y, mode_k, mode_{k-1}, u_{k-1})``.
 
-Per step k the host publishes **one** message on ``sensor/<h>/estimates`` sealed with its estimates
-key (source ``sensor-<h>``, header step k, epoch k // N): an entry per hosted sensor with its
+Per step k the host publishes **one** message on ``sensor/<h>/estimates``, once every hosted sensor
+has done step k (with ``--realtime`` at most ``--batch-wait-ms`` after the first; a late sensor then
+follows in a further step-k message), sealed with its estimates key (source ``sensor-<h>``, header step k, epoch k // N): an entry per hosted sensor with its
 ``zeta``, ``z``, ``y``, ``updated``, ``since`` and skip report, in a body whose size is fixed by the
 host (``mtd.wire.estimates``; the gain is not sent: fusion computes it), with congestion control
 BLOCK (lockstep needs every estimate) or DROP with ``--realtime`` (a frozen fusion must not stall
@@ -58,6 +59,7 @@ class SensorConfig:
     lead: int
     realtime: bool
     skip_grace_ms: float
+    batch_wait_ms: float
     checkpoint: Path | None
     node_id: str
     deployment: str
@@ -85,11 +87,13 @@ class SensorConfig:
                 ids = load_node_keys(Path(a.keys) / f"sensor-{host}.key").grant(f"estimates/{host}", "write").sensors
             except (KeyFileError, MissingKey) as err:
                 raise SystemExit(str(err)) from None
+        if not 0 <= a.batch_wait_ms <= 1000:
+            raise SystemExit(f"--batch-wait-ms must be in [0, 1000], got {a.batch_wait_ms}")
         if not set(tampered) <= set(ids):
             raise SystemExit(f"--tampered {tampered} must be a subset of the hosted sensors {ids}")
         node_id = a.id or f"sensor-{host}"
         return cls(Path(a.model), Path(a.keys), host, ids, tampered, a.lead, a.realtime, a.skip_grace_ms,
-                   Path(a.checkpoint) if a.checkpoint else None, node_id, a.deployment, a.log_level)
+                   a.batch_wait_ms, Path(a.checkpoint) if a.checkpoint else None, node_id, a.deployment, a.log_level)
 
 
 def build_node(cfg: SensorConfig) -> SensorHost:
@@ -101,6 +105,7 @@ def build_node(cfg: SensorConfig) -> SensorHost:
     keys = Keychain(load_node_keys(cfg.keys / f"sensor-{cfg.host}.key"))
     settings = SensorSettings(ids=cfg.ids, host=cfg.host, tampered=cfg.tampered, lead=cfg.lead,
                               realtime=cfg.realtime, skip_grace_s=cfg.skip_grace_ms / 1000.0,
+                              batch_wait_s=cfg.batch_wait_ms / 1000.0,
                               checkpoint=cfg.checkpoint is not None)
     try:
         return SensorHost(model, reduce_all(model), keys, Topics(cfg.deployment), settings, SeqSource().next)
@@ -145,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-grace-ms", type=float, default=50.0,
                    help="skip step k (predict only) when its reading is missing this long after the input of a "
                         "later step arrived (default 50)")
+    p.add_argument("--batch-wait-ms", type=float, default=2.0,
+                   help="with --realtime: how long a step's estimates wait for the host's other sensors before "
+                        "the step's message goes out without them (they follow in a second message; default 2). "
+                        "In lockstep the message waits for all of them")
     p.add_argument("--checkpoint", help="checkpoint file: written (atomically) every step, resumed from at start")
     p.add_argument("--id", default=None, help="liveliness id (default sensor-<host>)")
     add_common_args(p)

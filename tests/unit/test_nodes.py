@@ -167,25 +167,46 @@ def test_a_sensor_host_checkpoints_then_publishes_one_message_for_all_its_sensor
     assert host.next_k == {0: 1, 1: 1}
 
 
-def test_a_host_sends_a_late_sensor_in_a_second_message_of_the_step(setup, hosted):
-    """Realtime: sensor 1's reading of step 0 comes after the host's step-0 message went out; it goes
-    in a second step-0 message where sensor 0's entry is not present, and fusion gets both once."""
+def _reading(keys, model, s: int, step: int, y: float = 1.5) -> Message:
+    env = wire.Envelope("reading", "plant", 200 + 10 * step + s, step, 0, {"y": y})
+    return Message(f"reading:{s}", TOPICS.reading(model.sensor_names[s]),
+                   seal(env, keys["plant"].key(f"transducer/{s}", "write")))
+
+
+def _sensors_of(hosted, reduced, publishes, k: int = 0) -> list[list[int]]:
     from mtd.seal import open_sealed
     from mtd.wire.estimates import parse_estimates
 
-    model, reduced, keys = setup
-    host = _host_ab(setup, hosted, realtime=True)
-    _feed(host, keys, model, 0, sensors=(0,))
-    first = [a for a in host.due(0.0) if isinstance(a, Publish)]
-    env = wire.Envelope("reading", "plant", 99, 0, 0, {"y": 1.5})
-    host.on_message(Message("reading:1", TOPICS.reading(model.sensor_names[1]),
-                            seal(env, keys["plant"].key("transducer/1", "write"))), 0.001)
-    second = [a for a in host.due(0.001) if isinstance(a, Publish)]
     layout = HostLayout((0, 1), (reduced[0].dim, reduced[1].dim))
     ring = hosted["fusion"].ring("estimates/ab", "sensor-ab")
-    got = [[e.sensor for e in parse_estimates(open_sealed(a.payload, ring).body, 0, layout)[0]]
-           for a in first + second]
-    assert got == [[0], [1]]
+    return [[e.sensor for e in parse_estimates(open_sealed(a.payload, ring).body, k, layout)[0]] for a in publishes]
+
+
+@pytest.mark.parametrize("realtime", [False, True])
+def test_readings_that_arrive_one_by_one_still_give_one_message(setup, hosted, realtime):
+    """The runtime calls due() after each reading; the host holds sensor 0's estimate until sensor 1's
+    is there (within the batch wait in realtime) and sends one message with both."""
+    model, reduced, keys = setup
+    host = _host_ab(setup, hosted, realtime=realtime)
+    _feed(host, keys, model, 0, sensors=(0,))
+    assert not [a for a in host.due(0.0) if isinstance(a, Publish)]
+    assert not realtime or host.wait_s(0.0) == pytest.approx(0.002)     # wakes up when the hold ends
+    host.on_message(_reading(keys, model, 1, 0), 0.001)
+    out = [a for a in host.due(0.001) if isinstance(a, Publish)]
+    assert _sensors_of(hosted, reduced, out) == [[0, 1]]
+
+
+def test_a_host_sends_a_late_sensor_in_a_second_message_of_the_step(setup, hosted):
+    """Realtime: sensor 1's reading of step 0 comes after the batch wait; sensor 0's entry goes out
+    alone when the wait ends, sensor 1's in a second step-0 message of the same size."""
+    model, reduced, keys = setup
+    host = _host_ab(setup, hosted, realtime=True, batch_wait_s=0.002)
+    _feed(host, keys, model, 0, sensors=(0,))
+    assert not [a for a in host.due(0.0) if isinstance(a, Publish)]
+    first = [a for a in host.due(0.0025) if isinstance(a, Publish)]
+    host.on_message(_reading(keys, model, 1, 0), 0.004)
+    second = [a for a in host.due(0.004) if isinstance(a, Publish)]
+    assert _sensors_of(hosted, reduced, first + second) == [[0], [1]]
     assert len(first[0].payload) == len(second[0].payload)      # the same size, whoever is present
 
 
