@@ -303,3 +303,14 @@ def test_fusion_does_not_publish_or_stop_on_a_non_finite_estimate(setup):
     assert not [a for a in out if isinstance(a, Publish) and a.key in (TOPICS.fused, TOPICS.control)]
     assert [a.event for a in out if isinstance(a, Log)].count("fusion.nonfinite") == 1
     assert node.nonfinite_since == 0
+
+
+def test_fusion_refuses_keys_that_do_not_give_every_sensor_one_host(setup):
+    """A fusion key file whose hosts leave a sensor of the model without a host stops fusion with the fix."""
+    from mtd.nodes.fusion import NodeConfigError
+
+    model, reduced, _ = setup
+    nodes = default_nodes(model.m - 1)
+    short = Keychain(node_keys(ROOT, "fusion", nodes))
+    with pytest.raises(NodeConfigError, match=f"no host for \\[{model.m - 1}\\].*mtd keys init"):
+        FusionNode(model, reduced, short, TOPICS, FusionSettings(defender=DefenderConfig(feedback=True)), _seq())
