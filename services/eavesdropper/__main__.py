@@ -1,7 +1,7 @@
 """Eavesdropper: a keyless observer of the whole deployment that tries to learn the secret mode.
 
     python -m services.eavesdropper --model model.npz [--truth runs/demo/plant.jsonl] \\
-        [--summary eavesdropper.json] [--leaked-keys keys/sensor-0.key] [--deployment demo]
+        [--summary eavesdropper.json] [--leaked-keys keys/sensor-c2.key] [--deployment demo]
 
 Threat model (DESIGN section 6): the attacker reads every message on the network. This process
 subscribes to ``mtd/<deployment>/**`` and records, for every message, what anyone can see without a

@@ -4,7 +4,7 @@ Real processes on 127.0.0.1: the lockstep deployment of ``tests/integration/test
 two keyless listeners on ``mtd/<deployment>/**``: the third-party ``zenoh`` client of the
 ``zenoh-cli`` package (what any subscriber sees, base64 payloads), and ``python -m
 services.eavesdropper`` (every inference of ``mtd.eavesdrop``, scored against the plant's ground
-truth). Then a second run in which a sensor's key file leaked: the attacker decrypts the switching
+truth). Then a second run in which a sensor host's key file leaked (sensor-b.key): the attacker decrypts the switching
 commands it overhears and is the oracle, and the eavesdropper with the same file reads every mode,
 which shows that its scoring can fail. Both runs are judged against ``mtd.sim.simulate`` with the same
 seeds. ``python -m deploy.secrecy_report`` prints the table and leaves ``runs/security/secrecy.json``.
@@ -43,7 +43,7 @@ def _run(reaper, world, endpoint: str, case: str, steps: int) -> dict:
     m, k = str(world["model"]), str(world["keys"])
     record, truth = run_dir / "fused.jsonl", run_dir / "truth.jsonl"
     summary_path = run_dir / "eavesdropper.json"
-    leaked = ["--leaked-keys", str(world["keys"] / "sensor-0.key")] if case == "leaked_key" else []
+    leaked = ["--leaked-keys", str(world["keys"] / "sensor-b.key")] if case == "leaked_key" else []
     dep.start("router", "router")
     capture = run_dir / "zenoh-cli.txt"
     cli = None
