@@ -42,6 +42,7 @@ from mtd.filters import ReducedFilter, ReducedModel
 from mtd.keys import default_nodes, node_keys
 from mtd.nodes.protocol import Keychain, parse_skipped, transducer_id
 from mtd.seal import SealKey, open_sealed
+from mtd.wire.estimates import HostLayout, parse_estimates
 
 from .bus import Bus
 from .deployment import ATTACKER, FUSION, PLANT, World
@@ -78,29 +79,36 @@ _Estimates = dict[tuple[int, int], Mapping[str, Any]]  # (sensor, step) -> estim
 
 
 @functools.lru_cache(maxsize=16)
-def _reference_keys(root: bytes, sensor_names: tuple[str, ...], attacked: tuple[int, ...]
+def _reference_keys(root: bytes, sensor_names: tuple[str, ...], attacked: tuple[int, ...],
+                    hosts: tuple[tuple[str, tuple[int, ...]], ...]
                     ) -> tuple[Keychain, dict[int, dict[str, SealKey]]]:
     """The reference's own keys, derived from the root secret (once per process: the same for every
-    seed): fusion's, to open estimates, and each sensor's transducer keys, to open its readings."""
-    m = len(sensor_names)
-    nodes = default_nodes(m, attacker=bool(attacked))
-    chains = {s: Keychain(node_keys(root, f"sensor-{s}", nodes, attacked=attacked)) for s in range(m)}
-    reading_keys = {s: ({transducer_id(sensor_names[s]): chains[s].key(f"transducer/{s}")} if s in attacked
-                        else chains[s].ring(f"transducer/{s}", "plant")) for s in range(m)}
-    return Keychain(node_keys(root, "fusion", nodes, attacked=attacked)), reading_keys
+    seed): fusion's, to open estimates, and each sensor's transducer keys (from its host's key file),
+    to open its readings."""
+    m, layout = len(sensor_names), dict(hosts)
+    nodes = default_nodes(m, attacker=bool(attacked), hosts=layout)
+    chains = {h: Keychain(node_keys(root, f"sensor-{h}", nodes, attacked=attacked, hosts=layout)) for h in layout}
+    chain_of = {s: chains[h] for h, ids in layout.items() for s in ids}
+    reading_keys = {s: ({transducer_id(sensor_names[s]): chain_of[s].key(f"transducer/{s}")} if s in attacked
+                        else chain_of[s].ring(f"transducer/{s}", "plant")) for s in range(m)}
+    return Keychain(node_keys(root, "fusion", nodes, attacked=attacked, hosts=layout)), reading_keys
 
 
-def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[_Readings, _Estimates, set[int]]:
+def _open_all(bus: Bus, world: World, attacked: tuple[int, ...],
+              reduced: list[ReducedModel]) -> tuple[_Readings, _Estimates, set[int]]:
     """Genuine readings ``{(s, k): y}`` (what each sensor's transducer gave it: the plant's reading,
     or the attacker's tampered one for an attacked sensor) and estimates ``{(s, k): body}`` off the
     wire trace, each opened with the keys its receiver holds; and the sensors that published two
     different estimates for one step (restarted from nothing before they re-synchronise, they skip
     from step 0 again and so rewrite their history)."""
     model = world.model
-    fusion_keys, reading_keys = _reference_keys(world.root, model.sensor_names, attacked)
+    hosts = world.key_hosts()
+    fusion_keys, reading_keys = _reference_keys(world.root, model.sensor_names, attacked,
+                                                tuple(sorted(hosts.items())))
     names = {f"dst/plant/reading/{name}": s for s, name in enumerate(model.sensor_names)}
     tampered = {f"dst/tampered/{name}": s for s, name in enumerate(model.sensor_names)}
-    est_names = {f"dst/sensor/{name}/estimate": s for s, name in enumerate(model.sensor_names)}
+    est_hosts = {f"dst/sensor/{h}/estimates": h for h in hosts}
+    layouts = {h: HostLayout(ids, tuple(reduced[i].dim for i in ids)) for h, ids in hosts.items()}
     readings: dict[tuple[int, int], float] = {}
     estimates: _Estimates = {}
     rewritten: set[int] = set()
@@ -114,12 +122,16 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...]) -> tuple[_Readi
             s = tampered[short]
             env = open_sealed(payload, reading_keys[s], expect_type="tampered")
             readings[(s, env.step)] = env.body["y"]
-        elif short in est_names:
-            s = est_names[short]
-            env = open_sealed(payload, fusion_keys.ring(f"estimate/{s}", f"sensor-{s}"), expect_type="estimate")
-            first = estimates.setdefault((s, env.step), env.body)
-            if first is not env.body and not _same(first, env.body):
-                rewritten.add(s)
+        elif short in est_hosts:
+            h = est_hosts[short]
+            env = open_sealed(payload, fusion_keys.ring(f"estimates/{h}", f"sensor-{h}"), expect_type="estimate")
+            entries, _ = parse_estimates(env.body, env.step, layouts[h])
+            for e in entries:
+                body = {"zeta": e.zeta, "z": e.z, "y": e.y, "updated": e.updated, "since": e.since,
+                        "skipped": [list(r) for r in e.skipped]}
+                first = estimates.setdefault((e.sensor, env.step), body)
+                if first is not body and not _same(first, body):
+                    rewritten.add(e.sensor)
     return readings, estimates, rewritten
 
 
@@ -197,7 +209,7 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
         return v
     modes = world.modes()
     u_prev = [None] + [truth[k]["u"] for k in range(world.steps - 1)]
-    readings, estimates, rewritten = _open_all(bus, world, attacked)
+    readings, estimates, rewritten = _open_all(bus, world, attacked, reduced)
     if rewritten:
         v.reference = f"skipped: sensors {sorted(rewritten)} published two histories"
         return v

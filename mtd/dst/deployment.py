@@ -32,7 +32,7 @@ from mtd.sim import AttackSpec
 
 from .bus import Bus
 
-__all__ = ["World", "build", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
+__all__ = ["World", "build", "host_name", "FUSION", "PLANT", "SCHEDULER", "ATTACKER"]
 
 FUSION, PLANT, SCHEDULER, ATTACKER = "fusion", "plant", "scheduler", "attacker"
 
@@ -64,6 +64,10 @@ class World:
         half = (m + 1) // 2
         return (("sensors_a", tuple(range(half))), ("sensors_b", tuple(range(half, m))))
 
+    def key_hosts(self) -> dict[str, tuple[int, ...]]:
+        """The sensor hosts as the keys know them: :func:`host_name` of each process -> its sensors."""
+        return {host_name(name): ids for name, ids in self.sensor_hosts()}
+
     def schedule(self) -> Schedule:
         return Schedule(schedule_secret(self.root), self.model.n_modes, self.model.epoch_length, self.model.n)
 
@@ -71,12 +75,20 @@ class World:
         return self.schedule().modes(self.steps)
 
 
+def host_name(process: str) -> str:
+    """The key-file host name of a sensor process on the bus (``sensors_a`` -> ``sensors-a``, node
+    ``sensor-sensors-a``): a host name is dash-separated lowercase chunks."""
+    return process.replace("_", "-").lower()
+
+
 @functools.lru_cache(maxsize=16)
-def _node_keys(root: bytes, m: int, attacked: tuple[int, ...]) -> dict[str, NodeKeys]:
+def _node_keys(root: bytes, m: int, attacked: tuple[int, ...],
+               hosts: tuple[tuple[str, tuple[int, ...]], ...]) -> dict[str, NodeKeys]:
     """Every node's keys (HKDF from ``root``): the same for every seed of one deployment, so derived
     once per process. NodeKeys are frozen; callers must not change the dict."""
-    nodes = default_nodes(m, attacker=bool(attacked))
-    return {name: node_keys(root, name, nodes, attacked=attacked) for name in nodes}
+    layout = dict(hosts)
+    nodes = default_nodes(m, attacker=bool(attacked), hosts=layout)
+    return {name: node_keys(root, name, nodes, attacked=attacked, hosts=layout) for name in nodes}
 
 
 def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> None:
@@ -84,7 +96,7 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
     model = world.model
     reduced = reduced if reduced is not None else reduce_all(model)
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
-    keys = _node_keys(world.root, model.m, attacked)
+    keys = _node_keys(world.root, model.m, attacked, tuple(sorted(world.key_hosts().items())))
     topics = Topics("dst")
     schedule = world.schedule()
     N = model.epoch_length
@@ -95,10 +107,10 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
                                      steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion)
     bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
     for name, ids in world.sensor_hosts():
-        settings = SensorSettings(ids=ids, tampered=tuple(i for i in ids if i in attacked), lead=world.lead,
-                                  realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
+        settings = SensorSettings(ids=ids, host=host_name(name), tampered=tuple(i for i in ids if i in attacked),
+                                  lead=world.lead, realtime=not world.lockstep, skip_grace_s=world.skip_grace_s,
                                   checkpoint=world.checkpoint_sensors)
-        chain = Keychain(*(keys[f"sensor-{i}"] for i in ids))
+        chain = Keychain(keys[f"sensor-{host_name(name)}"])
         bus.add(name, partial(SensorHost, model, reduced, chain, topics, settings))  # (next_seq) -> node
     plant_ss, attack_ss = np.random.SeedSequence(world.seed).spawn(2)
     if world.attack is not None:
