@@ -9,6 +9,8 @@ key                    HKDF-SHA256 info (no salt, 32 bytes)        what it does
 stream MAC key         ``b"mtd/stream/" + stream + b"/mac"``       HMAC tag over the whole envelope
 stream AEAD key        ``b"mtd/stream/" + stream + b"/aead"``      ChaCha20-Poly1305 seal of the body
 schedule secret        ``b"mtd/schedule/modes"``                   computes the mode schedule
+storage key            ``b"mtd/storage/" + node ids`` over every   MACs of the process's checkpoint
+                       key the process holds (:func:`storage_key`) and audit rows (mtd/storage.py)
 =====================  ==========================================  =================================
 
 A grant of a stream is ``write`` (seal and send), ``read`` (open), ``readwrite`` (both: the
@@ -79,6 +81,7 @@ __all__ = [
     "stream_mac_key",
     "stream_aead_key",
     "schedule_secret",
+    "storage_key",
     "grants",
     "allowed",
     "node_keys",
@@ -185,6 +188,33 @@ def stream_aead_key(root: bytes, stream: str) -> bytes:
 def schedule_secret(root: bytes) -> bytes:
     """Secret the mode schedule is computed from (info b"mtd/schedule/modes")."""
     return _derive(root, b"mtd/schedule/modes")
+
+
+def storage_key(*keys: NodeKeys) -> bytes:
+    """Key of one process's files at rest (its checkpoint and audit rows; :mod:`mtd.storage`).
+
+    HKDF-SHA256 with ``info = b"mtd/storage/" + "+".join(sorted node ids)`` over the length-prefixed
+    list of every (stream, access, MAC key, AEAD key) and the schedule secret of every key file the
+    process holds (a sensor process holds one per hosted sensor). Derived from what the key files
+    already hold, so they need no new field and files of earlier releases keep working; only a
+    holder of all of those keys (the process itself, or the root secret) can compute it: another
+    node's key file, read or stolen, cannot forge this one's checkpoints. New keys (``mtd keys init
+    --force``) make the old checkpoints unreadable, which is then said and the node starts fresh.
+    """
+    if not keys:
+        raise ValueError("storage_key needs at least one NodeKeys")
+
+    def part(b: bytes) -> bytes:
+        return len(b).to_bytes(4, "big") + b
+
+    ikm = b""
+    for nk in sorted(keys, key=lambda k: k.node):
+        ikm += part(nk.node.encode())
+        for stream, g in sorted(nk.streams.items()):
+            ikm += part(stream.encode()) + part(g.access.encode()) + part(g.mac) + part(g.aead or b"")
+        ikm += part(nk.schedule_secret or b"")
+    info = b"mtd/storage/" + "+".join(sorted(k.node for k in keys)).encode()
+    return HKDF(algorithm=hashes.SHA256(), length=KEY_SIZE, salt=None, info=info).derive(ikm)
 
 
 # --------------------------------------------------------------------------- who holds what

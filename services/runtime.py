@@ -8,8 +8,10 @@ the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands
 - ``Query``: ``session.get`` whose replies come back through the inbox as ``reply:<tag>`` messages
   (consolidation NONE: the plant's history answers many samples on one key);
 - ``Reply`` / ``Done``: answer or finish a query taken from one of the node's queryables;
-- ``Record``, ``Audit``, ``Checkpoint``: the JSONL recorder, the SQLite audit log, the checkpoint
-  file (``services.checkpoint.save``, atomic);
+- ``Record``: the JSONL recorder; ``Audit``, ``Checkpoint``: through :class:`mtd.storage.Store` to
+  the SQLite audit log and the sealed checkpoint file (``services.checkpoint.FileDisk``), under its
+  sync policy: a checkpoint is on disk before the next action, audit rows are committed before the
+  next ``Publish``/``Reply``/``Checkpoint`` and at the end (docs/faults.md "Durability");
 - ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
 
 Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits for
@@ -31,7 +33,8 @@ import zenoh
 
 from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
 from mtd.nodes.base import Node
-from services import checkpoint
+from mtd.storage import CheckpointStore, Store
+from services.checkpoint import FileDisk
 from services.common import Shutdown, announce_ready, liveliness_key, log_event
 from services.protocol import Inbox
 from services.recording import AuditLog, JsonlRecorder
@@ -47,11 +50,14 @@ MAX_WAIT_S = 0.05
 
 @dataclass
 class Sinks:
-    """Where a node's records, audit rows and checkpoints go (each optional)."""
+    """Where a node's records, audit rows and checkpoints go (each optional); ``key``: the storage
+    key (``mtd.keys.storage_key``) that seals the checkpoint and tags the audit rows, needed with
+    either of them."""
 
     record: Path | None = None
     audit: Path | None = None
     checkpoint: Path | None = None
+    key: bytes | None = None
 
 
 class Runtime:
@@ -64,7 +70,13 @@ class Runtime:
         self.sinks = sinks or Sinks()
         self.inbox = Inbox()
         self.recorder = JsonlRecorder(self.sinks.record)
-        self.audit = AuditLog(self.sinks.audit)
+        if (self.sinks.audit or self.sinks.checkpoint) and not self.sinks.key:
+            raise ValueError("Sinks: an audit log or a checkpoint needs the storage key (mtd.keys.storage_key)")
+        self.audit = AuditLog(self.sinks.audit, self.sinks.key, group_commit=True)
+        ckpt = self.sinks.checkpoint
+        self.store = Store(None if ckpt is None or self.sinks.key is None
+                           else CheckpointStore(FileDisk(ckpt.parent), ckpt.name, self.sinks.key, label=str(ckpt)),
+                           self.audit if self.sinks.audit else None)
         self._pubs: dict[tuple[str, bool], Any] = {}
         self._queryables: list[tuple[str, Any]] = []
         self._rings: list[tuple[str, Any]] = []
@@ -75,10 +87,11 @@ class Runtime:
 
     # ---- lifecycle
     def resume(self) -> None:
-        """Give the node its checkpoint, if there is one (before :meth:`run`)."""
-        if self.sinks.checkpoint is None:
-            return
-        state = checkpoint.load(self.sinks.checkpoint)
+        """Give the node its checkpoint, if there is one and it verifies (before :meth:`run`); log what
+        was refused (a checkpoint or audit rows changed at rest: ``checkpoint.refused``,
+        ``audit.refused``, ``audit.behind_checkpoint``)."""
+        state, notices = self.store.resume()
+        self.execute(list(notices))
         if state is not None:
             self.execute(self.node.restore(state))
 
@@ -111,6 +124,7 @@ class Runtime:
             self.execute(self.node.stop(time.monotonic()))
         finally:
             self.recorder.close()
+            self.store.close()
             self.audit.close()
             for query in self._queries.values():
                 query.drop()
@@ -156,6 +170,7 @@ class Runtime:
 
     def _do(self, a: Action) -> None:
         if isinstance(a, Publish):
+            self.store.barrier()
             self._publisher(a.key, a.block).put(a.payload)
         elif isinstance(a, Log):
             log_event(self.logger, a.event, level=a.level, **a.fields)
@@ -165,13 +180,13 @@ class Runtime:
                 rec["t"] = a.at + self._wall_offset
             self.recorder.write(rec)
         elif isinstance(a, Audit):
-            self.audit.append(**a.row)
+            self.store.audit(a.row)
         elif isinstance(a, Checkpoint):
-            if self.sinks.checkpoint is not None:
-                checkpoint.save(self.sinks.checkpoint, dict(a.state))
+            self.store.checkpoint(a.state)
         elif isinstance(a, Query):
             self._query(a)
         elif isinstance(a, Reply):
+            self.store.barrier()
             query = self._queries.get(a.query_id)
             if query is not None:
                 query.reply(a.key, a.payload)

@@ -11,7 +11,10 @@ log). The bus executes a node's actions as ``services.runtime`` does over Zenoh:
 - ``Query``: delivered to the live hosts with a matching queryable as ``query:<name>``; their
   ``Reply`` goes back to the asker as ``reply:<tag>`` unless it arrives after the query's timeout;
 - ``Checkpoint``, ``Audit`` (exactly once by (step, sensor, action, reason), as the SQLite index),
-  ``Record``, ``Log``: kept by the host; ``Stop``: the node is done.
+  ``Record``, ``Log``: kept by the host; ``Stop``: the node is done. A host given a ``storage``
+  (:mod:`mtd.dst.disk`: the runtime's :class:`mtd.storage.Store` on a virtual disk) keeps its
+  checkpoint and audit rows there instead, under the services' sync policy (a barrier before each
+  ``Publish`` and ``Reply``), so a host crash can drop what was never synced.
 
 A node that raises is recorded in ``Host.crashes`` and treated as a process that died (no restart
 unless the fault schedule restarts it): the checker reports it.
@@ -82,6 +85,8 @@ class Host:
     tick_at: float | None = None
     last_seq: int = 0
     torn: int | None = None          # crash after this many actions of the next action list
+    #: the runtime's storage on a virtual disk (mtd.dst.disk.HostStorage), or None: the dicts above
+    storage: Any = None
 
     def events(self, name: str) -> list[tuple[float, Log]]:
         return [(t, log) for t, log in self.logs if log.event == name]
@@ -134,7 +139,12 @@ class Bus:
         node = host.node = host.factory(self._seq(host))
         host.alive = True
         host.subs, host.queryables = node.subscriptions(), node.queryables()
-        if host.checkpoint is not None:
+        if host.storage is not None:
+            state, notices = host.storage.resume()
+            host.logs.extend((self.now, log) for log in notices)
+            if state is not None:
+                self._run(host, lambda: node.restore(state))
+        elif host.checkpoint is not None:
             self._run(host, lambda: node.restore(copy.deepcopy(host.checkpoint)))
         if host.alive:
             self._run(host, lambda: node.start(self.now))
@@ -219,6 +229,8 @@ class Bus:
 
     def _do(self, host: Host, a: Action) -> None:
         if isinstance(a, Publish):
+            if host.storage is not None:
+                host.storage.barrier()
             self.trace.append((self.now, host.name, a.key, a.payload))
             forge = getattr(self.links, "forge", None)
             for dst in self.hosts.values():
@@ -232,13 +244,21 @@ class Bus:
         elif isinstance(a, Query):
             self._query(host, a)
         elif isinstance(a, Reply):
+            if host.storage is not None:
+                host.storage.barrier()
             self._reply(host, a)
         elif isinstance(a, Checkpoint):
-            host.checkpoint = copy.deepcopy(dict(a.state))
+            if host.storage is not None:
+                host.storage.checkpoint(a.state)
+            else:
+                host.checkpoint = copy.deepcopy(dict(a.state))
         elif isinstance(a, Audit):
             row = dict(a.row)
             host.audit_attempts.append(row)
-            host.audit.setdefault((row["step"], row.get("sensor"), row["action"], row["reason"]), row)
+            if host.storage is not None:
+                host.storage.audit(row)
+            else:
+                host.audit.setdefault((row["step"], row.get("sensor"), row["action"], row["reason"]), row)
         elif isinstance(a, Record):
             rec = dict(a.fields)
             if a.at is not None:

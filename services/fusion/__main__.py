@@ -43,7 +43,7 @@ import zenoh
 from mtd.defender import DefenderConfig
 from mtd.exclusion import ExclusionConfig
 from mtd.filters import reduce_all
-from mtd.keys import load_node_keys
+from mtd.keys import load_node_keys, storage_key
 from mtd.grid import unit_candidates, units_of
 from mtd.model import load_metadata, load_model
 from mtd.nodes.fusion import FusionNode, FusionSettings, NodeConfigError
@@ -120,7 +120,8 @@ def run(cfg: FusionConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     node = build_node(cfg)
     with zenoh.open(zconf) as session:
         rt = Runtime(node, session, logger=logger, deployment=cfg.deployment, node_id=cfg.node_id,
-                     shutdown=shutdown, sinks=Sinks(record=cfg.record, audit=cfg.audit, checkpoint=cfg.checkpoint))
+                     shutdown=shutdown, sinks=Sinks(record=cfg.record, audit=cfg.audit, checkpoint=cfg.checkpoint,
+                                             key=storage_key(*node.keys.nodes)))
         rt.resume()
         log_event(logger, "fusion.up", mode=cfg.mode, deadline_ms=cfg.deadline_ms, feedback=cfg.defender.feedback,
                   sensors=node.model.m, resumed_at=node.next_k if node.resumed else "-")
@@ -169,10 +170,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--safe-radius", type=float, default=None,
                    help="radius of that disagreement, state units (default 3 sqrt(tr P) of the fused estimate)")
     p.add_argument("--record", help="per-step JSONL record")
-    p.add_argument("--audit", help="SQLite audit log (WAL, append-only)")
+    p.add_argument("--audit", help="SQLite audit log (WAL, append-only, each row tagged with a chained MAC, "
+                                    "committed before each publication)")
     p.add_argument("--steps", type=int, default=0, help="stop after this many steps, 0 = until signalled (default 0)")
     p.add_argument("--lead", type=int, default=2, help="scheduler lead in epochs, for the replay window (default 2)")
-    p.add_argument("--checkpoint", help="checkpoint file: written atomically after every step, resumed from at start")
+    p.add_argument("--checkpoint", help="checkpoint file: written after every step (sealed with a MAC, fsynced), resumed from "
+                        "at start if its MAC verifies (else refused: a fresh start, logged)")
     p.add_argument("--journal-horizon", type=int, default=1024,
                    help="steps of update masks kept to replay the ledger when a sensor reports a skip (default 1024)")
     p.add_argument("--id", default="fusion", help="liveliness id (default fusion)")

@@ -31,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 from mtd.filters import reduce_all
-from mtd.keys import load_node_keys
+from mtd.keys import load_node_keys, storage_key
 from mtd.model import load_model
 from mtd.nodes.sensor import RESYNC_AFTER, SKIP_REPORT_HORIZON, SensorHost, SensorSettings
 from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
@@ -85,7 +85,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     node = build_node(cfg)
     with zenoh.open(zconf) as session:
         rt = Runtime(node, session, logger=logger, deployment=cfg.deployment, node_id=cfg.node_id,
-                     shutdown=shutdown, sinks=Sinks(checkpoint=cfg.checkpoint))
+                     shutdown=shutdown, sinks=Sinks(checkpoint=cfg.checkpoint, key=storage_key(*node.keys.nodes)))
         rt.resume()
         log_event(logger, "sensor.up", ids=",".join(map(str, cfg.ids)), tampered=",".join(map(str, cfg.tampered)) or "-",
                   dims=",".join(str(node.reduced[i].dim) for i in cfg.ids),
@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-grace-ms", type=float, default=50.0,
                    help="skip step k (predict only) when its reading is missing this long after the input of a "
                         "later step arrived (default 50)")
-    p.add_argument("--checkpoint", help="checkpoint file: written (atomically) every step, resumed from at start")
+    p.add_argument("--checkpoint", help="checkpoint file: written every step (sealed with a MAC, fsynced), resumed from at start "
+                        "if its MAC verifies (else refused: a fresh start, logged)")
     p.add_argument("--id", default=None, help="liveliness id (default sensors-<ids>)")
     add_common_args(p)
     return p

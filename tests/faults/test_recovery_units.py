@@ -17,6 +17,8 @@ from services.recording import AuditLog
 
 pytestmark = pytest.mark.faults
 
+KEY = bytes(range(32))
+
 
 @pytest.fixture(scope="module")
 def model():
@@ -69,8 +71,8 @@ def test_journal_state_round_trips_through_a_checkpoint_file(model, tmp_path):
     led = CrossCovarianceLedger(model, reduced)
     journal = LedgerJournal(led, model.m, horizon=64, snapshot_every=16)
     _run(led, 90, [np.ones(model.m, bool)] * 90, journal)
-    checkpoint.save(tmp_path / "c.ckpt", {"journal": journal.state(), "ledger": led.state()})
-    state = checkpoint.load(tmp_path / "c.ckpt")
+    checkpoint.save(tmp_path / "c.ckpt", {"journal": journal.state(), "ledger": led.state()}, KEY)
+    state = checkpoint.load(tmp_path / "c.ckpt", KEY)
     led2 = CrossCovarianceLedger(model, reduced)
     journal2 = LedgerJournal(led2, model.m, horizon=64, snapshot_every=16)
     journal2.restore(state["journal"], state["ledger"])
@@ -86,16 +88,16 @@ def test_journal_state_round_trips_through_a_checkpoint_file(model, tmp_path):
 def test_checkpoint_save_is_atomic_and_exact(tmp_path):
     """Arrays come back bit for bit; the tmp file never remains; a missing file reads as None."""
     path = tmp_path / "x.ckpt"
-    assert checkpoint.load(path) is None
+    assert checkpoint.load(path, KEY) is None
     a = np.random.default_rng(0).normal(size=(4, 3))
-    checkpoint.save(path, {"a": a, "n": None, "l": [1, 2.5], "b": np.array([True, False])})
-    got = checkpoint.load(path)
+    checkpoint.save(path, {"a": a, "n": None, "l": [1, 2.5], "b": np.array([True, False])}, KEY)
+    got = checkpoint.load(path, KEY)
     np.testing.assert_array_equal(got["a"], a)
     assert got["n"] is None and got["l"] == [1, 2.5] and got["b"].dtype == bool
     assert not (tmp_path / "x.ckpt.tmp").exists()
     path.write_bytes(b"\xc1garbage")
     with pytest.raises(checkpoint.CheckpointError, match="not a checkpoint"):
-        checkpoint.load(path)
+        checkpoint.load(path, KEY)
 
 
 def test_skip_ranges_merge_and_report_unclipped():
