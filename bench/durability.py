@@ -95,7 +95,7 @@ def _summary(xs: list[float]) -> dict[str, float]:
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     fusion, sensors = real_states()
-    sizes = {"fusion_checkpoint_bytes": len(seal_checkpoint(KEY, fusion)),
+    sizes: dict[str, float] = {"fusion_checkpoint_bytes": len(seal_checkpoint(KEY, fusion)),
              "sensor_checkpoint_bytes": len(seal_checkpoint(KEY, sensors))}
     t0 = time.perf_counter()
     for _ in range(50):

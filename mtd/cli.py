@@ -393,6 +393,20 @@ def cmd_keys_certs(args) -> int:
     return 0
 
 
+def cmd_audit_verify(args) -> int:
+    from services.recording import verify_audit
+
+    from .keys import load_node_keys, storage_key
+
+    if not Path(args.log).exists():
+        raise SystemExit(f"mtd audit verify: {args.log}: no such audit log")
+    scan, ids = verify_audit(Path(args.log), storage_key(load_node_keys(Path(args.key_file))))
+    for prob in scan.problems:
+        print(f"row id {ids[prob.index]} (position {prob.index}): {prob.kind}: {prob.detail}")
+    print(f"{len(scan.rows)} of {len(ids)} rows verify" + (f"; {len(scan.problems)} refused" if scan.problems else ""))
+    return 1 if scan.problems else 0
+
+
 def cmd_deploy(argv: list[str]) -> int:
     from deploy.launcher import main as deploy_main
 
@@ -584,6 +598,13 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--days", type=int, default=30, help="validity in days (default 30)")
     k.add_argument("--force", action="store_true", help="overwrite existing files")
     k.set_defaults(func=cmd_keys_certs)
+
+    au = sub.add_parser("audit", help="fusion's audit log").add_subparsers(dest="sub", required=True)
+    v = au.add_parser("verify", help="check every row of an audit log against its chained MAC; print the rows "
+                                     "that fail (changed, removed or reordered at rest, or unsealed); exit 1 if any")
+    v.add_argument("log", help="the SQLite audit log (fusion's --audit file)")
+    v.add_argument("--key-file", required=True, help="fusion's key file (fusion.key): the storage key is derived from it")
+    v.set_defaults(func=cmd_audit_verify)
 
     sub.add_parser("deploy", help="compose-like launcher: up, down, ps, logs, stop|start|restart|kill "
                                   "(see mtd deploy --help)", add_help=False)

@@ -48,6 +48,7 @@ from .bus import Bus
 from .check import Verdict, check
 from .deployment import FUSION, PLANT, SCHEDULER, World, build
 from .faults import Crash, Fault, FaultyLinks, install
+from .run import _reduced   # the run module's cache of reduced models
 
 __all__ = ["VirtualDisk", "HostStorage", "HostCrash", "attach", "run_durable", "check_durability", "machines",
            "draw_host_crash", "CHECKPOINT", "AUDIT"]
@@ -298,8 +299,6 @@ def run_durable(world: World, faults: tuple[Fault | HostCrash, ...], seed: int, 
                 honour_fsync: bool = True) -> tuple[Bus, Verdict, dict[str, HostStorage]]:
     """One run of ``world`` under ``faults`` (host crashes included), every crashed process on a
     virtual disk, judged by :func:`mtd.dst.check.check` and :func:`check_durability`."""
-    from .run import _reduced   # the run module's cache of reduced models
-
     reduced = _reduced(world.model)
     plain = _as_process_faults(faults)
     crashed = {f.host for f in plain if isinstance(f, Crash)}
@@ -321,7 +320,7 @@ def run_durable(world: World, faults: tuple[Fault | HostCrash, ...], seed: int, 
     return bus, verdict, storages
 
 
-def _published_steps(bus: Bus, world: World) -> list[tuple[float, str, str, int, dict[str, Any]]]:
+def _published_steps(bus: Bus, world: World) -> list[tuple[float, str, str, int, Mapping[str, Any]]]:
     """(time, host, stream, step, body) of every estimate, fused estimate and event, opened with
     the keys their receivers hold (a forged copy does not open and is not counted)."""
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()

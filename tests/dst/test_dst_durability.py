@@ -93,3 +93,15 @@ def test_a_host_crash_run_reproduces_bit_for_bit(seed):
     disks = [{n: {f: i.data for f, i in s.disk.names.items()} for n, s in st.items()} for _, _, st in runs]
     assert disks[0] == disks[1]
     assert [r["k"] for r in runs[0][0].hosts[FUSION].records] == [r["k"] for r in runs[1][0].hosts[FUSION].records]
+
+
+def test_a_fusion_checkpoint_changed_at_rest_is_refused_and_fusion_starts_fresh_without_raising():
+    """Refused in one event, nothing restored (a fresh fusion then fuses again from step 0, as any
+    fusion restarted without its checkpoint: docs/faults.md "Durability")."""
+    world = base_world(3)
+    crash = HostCrash((FUSION, SCHEDULER), 0.6, 0.8, tamper="checkpoint")
+    bus, verdict, storages = run_durable(world, (crash,), 3)
+    assert [log.event for _, log in bus.hosts[FUSION].logs if log.event.startswith("checkpoint.")] == \
+        ["checkpoint.refused"]
+    assert storages[FUSION].resumes == [False] and not bus.hosts[FUSION].events("fusion.resumed")
+    assert not any(v.startswith(("no_raise", "tamper_refused")) for v in verdict.violations)

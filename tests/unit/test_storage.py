@@ -366,3 +366,25 @@ def test_the_runtime_refuses_a_tampered_checkpoint_and_says_so(tmp_path, caplog)
         Runtime(node, None, logger=logger, deployment="t", node_id="fusion", shutdown=Shutdown(()),  # type: ignore[arg-type]
                 sinks=Sinks(checkpoint=path))
 
+
+
+def test_mtd_audit_verify_names_the_row_changed_at_rest(tmp_path, capsys):
+    from mtd.cli import main
+    from mtd.keys import init_keys, load_node_keys
+
+    init_keys(tmp_path / "keys", default_nodes(3))
+    key_file = tmp_path / "keys" / "fusion.key"
+    db = tmp_path / "audit.sqlite"
+    log = AuditLog(db, storage_key(load_node_keys(key_file)))
+    for k in range(3):
+        log.add(_row(k))
+    log.close()
+    assert main(["audit", "verify", str(db), "--key-file", str(key_file)]) == 0
+    assert "3 of 3 rows verify" in capsys.readouterr().out
+    with sqlite3.connect(db) as conn:
+        conn.execute("DROP TRIGGER audit_no_update")
+        conn.execute("UPDATE audit SET statistic = 0 WHERE id = 2")
+    assert main(["audit", "verify", str(db), "--key-file", str(key_file)]) == 1
+    out = capsys.readouterr().out
+    assert "row id 2 (position 1): tampered" in out and "2 of 3 rows verify; 1 refused" in out
+    assert main(["audit", "verify", str(db), "--key-file", str(tmp_path / "keys" / "sensor-0.key")]) == 1
