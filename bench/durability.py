@@ -15,8 +15,8 @@ Variants, alternated every round in swapped order so drift of the machine hits b
   ``synchronous=OFF``): what checkpoints cost before, plus the tags.
 
 Each on the folder given by ``--tmpfs`` (fsync is nearly free in RAM) and by ``--disk`` (the disk
-the run folders are on). Printed: per-step mean, p50 and p99 in ms, and the ratio fsync / no-fsync
-of the means, per folder; also what sealing alone costs (HMAC of the checkpoint). Not asserted:
+the run folders are on). Printed: per-step mean, p50 and p99 in ms, and the ratios fsync / no-fsync
+of the means and of the medians (the median is what a loaded machine disturbs least), per folder; also what sealing alone costs (HMAC of the checkpoint). Not asserted:
 these machines are noisy. Results in ``<disk>/durability.json``.
 """
 
@@ -115,6 +115,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         for w in WHO:
             summ[w] = {v: _summary(times[(w, v)]) for v in VARIANTS}
             summ[w]["ratio_mean"] = summ[w]["fsync"]["mean_ms"] / summ[w]["no-fsync"]["mean_ms"]
+            summ[w]["ratio_p50"] = summ[w]["fsync"]["p50_ms"] / summ[w]["no-fsync"]["p50_ms"]
         results["folders"][label] = summ
     return results
 
@@ -136,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
             f, n = summ[w]["fsync"], summ[w]["no-fsync"]
             print(f"{label} ({summ['path']}), {w}: per step fsync {f['mean_ms']:.3f} ms (p50 {f['p50_ms']:.3f}, "
                   f"p99 {f['p99_ms']:.3f}), no-fsync {n['mean_ms']:.3f} ms (p50 {n['p50_ms']:.3f}, "
-                  f"p99 {n['p99_ms']:.3f}); ratio of the means {summ[w]['ratio_mean']:.2f}")
+                  f"p99 {n['p99_ms']:.3f}); ratio of the means {summ[w]['ratio_mean']:.2f}, of the medians "
+                  f"{summ[w]['ratio_p50']:.2f}")
     out = Path(a.disk)
     out.mkdir(parents=True, exist_ok=True)
     (out / "durability.json").write_text(json.dumps(res, indent=2) + "\n")

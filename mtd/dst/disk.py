@@ -50,7 +50,7 @@ from .deployment import FUSION, PLANT, SCHEDULER, World, build
 from .faults import Crash, Fault, FaultyLinks, install
 from .run import _reduced   # the run module's cache of reduced models
 
-__all__ = ["VirtualDisk", "HostStorage", "HostCrash", "attach", "run_durable", "check_durability", "machines",
+__all__ = ["VirtualDisk", "HostStorage", "HostCrash", "attach", "run_durable", "check_durability", "machines", "main",
            "draw_host_crash", "CHECKPOINT", "AUDIT"]
 
 CHECKPOINT, AUDIT = "checkpoint", "audit"
@@ -390,3 +390,41 @@ def check_durability(bus: Bus, world: World, faults: tuple[Fault | HostCrash, ..
                     bad.append(f"tamper_refused: the audit row changed at rest of {name} verifies")
     return bad
 
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mtd.dst.disk --seeds 200``: the default fault mix plus one host crash per seed."""
+    import argparse
+    import time
+
+    from .faults import describe
+    from .run import base_world, faults_of
+
+    p = argparse.ArgumentParser(prog="python -m mtd.dst.disk",
+                                description="Deterministic simulation with one host crash per seed (every process of "
+                                            "one machine dies at once and loses its unsynced writes) on top of the "
+                                            "default fault mix; judged by mtd.dst.check and check_durability.")
+    p.add_argument("--seeds", type=int, default=100, help="how many seeds (default 100)")
+    p.add_argument("--first", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--no-fsync", action="store_true", help="the mutant disk that ignores fsync (should fail)")
+    a = p.parse_args(argv)
+    if a.seeds < 1:
+        p.error("--seeds must be >= 1")
+    t0 = time.perf_counter()
+    failed = []
+    for seed in range(a.first, a.first + a.seeds):
+        world = base_world(seed)
+        faults = faults_of(seed, world) + (draw_host_crash(seed, world),)
+        _, verdict, _ = run_durable(world, faults, seed, honour_fsync=not a.no_fsync)
+        if not verdict.ok:
+            failed.append((seed, verdict, faults))
+    dt = time.perf_counter() - t0
+    print(f"{a.seeds} seeds from {a.first} with a host crash each: {a.seeds - len(failed)} passed, {len(failed)} "
+          f"failed in {dt:.1f} s ({dt / a.seeds * 1000:.0f} ms a seed)")
+    for seed, verdict, faults in failed[:10]:
+        print(f"  seed {seed}: {verdict.violations[0]}\n{describe(faults)}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -388,3 +388,18 @@ def test_mtd_audit_verify_names_the_row_changed_at_rest(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "row id 2 (position 1): tampered" in out and "2 of 3 rows verify; 1 refused" in out
     assert main(["audit", "verify", str(db), "--key-file", str(tmp_path / "keys" / "sensor-0.key")]) == 1
+
+
+def test_the_durability_benchmark_times_real_writes_that_read_back(tmp_path):
+    """bench.durability's step writes the checkpoints and rows it claims to (both variants)."""
+    from bench.durability import KEY as BENCH_KEY
+    from bench.durability import run_variant
+
+    for variant in ("fsync", "no-fsync"):
+        folder = tmp_path / variant
+        f_times, s_times = run_variant(folder, variant, 4, _state(1), _state(2))
+        assert len(f_times) == len(s_times) == 4 and min(f_times + s_times) > 0
+        assert CheckpointStore(FileDisk(folder), "fusion.ckpt", BENCH_KEY).load().state["next_k"] == 1
+        assert CheckpointStore(FileDisk(folder), "sensors.ckpt", BENCH_KEY).load().state["next_k"] == 2
+        scan, _ = verify_audit(folder / "audit.sqlite", BENCH_KEY)
+        assert [r["step"] for r in scan.rows] == [0, 1, 2, 3] and not scan.problems
