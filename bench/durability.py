@@ -76,10 +76,11 @@ def run_variant(folder: Path, variant: str, steps: int, fusion: dict[str, Any],
             t0 = time.perf_counter()
             fusion_store.audit({"step": k, "sensor": None, "action": "alarm", "reason": "central",
                                 "statistic": 30.0 + k, "threshold": 15.5})
-            fusion_store.checkpoint(fusion)      # barrier (commits the row), then the checkpoint
-            fusion_store.barrier()               # before the step's publications: nothing left to sync
+            fusion_store.checkpoint(fusion)      # encoded only
+            fusion_store.barrier()               # before the step's publications: the checkpoint, then the row
             t1 = time.perf_counter()
             sensor_store.checkpoint(sensors)
+            sensor_store.barrier()
             t2 = time.perf_counter()
             out[0].append(t1 - t0)
             out[1].append(t2 - t1)

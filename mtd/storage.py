@@ -12,8 +12,9 @@ Checkpoint file (``CHECKPOINT_MAGIC`` = ``b"MTDCKPT\\x02"``)::
 
     magic (8) || tag (32) || payload
     tag     = HMAC-SHA-256(storage key, "mtd/checkpoint\\0" || magic || payload)
-    payload = msgpack {"state": the node's state (arrays as dtype, shape, little-endian bytes),
-                       "audit": [rows, mac of the last row] of the audit log when it was written, or nil}
+    payload = msgpack {"state": msgpack of the node's state (arrays as dtype, shape, little-endian bytes),
+                       "audit": [rows, mac of the last row] of the audit log's durable part, or nil,
+                       "rows":  the audit rows appended since then (committed right after the file)}
 
 written by :func:`durable_replace`: the bytes to ``<name>.tmp``, fsync it, rename over ``<name>``,
 fsync the directory (without the last fsync a host crash may bring the old name back). A file whose
@@ -34,13 +35,15 @@ services keep SQLite, ``services.recording.AuditLog``, with the same tags in a `
 A frame cut short by a crash (the last one, never synced) is dropped when the file is opened, and
 said so (``audit.torn``).
 
-Sync policy (write-ahead; docs/faults.md "Durability"): a checkpoint is durable when
-:meth:`Store.checkpoint` returns; audit rows are appended at once and synced at the next barrier,
-which is before anything the node publishes, before its next checkpoint and at close (group commit:
-one sync per step that has rows). So nothing leaves the process before what the node stored ahead of
-it is on disk. A checkpoint or audit row is *acknowledged* once the node has published anything after
-storing it; a host crash can lose only what was not acknowledged, and fusion's checkpoint holds the
-events of its step, which a resumed fusion audits again.
+Sync policy (write-ahead barrier, group commit; docs/faults.md "Durability"): a ``Checkpoint``
+action only encodes the state and an ``Audit`` row is appended uncommitted; at the next barrier,
+which the runtime puts before anything leaves the process (a publication, a reply) and at the end,
+the newest checkpoint is written with :func:`durable_replace`, carrying the rows appended since the
+last barrier, then those rows are committed. So nothing leaves the process before what the node
+stored ahead of it is on disk, a burst of steps costs one checkpoint and one commit, and a crash
+between the two writes loses no row (a resume appends the carried rows again). A checkpoint or audit
+row is *acknowledged* once the process has published anything after the node emitted it; a host
+crash loses only what was not acknowledged.
 
 Exceptions::
 
@@ -174,16 +177,31 @@ class AuditHead:
     mac: bytes
 
 
-def seal_checkpoint(key: bytes, state: Mapping[str, Any], audit: AuditHead | None = None) -> bytes:
-    """The checkpoint file's bytes: magic || HMAC tag || payload (module docstring)."""
-    payload: bytes = msgpack.packb({"state": _enc(dict(state)),
-                                    "audit": None if audit is None else [audit.rows, audit.mac]}, use_bin_type=True)
+def seal_checkpoint(key: bytes, state: Mapping[str, Any] | bytes, audit: AuditHead | None = None,
+                    rows: Sequence[Mapping[str, Any]] = ()) -> bytes:
+    """The checkpoint file's bytes: magic || HMAC tag || payload (module docstring). ``state`` is the
+    node's state, or its :func:`encode_state` bytes; ``rows``: audit rows not yet durable in the log,
+    which a resume appends again."""
+    raw = state if isinstance(state, bytes) else encode_state(state)
+    payload: bytes = msgpack.packb({"state": raw, "audit": None if audit is None else [audit.rows, audit.mac],
+                                    "rows": [dict(r) for r in rows]}, use_bin_type=True)
     tag = hmac.new(key, _CKPT_LABEL + CHECKPOINT_MAGIC + payload, hashlib.sha256).digest()
     return CHECKPOINT_MAGIC + tag + payload
 
 
-def open_checkpoint(key: bytes, raw: bytes, *, name: str = "checkpoint") -> tuple[dict[str, Any], AuditHead | None]:
-    """The state and audit head of a sealed checkpoint.
+@dataclass(frozen=True, kw_only=True)
+class Loaded:
+    """A checkpoint read back: the state (None: none, or refused, and then why), the audit log's
+    durable head when it was written, and the audit rows it carries (not yet durable then)."""
+
+    state: dict[str, Any] | None
+    audit: AuditHead | None = None
+    rows: tuple[dict[str, Any], ...] = ()
+    refused: str | None = None
+
+
+def open_checkpoint(key: bytes, raw: bytes, *, name: str = "checkpoint") -> Loaded:
+    """The state, audit head and carried rows of a sealed checkpoint.
 
     Raises
     ------
@@ -202,23 +220,16 @@ def open_checkpoint(key: bytes, raw: bytes, *, name: str = "checkpoint") -> tupl
         raise CheckpointError(f"{name}: MAC does not verify (changed at rest, or written under other keys): "
                               "not restored")
     try:
-        doc = decode_state(payload)
-    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:   # pragma: no cover
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        state = decode_state(doc["state"])
+    except (ValueError, TypeError, KeyError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError) as exc:   # pragma: no cover - a verified tag over bytes we did not write
         raise CheckpointError(f"{name}: tag verifies but the payload does not decode ({exc})") from exc
-    if not isinstance(doc, dict) or not isinstance(doc.get("state"), dict):
+    if not isinstance(state, dict):
         raise CheckpointError(f"{name}: tag verifies but the payload holds no state")
     head = doc.get("audit")
-    audit = None if head is None else AuditHead(int(head[0]), bytes(head[1]))
-    return doc["state"], audit
-
-
-@dataclass(frozen=True, kw_only=True)
-class Loaded:
-    """What :meth:`CheckpointStore.load` found: a state (None: none, or refused), and why refused."""
-
-    state: dict[str, Any] | None
-    audit: AuditHead | None = None
-    refused: str | None = None
+    return Loaded(state=state, audit=None if head is None else AuditHead(int(head[0]), bytes(head[1])),
+                  rows=tuple(dict(r) for r in doc.get("rows", ())))
 
 
 class CheckpointStore:
@@ -230,18 +241,18 @@ class CheckpointStore:
         self.disk, self.name, self.key = disk, name, key
         self.label = label or name          # how messages name the file (e.g. its full path)
 
-    def save(self, state: Mapping[str, Any], audit: AuditHead | None = None) -> None:
-        durable_replace(self.disk, self.name, seal_checkpoint(self.key, state, audit))
+    def save(self, state: Mapping[str, Any] | bytes, audit: AuditHead | None = None,
+             rows: Sequence[Mapping[str, Any]] = ()) -> None:
+        durable_replace(self.disk, self.name, seal_checkpoint(self.key, state, audit, rows))
 
     def load(self) -> Loaded:
         raw = self.disk.read(self.name)
         if raw is None:
             return Loaded(state=None)
         try:
-            state, audit = open_checkpoint(self.key, raw, name=self.label)
+            return open_checkpoint(self.key, raw, name=self.label)
         except CheckpointError as exc:
             return Loaded(state=None, refused=str(exc))
-        return Loaded(state=state, audit=audit)
 
 
 # --------------------------------------------------------------------------- audit rows
@@ -418,18 +429,25 @@ class Store:
     """What a runtime does with a node's ``Checkpoint`` and ``Audit`` actions (module docstring).
 
     ``checkpoints`` or ``audit`` may be None (nothing of that kind is kept). Call :meth:`resume` once
-    before the node starts, :meth:`barrier` before each publication, :meth:`close` at the end.
+    before the node starts, :meth:`barrier` before anything leaves the process, :meth:`close` at
+    the end. :meth:`checkpoint` only encodes the state (so later changes to the node's arrays cannot
+    reach it); the barrier writes the newest one, with the audit rows appended since the last
+    barrier inside it, then commits those rows. A runtime that delays its publications to the end of
+    a burst of messages (``services.runtime``) so writes one checkpoint and one commit per burst.
     """
 
     def __init__(self, checkpoints: CheckpointStore | None, audit: AuditSink | None) -> None:
         self.checkpoints, self.audit_log = checkpoints, audit
-        self.dirty = False
-        self.syncs = 0
+        self.pending: bytes | None = None          # the newest checkpoint, encoded, not yet written
+        self.unsynced: list[dict[str, Any]] = []   # audit rows appended since the last barrier
+        self.durable = audit.head() if audit is not None else None
+        self.syncs = 0                             # barriers that wrote or committed something
 
     def resume(self, opened: AuditScan | None = None) -> tuple[dict[str, Any] | None, list[Log]]:
         """The checkpoint to restore (None: start fresh) and the events that say what was found:
         ``checkpoint.refused`` (and why), ``audit.refused`` (the rows that fail), ``audit.torn`` (a
-        cut-short last row dropped), ``audit.behind_checkpoint`` (rows the checkpoint saw are gone).
+        cut-short last row dropped), ``audit.behind_checkpoint`` (rows the checkpoint saw are gone),
+        ``audit.recovered`` (rows the checkpoint carried were missing from the log, now appended).
         ``opened``: the audit log's scan when it was opened, if the sink made one."""
         logs: list[Log] = []
         scan = None
@@ -456,27 +474,40 @@ class Store:
                 logs.append(Log("audit.behind_checkpoint", logging.ERROR, {
                     "checkpoint_rows": want.rows, "log_rows": len(scan.macs),
                     "why": "the audit log lost or changed rows that were durable before the checkpoint"}))
+        if loaded.rows and self.audit_log is not None:
+            again = sum(self.audit_log.add(row) for row in loaded.rows)
+            self.audit_log.sync()
+            self.durable = self.audit_log.head()
+            if again:
+                logs.append(Log("audit.recovered", logging.WARNING, {
+                    "rows": again, "why": "rows the checkpoint carried were not in the log (a host crash)"}))
         return loaded.state, logs
 
     def audit(self, row: Mapping[str, Any]) -> bool:
         if self.audit_log is None:
             return True
         added = self.audit_log.add(row)
-        self.dirty = self.dirty or added
+        if added:
+            self.unsynced.append(dict(row))
         return added
 
-    def barrier(self) -> None:
-        """Make the rows appended so far durable (before a publication, a checkpoint, the end)."""
-        if self.dirty and self.audit_log is not None:
-            self.audit_log.sync()
-            self.syncs += 1
-        self.dirty = False
-
     def checkpoint(self, state: Mapping[str, Any]) -> None:
-        if self.checkpoints is None:
+        if self.checkpoints is not None:
+            self.pending = encode_state(state)
+
+    def barrier(self) -> None:
+        """Make what the node stored so far durable: the newest checkpoint (carrying the rows not yet
+        committed, and the log's durable head), then the rows."""
+        if self.pending is None and not self.unsynced:
             return
-        self.barrier()
-        self.checkpoints.save(state, None if self.audit_log is None else self.audit_log.head())
+        if self.pending is not None and self.checkpoints is not None:
+            self.checkpoints.save(self.pending, self.durable, self.unsynced)
+            self.pending = None
+        if self.unsynced and self.audit_log is not None:
+            self.audit_log.sync()
+            self.durable = self.audit_log.head()
+            self.unsynced = []
+        self.syncs += 1
 
     def close(self) -> None:
         self.barrier()

@@ -9,9 +9,12 @@ the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands
   (consolidation NONE: the plant's history answers many samples on one key);
 - ``Reply`` / ``Done``: answer or finish a query taken from one of the node's queryables;
 - ``Record``: the JSONL recorder; ``Audit``, ``Checkpoint``: through :class:`mtd.storage.Store` to
-  the SQLite audit log and the sealed checkpoint file (``services.checkpoint.FileDisk``), under its
-  sync policy: a checkpoint is on disk before the next action, audit rows are committed before the
-  next ``Publish``/``Reply``/``Checkpoint`` and at the end (docs/faults.md "Durability");
+  the SQLite audit log and the sealed checkpoint file (``services.checkpoint.FileDisk``). A node
+  that stores something has its ``Publish``, ``Query``, ``Reply`` and ``Done`` held in an outbox
+  until the next barrier (:meth:`Runtime.flush`: each time before the runtime waits for messages,
+  so after a burst of them and the node's ``due``, and at the end), which first writes the newest checkpoint and
+  commits the audit rows: nothing leaves before what was stored ahead of it is on disk, and a burst
+  (a restarted node catching up) costs one checkpoint (docs/faults.md "Durability");
 - ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
 
 Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits for
@@ -77,6 +80,9 @@ class Runtime:
         self.store = Store(None if ckpt is None or self.sinks.key is None
                            else CheckpointStore(FileDisk(ckpt.parent), ckpt.name, self.sinks.key, label=str(ckpt)),
                            self.audit if self.sinks.audit else None)
+        # With storage, what leaves the process waits in the outbox for the next barrier (flush).
+        self._defer = self.sinks.audit is not None or ckpt is not None
+        self._outbox: list[Action] = []
         self._pubs: dict[tuple[str, bool], Any] = {}
         self._queryables: list[tuple[str, Any]] = []
         self._rings: list[tuple[str, Any]] = []
@@ -122,6 +128,7 @@ class Runtime:
                 self.pump(self._wait_s())
                 self.execute(self.node.due(time.monotonic()))
             self.execute(self.node.stop(time.monotonic()))
+            self.flush()
         finally:
             self.recorder.close()
             self.store.close()
@@ -142,7 +149,10 @@ class Runtime:
         return min(wait, RING_POLL_S) if self._rings else wait
 
     def pump(self, timeout: float) -> None:
-        """Wait up to ``timeout`` for a message, then hand the node every message there is."""
+        """Send what waits (:meth:`flush`), wait up to ``timeout`` for a message, then hand the node
+        every message there is (what that produces is sent by the next flush, after the caller's
+        ``due``)."""
+        self.flush()
         item = self.inbox.get(timeout)
         while item is not None:
             msg = item if isinstance(item, Message) else Message(*item)
@@ -168,10 +178,33 @@ class Runtime:
         for action in actions:
             self._do(action)
 
-    def _do(self, a: Action) -> None:
+    def flush(self) -> None:
+        """The barrier, then what the node sent since the last one, in order (module docstring)."""
+        self.store.barrier()
+        out, self._outbox = self._outbox, []
+        for a in out:
+            self._send(a)
+
+    def _send(self, a: Action) -> None:
         if isinstance(a, Publish):
-            self.store.barrier()
             self._publisher(a.key, a.block).put(a.payload)
+        elif isinstance(a, Query):
+            self._query(a)
+        elif isinstance(a, Reply):
+            query = self._queries.get(a.query_id)
+            if query is not None:
+                query.reply(a.key, a.payload)
+        elif isinstance(a, Done):
+            query = self._queries.pop(a.query_id, None)
+            if query is not None:
+                query.drop()
+
+    def _do(self, a: Action) -> None:
+        if isinstance(a, (Publish, Query, Reply, Done)):
+            if self._defer:
+                self._outbox.append(a)
+            else:
+                self._send(a)
         elif isinstance(a, Log):
             log_event(self.logger, a.event, level=a.level, **a.fields)
         elif isinstance(a, Record):
@@ -183,17 +216,6 @@ class Runtime:
             self.store.audit(a.row)
         elif isinstance(a, Checkpoint):
             self.store.checkpoint(a.state)
-        elif isinstance(a, Query):
-            self._query(a)
-        elif isinstance(a, Reply):
-            self.store.barrier()
-            query = self._queries.get(a.query_id)
-            if query is not None:
-                query.reply(a.key, a.payload)
-        elif isinstance(a, Done):
-            query = self._queries.pop(a.query_id, None)
-            if query is not None:
-                query.drop()
         elif isinstance(a, Stop):
             self.code = a.code
         else:

@@ -50,7 +50,8 @@ def test_a_sealed_checkpoint_comes_back_bit_for_bit_with_its_audit_head():
     """seal -> open returns the same arrays (bit for bit) and the audit head it was written with."""
     from mtd.storage import AuditHead
     state = _state(3)
-    got, head = open_checkpoint(KEY, seal_checkpoint(KEY, state, AuditHead(7, b"\x01" * 32)))
+    loaded = open_checkpoint(KEY, seal_checkpoint(KEY, state, AuditHead(7, b"\x01" * 32)))
+    got, head = loaded.state, loaded.audit
     np.testing.assert_array_equal(got["P"], state["P"])
     assert got["P"].dtype == np.float64 and got["mask"].dtype == bool and got["none"] is None
     assert head == AuditHead(7, b"\x01" * 32)
@@ -193,24 +194,44 @@ def test_unsynced_audit_rows_are_lost_at_a_host_crash_and_a_torn_last_row_is_dro
 # ---- the policy
 
 
-def test_rows_become_durable_at_the_barrier_and_a_checkpoint_syncs_them_first():
+def test_nothing_is_durable_before_the_barrier_and_everything_after_it():
+    """Rows and the checkpoint wait for the barrier (the runtime's, before anything is sent)."""
     disk = VirtualDisk()
-    audit = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
-    store = Store(CheckpointStore(disk, "ckpt", KEY), audit)
+    store = Store(CheckpointStore(disk, "ckpt", KEY), AuditFile(disk, "audit", KEY, clock=lambda: 0.0))
     store.audit(_row(0))
-    store.barrier()                                # e.g. before publishing step 0
-    store.audit(_row(1))                           # appended, not synced: lost at a host crash
-    disk.power_loss(np.random.default_rng(5))
-    assert [r["step"] for r in AuditFile(disk, "audit", KEY, clock=lambda: 0.0).scan().rows][:1] == [0]
-    disk = VirtualDisk()
-    audit = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
-    store = Store(CheckpointStore(disk, "ckpt", KEY), audit)
+    store.checkpoint({"next_k": 1})
+    disk.power_loss(np.random.default_rng(5))             # before the barrier: both gone
+    reopened = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
+    assert Store(CheckpointStore(disk, "ckpt", KEY), reopened).resume(reopened.opened)[0] is None
+    assert reopened.scan().rows == []
+    store = Store(CheckpointStore(disk, "ckpt", KEY), reopened)
     store.audit(_row(0))
-    store.checkpoint({"next_k": 1})                # syncs row 0 before the checkpoint
-    disk.power_loss(np.random.default_rng(5))
+    store.checkpoint({"next_k": 1})
+    store.barrier()
+    disk.power_loss(np.random.default_rng(5))             # after it: both there
     reopened = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
     state, logs = Store(CheckpointStore(disk, "ckpt", KEY), reopened).resume(reopened.opened)
     assert state == {"next_k": 1} and logs == [] and [r["step"] for r in reopened.scan().rows] == [0]
+
+
+def test_a_crash_between_the_checkpoint_and_the_commit_loses_no_row():
+    """The checkpoint carries the rows not yet committed; a resume appends them again."""
+    disk = VirtualDisk()
+    store = Store(CheckpointStore(disk, "ckpt", KEY), AuditFile(disk, "audit", KEY, clock=lambda: 0.0))
+    for k in range(3):
+        store.audit(_row(k))
+    store.checkpoint({"next_k": 3})
+    disk.cut_at = disk.ops + 5                             # write, fsync, rename, fsync dir; then the rows' fsync
+    with pytest.raises(PowerCut):
+        store.barrier()
+    disk.power_loss(np.random.default_rng(0))
+    reopened = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
+    state, logs = Store(CheckpointStore(disk, "ckpt", KEY), reopened).resume(reopened.opened)
+    assert state == {"next_k": 3}
+    assert [r["step"] for r in reopened.scan().rows] == [0, 1, 2]
+    survived = len(reopened.opened.rows)                   # the unsynced append may have kept a prefix
+    assert survived < 3
+    assert [lg.fields["rows"] for lg in logs if lg.event == "audit.recovered"] == [3 - survived]
 
 
 def test_an_audit_log_that_lost_rows_the_checkpoint_saw_is_said():
@@ -218,8 +239,10 @@ def test_an_audit_log_that_lost_rows_the_checkpoint_saw_is_said():
     store = Store(CheckpointStore(disk, "ckpt", KEY), AuditFile(disk, "audit", KEY, clock=lambda: 0.0))
     for k in range(3):
         store.audit(_row(k))
+    store.barrier()                                        # rows 0-2 durable
     store.checkpoint({"next_k": 3})
-    disk.write("audit", disk.read("audit")[:100])  # rolled back / cut at rest
+    store.barrier()                                        # the checkpoint's head: 3 rows
+    disk.write("audit", disk.read("audit")[:100])          # rolled back / cut at rest
     reopened = AuditFile(disk, "audit", KEY, clock=lambda: 0.0)
     state, logs = Store(CheckpointStore(disk, "ckpt", KEY), reopened).resume(reopened.opened)
     assert state == {"next_k": 3}
