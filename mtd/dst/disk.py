@@ -397,7 +397,6 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import time
 
-    from .faults import describe
     from .run import base_world, faults_of
 
     p = argparse.ArgumentParser(prog="python -m mtd.dst.disk",
@@ -422,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{a.seeds} seeds from {a.first} with a host crash each: {a.seeds - len(failed)} passed, {len(failed)} "
           f"failed in {dt:.1f} s ({dt / a.seeds * 1000:.0f} ms a seed)")
     for seed, verdict, faults in failed[:10]:
-        print(f"  seed {seed}: {verdict.violations[0]}\n{describe(faults)}")
+        print(f"  seed {seed}: {verdict.violations[0]}\n" + "\n".join(f"  {f!r}" for f in faults))
     return 1 if failed else 0
 
 
