@@ -214,7 +214,8 @@ def open_checkpoint(key: bytes, raw: bytes, *, name: str = "checkpoint") -> Load
         if raw[:1] and (0x80 <= raw[0] <= 0x8F or raw[0] in (0xDE, 0xDF)):
             raise CheckpointError(f"{name}: an unsealed checkpoint of an older release (no MAC): not restored")
         raise CheckpointError(f"{name}: not a checkpoint (no {CHECKPOINT_MAGIC!r} header)")
-    tag, payload = raw[len(CHECKPOINT_MAGIC):len(CHECKPOINT_MAGIC) + TAG_SIZE], raw[len(CHECKPOINT_MAGIC) + TAG_SIZE:]
+    head_len = len(CHECKPOINT_MAGIC)
+    tag, payload = raw[head_len:head_len + TAG_SIZE], raw[head_len + TAG_SIZE:]
     want = hmac.new(key, _CKPT_LABEL + CHECKPOINT_MAGIC + payload, hashlib.sha256).digest()
     if len(tag) != TAG_SIZE or not hmac.compare_digest(tag, want):
         raise CheckpointError(f"{name}: MAC does not verify (changed at rest, or written under other keys): "
@@ -469,7 +470,10 @@ class Store:
             return None, logs
         if loaded.audit is not None and scan is not None:
             want = loaded.audit
-            have = scan.macs[want.rows - 1] if 0 < want.rows <= len(scan.macs) else (GENESIS if want.rows == 0 else None)
+            if want.rows == 0:
+                have: bytes | None = GENESIS
+            else:
+                have = scan.macs[want.rows - 1] if want.rows <= len(scan.macs) else None
             if have != want.mac:
                 logs.append(Log("audit.behind_checkpoint", logging.ERROR, {
                     "checkpoint_rows": want.rows, "log_rows": len(scan.macs),

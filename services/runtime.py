@@ -12,8 +12,8 @@ the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands
   the SQLite audit log and the sealed checkpoint file (``services.checkpoint.FileDisk``). A node
   that stores something has its ``Publish``, ``Query``, ``Reply`` and ``Done`` held in an outbox
   until the next barrier (:meth:`Runtime.flush`: each time before the runtime waits for messages,
-  so after a burst of them and the node's ``due``, and at the end), which first writes the newest checkpoint and
-  commits the audit rows: nothing leaves before what was stored ahead of it is on disk, and a burst
+  so after a burst of them and the node's ``due``, and at the end), which first writes the newest
+  checkpoint and commits the audit rows: nothing leaves before what was stored ahead of it is on disk, and a burst
   (a restarted node catching up) costs one checkpoint (docs/faults.md "Durability");
 - ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
 

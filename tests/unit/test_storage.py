@@ -282,7 +282,8 @@ def test_file_disk_appends_and_fsyncs_the_open_file(tmp_path):
     log.add(_row(1))
     log.sync()
     disk.close()
-    assert [r["step"] for r in AuditFile(FileDisk(tmp_path), "audit.log", KEY, clock=lambda: 0.0).scan().rows] == [0, 1]
+    reopened = AuditFile(FileDisk(tmp_path), "audit.log", KEY, clock=lambda: 0.0)
+    assert [r["step"] for r in reopened.scan().rows] == [0, 1]
 
 
 # ---- SQLite audit log
