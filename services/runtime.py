@@ -8,8 +8,13 @@ the main thread turns each item into a :class:`mtd.nodes.actions.Message`, hands
 - ``Query``: ``session.get`` whose replies come back through the inbox as ``reply:<tag>`` messages
   (consolidation NONE: the plant's history answers many samples on one key);
 - ``Reply`` / ``Done``: answer or finish a query taken from one of the node's queryables;
-- ``Record``, ``Audit``, ``Checkpoint``: the JSONL recorder, the SQLite audit log, the checkpoint
-  file (``services.checkpoint.save``, atomic);
+- ``Record``: the JSONL recorder; ``Audit``, ``Checkpoint``: through :class:`mtd.storage.Store` to
+  the SQLite audit log and the sealed checkpoint file (``services.checkpoint.FileDisk``). A node
+  that stores something has its ``Publish``, ``Query``, ``Reply`` and ``Done`` held in an outbox
+  until the next barrier (:meth:`Runtime.flush`: each time before the runtime waits for messages,
+  so after a burst of them and the node's ``due``, and at the end), which first writes the newest
+  checkpoint and commits the audit rows: nothing leaves before what was stored ahead of it is on disk, and a burst
+  (a restarted node catching up) costs one checkpoint (docs/faults.md "Durability");
 - ``Log``: one ``key=value`` line; ``Stop``: leave the loop with that exit code.
 
 Before announcing ready (``MTD-READY``) it executes ``node.start`` and waits for
@@ -31,7 +36,8 @@ import zenoh
 
 from mtd.nodes.actions import Action, Audit, Checkpoint, Done, Log, Message, Publish, Query, Record, Reply, Stop
 from mtd.nodes.base import Node
-from services import checkpoint
+from mtd.storage import CheckpointStore, Store
+from services.checkpoint import FileDisk
 from services.common import Shutdown, announce_ready, liveliness_key, log_event
 from services.protocol import Inbox
 from services.recording import AuditLog, JsonlRecorder
@@ -47,11 +53,14 @@ MAX_WAIT_S = 0.05
 
 @dataclass
 class Sinks:
-    """Where a node's records, audit rows and checkpoints go (each optional)."""
+    """Where a node's records, audit rows and checkpoints go (each optional); ``key``: the storage
+    key (``mtd.keys.storage_key``) that seals the checkpoint and tags the audit rows, needed with
+    either of them."""
 
     record: Path | None = None
     audit: Path | None = None
     checkpoint: Path | None = None
+    key: bytes | None = None
 
 
 class Runtime:
@@ -64,7 +73,16 @@ class Runtime:
         self.sinks = sinks or Sinks()
         self.inbox = Inbox()
         self.recorder = JsonlRecorder(self.sinks.record)
-        self.audit = AuditLog(self.sinks.audit)
+        if (self.sinks.audit or self.sinks.checkpoint) and not self.sinks.key:
+            raise ValueError("Sinks: an audit log or a checkpoint needs the storage key (mtd.keys.storage_key)")
+        self.audit = AuditLog(self.sinks.audit, self.sinks.key, group_commit=True)
+        ckpt = self.sinks.checkpoint
+        self.store = Store(None if ckpt is None or self.sinks.key is None
+                           else CheckpointStore(FileDisk(ckpt.parent), ckpt.name, self.sinks.key, label=str(ckpt)),
+                           self.audit if self.sinks.audit else None)
+        # With storage, what leaves the process waits in the outbox for the next barrier (flush).
+        self._defer = self.sinks.audit is not None or ckpt is not None
+        self._outbox: list[Action] = []
         self._pubs: dict[tuple[str, bool], Any] = {}
         self._queryables: list[tuple[str, Any]] = []
         self._rings: list[tuple[str, Any]] = []
@@ -75,10 +93,11 @@ class Runtime:
 
     # ---- lifecycle
     def resume(self) -> None:
-        """Give the node its checkpoint, if there is one (before :meth:`run`)."""
-        if self.sinks.checkpoint is None:
-            return
-        state = checkpoint.load(self.sinks.checkpoint)
+        """Give the node its checkpoint, if there is one and it verifies (before :meth:`run`); log what
+        was refused (a checkpoint or audit rows changed at rest: ``checkpoint.refused``,
+        ``audit.refused``, ``audit.behind_checkpoint``)."""
+        state, notices = self.store.resume()
+        self.execute(list(notices))
         if state is not None:
             self.execute(self.node.restore(state))
 
@@ -109,8 +128,10 @@ class Runtime:
                 self.pump(self._wait_s())
                 self.execute(self.node.due(time.monotonic()))
             self.execute(self.node.stop(time.monotonic()))
+            self.flush()
         finally:
             self.recorder.close()
+            self.store.close()
             self.audit.close()
             for query in self._queries.values():
                 query.drop()
@@ -128,7 +149,10 @@ class Runtime:
         return min(wait, RING_POLL_S) if self._rings else wait
 
     def pump(self, timeout: float) -> None:
-        """Wait up to ``timeout`` for a message, then hand the node every message there is."""
+        """Send what waits (:meth:`flush`), wait up to ``timeout`` for a message, then hand the node
+        every message there is (what that produces is sent by the next flush, after the caller's
+        ``due``)."""
+        self.flush()
         item = self.inbox.get(timeout)
         while item is not None:
             msg = item if isinstance(item, Message) else Message(*item)
@@ -154,21 +178,16 @@ class Runtime:
         for action in actions:
             self._do(action)
 
-    def _do(self, a: Action) -> None:
+    def flush(self) -> None:
+        """The barrier, then what the node sent since the last one, in order (module docstring)."""
+        self.store.barrier()
+        out, self._outbox = self._outbox, []
+        for a in out:
+            self._send(a)
+
+    def _send(self, a: Action) -> None:
         if isinstance(a, Publish):
             self._publisher(a.key, a.block).put(a.payload)
-        elif isinstance(a, Log):
-            log_event(self.logger, a.event, level=a.level, **a.fields)
-        elif isinstance(a, Record):
-            rec = dict(a.fields)
-            if a.at is not None:
-                rec["t"] = a.at + self._wall_offset
-            self.recorder.write(rec)
-        elif isinstance(a, Audit):
-            self.audit.append(**a.row)
-        elif isinstance(a, Checkpoint):
-            if self.sinks.checkpoint is not None:
-                checkpoint.save(self.sinks.checkpoint, dict(a.state))
         elif isinstance(a, Query):
             self._query(a)
         elif isinstance(a, Reply):
@@ -179,6 +198,24 @@ class Runtime:
             query = self._queries.pop(a.query_id, None)
             if query is not None:
                 query.drop()
+
+    def _do(self, a: Action) -> None:
+        if isinstance(a, (Publish, Query, Reply, Done)):
+            if self._defer:
+                self._outbox.append(a)
+            else:
+                self._send(a)
+        elif isinstance(a, Log):
+            log_event(self.logger, a.event, level=a.level, **a.fields)
+        elif isinstance(a, Record):
+            rec = dict(a.fields)
+            if a.at is not None:
+                rec["t"] = a.at + self._wall_offset
+            self.recorder.write(rec)
+        elif isinstance(a, Audit):
+            self.store.audit(a.row)
+        elif isinstance(a, Checkpoint):
+            self.store.checkpoint(a.state)
         elif isinstance(a, Stop):
             self.code = a.code
         else:

@@ -11,7 +11,10 @@ log). The bus executes a node's actions as ``services.runtime`` does over Zenoh:
 - ``Query``: delivered to the live hosts with a matching queryable as ``query:<name>``; their
   ``Reply`` goes back to the asker as ``reply:<tag>`` unless it arrives after the query's timeout;
 - ``Checkpoint``, ``Audit`` (exactly once by (step, sensor, action, reason), as the SQLite index),
-  ``Record``, ``Log``: kept by the host; ``Stop``: the node is done.
+  ``Record``, ``Log``: kept by the host; ``Stop``: the node is done. A host given a ``storage``
+  (:mod:`mtd.dst.disk`: the runtime's :class:`mtd.storage.Store` on a virtual disk) keeps its
+  checkpoint and audit rows there instead, under the services' sync policy (a barrier before each
+  ``Publish`` and ``Reply``), so a host crash can drop what was never synced.
 
 A node that raises is recorded in ``Host.crashes`` and treated as a process that exited with code 1:
 the checker reports it, and ``Bus.on_exit`` (the virtual supervisor of :mod:`mtd.dst.supervisor`,
@@ -88,6 +91,8 @@ class Host:
     fails_until: float = -math.inf   # every start before this virtual time exits at once (a crash loop)
     starts: list[float] = field(default_factory=list)               # virtual times of every start
     exits: list[tuple[float, int, str]] = field(default_factory=list)  # (time, code, why) of its own exits
+    #: the runtime's storage on a virtual disk (mtd.dst.disk.HostStorage), or None: the dicts above
+    storage: Any = None
 
     def events(self, name: str) -> list[tuple[float, Log]]:
         return [(t, log) for t, log in self.logs if log.event == name]
@@ -152,9 +157,15 @@ class Bus:
         host.subs, host.queryables = node.subscriptions(), node.queryables()
         self._routes.clear()
         self._answerers.clear()
-        saved = host.checkpoint
-        if saved is not None:
-            self._run(host, lambda: node.restore(copy.deepcopy(saved)))
+        if host.storage is not None:
+            state, notices = host.storage.resume()
+            host.logs.extend((self.now, log) for log in notices)
+            if state is not None:
+                self._run(host, lambda: node.restore(state))
+        else:
+            saved = host.checkpoint
+            if saved is not None:
+                self._run(host, lambda: node.restore(copy.deepcopy(saved)))
         if host.alive:
             self._run(host, lambda: node.start(self.now))
         if host.alive:
@@ -249,6 +260,8 @@ class Bus:
 
     def _do(self, host: Host, a: Action) -> None:
         if isinstance(a, Publish):
+            if host.storage is not None:
+                host.storage.barrier()
             self.trace.append((self.now, host.name, a.key, a.payload))
             forge = getattr(self.links, "forge", None)
             for dst, tag in self._subscribers(a.key):
@@ -260,13 +273,11 @@ class Bus:
         elif isinstance(a, Query):
             self._query(host, a)
         elif isinstance(a, Reply):
+            if host.storage is not None:
+                host.storage.barrier()
             self._reply(host, a)
-        elif isinstance(a, Checkpoint):
-            host.checkpoint = copy.deepcopy(dict(a.state))
-        elif isinstance(a, Audit):
-            row = dict(a.row)
-            host.audit_attempts.append(row)
-            host.audit.setdefault((row["step"], row.get("sensor"), row["action"], row["reason"]), row)
+        elif isinstance(a, (Checkpoint, Audit)):
+            self._store(host, a)
         elif isinstance(a, Record):
             rec = dict(a.fields)
             if a.at is not None:
@@ -278,6 +289,22 @@ class Bus:
             host.finished = a.code
         elif not isinstance(a, Done):
             raise TypeError(f"not an action: {a!r}")
+
+    @staticmethod
+    def _store(host: Host, a: Checkpoint | Audit) -> None:
+        """A checkpoint or audit row: to the host's virtual disk if it has one, else kept whole."""
+        if isinstance(a, Checkpoint):
+            if host.storage is not None:
+                host.storage.checkpoint(a.state)
+            else:
+                host.checkpoint = copy.deepcopy(dict(a.state))
+            return
+        row = dict(a.row)
+        host.audit_attempts.append(row)
+        if host.storage is not None:
+            host.storage.audit(row)
+        else:
+            host.audit.setdefault((row["step"], row.get("sensor"), row["action"], row["reason"]), row)
 
     def _subscribers(self, key: str) -> list[tuple[Host, str]]:
         """Live hosts subscribed to ``key``, each with the tag of its first matching subscription."""

@@ -39,7 +39,7 @@ from pathlib import Path
 import zenoh
 
 from mtd.filters import reduce_all
-from mtd.keys import KeyFileError, MissingKey, load_node_keys, role
+from mtd.keys import KeyFileError, MissingKey, load_node_keys, role, storage_key
 from mtd.model import load_model
 from mtd.nodes.sensor import RESYNC_AFTER, SKIP_REPORT_HORIZON, SensorHost, SensorSettings
 from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
@@ -118,7 +118,7 @@ def run(cfg: SensorConfig, zconf: zenoh.Config, shutdown: Shutdown) -> int:
     node = build_node(cfg)
     with zenoh.open(zconf) as session:
         rt = Runtime(node, session, logger=logger, deployment=cfg.deployment, node_id=cfg.node_id,
-                     shutdown=shutdown, sinks=Sinks(checkpoint=cfg.checkpoint))
+                     shutdown=shutdown, sinks=Sinks(checkpoint=cfg.checkpoint, key=storage_key(*node.keys.nodes)))
         rt.resume()
         log_event(logger, "sensor.up", host=cfg.host, ids=",".join(map(str, cfg.ids)), tampered=",".join(map(str, cfg.tampered)) or "-",
                   dims=",".join(str(node.reduced[i].dim) for i in cfg.ids),
@@ -154,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --realtime: how long a step's estimates wait for the host's other sensors before "
                         "the step's message goes out without them (they follow in a second message; default 2). "
                         "In lockstep the message waits for all of them")
-    p.add_argument("--checkpoint", help="checkpoint file: written (atomically) every step, resumed from at start")
+    p.add_argument("--checkpoint", help="checkpoint file: written every step (sealed with a MAC, fsynced), resumed from "
+                        "at start if its MAC verifies (else refused: a fresh start, logged)")
     p.add_argument("--id", default=None, help="liveliness id (default sensor-<host>)")
     add_common_args(p)
     return p
