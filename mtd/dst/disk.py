@@ -42,13 +42,15 @@ from mtd.keys import default_nodes, node_keys, storage_key
 from mtd.nodes.actions import Log
 from mtd.nodes.protocol import Keychain
 from mtd.seal import open_sealed
+from mtd.wire.estimates import HostLayout, parse_estimates
 from mtd.storage import AuditFile, AuditScan, CheckpointStore, Store, audit_key
 
 from .bus import Bus
 from .check import Verdict, check
-from .deployment import FUSION, PLANT, SCHEDULER, World, build
-from .faults import Crash, Fault, FaultyLinks, install
+from .deployment import FUSION, PLANT, SCHEDULER, World, build, host_name
+from .faults import Crash, CrashLoop, Fault, FaultyLinks, install
 from .run import _reduced   # the run module's cache of reduced models
+from .supervisor import RestartPolicy, VirtualSupervisor
 
 __all__ = ["VirtualDisk", "HostStorage", "HostCrash", "attach", "run_durable", "check_durability", "machines", "main",
            "draw_host_crash", "CHECKPOINT", "AUDIT"]
@@ -218,14 +220,15 @@ def attach(bus: Bus, world: World, names: set[str], *, honour_fsync: bool = True
     """Give each host of ``names`` a virtual disk and the runtime's storage on it (keyed as the
     service would: ``storage_key`` of its key files). Call right after :func:`build`."""
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
-    nodes = default_nodes(world.model.m, attacker=bool(attacked))
-    ids = dict(world.sensor_hosts())
+    hosts = world.key_hosts()
+    nodes = default_nodes(world.model.m, attacker=bool(attacked), hosts=hosts)
+    sensor_hosts = dict(world.sensor_hosts())
     out = {}
     for name in names:
-        holders = ["fusion"] if name == FUSION else [f"sensor-{i}" for i in ids.get(name, ())]
+        holders = ["fusion"] if name == FUSION else [f"sensor-{host_name(name)}"] if name in sensor_hosts else []
         if not holders:
             continue     # the scheduler, plant and attacker store nothing
-        key = storage_key(*(node_keys(world.root, n, nodes, attacked=attacked) for n in holders))
+        key = storage_key(*(node_keys(world.root, n, nodes, attacked=attacked, hosts=hosts) for n in holders))
         out[name] = bus.hosts[name].storage = HostStorage(
             VirtualDisk(honour_fsync=honour_fsync), key, lambda: bus.now, checkpoints=True, audit=name == FUSION)
     return out
@@ -301,20 +304,24 @@ def run_durable(world: World, faults: tuple[Fault | HostCrash, ...], seed: int, 
     virtual disk, judged by :func:`mtd.dst.check.check` and :func:`check_durability`."""
     reduced = _reduced(world.model)
     plain = _as_process_faults(faults)
-    crashed = {f.host for f in plain if isinstance(f, Crash)}
+    crashed = {f.host for f in plain if isinstance(f, (Crash, CrashLoop))}
     world = dataclasses.replace(world, checkpoint_fusion=world.checkpoint_fusion and FUSION in crashed,
                                 checkpoint_sensors=world.checkpoint_sensors and bool(crashed - {FUSION}))
     bus = Bus(FaultyLinks(faults=tuple(f for f in faults if not isinstance(f, HostCrash)), seed=seed))
     build(bus, world, reduced)
     storages = attach(bus, world, crashed, honour_fsync=honour_fsync)
+    # The launcher's restart policy on every host, as in mtd.dst.run.run_world (a crash loop is
+    # restarted, then reported); a host crash's restart is the machine's, not the supervisor's.
+    supervisor = VirtualSupervisor(bus, {name: RestartPolicy() for name in bus.hosts})
     install(bus, tuple(f for f in faults if not isinstance(f, HostCrash)))
     _install_host_crashes(bus, faults, seed)
     limit = world.steps / world.rate + 5.0
-    bus.run(limit, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None)
+    bus.run(limit, stop=lambda: bus.hosts[FUSION].finished is not None and bus.hosts[PLANT].finished is not None
+            and supervisor.settled())
     for name, storage in storages.items():
         if storage.has_audit:
             bus.hosts[name].audit = storage.audit_view()
-    verdict = check(bus, world, plain, reduced)
+    verdict = check(bus, world, plain, reduced, supervisor)
     for what in check_durability(bus, world, faults, storages):
         verdict.fail(what)
     return bus, verdict, storages
@@ -324,17 +331,22 @@ def _published_steps(bus: Bus, world: World) -> list[tuple[float, str, str, int,
     """(time, host, stream, step, body) of every estimate, fused estimate and event, opened with
     the keys their receivers hold (a forged copy does not open and is not counted)."""
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
-    nodes = default_nodes(world.model.m, attacker=bool(attacked))
-    fusion = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked))
-    observer = Keychain(node_keys(world.root, "observer", nodes, attacked=attacked))
-    names = {f"dst/sensor/{n}/estimate": s for s, n in enumerate(world.model.sensor_names)}
-    out = []
+    hosts = world.key_hosts()
+    nodes = default_nodes(world.model.m, attacker=bool(attacked), hosts=hosts)
+    fusion = Keychain(node_keys(world.root, "fusion", nodes, attacked=attacked, hosts=hosts))
+    observer = Keychain(node_keys(world.root, "observer", nodes, attacked=attacked, hosts=hosts))
+    reduced = _reduced(world.model)
+    names = {f"dst/sensor/{h}/estimates": h for h in hosts}
+    layouts = {h: HostLayout(ids, tuple(reduced[i].dim for i in ids)) for h, ids in hosts.items()}
+    out: list[tuple[float, str, str, int, Mapping[str, Any]]] = []
     for t, src, full, payload in bus.trace:
         key = full.split("/", 1)[1] if full.startswith("mtd/") else full
-        if key in names:
-            s = names[key]
-            env = open_sealed(payload, fusion.ring(f"estimate/{s}", f"sensor-{s}"), expect_type="estimate")
-            out.append((t, src, f"estimate/{s}", env.step, env.body))
+        if key in names:  # one message per sensor host: every entry is that sensor's estimate of the step
+            h = names[key]
+            env = open_sealed(payload, fusion.ring(f"estimates/{h}", f"sensor-{h}"), expect_type="estimate")
+            entries, _ = parse_estimates(env.body, env.step, layouts[h])
+            out.extend((t, src, f"estimate/{e.sensor}", env.step, {"zeta": e.zeta, "updated": e.updated})
+                       for e in entries)
         elif key == "dst/fusion/estimate":
             env = open_sealed(payload, observer.ring("fused", "fusion"), expect_type="fused")
             out.append((t, src, "fused", env.step, env.body))
