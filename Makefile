@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo paper test faults toxiproxy bench clean
+.PHONY: setup demo paper test faults toxiproxy bench mutation clean
 
 setup: $(STAMP)
 
@@ -42,5 +42,27 @@ toxiproxy:
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
 
+# Mutation run over the core (docs/mutation.md), outside `make test`: about an hour on 2 free cores.
+# One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
+# (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
+# MUTATION_TARGETS picks mutants by mutmut name pattern (module.x_function, module.xǁClassǁmethod).
+MUTATION_JOBS    ?= 2
+MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* mtd.model.x__* mtd.model.x?Model?* \
+                    mtd.model.x_save_model* mtd.model.x_load_* mtd.fusion.* mtd.exclusion.* mtd.filters.*
+MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+$(MUTATION_STAMP): $(STAMP)
+	PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet -e '.[test,mutation]'
+	@touch $@
+
+mutation: $(MUTATION_STAMP)
+	rm -rf mutants
+	@set -f; for target in $(MUTATION_TARGETS); do \
+	  echo "== mutmut run $$target"; \
+	  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	    nice -n 10 $(BIN)/mutmut run --max-children $(MUTATION_JOBS) "$$target" || exit 1; \
+	done
+	$(BIN)/python tools/mutation_score.py --quiet
+
 clean:
-	rm -rf runs .pytest_cache .hypothesis
+	rm -rf runs .pytest_cache .hypothesis mutants

@@ -47,7 +47,9 @@ def test_no_identification_in_normal_operation(paper):
 
 @pytest.mark.parametrize("policy", ["guess", "oracle", "bias", "ramp", "replay"])
 def test_no_honest_sensor_flagged_under_any_policy(paper, policy):
-    """Whatever the attack on the C2 sensors, only attacked sensors are ever identified."""
+    """Whatever the attack on the C2 sensors, only attacked sensors are ever identified; an attack that
+    is not consistent with the true dynamics (all but the oracle) gets some of them identified, and
+    the oracle none (the honest and the attacked groups each explain the data: module docstring)."""
     modes = _modes(paper, 150, 1)
     start = 40 if policy == "replay" else 0
     rec = simulate(paper, modes, seed=2, attack=AttackSpec(policy, (5, 6, 7, 8, 9), 2.0, start))
@@ -55,7 +57,14 @@ def test_no_honest_sensor_flagged_under_any_policy(paper, policy):
     for k in range(150):
         bank.step(int(modes[k]), int(modes[k - 1]) if k else None, rec.y[k][None],
                   rec.u[k - 1][None] if k else None)
-    assert set(np.flatnonzero(bank.identified[0])) <= {5, 6, 7, 8, 9}
+    found = set(np.flatnonzero(bank.identified[0]))
+    assert found <= {5, 6, 7, 8, 9}
+    if policy == "oracle":
+        assert found == set()
+    else:
+        assert found, f"{policy}: nothing identified in 150 steps"
+    if policy == "guess":
+        assert found == {5, 6, 7, 8, 9}
 
 
 def test_guessing_attacker_identified_faster_than_per_sensor_test(paper):
@@ -73,14 +82,14 @@ def test_guessing_attacker_identified_faster_than_per_sensor_test(paper):
 
 
 def test_fewer_attacked_than_q(paper):
-    """With two attacked sensors (q = 5), no honest sensor is identified."""
+    """With two attacked sensors (q = 5), both and no honest sensor are identified."""
     modes = _modes(paper, 200, 3)
     rec = simulate(paper, modes, seed=4, attack=AttackSpec("guess", (2, 7), 3.0, 0))
     bank = ExclusionBank(paper, batch=1)
     for k in range(200):
         bank.step(int(modes[k]), int(modes[k - 1]) if k else None, rec.y[k][None],
                   rec.u[k - 1][None] if k else None)
-    assert set(np.flatnonzero(bank.identified[0])) <= {2, 7}
+    assert set(np.flatnonzero(bank.identified[0])) == {2, 7}
 
 
 def test_config_validation():
@@ -89,6 +98,7 @@ def test_config_validation():
         ExclusionConfig(alpha=0.0)
     with pytest.raises(ValueError, match="windows"):
         ExclusionConfig(windows=(), glr_window=0)   # no test left at all
+    ExclusionConfig(windows=(), glr_window=0, matched=True)   # the matched test alone is a test
 
 
 def test_defender_option_quarantines_by_exclusion_with_evidence(paper):
@@ -115,11 +125,13 @@ def test_restarted_bank_identifies_nothing_during_holdoff_and_stays_sound(paper)
     for k in range(200):
         if k == 20:
             bank.restart(rec.x_fused[19], 100.0 * paper.P0, 60)
+            assert not bank.identified.any()
         _, new = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, rec.y[k][None],
                            rec.u[k - 1][None] if k else None)
         if 20 <= k < 80:
             assert not new.any()
-    assert set(np.flatnonzero(bank.identified[0])) <= {5, 6, 7, 8, 9}
+    # the identified set of before the restart is forgotten, and found again after the hold-off
+    assert set(np.flatnonzero(bank.identified[0])) == {5, 6, 7, 8, 9}
 
 
 def test_prepared_covariances_give_identical_decisions(paper):

@@ -120,18 +120,21 @@ def test_matched_false_rejection_rate_at_most_alpha(small_model):
 
 
 def test_matched_rejects_the_guessing_attack_and_flags_no_honest_sensor(paper):
-    """The guessing attacker on the C2 sensors: with the matched test only the attacked sensors are
-    identified, and the complement explanation (the C1 sensors attacked) is rejected."""
+    """The guessing attacker on two C2 sensors (q = 2, so the true explanation is a candidate): with
+    the matched test both attacked sensors and no honest one are identified, the true explanation is
+    never rejected, and every other explanation is rejected by the end."""
+    attacked = (5, 6)
     modes = _modes(paper, 60, 4)
-    rec = simulate(paper, modes, seed=7, attack=AttackSpec("guess", (5, 6, 7, 8, 9), 2.0, 0))
+    rec = simulate(paper, modes, seed=7, attack=AttackSpec("guess", attacked, 2.0, 0))
     cfg = ExclusionConfig(q=2, matched=True)
     bank = ExclusionBank(paper, cfg, batch=1)
-    comp = None
+    true = bank.candidates.index(attacked)
     for k in range(60):
         acc, _ = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, rec.y[k][None],
                            rec.u[k - 1][None] if k else None)
-        comp = acc if comp is None else comp
-    assert set(np.flatnonzero(bank.identified[0])) <= {5, 6, 7, 8, 9}
+        assert acc[0, true], f"the true explanation rejected at step {k}"
+    assert set(np.flatnonzero(bank.identified[0])) == set(attacked)
+    assert list(np.flatnonzero(acc[0])) == [true]
     assert bank.last_matched.shape == (1, bank.n_candidates)
 
 

@@ -30,9 +30,11 @@ def test_validation_names_the_bad_array(paper, field, value, match):
         Model(**kwargs)
 
 
-def test_model_error_is_value_error():
-    """ModelError subclasses ValueError so callers can catch either."""
-    assert issubclass(ModelError, ValueError)
+def test_model_error_is_value_error(paper):
+    """A bad model raises a ModelError that a caller catching ValueError gets, naming the array."""
+    with pytest.raises(ValueError, match=r"incompatible dimensions of R; expected \(10, 10\)") as info:
+        Model(A=paper.A, C=paper.C, Q=paper.Q, R=np.eye(9), x0=paper.x0, P0=paper.P0, epoch_length=30)
+    assert type(info.value) is ModelError
 
 
 def test_load_rejects_wrong_format(tmp_path):

@@ -1,0 +1,654 @@
+"""Values and invariants of the core checked against independent references (brute force, scipy,
+closed forms): the checks a mutation run of mtd/ found missing (docs/mutation.md)."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+from itertools import combinations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from mtd.exclusion import ExclusionBank, ExclusionConfig, candidate_sets, count_candidates
+from mtd.fusion import EPS_REL, fuse_gls, gls_gain
+from mtd.model import Model, ModelError
+from mtd.schedule import Schedule, ScheduleError, uniform_float, uniform_index
+
+
+# --- exclusion: the identification rule ------------------------------------------------------------
+
+def _rule_brute_force(candidates, accepted, identified):
+    """The rule of mtd/exclusion.py's docstring by sets: s is identified when every accepted K' that
+    contains the already identified sensors also contains s; nothing when no such K' is accepted."""
+    explanations = [set(K) for K, ok in zip(candidates, accepted) if ok and identified <= set(K)]
+    if not explanations:
+        return set()
+    return set.intersection(*explanations) - identified
+
+
+def test_identify_equals_the_rule_by_sets_on_random_acceptances(small_model):
+    """identify() returns exactly the sensors the set-by-set rule gives, stream by stream, over random
+    accepted masks (including none accepted, which identifies nothing) and growing identified sets."""
+    rng = np.random.default_rng(7)
+    bank = ExclusionBank(small_model, ExclusionConfig(q=2), batch=4)
+    cands = bank.candidates
+    known = [set() for _ in range(4)]
+    for trial in range(60):
+        accepted = rng.random((4, len(cands))) < rng.choice([0.0, 0.1, 0.4, 0.9])
+        if trial % 7 == 0:
+            accepted[:] = False
+        new = bank.identify(accepted)
+        for b in range(4):
+            expected = _rule_brute_force(cands, accepted[b], known[b])
+            assert set(np.flatnonzero(new[b])) == expected
+            known[b] |= expected
+            assert set(np.flatnonzero(bank.identified[b])) == known[b]
+
+
+def test_nothing_accepted_identifies_nothing(small_model):
+    """With no explanation accepted the intersection is empty by definition, not every sensor."""
+    bank = ExclusionBank(small_model, ExclusionConfig(q=1), batch=2)
+    new = bank.identify(np.zeros((2, bank.n_candidates), dtype=bool))
+    assert not new.any() and not bank.identified.any()
+
+
+def test_only_one_explanation_accepted_identifies_exactly_its_sensors(small_model):
+    """One accepted K' = {0, 2}: its members are identified, no other sensor."""
+    bank = ExclusionBank(small_model, ExclusionConfig(q=2), batch=1)
+    accepted = np.array([[K == (0, 2) for K in bank.candidates]])
+    new = bank.identify(accepted)
+    assert list(np.flatnonzero(new[0])) == [0, 2]
+
+
+def test_holdoff_counts_down_one_step_per_identify(small_model):
+    """A restart's holdoff of h steps returns nothing for exactly h calls, then the rule applies."""
+    bank = ExclusionBank(small_model, ExclusionConfig(q=1), batch=1)
+    bank.restart(np.zeros(small_model.n), np.eye(small_model.n), holdoff=3)
+    accepted = np.array([[K == (1,) for K in bank.candidates]])
+    for _ in range(3):
+        assert not bank.identify(accepted).any()
+    assert list(np.flatnonzero(bank.identify(accepted)[0])) == [1]
+
+
+def test_candidate_sets_are_every_subset_up_to_q_smallest_first():
+    """candidate_sets(m, q) is all subsets of size <= q (itertools by brute force), by size."""
+    for m, q in [(1, 0), (3, 1), (4, 2), (5, 5), (4, 7)]:
+        c = candidate_sets(m, q)
+        expected = [K for k in range(min(q, m) + 1) for K in combinations(range(m), k)]
+        assert c == expected and count_candidates(m, q) == len(expected)
+        assert [len(K) for K in c] == sorted(len(K) for K in c)
+
+
+# --- exclusion: the windowed chi-square and the GLR against brute force -----------------------------
+
+def _run_bank(model, config, steps, seed, scale=1.0):
+    """A bank on the model's own simulated readings (with a bias on sensor 0 when scale > 1), and the
+    per-step (last_sq, accepted, last_ratio) it reports."""
+    from mtd.sim import simulate
+    modes = Schedule(bytes([seed + 1]) * 16, model.n_modes, model.epoch_length).modes(steps)
+    rec = simulate(model, modes, seed=seed, feedback=False)
+    bank = ExclusionBank(model, config, batch=1)
+    out = []
+    for k in range(steps):
+        y = rec.y[k].copy()
+        y[0] += (scale - 1.0) * (k % 5)
+        accepted, _ = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, y[None],
+                                rec.u[k - 1][None] if k else None)
+        out.append((bank.last_sq.copy(), accepted.copy(), bank.last_ratio.copy(),
+                    {w: s.copy() for w, s in bank.last_stats.items()} if config.windows else {},
+                    None if bank.last_glr is None else bank.last_glr.copy()))
+    return bank, out
+
+
+@pytest.mark.parametrize("windows,glr", [((1, 3, 7), 0), ((2, 5), 4)])
+def test_window_sums_thresholds_and_alpha_split_equal_brute_force(small_model, windows, glr):
+    """Each window's statistic is the sum of the candidate's last min(w, k) values of r^T S^-1 r; it is
+    compared with chi2.isf(alpha_chi2 / len(windows), dof * j) (scipy), alpha_chi2 being alpha less
+    the GLR's share; accepted is every test passing, and last_ratio the largest statistic/threshold."""
+    cfg = ExclusionConfig(q=1, windows=windows, alpha=1e-2, glr_window=glr)
+    bank, out = _run_bank(small_model, cfg, 25, seed=1, scale=3.0)
+    dof = np.array([small_model.m - len(K) for K in bank.candidates])
+    a_chi2 = cfg.alpha * (1 - cfg.glr_share) if glr else cfg.alpha
+    history = np.array([sq[0] for sq, *_ in out])               # (steps, N)
+    for k, (sq, accepted, ratio, stats, _) in enumerate(out):
+        ok = np.ones(len(dof), dtype=bool)
+        worst = np.zeros(len(dof))
+        for w in windows:
+            j = min(w, k + 1)
+            expected = history[k + 1 - j:k + 1].sum(axis=0)
+            np.testing.assert_allclose(stats[w][0], expected, rtol=1e-12, atol=0)
+            gamma = chi2.isf(a_chi2 / len(windows), dof * j)
+            ok &= expected <= gamma
+            worst = np.maximum(worst, expected / gamma)
+        if not glr:
+            assert np.array_equal(accepted[0], ok)
+            np.testing.assert_allclose(ratio[0], worst, rtol=1e-12)
+        else:
+            assert not (accepted[0] & ~ok).any()     # the GLR can only reject more
+            assert np.all(ratio[0] >= worst * (1 - 1e-12))
+    assert not out[-1][1][0].all()                   # the bias is large enough to reject somewhere
+
+
+def test_glr_statistic_and_threshold_equal_brute_force(small_model):
+    """The window-limited GLR is max over the last W start times j of ||sum_{i>=j} z_i||^2 / (k-j+1),
+    with z the whitened innovations, against chi2.isf(alpha_glr / W, dof) (scipy)."""
+    W = 4
+    cfg = ExclusionConfig(q=1, windows=(), alpha=1e-2, glr_window=W)
+    from mtd.sim import simulate
+    steps = 20
+    modes = Schedule(b"\x03" * 16, small_model.n_modes, small_model.epoch_length).modes(steps)
+    rec = simulate(small_model, modes, seed=5, feedback=False)
+    bank = ExclusionBank(small_model, cfg, batch=1)
+    dof = np.array([small_model.m - len(K) for K in bank.candidates])
+    gamma = chi2.isf(cfg.alpha / W, dof)
+    zs = []
+    for k in range(steps):
+        y = rec.y[k] + np.array([0.4 * k, 0.0, 0.0])
+        bank.advance_covariance(int(modes[k]), int(modes[k - 1]) if k else None)
+        x_prev = None if bank.x is None else bank.x.copy()
+        prev = bank._prev if k else None
+        accepted = bank.update_means(y[None], rec.u[k - 1][None] if k else None)
+        # the innovation, recomputed from the filter's own prediction and whitened by its factor
+        if x_prev is None:
+            x_pred = bank.x0[:, :, None]
+        else:
+            x_pred = bank.A[prev] @ x_prev + bank.B[prev] @ rec.u[k - 1][None].T[None]
+        r = (y[None, :, None] - bank._Cm @ x_pred) * bank._retained[:, :, None]
+        zs.append((bank._Wh @ r)[:, :, 0])                       # (N, m)
+        Z = np.array(zs)
+        g = np.array([(Z[j:].sum(axis=0) ** 2).sum(axis=1) / (k + 1 - j)
+                      for j in range(max(0, k + 1 - W), k + 1)])    # (J, N)
+        np.testing.assert_allclose(bank.last_glr[0], g.max(axis=0), rtol=1e-9)
+        start = k - (max(0, k + 1 - W) + g.argmax(axis=0))
+        assert np.array_equal(bank.last_glr_start[0], start)
+        assert np.array_equal(accepted[0], g.max(axis=0) <= gamma)
+    assert not accepted[0].all()
+
+
+def test_alpha_split_between_tests_is_exact():
+    """The budgets of the windowed chi-square, the GLR and the matched test add up to alpha, in the
+    proportions the config names (closed form)."""
+    a = 1e-3
+    for windows, glr, matched in [((1, 3), 30, False), ((1,), 0, False), ((), 5, False), ((1, 3), 30, True),
+                                  ((), 0, True), ((2,), 0, True), ((), 4, True)]:
+        cfg = ExclusionConfig(windows=windows, glr_window=glr, matched=matched, alpha=a,
+                              glr_share=0.3, matched_share=0.2)
+        rest = a * (1 - 0.2) if matched and (windows or glr) else (0.0 if matched else a)
+        exp_chi2 = (rest * 0.7 if glr else rest) if windows else 0.0
+        exp_glr = (rest * 0.3 if windows else rest) if glr else 0.0
+        exp_matched = (a - rest) if matched else 0.0
+        assert cfg.alpha_chi2 == pytest.approx(exp_chi2, rel=1e-15, abs=0)
+        assert cfg.alpha_glr == pytest.approx(exp_glr, rel=1e-15, abs=0)
+        assert cfg.alpha_matched == pytest.approx(exp_matched, rel=1e-15, abs=0)
+        assert cfg.alpha_chi2 + cfg.alpha_glr + cfg.alpha_matched == pytest.approx(a, rel=1e-12)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(q=-1), "q must be >= 0"),
+    (dict(windows=(), glr_window=0), "windows must be positive integers"),
+    (dict(windows=(0, 3)), "windows must be positive integers"),
+    (dict(alpha=0.0), "alpha must be a probability"),
+    (dict(alpha=1.0), "alpha must be a probability"),
+    (dict(glr_window=-1), "glr_window must be >= 0"),
+    (dict(glr_share=1.0), "glr_share must be in"),
+    (dict(glr_share=0.0), "glr_share must be in"),
+    (dict(matched=True, matched_share=1.0), "matched_share must be in"),
+    (dict(matched=True, matched_share=0.0), "matched_share must be in"),
+])
+def test_exclusion_config_refuses_each_bad_value(kwargs, match):
+    """Each bad parameter is refused with a message naming it."""
+    with pytest.raises(ValueError, match=match):
+        ExclusionConfig(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [dict(q=0), dict(windows=(1,)), dict(windows=(), glr_window=1),
+                                    dict(windows=(), glr_window=0, matched=True),
+                                    dict(glr_window=0, glr_share=1.0), dict(matched=True, windows=(), glr_window=0,
+                                                                            matched_share=1.0)])
+def test_exclusion_config_accepts_the_edge_values(kwargs):
+    """Boundary values that are valid (q = 0, one window, a share unused by the tests that run) pass."""
+    ExclusionConfig(**kwargs)
+
+
+# --- schedule ----------------------------------------------------------------------------------------
+
+def test_step_to_epoch_mapping_is_floor_division():
+    """mode_at(k) is the mode of epoch floor(k / N); epoch e starts at e N; modes() covers [start,
+    start + steps) (brute force over steps around every epoch boundary)."""
+    s = Schedule(b"s" * 16, 5, 7)
+    by_epoch = [s.mode_of_epoch(e) for e in range(12)]
+    for k in range(80):
+        assert s.epoch_of(k) == k // 7
+        assert s.mode_at(k) == by_epoch[k // 7]
+    for e in range(12):
+        assert s.epoch_start(e) == 7 * e and s.epoch_of(s.epoch_start(e)) == e
+        assert s.epoch_of(s.epoch_start(e) - 1) == e - 1
+    assert list(s.modes(30, start=11)) == [by_epoch[k // 7] for k in range(11, 41)]
+    assert len(set(by_epoch)) > 1                 # the check above can tell epochs apart
+
+
+def test_iid_mode_is_the_hmac_draw_with_rejection():
+    """The IID mode of epoch e is HMAC-SHA-256(secret, label || e || counter), first 8 bytes, taken
+    mod l at the first counter below the largest multiple of l (recomputed here with hmac)."""
+    secret = bytes(range(16))
+
+    def draw(e, n, label=b"mtd/mode/iid"):
+        for counter in range(100):
+            msg = label + e.to_bytes(8, "big") + counter.to_bytes(4, "big")
+            u = int.from_bytes(hmac.new(secret, msg, hashlib.sha256).digest()[:8], "big")
+            if u < (1 << 64) - ((1 << 64) % n):
+                return u % n
+        raise AssertionError("no draw")
+
+    s = Schedule(secret, 7, 30)
+    for e in range(40):
+        assert s.mode_of_epoch(e) == draw(e, 7) == uniform_index(secret, e, 7)
+    assert uniform_index(secret, 3, 1) == 0
+    u = uniform_float(secret, 9, b"lbl")
+    msg = b"lbl" + (9).to_bytes(8, "big") + (0).to_bytes(4, "big")
+    ref = (int.from_bytes(hmac.new(secret, msg, hashlib.sha256).digest()[:8], "big") >> 11) / 2 ** 53
+    assert u == ref and 0.0 <= u < 1.0
+
+
+def test_rejection_sampling_skips_draws_above_the_limit(monkeypatch):
+    """A 64-bit draw at or above the largest multiple of n is rejected and the next counter used."""
+    import mtd.schedule as sch
+    n = 3
+    limit = (1 << 64) - ((1 << 64) % n)
+    draws = {0: limit, 1: limit + 1, 2: 7}
+    monkeypatch.setattr(sch, "_u64", lambda secret, label, epoch, counter: draws[counter])
+    assert sch.uniform_index(b"x" * 16, 0, n) == 7 % n
+    draws = {0: limit - 1}
+    assert sch.uniform_index(b"x" * 16, 0, n) == (limit - 1) % n
+
+
+def test_markov_walk_equals_a_direct_walk_and_random_access():
+    """The Markov schedule is epoch 0 uniform (its own label), then each epoch's mode the first j with
+    u < cumsum(P[mode])[j] (u from uniform_float); random access past cached epochs gives the same."""
+    secret = b"w" * 16
+    P = np.array([[0.2, 0.5, 0.3], [0.6, 0.1, 0.3], [0.0, 0.5, 0.5]])
+    s = Schedule(secret, 3, 10, transition=P)
+    mode = uniform_index(secret, 0, 3, b"mtd/mode/markov0")
+    walk = [mode]
+    for e in range(1, 200):
+        u = uniform_float(secret, e, b"mtd/mode/markov")
+        mode = int(np.flatnonzero(u < np.cumsum(P[mode]))[0])
+        walk.append(mode)
+    fresh = Schedule(secret, 3, 10, transition=P)
+    assert fresh.mode_of_epoch(150) == walk[150]          # straight to 150 (caches 64, 128)
+    assert fresh.mode_of_epoch(70) == walk[70]            # back: from the cached epoch 64
+    assert [s.mode_of_epoch(e) for e in range(200)] == walk
+    assert s.kind == "markov" and Schedule(secret, 3, 10).kind == "iid"
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(secret=b"k" * 15), "at least 16 bytes"),
+    (dict(secret="k" * 16), "at least 16 bytes"),
+    (dict(n_modes=0), "n_modes must be >= 1"),
+    (dict(epoch_length=0), "epoch_length must be >= 1"),
+    (dict(state_dim=4, epoch_length=7), "recommendation 2"),
+    (dict(transition=np.full((2, 2), 0.5)), "row-stochastic"),
+    (dict(transition=np.array([[1.5, -0.5], [0.5, 0.5], [0.5, 0.5]])), "row-stochastic"),
+    (dict(transition=np.array([[1.5, -0.5, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])), "row-stochastic"),
+    (dict(transition=np.array([[0.5, 0.4, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])), "row-stochastic"),
+])
+def test_schedule_refuses_each_bad_parameter(kwargs, match):
+    """Each bad schedule parameter is refused, naming what is wrong."""
+    base = dict(secret=b"k" * 16, n_modes=3, epoch_length=8)
+    base.update(kwargs)
+    with pytest.raises(ScheduleError, match=match):
+        Schedule(**base)
+
+
+def test_schedule_accepts_the_edge_values():
+    """A 16-byte secret, one mode, N = 2n exactly, and a valid chain are accepted; the chain is stored
+    read-only."""
+    Schedule(b"k" * 16, 1, 1)
+    Schedule(bytearray(b"k" * 16), 2, 8, state_dim=4)
+    s = Schedule(b"k" * 16, 2, 8, transition=[[0.0, 1.0], [1.0, 0.0]])
+    assert not s.transition.flags.writeable
+    with pytest.raises(ScheduleError, match="epoch must be >= 0"):
+        s.mode_of_epoch(-1)
+
+
+# --- fusion: eps relative to the fused block's scale ------------------------------------------------
+
+def _gls_reference(T_blocks, zetas, P, eps):
+    """GLS with explicit inverses: x = (T P~^-1 T^T)^-1 T P~^-1 zeta, cov = (T P~^-1 T^T)^-1."""
+    T = np.hstack(T_blocks)
+    Pi = np.linalg.inv(P + eps * np.eye(P.shape[0]))
+    J = T @ Pi @ T.T
+    return np.linalg.solve(J, T @ Pi @ np.concatenate(zetas)), np.linalg.inv(J)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e6])
+def test_default_eps_is_relative_to_the_mean_diagonal(scale):
+    """With the default eps, fusion equals the explicit-inverse GLS with eps = EPS_REL * mean(diag P),
+    so scaling P by c scales the fused covariance by c and leaves the estimate unchanged."""
+    rng = np.random.default_rng(11)
+    n = 3
+    T_blocks = [np.linalg.qr(rng.standard_normal((n, r)))[0] for r in (2, 2, 1)]
+    M = rng.standard_normal((5, 5))
+    P = scale * (M @ M.T + 0.5 * np.eye(5))
+    zetas = [rng.standard_normal(2), rng.standard_normal(2), rng.standard_normal(1)]
+    ref_x, ref_P = _gls_reference(T_blocks, zetas, P, EPS_REL * np.mean(np.diag(P)))
+    est = fuse_gls(T_blocks, zetas, P)
+    np.testing.assert_allclose(est.x, ref_x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(est.P, ref_P, rtol=1e-9, atol=1e-12 * scale)
+    unit = fuse_gls(T_blocks, zetas, P / scale)
+    np.testing.assert_allclose(est.P, scale * unit.P, rtol=1e-9)
+    np.testing.assert_allclose(est.x, unit.x, rtol=1e-9, atol=1e-12)
+    # a large explicit eps regularises by that amount exactly
+    big = fuse_gls(T_blocks, zetas, P, eps=0.3 * scale)
+    ref_x, ref_P = _gls_reference(T_blocks, zetas, P, 0.3 * scale)
+    np.testing.assert_allclose(big.x, ref_x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(big.P, ref_P, rtol=1e-9)
+    rel = fuse_gls(T_blocks, zetas, P, eps_rel=0.3)
+    ref_x, _ = _gls_reference(T_blocks, zetas, P, 0.3 * np.mean(np.diag(P)))
+    np.testing.assert_allclose(rel.x, ref_x, rtol=1e-9, atol=1e-12)
+
+
+def test_gain_without_sensors_returns_the_prediction_and_needs_n():
+    """Nothing fused: the estimate is the prediction (or 0), everything is lost, covariance NaN."""
+    g = gls_gain([], np.zeros((0, 0)), n=3, used=())
+    assert g.degraded and g.G.shape == (3, 0) and np.isnan(g.P).all()
+    np.testing.assert_array_equal(g.lost, np.eye(3))
+    x = np.array([1.0, -2.0, 3.0])
+    out = g.apply([], x)
+    np.testing.assert_array_equal(out.x, x)
+    assert out.x is not x
+    np.testing.assert_array_equal(g.apply([]).x, np.zeros(3))
+    with pytest.raises(ValueError, match="n is required"):
+        gls_gain([], np.zeros((0, 0)))
+
+
+# --- model validation ---------------------------------------------------------------------------------
+
+def _model_kwargs(l=2, n=3, m=2):
+    return dict(A=np.stack([np.eye(n) * 0.5] * l), C=np.ones((l, m, n)), Q=np.eye(n), R=np.eye(m),
+                x0=np.zeros(n), P0=np.eye(n), epoch_length=6)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("A", np.zeros((2, 3, 4)), r"A must have shape \(l, n, n\)"),
+    ("A", np.zeros((2, 4, 3)), r"A must have shape \(l, n, n\)"),
+    ("A", np.zeros((0, 3, 3)), r"A must have shape \(l, n, n\)"),
+    ("A", np.zeros((2, 0, 0)), r"A must have shape \(l, n, n\)"),
+    ("A", np.eye(3), "A must have 3 dimensions"),
+    ("A", [["a"]], "A is not a numeric array"),
+    ("C", np.ones((3, 2, 3)), r"incompatible dimensions of C; expected \(2, m, 3\)"),
+    ("C", np.ones((1, 2, 3)), r"incompatible dimensions of C; expected \(2, m, 3\)"),
+    ("C", np.ones((2, 2, 2)), r"incompatible dimensions of C"),
+    ("Q", np.eye(3) - 2 * np.diag([0, 0, 1.0]), "Q must be positive semidefinite"),
+    ("R", np.diag([1.0, 0.0]), "R must be positive definite"),
+    ("R", np.eye(3), r"incompatible dimensions of R; expected \(2, 2\)"),
+    ("x0", np.zeros(4), r"incompatible dimensions of x0; expected \(3,\)"),
+    ("P0", np.eye(4), r"incompatible dimensions of P0"),
+    ("P0", np.array([[1.0, 0.5, 0], [0.4, 1, 0], [0, 0, 1]]), "P0 is not symmetric"),
+    ("B", np.zeros((2, 4, 1)), "incompatible dimensions of B"),
+    ("B", np.zeros((3, 3, 1)), "incompatible dimensions of B"),
+    ("B", np.zeros((4, 1)), "incompatible dimensions of B"),
+    ("epoch_length", 0, "epoch_length must be a positive integer"),
+    ("epoch_length", 2.0, "epoch_length must be a positive integer"),
+    ("epoch_length", True, "epoch_length must be a positive integer"),
+    ("sensor_names", ("a",), "sensor_names must have 2 entries"),
+    ("sensor_names", ("a", "a"), "sensor_names must be unique"),
+])
+def test_model_refuses_each_bad_array(field, value, match):
+    """A non-square A, a C with the wrong number of modes or states, and each other bad field is
+    refused with a message naming it."""
+    kwargs = _model_kwargs()
+    kwargs[field] = value
+    with pytest.raises(ModelError, match=match):
+        Model(**kwargs)
+
+
+def test_model_accepts_the_edge_values_and_stores_read_only_arrays():
+    """PSD Q with a zero eigenvalue, an (n, p) B broadcast per mode, an array epoch length, one mode
+    and one state are valid; stored arrays are read-only and the sizes are read from them."""
+    kw = _model_kwargs()
+    kw.update(Q=np.diag([1.0, 1.0, 0.0]), B=np.ones((3, 2)), epoch_length=np.array(4),
+              sensor_names=("left", "right"))
+    mdl = Model(**kw)
+    assert (mdl.n_modes, mdl.n, mdl.m, mdl.p, mdl.epoch_length) == (2, 3, 2, 2, 4)
+    assert mdl.B.shape == (2, 3, 2) and np.array_equal(mdl.B[1], np.ones((3, 2)))
+    assert mdl.sensor_names == ("left", "right")
+    for name in ("A", "C", "Q", "R", "x0", "P0", "B"):
+        assert not getattr(mdl, name).flags.writeable
+    one = Model(A=[[[0.9]]], C=[[[1.0]]], Q=[[0.0]], R=[[1.0]], x0=[0.0], P0=[[1.0]], epoch_length=1)
+    assert (one.n_modes, one.n, one.m, one.p, one.sensor_names) == (1, 1, 1, 0, ("s0",))
+    short = mdl.with_epoch_length(9)
+    assert short.epoch_length == 9 and short.sensor_names == mdl.sensor_names and short.B is not None
+    np.testing.assert_array_equal(short.B, mdl.B)
+
+
+# --- detectors: warm-up, eviction and checkpoints -----------------------------------------------------
+
+def test_central_detector_equals_brute_force_window_with_varying_dimensions():
+    """The centralized statistic is the sum of ||z||^2 over the last `window` steps and the threshold
+    chi2.isf(alpha, sum of their dimensions) (scipy), also while the window fills and when a step has
+    no innovation at all (no sensor used)."""
+    from mtd.detect import CentralDetector
+    rng = np.random.default_rng(4)
+    w, alpha = 3, 1e-2
+    det = CentralDetector(w, alpha)
+    assert det.update(np.zeros(0)) == (False, 0.0, np.inf)
+    hist = [np.zeros(0)]
+    for k in range(40):
+        z = rng.standard_normal(int(rng.integers(0, 4))) * (1 + 3 * (k % 9 == 0))
+        hist.append(z)
+        alarm, stat, gamma = det.update(z)
+        last = hist[-w:]
+        dof = sum(v.size for v in last)
+        assert stat == pytest.approx(sum(float(v @ v) for v in last), rel=1e-12, abs=0)
+        if dof == 0:
+            assert (alarm, gamma) == (False, np.inf)
+        else:
+            assert gamma == pytest.approx(chi2.isf(alpha, dof), rel=1e-12)
+            assert alarm == (stat > gamma)
+    back = CentralDetector(w, alpha)
+    back.restore(det.state())
+    z = rng.standard_normal(2)
+    assert back.update(z) == det.update(z)
+    assert f"{chi2.isf(alpha, w * 4):.4g}" in det.describe(4)
+
+
+def test_sensor_detector_checkpoint_resumes_identically():
+    """state() then restore() into a fresh detector gives the same alarms, statistics and thresholds
+    afterwards, with and without missing messages; window 1 is valid and 0 is refused."""
+    from mtd.detect import SensorDetectors
+    rng = np.random.default_rng(8)
+    a, b = SensorDetectors(4, 3, 1e-2), SensorDetectors(4, 3, 1e-2)
+    for _ in range(5):
+        a.update(rng.standard_normal(4) * 2, rng.random(4) < 0.7)
+    b.restore(a.state())
+    for k in range(10):
+        z, valid = rng.standard_normal(4) * 2, (None if k % 2 else rng.random(4) < 0.7)
+        for x, y in zip(a.update(z, valid), b.update(z, valid)):
+            np.testing.assert_array_equal(x, y)
+    one = SensorDetectors(2, 1, 1e-2)
+    alarms, stats, thr = one.update(np.array([0.5, 4.0]))
+    np.testing.assert_allclose(stats, [0.25, 16.0])
+    assert thr[0] == pytest.approx(chi2.isf(1e-2, 1)) and list(alarms) == [False, True]
+    from mtd.detect import CentralDetector
+    for cls, args in ((SensorDetectors, (2, 0)), (CentralDetector, (0,))):
+        with pytest.raises(ValueError, match="window must be >= 1"):
+            cls(*args)
+    with pytest.raises(ValueError, match="dof must be >= 1"):
+        from mtd.detect import chi2_threshold
+        chi2_threshold(0.1, 0)
+
+
+# --- fusion: quarantine bookkeeping against a reference, lost subspace ----------------------------------
+
+def _quarantine_reference(m, strikes, readmit_after, steps):
+    """Per-sensor counters by plain loops: a run of alarms quarantines after `strikes` in a row
+    (a step without a message neither extends nor breaks the run); `readmit_after` clean reported
+    steps readmit."""
+    q, run, clean, out = [False] * m, [0] * m, [0] * m, []
+    for step, (alarms, valid) in enumerate(steps):
+        ev = []
+        for s in range(m):
+            if valid[s] and alarms[s]:
+                run[s], clean[s] = run[s] + 1, 0
+            elif valid[s]:
+                run[s], clean[s] = 0, clean[s] + 1
+        for s in range(m):
+            if run[s] >= strikes and not q[s]:
+                q[s] = True
+                ev.append((step, s, "quarantine"))
+        if readmit_after is not None:
+            for s in range(m):
+                if q[s] and clean[s] >= readmit_after:
+                    q[s], run[s] = False, 0
+                    ev.append((step, s, "readmit"))
+        out.append((ev, list(q)))
+    return out
+
+
+@pytest.mark.parametrize("strikes,readmit_after", [(1, None), (2, 3), (3, 1)])
+def test_quarantine_equals_a_loop_reference(strikes, readmit_after):
+    """Quarantine.update's events and quarantined set equal a loop-by-loop reference over random
+    alarms and missing messages; its checkpoint resumes identically."""
+    from mtd.fusion import Quarantine
+    rng = np.random.default_rng(strikes * 10 + (readmit_after or 0))
+    m = 5
+    steps = []
+    for k in range(80):
+        valid = np.ones(m, bool) if k % 3 else rng.random(m) < 0.6
+        steps.append((rng.random(m) < 0.35, valid))
+    ref = _quarantine_reference(m, strikes, readmit_after, steps)
+    qa = Quarantine(m, strikes=strikes, readmit_after=readmit_after)
+    qb = Quarantine(m, strikes=strikes, readmit_after=readmit_after)
+    stats = np.arange(m, dtype=float)
+    thr = np.full(m, 2.5)
+    for step, ((alarms, valid), (ev_ref, q_ref)) in enumerate(zip(steps, ref)):
+        if step == 40:
+            qb.restore(qa.state())
+        ev = qa.update(step, alarms, stats, thr, None if valid.all() and step % 2 else valid)
+        assert [(e.step, e.sensor, e.action) for e in ev] == ev_ref
+        assert all(e.statistic == stats[e.sensor] and e.threshold == 2.5 for e in ev)
+        assert all(e.reason == ("chi2" if e.action == "quarantine" else "policy") for e in ev)
+        assert list(qa.quarantined) == q_ref
+        np.testing.assert_array_equal(qa.active, np.flatnonzero(~np.array(q_ref)))
+        if step >= 40:
+            evb = qb.update(step, alarms, stats, thr, valid)
+            assert [(e.step, e.sensor, e.action) for e in evb] == ev_ref
+
+
+def test_operator_quarantine_and_readmission_reset_the_counters():
+    """An operator quarantine of an active sensor is one event (a second is none); readmission clears
+    the run, so the sensor needs `strikes` new alarms to be quarantined again."""
+    from mtd.fusion import Quarantine
+    q = Quarantine(3, strikes=2)
+    ev = q.quarantine(4, 1, "exclusion", 3.0, 2.0, {"n_accepted": 1})
+    assert [(e.step, e.sensor, e.action, e.reason, e.statistic, e.threshold, e.evidence) for e in ev] == \
+        [(4, 1, "quarantine", "exclusion", 3.0, 2.0, {"n_accepted": 1})]
+    assert q.quarantine(5, 1, "exclusion") == [] and list(q.active) == [0, 2]
+    alarm = np.array([False, True, False])
+    q.update(6, alarm, np.zeros(3), np.ones(3))
+    ev = q.readmit(7, 1)
+    assert [(e.sensor, e.action, e.reason) for e in ev] == [(1, "readmit", "operator")] and q.readmit(8, 1) == []
+    assert q.update(9, alarm, np.zeros(3), np.ones(3)) == []          # one alarm: run 1 < 2
+    assert [e.sensor for e in q.update(10, alarm, np.zeros(3), np.ones(3))] == [1]
+    for kwargs, match in ((dict(strikes=0), "strikes must be >= 1"), (dict(readmit_after=0), "readmit_after")):
+        with pytest.raises(ValueError, match=match):
+            Quarantine(3, **kwargs)
+    Quarantine(3, strikes=1, readmit_after=1)
+
+
+def test_lost_subspace_is_the_orthogonal_complement_of_the_observed_columns():
+    """lost_subspace is an orthonormal basis of the null space of T^T (scipy.linalg.null_space), of
+    dimension n - rank, for full, partial and no observation, and with tiny but nonzero columns."""
+    import scipy.linalg as sla
+    from mtd.fusion import lost_subspace
+    rng = np.random.default_rng(2)
+    n = 5
+    for blocks in ([rng.standard_normal((n, 2)), rng.standard_normal((n, 3))],
+                   [rng.standard_normal((n, 2))], [np.eye(n)[:, :1], np.eye(n)[:, 1:2] * 1e-3], []):
+        L = lost_subspace(blocks, n)
+        T = np.hstack(blocks) if blocks else np.zeros((n, 0))
+        ref = sla.null_space(T.T) if blocks else np.eye(n)
+        assert L.shape == ref.shape
+        np.testing.assert_allclose(L.T @ L, np.eye(L.shape[1]), atol=1e-12)
+        np.testing.assert_allclose(L @ L.T, ref @ ref.T, atol=1e-10)
+
+
+def test_degraded_fusion_takes_the_prediction_exactly_along_the_lost_subspace():
+    """With sensors that miss a direction, the fused estimate's component along the lost subspace is
+    the prediction's, and the rest equals GLS on the observed subspace (explicit inverses)."""
+    rng = np.random.default_rng(9)
+    n = 3
+    T_blocks = [np.eye(n)[:, :1], np.eye(n)[:, 1:2]]                     # x_3 unobserved
+    P = np.array([[1.0, 0.3], [0.3, 2.0]])
+    zetas = [np.array([0.7]), np.array([-1.2])]
+    pred = rng.standard_normal(n)
+    est = fuse_gls(T_blocks, zetas, P, prediction=pred)
+    assert est.degraded and est.lost.shape == (n, 1)
+    assert est.x[2] == pytest.approx(pred[2], abs=1e-12)
+    Pt = P + EPS_REL * np.mean(np.diag(P)) * np.eye(2)
+    Pi = np.linalg.inv(Pt)
+    ref = np.linalg.solve(Pi, Pi @ np.array([0.7, -1.2]))               # T = I on the observed plane
+    np.testing.assert_allclose(est.x[:2], ref, rtol=1e-9)
+    np.testing.assert_allclose(est.P[:2, :2], Pt, rtol=1e-9)
+    assert np.all(est.P[2] == 0) and np.all(est.P[:, 2] == 0)
+    no_pred = fuse_gls(T_blocks, zetas, P)
+    assert no_pred.x[2] == 0.0
+
+
+# --- model files ---------------------------------------------------------------------------------------
+
+def test_model_file_errors_name_the_problem(tmp_path):
+    """A missing file, a file that is not an .npz, one without an array and bad metadata are refused
+    with messages that say which; metadata round-trips and an atomic save leaves no temporary file."""
+    from mtd.model import load_metadata, load_model, save_model, save_model_atomic
+    mdl = Model(**_model_kwargs())
+    with pytest.raises(ModelError, match="model file not found"):
+        load_model(tmp_path / "none.npz")
+    with pytest.raises(ModelError, match="model file not found"):
+        load_metadata(tmp_path / "none.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ModelError, match="not a readable .npz model file"):
+        load_model(junk)
+    with pytest.raises(ModelError, match="not a readable .npz model file"):
+        load_metadata(junk)
+    part = tmp_path / "part.npz"
+    np.savez(part, format=np.array("mtd-model/1"), A=mdl.A, C=mdl.C)
+    with pytest.raises(ModelError, match=r"missing arrays \['Q', 'R', 'x0', 'P0', 'epoch_length'\]"):
+        load_model(part)
+    with pytest.raises(ModelError, match="metadata 'bad key'"):
+        save_model(mdl, tmp_path / "m.npz", {"bad key": [1]})
+    with pytest.raises(ModelError, match="metadata 'obj'"):
+        save_model(mdl, tmp_path / "m.npz", {"obj": np.array([{}], dtype=object)})
+    out = tmp_path / "sub" / "m.npz"
+    save_model_atomic(mdl, out, {"seed": 3, "kind": "paper"})
+    assert sorted(p.name for p in out.parent.iterdir()) == ["m.npz"]
+    meta = load_metadata(out)
+    assert sorted(meta) == ["kind", "seed"] and int(meta["seed"]) == 3 and str(meta["kind"]) == "paper"
+    back = load_model(out)
+    assert back.B is None and back.sensor_names == ("s0", "s1") and back.epoch_length == 6
+    np.testing.assert_array_equal(back.C, mdl.C)
+    assert load_metadata(tmp_path / "part.npz") == {}
+
+
+# --- linalg ----------------------------------------------------------------------------------------------
+
+def test_cholesky_helpers_equal_numpy_and_refuse_bad_input():
+    """cho, cho_solve and solve_lower equal numpy's Cholesky, solve and a triangular solve; a matrix
+    that is not positive definite and a singular triangle raise LinAlgError."""
+    from mtd.linalg import cho, cho_solve, solve_lower
+    rng = np.random.default_rng(1)
+    M = rng.standard_normal((4, 4))
+    A = M @ M.T + 0.1 * np.eye(4)
+    B = rng.standard_normal((4, 3))
+    L = np.tril(cho(A))
+    np.testing.assert_allclose(L, np.linalg.cholesky(A), rtol=1e-12)
+    np.testing.assert_allclose(cho_solve(cho(A), B), np.linalg.solve(A, B), rtol=1e-10)
+    np.testing.assert_allclose(solve_lower(cho(A), B), np.linalg.solve(L, B), rtol=1e-10)
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
+        cho(np.diag([1.0, -1.0]))
+    with pytest.raises(np.linalg.LinAlgError, match="singular triangular factor"):
+        solve_lower(np.diag([1.0, 0.0]), np.ones((2, 1)))
