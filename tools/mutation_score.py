@@ -27,7 +27,7 @@ def equivalents(docs: Path) -> dict[str, tuple[str, str]]:
     for line in docs.read_text(encoding="utf-8").splitlines():
         m = ROW.match(line.strip())
         if m:
-            out[m["name"]] = (m["line"].strip(), m["why"].strip())
+            out[m["name"]] = (m["line"].replace("\\|", "|").strip(), m["why"].strip())
     return out
 
 
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             if status == "not checked":
                 counts["not checked"] += 1
                 continue
-            diff = get_diff_for_mutant(name, path=str(Path("mutants") / path))
+            diff = get_diff_for_mutant(name, path=str(path))
             line = mutated_line(diff)
             if name in listed and listed[name][0] == line:
                 counts["equivalent"] += 1

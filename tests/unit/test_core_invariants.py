@@ -260,6 +260,8 @@ def test_rejection_sampling_skips_draws_above_the_limit(monkeypatch):
     draws = {0: limit, 1: limit + 1, 2: 7}
     monkeypatch.setattr(sch, "_u64", lambda secret, label, epoch, counter: draws[counter])
     assert sch.uniform_index(b"x" * 16, 0, n) == 7 % n
+    draws = {0: limit, 1: 4, 2: 8}                 # the counter goes up by one
+    assert sch.uniform_index(b"x" * 16, 0, n) == 4 % n
     draws = {0: limit - 1}
     assert sch.uniform_index(b"x" * 16, 0, n) == (limit - 1) % n
 
@@ -288,7 +290,7 @@ def test_markov_walk_equals_a_direct_walk_and_random_access():
     (dict(secret="k" * 16), "at least 16 bytes"),
     (dict(n_modes=0), "n_modes must be >= 1"),
     (dict(epoch_length=0), "epoch_length must be >= 1"),
-    (dict(state_dim=4, epoch_length=7), "recommendation 2"),
+    (dict(state_dim=4, epoch_length=7), "N = 7 < 2n = 8 breaks design recommendation 2"),
     (dict(transition=np.full((2, 2), 0.5)), "row-stochastic"),
     (dict(transition=np.array([[1.5, -0.5], [0.5, 0.5], [0.5, 0.5]])), "row-stochastic"),
     (dict(transition=np.array([[1.5, -0.5, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])), "row-stochastic"),
@@ -652,3 +654,133 @@ def test_cholesky_helpers_equal_numpy_and_refuse_bad_input():
         cho(np.diag([1.0, -1.0]))
     with pytest.raises(np.linalg.LinAlgError, match="singular triangular factor"):
         solve_lower(np.diag([1.0, 0.0]), np.ones((2, 1)))
+
+
+def test_detector_defaults_are_the_papers_numerical_example():
+    """Defaults follow "Numerical Example": per-sensor window 5 at alpha 6.9e-8, centralized window 3
+    at alpha 4.2e-4; a window of 1 is valid for both."""
+    from mtd.detect import CentralDetector, SensorDetectors
+    d, c = SensorDetectors(10), CentralDetector()
+    assert (d.window, d.alpha, c.window, c.alpha) == (5, 6.9e-8, 3, 4.2e-4)
+    assert d.gamma == pytest.approx(chi2.isf(6.9e-8, 5), rel=1e-12)
+    one = CentralDetector(1, 1e-2)
+    one.update(np.array([9.0]))
+    assert one.update(np.array([0.5]))[1] == 0.25          # the window holds one step
+
+
+def _square_root_hitting(gamma):
+    """A float z with z * z == gamma exactly, or None (searched among the neighbours of sqrt)."""
+    z = float(np.sqrt(gamma))
+    for _ in range(8):
+        if z * z == gamma:
+            return z
+        z = float(np.nextafter(z, np.inf if z * z < gamma else -np.inf))
+    return None
+
+
+def test_an_alarm_needs_the_statistic_above_the_threshold_not_equal():
+    """eq. chi alarms when g > gamma: a statistic exactly at the threshold raises none, one ulp above
+    does, for the per-sensor and the centralized detector."""
+    from mtd.detect import CentralDetector, SensorDetectors
+    for alpha in (1e-2, 3e-2, 5e-2, 7e-2, 0.11, 0.13, 0.17, 0.19):
+        gamma = float(chi2.isf(alpha, 1))
+        z = _square_root_hitting(gamma)
+        if z is not None:
+            break
+    assert z is not None
+    up = float(np.nextafter(z, np.inf))
+    det = SensorDetectors(2, 1, alpha)
+    alarms, stats, thr = det.update(np.array([z, up]))
+    assert stats[0] == thr[0] and list(alarms) == [False, True]
+    cen = CentralDetector(1, alpha)
+    assert not cen.update(np.array([z]))[0]
+    assert bool(cen.update(np.array([up]))[0])
+
+
+def test_integer_inputs_and_plain_list_checkpoints_are_numbers():
+    """Integer residues give the float statistic (2^32 squared does not wrap), a 0/1 validity mask is
+    a mask, and a checkpoint given as plain lists (integer zeros, float counters, as a JSON or msgpack
+    round trip may give) restores a working detector."""
+    from mtd.detect import CentralDetector, SensorDetectors
+    big = 2 ** 32
+    det = SensorDetectors(2, 2, 1e-2)
+    _, stats, _ = det.update(np.array([big, 1]))
+    assert stats[0] == float(big) ** 2
+    _, stats, _ = det.update(np.array([big, 3]), valid=np.array([1, 0]))
+    assert stats[0] == 2 * float(big) ** 2 and stats[1] == 1.0
+    alarms, _, _ = det.update(np.array([0.1, 50.0]), valid=[1, 0])
+    assert alarms.dtype == bool and list(alarms) == [True, False]
+    assert CentralDetector(2, 1e-2).update(np.array([big]))[1] == float(big) ** 2
+    fresh = SensorDetectors(2, 3, 1e-2)
+    fresh.restore({"sq": [[0, 0], [0, 0], [0, 0]], "count": [0.0, 0.0], "pos": [0.0, 0.0]})
+    ref = SensorDetectors(2, 3, 1e-2)
+    for z in ([0.5, 1.5], [2.5, 0.25], [1.0, 7.0], [0.75, 0.5]):
+        for a, b in zip(fresh.update(np.array(z)), ref.update(np.array(z))):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_markov_draw_at_the_edges_of_the_cumulative_rows(monkeypatch):
+    """The next mode is the first j with u < cumsum(P[mode])[j]: u = 0 never picks a mode of
+    probability 0, and u above a row's rounded total (0.1 ten times sums below 1) picks the last
+    mode, not one past it. Epoch 0 uses its own label, not the IID one."""
+    import mtd.schedule as sch
+    P = np.array([[0.0, 0.5, 0.5], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    monkeypatch.setattr(sch, "uniform_float", lambda secret, epoch, label: 0.0)
+    s = Schedule(b"e" * 16, 3, 4, transition=P)
+    walk = [s.mode_of_epoch(e) for e in range(6)]
+    assert all(P[a, b] > 0 for a, b in zip(walk, walk[1:])), walk
+    P10 = np.full((10, 10), 0.1)
+    assert np.cumsum(P10[0])[-1] < 1.0
+    monkeypatch.setattr(sch, "uniform_float", lambda secret, epoch, label: 1.0 - 2.0 ** -53)
+    assert Schedule(b"e" * 16, 10, 4, transition=P10).mode_of_epoch(3) == 9
+    monkeypatch.undo()
+    differs = 0
+    for i in range(24):
+        secret = bytes([i]) * 16
+        first = Schedule(secret, 3, 4, transition=P).mode_of_epoch(0)
+        assert first == uniform_index(secret, 0, 3, b"mtd/mode/markov0")
+        differs += first != uniform_index(secret, 0, 3)
+    assert differs > 0
+
+
+def test_modes_are_integer_indices_and_recommendation_3_verdicts():
+    """modes() gives integers (they index A and C); one mode breaks recommendation 3, IID over l >= 2
+    modes keeps it, as does a chain whose largest transition is below 1."""
+    s = Schedule(b"k" * 16, 3, 4)
+    assert s.modes(9, start=2).dtype.kind == "i"
+    assert Schedule(b"k" * 16, 1, 4).no_fixed_guess_has_positive_probability()[0] is False
+    ok, why = s.no_fixed_guess_has_positive_probability()
+    assert ok is True and "1/3" in why
+    ok, why = Schedule(b"k" * 16, 2, 4, transition=[[0.3, 0.7], [0.5, 0.5]]).no_fixed_guess_has_positive_probability()
+    assert ok is True and "0.7" in why
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e6])
+def test_covariance_checks_sit_at_their_stated_tolerances(scale):
+    """Symmetry is checked to 1e-10 * max(1, max |entry|), positive definiteness as the smallest
+    eigenvalue above 1e-12 * that scale and semidefiniteness down to -1e-10 * it: values either side
+    of each bound are accepted and refused (R definite, Q semidefinite, P0 definite)."""
+    base = _model_kwargs()
+    tol = 1e-10 * scale
+
+    def build(**over):
+        kw = dict(base)
+        kw.update(over)
+        return Model(**kw)
+
+    def sym(off):
+        M = np.eye(3) * scale
+        M[0, 1] += off
+        return M
+
+    build(P0=sym(0.5 * tol))
+    with pytest.raises(ModelError, match="P0 is not symmetric"):
+        build(P0=sym(1.5 * tol))
+    build(R=np.diag([scale, 10 * 1e-12 * scale]))
+    with pytest.raises(ModelError, match="R must be positive definite"):
+        build(R=np.diag([scale, 0.5 * 1e-12 * scale]))
+    build(Q=np.diag([scale, scale, -0.5 * tol]))
+    with pytest.raises(ModelError, match="Q must be positive semidefinite"):
+        build(Q=np.diag([scale, scale, -1.5 * tol]))
+    with pytest.raises(ModelError, match="P0 must be positive definite"):
+        build(P0=np.diag([scale, scale, 0.0]))
