@@ -45,10 +45,12 @@ bench: $(STAMP)
 # Mutation run over the core (docs/mutation.md), outside `make test`: about an hour on 2 free cores.
 # One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
 # (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
-# MUTATION_TARGETS picks mutants by mutmut name pattern (module.x_function, module.xǁClassǁmethod).
+# MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
+# (module.x_function, module.xǁClassǁmethod); of mtd/model.py the validation and file functions.
 MUTATION_JOBS    ?= 2
-MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* mtd.model.x__* mtd.model.x?Model?* \
-                    mtd.model.x_save_model* mtd.model.x_load_* mtd.fusion.* mtd.exclusion.* mtd.filters.*
+MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* \
+                    mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
+                    mtd.fusion.* mtd.exclusion.* mtd.filters.*
 MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
 $(MUTATION_STAMP): $(STAMP)
@@ -60,7 +62,7 @@ mutation: $(MUTATION_STAMP)
 	@set -f; for target in $(MUTATION_TARGETS); do \
 	  echo "== mutmut run $$target"; \
 	  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
-	    nice -n 10 $(BIN)/mutmut run --max-children $(MUTATION_JOBS) "$$target" || exit 1; \
+	    nice -n 10 $(BIN)/mutmut run --max-children $(MUTATION_JOBS) $$(echo "$$target" | tr , ' ') || exit 1; \
 	done
 	$(BIN)/python tools/mutation_score.py --quiet
 

@@ -652,8 +652,12 @@ def test_cholesky_helpers_equal_numpy_and_refuse_bad_input():
     np.testing.assert_allclose(solve_lower(cho(A), B), np.linalg.solve(L, B), rtol=1e-10)
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
         cho(np.diag([1.0, -1.0]))
-    with pytest.raises(np.linalg.LinAlgError, match="singular triangular factor"):
-        solve_lower(np.diag([1.0, 0.0]), np.ones((2, 1)))
+    for diag, info in (([1.0, 0.0], 2), ([0.0, 1.0], 1)):
+        with pytest.raises(np.linalg.LinAlgError, match=f"singular triangular factor .LAPACK trtrs info {info}"):
+            solve_lower(np.diag(diag), np.ones((2, 1)))
+    for diag, info in (([1.0, -1.0], 2), ([-1.0, 1.0], 1)):
+        with pytest.raises(np.linalg.LinAlgError, match=f"not positive definite .LAPACK potrf info {info}"):
+            cho(np.diag(diag))
 
 
 def test_detector_defaults_are_the_papers_numerical_example():
@@ -784,3 +788,107 @@ def test_covariance_checks_sit_at_their_stated_tolerances(scale):
         build(Q=np.diag([scale, scale, -1.5 * tol]))
     with pytest.raises(ModelError, match="P0 must be positive definite"):
         build(P0=np.diag([scale, scale, 0.0]))
+
+
+def test_gls_gain_with_precomputed_stack_and_lost_basis_equals_the_plain_call():
+    """Passing the stacked T (``stacked``) or the lost basis (``lost``) gives the same gain as
+    computing them; fuse_gls with no sensor returns the prediction; the used sensors are reported."""
+    rng = np.random.default_rng(12)
+    n = 4
+    T_blocks = [np.linalg.qr(rng.standard_normal((n, 2)))[0], np.linalg.qr(rng.standard_normal((n, 1)))[0]]
+    M = rng.standard_normal((3, 3))
+    P = M @ M.T + 0.2 * np.eye(3)
+    from mtd.fusion import lost_subspace
+    plain = gls_gain(T_blocks, P, used=(0, 2))
+    fast = gls_gain(T_blocks, P, used=(0, 2), stacked=np.hstack(T_blocks), lost=lost_subspace(T_blocks, n))
+    for a, b in ((plain.G, fast.G), (plain.H, fast.H), (plain.P, fast.P), (plain.lost, fast.lost)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    assert plain.used == (0, 2) and plain.degraded and plain.lost.shape == (n, 1)
+    zetas = [rng.standard_normal(2), rng.standard_normal(1)]
+    pred = rng.standard_normal(n)
+    est = plain.apply(zetas, pred)
+    np.testing.assert_allclose(est.x, plain.G @ np.concatenate(zetas) + plain.lost @ plain.lost.T @ pred,
+                               rtol=1e-12)
+    assert est.used == (0, 2) and est.degraded
+    x = fuse_gls([], [], np.zeros((0, 0)), prediction=pred)
+    np.testing.assert_array_equal(x.x, pred)
+    assert x.degraded and np.isnan(x.P).all()
+
+
+# --- filters: checkpoints before the first step, plain-list restores, inputs ----------------------------
+
+def test_filter_checkpoints_of_fresh_filters_and_plain_list_restores(small_model):
+    """A filter checkpointed before its first step restores to a fresh one (state None), and one
+    restored from plain lists of integers (as a JSON round trip of round numbers gives) runs like one
+    restored from its own arrays: local filter, ledger and centralized filter."""
+    from mtd.filters import CentralKF, CrossCovarianceLedger, ReducedFilter, reduce_all
+    from mtd.sim import simulate
+    red = reduce_all(small_model)
+    modes = Schedule(b"\x07" * 16, small_model.n_modes, small_model.epoch_length).modes(6)
+    rec = simulate(small_model, modes, seed=3, feedback=False)
+
+    def run_local(f, ks):
+        return [f.step(float(rec.y[k][0]), int(modes[k]), int(modes[k - 1]) if k else None).zeta for k in ks]
+
+    fresh = ReducedFilter(red[0])
+    assert fresh.state() == {"zeta": None, "P": None}
+    back = ReducedFilter(red[0])
+    back.restore(fresh.state())
+    np.testing.assert_array_equal(np.array(run_local(back, range(3))), np.array(run_local(ReducedFilter(red[0]),
+                                                                                           range(3))))
+    r = red[0].dim
+    ints = {"zeta": [0] * r, "P": np.eye(r, dtype=int).tolist()}
+    a, b = ReducedFilter(red[0]), ReducedFilter(red[0])
+    a.restore(ints)
+    b.restore({"zeta": np.zeros(r), "P": np.eye(r)})
+    np.testing.assert_array_equal(np.array(run_local(a, range(1, 4))), np.array(run_local(b, range(1, 4))))
+
+    led = CrossCovarianceLedger(small_model, red)
+    assert led.state() == {"P": None}
+    led2 = CrossCovarianceLedger(small_model, red)
+    led2.restore(led.state())
+    np.testing.assert_array_equal(led2.step(int(modes[0])), CrossCovarianceLedger(small_model, red).step(int(modes[0])))
+    S = int(led.dims.sum())
+    la, lb = CrossCovarianceLedger(small_model, red), CrossCovarianceLedger(small_model, red)
+    la.restore({"P": np.eye(S, dtype=int).tolist()})
+    lb.restore({"P": np.eye(S)})
+    for k in range(1, 4):
+        np.testing.assert_array_equal(la.step(int(modes[k]), int(modes[k - 1])),
+                                      lb.step(int(modes[k]), int(modes[k - 1])))
+
+    kf = CentralKF(small_model)
+    assert kf.state() == {"x": None, "P": None}
+    ka, kb = CentralKF(small_model), CentralKF(small_model)
+    ka.restore({"x": [0] * small_model.n, "P": np.eye(small_model.n, dtype=int).tolist()})
+    kb.restore({"x": np.zeros(small_model.n), "P": np.eye(small_model.n)})
+    for k in range(1, 4):
+        ea = ka.step(rec.y[k], int(modes[k]), int(modes[k - 1]), rec.u[k - 1])
+        eb = kb.step(rec.y[k], int(modes[k]), int(modes[k - 1]), rec.u[k - 1])
+        np.testing.assert_array_equal(ea.x, eb.x)
+
+
+def test_central_step_with_input_equals_the_pure_functions(small_model):
+    """CentralKF.step predicts with A x + B u_prev and updates as kf_predict then kf_update."""
+    from mtd.filters import CentralKF, kf_predict, kf_update
+    rng = np.random.default_rng(5)
+    kf = CentralKF(small_model)
+    x, P = small_model.x0, small_model.P0
+    for k in range(5):
+        y = rng.standard_normal(small_model.m)
+        u = rng.standard_normal(small_model.n)
+        mode, prev = k % small_model.n_modes, (k - 1) % small_model.n_modes
+        if k:
+            x, P = kf_predict(x, P, small_model.A[prev], small_model.Q, small_model.B[prev] @ u_prev)
+        x, P, _, z, _ = kf_update(x, P, y, small_model.C[mode], small_model.R)
+        est = kf.step(y, mode, prev if k else None, u_prev if k else None)
+        np.testing.assert_allclose(est.x, x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(est.z, z, rtol=1e-9, atol=1e-12)
+        u_prev = u
+
+
+def test_kf_update_does_not_check_finiteness():
+    """kf_update leaves finiteness to the boundaries (the wire refuses non-finite readings): a NaN
+    reading gives NaN estimates and innovation instead of raising."""
+    from mtd.filters import kf_update
+    x, P, _, z, _ = kf_update(np.zeros(2), np.eye(2), np.array([np.nan]), np.array([[1.0, 0.0]]), np.eye(1))
+    assert np.isnan(x[0]) and np.isnan(z).all()
