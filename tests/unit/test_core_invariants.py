@@ -892,3 +892,87 @@ def test_kf_update_does_not_check_finiteness():
     from mtd.filters import kf_update
     x, P, _, z, _ = kf_update(np.zeros(2), np.eye(2), np.array([np.nan]), np.array([[1.0, 0.0]]), np.eye(1))
     assert np.isnan(x[0]) and np.isnan(z).all()
+
+
+def test_central_step_with_no_sensor_is_the_prediction_and_used_is_reported(small_model):
+    """With no sensor used the centralized filter predicts only (x = A x + B u, P = A P A^T + Q, empty
+    innovation); otherwise the estimate names the sensors it used."""
+    from mtd.filters import CentralKF, kf_predict
+    kf = CentralKF(small_model)
+    y = np.ones(small_model.m)
+    first = kf.step(y, 0, None, None, used=np.array([0, 2]))
+    assert list(first.used) == [0, 2] and first.z.shape == (2,)
+    u = np.arange(small_model.n, dtype=float)
+    x_ref, P_ref = kf_predict(first.x, first.P, small_model.A[0], small_model.Q, small_model.B[0] @ u)
+    est = kf.step(y, 1, 0, u, used=np.array([], dtype=int))
+    np.testing.assert_allclose(est.x, x_ref, rtol=1e-12)
+    np.testing.assert_allclose(est.P, P_ref, rtol=1e-9, atol=1e-12)
+    assert est.z.shape == (0,) and est.used.size == 0
+    assert list(kf.step(y, 1, 1).used) == list(range(small_model.m))
+
+
+def test_every_candidate_equals_a_central_filter_on_its_retained_sensors_with_skips_and_inputs(small_model):
+    """On the small model, each candidate's r^T S^-1 r equals ||z||^2 of a CentralKF on its retained
+    sensors, with inputs, through steps without readings (skip_step: both only predict) and in a batch
+    of two streams (the second fed other readings). Its state estimate, mapped back, is the filter's
+    projection onto what the retained sensors observe."""
+    from mtd.filters import CentralKF
+    from mtd.sim import simulate
+    steps = 14
+    modes = Schedule(b"\x09" * 16, small_model.n_modes, small_model.epoch_length).modes(steps)
+    rec = simulate(small_model, modes, seed=8, feedback=False)
+    rng = np.random.default_rng(0)
+    bank = ExclusionBank(small_model, ExclusionConfig(q=2, windows=(1,), glr_window=2), batch=2)
+    kfs = [[CentralKF(small_model) for _ in bank.candidates] for _ in range(2)]
+    other = rec.y + rng.standard_normal(rec.y.shape)
+    us = rng.standard_normal((steps, small_model.n))
+    for k in range(steps):
+        prev = int(modes[k - 1]) if k else None
+        u_prev = us[k - 1] if k else None
+        ys = (rec.y[k], other[k])
+        if k in (4, 9):
+            bank.skip_step(int(modes[k]), prev, None if u_prev is None else np.stack([u_prev, u_prev]))
+            for b in range(2):
+                for f in kfs[b]:
+                    f.step(ys[b], int(modes[k]), prev, u_prev, used=np.array([], dtype=int))
+            continue
+        bank.step(int(modes[k]), prev, np.stack(ys), None if u_prev is None else np.stack([u_prev, u_prev]))
+        for b in range(2):
+            for c, K in enumerate(bank.candidates):
+                used = np.array([s for s in range(small_model.m) if s not in K])
+                est = kfs[b][c].step(ys[b], int(modes[k]), prev, u_prev, used=used)
+                assert bank.last_sq[b, c] == pytest.approx(est.z @ est.z, rel=1e-7, abs=1e-9)
+                Pi = bank._Pi[c]
+                np.testing.assert_allclose(bank.x[c, :, b], Pi @ est.x, rtol=1e-6, atol=1e-8)
+
+
+def test_covariance_share_keeps_the_newest_and_checks_the_base():
+    """A share returns a stored value only for the same base object, keeps the newest `keep` unpinned
+    entries (oldest evicted first) and every pinned one."""
+    from mtd.exclusion import CovarianceShare
+    share = CovarianceShare(keep=2)
+    bases = [object() for _ in range(4)]
+    for i in range(3):
+        share.put(("k", i), bases[i], (i,))
+    assert share.get(("k", 0), bases[0]) is None                       # evicted
+    assert share.get(("k", 1), bases[1]) == (1,) and share.get(("k", 2), bases[2]) == (2,)
+    assert share.get(("k", 1), bases[2]) is None                       # another base
+    share.put(("p",), bases[3], ("pinned",), pinned=True)
+    for i in range(3, 8):
+        share.put(("k", i), bases[0], (i,))
+    assert share.get(("p",), bases[3]) == ("pinned",)
+    assert share.get(("k", 7), bases[0]) == (7,) and share.get(("k", 6), bases[0]) == (6,)
+    assert share.get(("k", 5), bases[0]) is None
+
+
+def test_evidence_lists_the_accepted_explanations_up_to_the_limit(small_model):
+    """evidence() names the accepted candidates (at most `limit`), counts accepted and rejected, and
+    carries alpha."""
+    bank = ExclusionBank(small_model, ExclusionConfig(q=2, alpha=1e-4), batch=2)
+    accepted = np.zeros((2, bank.n_candidates), dtype=bool)
+    accepted[1, [1, 3, 4]] = True
+    ev = bank.evidence(accepted, stream=1, limit=2)
+    assert ev == {"accepted": [list(bank.candidates[1]), list(bank.candidates[3])], "n_accepted": 3,
+                  "n_rejected": bank.n_candidates - 3, "alpha": 1e-4}
+    assert bank.evidence(accepted)["n_accepted"] == 0
+    assert len(bank.evidence(accepted, stream=1)["accepted"]) == 3
