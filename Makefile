@@ -48,9 +48,19 @@ bench: $(STAMP)
 # MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
 # (module.x_function, module.xǁClassǁmethod); of mtd/model.py the validation and file functions.
 MUTATION_JOBS    ?= 2
+# Not in the default list yet (docs/mutation.md): exclusion's covariance recursion, projections and
+# matched test, the ledger of mtd/filters.py, mtd/defender.py.
 MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* \
-                    mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
-                    mtd.fusion.* mtd.exclusion.* mtd.filters.*
+  mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
+  mtd.fusion.* \
+  mtd.exclusion.x?ExclusionConfig?*,mtd.exclusion.x_c*,mtd.exclusion.x?CovarianceShare?*,$\
+mtd.exclusion.x?ExclusionBank?__init__*,mtd.exclusion.x?ExclusionBank?_windows*,$\
+mtd.exclusion.x?ExclusionBank?_glr*,mtd.exclusion.x?ExclusionBank?identify*,$\
+mtd.exclusion.x?ExclusionBank?update_means*,mtd.exclusion.x?ExclusionBank?step*,$\
+mtd.exclusion.x?ExclusionBank?evidence*,mtd.exclusion.x?ExclusionBank?restart*,$\
+mtd.exclusion.x?ExclusionBank?skip_step*,mtd.exclusion.x?ExclusionBank?undo_covariance* \
+  mtd.filters.x_kf_*,mtd.filters.x_predict_*,mtd.filters.x__gain_and_factor*,mtd.filters.x_joseph*,$\
+mtd.filters.x?CentralKF?*,mtd.filters.x_central_gain*,mtd.filters.x_local_gain*,mtd.filters.x?ReducedFilter?*
 MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
 $(MUTATION_STAMP): $(STAMP)

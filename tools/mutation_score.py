@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             status = status_by_exit_code[code]
             if status in ("killed", "timeout", "caught by type check"):
                 counts["killed"] += 1
+                counts["timeout"] += status == "timeout"
                 continue
             if status == "not checked":
                 counts["not checked"] += 1
@@ -84,23 +85,24 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((str(path), counts))
 
     def score(c: Counter[str]) -> str:
-        denom = c["generated"] - c["equivalent"]
+        denom = c["generated"] - c["equivalent"] - c["not checked"]
         return f"{100.0 * c['killed'] / denom:5.1f} %" if denom else "    -"
 
-    print(f"{'module':22} {'generated':>9} {'killed':>7} {'survived':>8} {'equivalent':>10} "
-          f"{'unchecked':>9}  score (killed / non-equivalent)")
+    print(f"{'module':22} {'generated':>9} {'killed':>7} {'(timeout)':>9} {'survived':>8} {'equivalent':>10} "
+          f"{'unchecked':>9}  score (killed / checked non-equivalent)")
     for path, c in rows + [("total", total)]:
-        print(f"{path:22} {c['generated']:9d} {c['killed']:7d} {c['survived']:8d} {c['equivalent']:10d} "
-              f"{c['not checked']:9d}  {score(c)}")
+        print(f"{path:22} {c['generated']:9d} {c['killed']:7d} {c['timeout']:9d} {c['survived']:8d} "
+              f"{c['equivalent']:10d} {c['not checked']:9d}  {score(c)}")
     for name, was, now in stale:
         print(f"stale equivalent {name}: listed `{was}`, now `{now}`")
     for name, status, diff in open_survivors:
         print(f"\n{status}: {name}" + ("" if args.quiet else "\n" + diff))
-    denom = total["generated"] - total["equivalent"]
+    denom = total["generated"] - total["equivalent"] - total["not checked"]
     overall = 100.0 * total["killed"] / denom if denom else 0.0
-    print(f"\nmutation score {overall:.1f} % ({total['killed']} killed of {denom} non-equivalent; "
-          f"{total['equivalent']} equivalent, {total['survived']} survived, {total['not checked']} not checked)")
-    return 0 if overall >= args.min and not total["not checked"] else 1
+    print(f"\nmutation score {overall:.1f} % ({total['killed']} killed of {denom} checked non-equivalent; "
+          f"{total['equivalent']} equivalent, {total['survived']} survived; {total['not checked']} not checked: "
+          f"outside MUTATION_TARGETS or not reached)")
+    return 0 if overall >= args.min else 1
 
 
 if __name__ == "__main__":

@@ -625,15 +625,25 @@ def test_model_file_errors_name_the_problem(tmp_path):
         save_model(mdl, tmp_path / "m.npz", {"bad key": [1]})
     with pytest.raises(ModelError, match="metadata 'obj'"):
         save_model(mdl, tmp_path / "m.npz", {"obj": np.array([{}], dtype=object)})
-    out = tmp_path / "sub" / "m.npz"
-    save_model_atomic(mdl, out, {"seed": 3, "kind": "paper"})
-    assert sorted(p.name for p in out.parent.iterdir()) == ["m.npz"]
+    noformat = tmp_path / "noformat.npz"
+    np.savez(noformat, A=mdl.A)
+    with pytest.raises(ModelError, match="format must be 'mtd-model/1', found ''$"):
+        load_model(noformat)
+    named = Model(**{**_model_kwargs(), "sensor_names": ("left", "right")})
+    out = tmp_path / "a" / "b" / "m.npz"
+    save_model_atomic(named, out, {"seed": 3, "kind": "paper"})
+    save_model_atomic(named, out.with_name("again.npz"))          # the folder exists now
+    assert sorted(p.name for p in out.parent.iterdir()) == ["again.npz", "m.npz"]
     meta = load_metadata(out)
     assert sorted(meta) == ["kind", "seed"] and int(meta["seed"]) == 3 and str(meta["kind"]) == "paper"
     back = load_model(out)
-    assert back.B is None and back.sensor_names == ("s0", "s1") and back.epoch_length == 6
-    np.testing.assert_array_equal(back.C, mdl.C)
+    assert back.B is None and back.sensor_names == ("left", "right") and back.epoch_length == 6
+    np.testing.assert_array_equal(back.C, named.C)
     assert load_metadata(tmp_path / "part.npz") == {}
+    bare = tmp_path / "bare.npz"                                   # a file without sensor names
+    np.savez(bare, format=np.array("mtd-model/1"), A=mdl.A, C=mdl.C, Q=mdl.Q, R=mdl.R, x0=mdl.x0, P0=mdl.P0,
+             epoch_length=np.array(6))
+    assert load_model(bare).sensor_names == ("s0", "s1")
 
 
 # --- linalg ----------------------------------------------------------------------------------------------
@@ -976,3 +986,106 @@ def test_evidence_lists_the_accepted_explanations_up_to_the_limit(small_model):
                   "n_rejected": bank.n_candidates - 3, "alpha": 1e-4}
     assert bank.evidence(accepted)["n_accepted"] == 0
     assert len(bank.evidence(accepted, stream=1)["accepted"]) == 3
+    wide = ExclusionBank(Model(**_model_kwargs(m=4)), ExclusionConfig(q=2), batch=1)
+    assert wide.n_candidates == 11
+    assert len(wide.evidence(np.ones((1, 11), dtype=bool))["accepted"]) == 8      # the default limit
+
+
+def test_central_filter_and_ledger_checkpoints_resume_identically(small_model):
+    """A CentralKF and a ledger checkpointed mid-run (and one checkpointed before its first step)
+    continue exactly as the originals do."""
+    from mtd.filters import CentralKF, CrossCovarianceLedger, reduce_all
+    from mtd.sim import simulate
+    red = reduce_all(small_model)
+    modes = Schedule(b"\x0b" * 16, small_model.n_modes, small_model.epoch_length).modes(8)
+    rec = simulate(small_model, modes, seed=4, feedback=False)
+    kf, led = CentralKF(small_model), CrossCovarianceLedger(small_model, red)
+    kf0, led0 = CentralKF(small_model), CrossCovarianceLedger(small_model, red)
+    kf0.restore(CentralKF(small_model).state())
+    led0.restore(CrossCovarianceLedger(small_model, red).state())
+    for k in range(8):
+        prev = int(modes[k - 1]) if k else None
+        u = rec.u[k - 1] if k else None
+        if k == 4:
+            kf2, led2 = CentralKF(small_model), CrossCovarianceLedger(small_model, red)
+            kf2.restore(kf.state())
+            led2.restore(led.state())
+        a = kf.step(rec.y[k], int(modes[k]), prev, u)
+        b = kf0.step(rec.y[k], int(modes[k]), prev, u)
+        np.testing.assert_array_equal(a.x, b.x)
+        La, Lb = led.step(int(modes[k]), prev), led0.step(int(modes[k]), prev)
+        np.testing.assert_array_equal(La, Lb)
+        if k >= 4:
+            c = kf2.step(rec.y[k], int(modes[k]), prev, u)
+            np.testing.assert_array_equal(a.x, c.x)
+            np.testing.assert_array_equal(a.P, c.P)
+            np.testing.assert_array_equal(La, led2.step(int(modes[k]), prev))
+
+
+def test_prev_mode_defaults_to_the_current_mode_after_the_first_step(small_model):
+    """prev_mode None means the mode of this step propagated k-1 -> k (CentralKF and the reduced
+    filter's gain), at the first step and later."""
+    from mtd.filters import CentralKF, central_gain, local_gain, reduce_all
+    y = np.linspace(-1, 1, small_model.m)
+    a, b = CentralKF(small_model), CentralKF(small_model)
+    for _ in range(3):
+        ea, eb = a.step(y, 1), b.step(y, 1, 1)
+        np.testing.assert_array_equal(ea.x, eb.x)
+        np.testing.assert_array_equal(ea.P, eb.P)
+    g = central_gain(small_model, np.eye(small_model.n), 1)
+    assert g.prev_mode == 1
+    np.testing.assert_array_equal(g.P_pred, central_gain(small_model, np.eye(small_model.n), 1, 1).P_pred)
+    rm = reduce_all(small_model)[0]
+    lg = local_gain(rm, np.eye(rm.dim), 1)
+    assert lg.prev_mode == 1
+    np.testing.assert_array_equal(lg.P_pred, local_gain(rm, np.eye(rm.dim), 1, 1).P_pred)
+
+
+def test_restart_equals_a_fresh_bank_on_the_model_with_that_prior(small_model):
+    """After restart(x, P, 0) a bank behaves exactly as a new bank of the model whose prior is
+    N(x, P), fed the same readings from there: windows, GLR sums, estimates and identified set start
+    afresh."""
+    from mtd.sim import simulate
+    steps, cut = 16, 7
+    modes = Schedule(b"\x0d" * 16, small_model.n_modes, small_model.epoch_length).modes(steps)
+    rec = simulate(small_model, modes, seed=6, feedback=False)
+    y = rec.y + np.where(np.arange(small_model.m) == 1, 2.5, 0.0)        # a bias: windows fill up
+    cfg = ExclusionConfig(q=1, windows=(1, 4), glr_window=3, alpha=1e-2)
+    bank = ExclusionBank(small_model, cfg, batch=1)
+    for k in range(cut):
+        acc, _ = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, y[k][None],
+                           rec.u[k - 1][None] if k else None)
+    x_prior = np.arange(small_model.n, dtype=float) * 0.1
+    P_prior = 2.0 * np.eye(small_model.n) + 0.1
+    bank.restart(x_prior, P_prior, holdoff=0)
+    assert not bank.identified.any()
+    kw = {f: getattr(small_model, f) for f in ("A", "C", "Q", "R", "epoch_length", "B")}
+    fresh = ExclusionBank(Model(**kw, x0=x_prior, P0=P_prior), cfg, batch=1)
+    for k in range(cut, steps):
+        prev = int(modes[k - 1]) if k > cut else None
+        u = rec.u[k - 1][None] if k > cut else None
+        a = bank.step(int(modes[k]), prev, y[k][None], u)
+        b = fresh.step(int(modes[k]), prev, y[k][None], u)
+        np.testing.assert_allclose(bank.last_sq, fresh.last_sq, rtol=1e-9, atol=1e-12)
+        for w in cfg.windows:
+            np.testing.assert_allclose(bank.last_stats[w], fresh.last_stats[w], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(bank.last_glr, fresh.last_glr, rtol=1e-9, atol=1e-12)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        np.testing.assert_allclose(bank.x, fresh.x, rtol=1e-9, atol=1e-12)
+
+
+def test_a_first_step_without_readings_is_the_prior_then_a_prediction(small_model):
+    """skip_step at k = 0 keeps the prior (x0, P0) as the step's estimate; the next step predicts
+    from it, as a CentralKF that used no sensor at k = 0 does."""
+    from mtd.filters import CentralKF
+    bank = ExclusionBank(small_model, ExclusionConfig(q=0, windows=(1,), glr_window=0), batch=2)
+    kf = CentralKF(small_model)
+    y = np.linspace(0.5, 2.0, small_model.m)
+    u = np.full(small_model.n, 0.3)
+    bank.skip_step(0, None)
+    kf.step(y, 0, None, None, used=np.array([], dtype=int))
+    np.testing.assert_allclose(bank.P[0], small_model.P0)
+    np.testing.assert_allclose(bank.x[0], np.stack([small_model.x0] * 2, axis=1))
+    bank.step(1, 0, np.stack([y, y]), np.stack([u, u]))
+    est = kf.step(y, 1, 0, u)
+    np.testing.assert_allclose(bank.last_sq[:, 0], [est.z @ est.z] * 2, rtol=1e-9)
