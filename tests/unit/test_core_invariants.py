@@ -1089,3 +1089,67 @@ def test_a_first_step_without_readings_is_the_prior_then_a_prediction(small_mode
     bank.step(1, 0, np.stack([y, y]), np.stack([u, u]))
     est = kf.step(y, 1, 0, u)
     np.testing.assert_allclose(bank.last_sq[:, 0], [est.z @ est.z] * 2, rtol=1e-9)
+
+
+def test_fuse_gls_shapes_used_and_rank_tolerance():
+    """fuse_gls without sensors returns an n x n NaN covariance and the prediction (or an empty
+    estimate without one); it reports the sensors used; rank_rtol decides whether a weak column
+    counts as observed."""
+    n = 3
+    pred = np.array([0.5, -1.0, 2.0])
+    out = fuse_gls([], [], np.zeros((0, 0)), prediction=pred)
+    assert out.P.shape == (n, n) and np.isnan(out.P).all() and out.x.shape == (n,)
+    empty = fuse_gls([], [], np.zeros((0, 0)))
+    assert empty.x.shape == (0,) and empty.P.shape == (0, 0)
+    T_blocks = [np.eye(n)[:, :1], np.eye(n)[:, 1:2], 1e-11 * np.eye(n)[:, 2:3]]
+    P = np.eye(3)
+    zetas = [np.array([1.0]), np.array([2.0]), np.array([3e-11])]
+    assert fuse_gls(T_blocks, zetas, P, used=(4, 5, 6)).used == (4, 5, 6)
+    assert fuse_gls(T_blocks, zetas, P).degraded                       # default: 1e-11 is below 1e-9
+    assert not fuse_gls(T_blocks, zetas, P, rank_rtol=1e-13).degraded
+
+
+def test_paper_form_equals_gls_when_several_sensors_miss_directions():
+    """The paper's MVUB formula (W, Q, nuisance zeta^uo) equals GLS when every sensor misses a
+    different subspace of its own dimension (random orthonormal T_o, T_uo)."""
+    from mtd.fusion import fuse_paper
+    rng = np.random.default_rng(21)
+    n = 4
+    T_o, T_uo = [], []
+    for r in (3, 2, 3):
+        Qm = np.linalg.qr(rng.standard_normal((n, n)))[0]
+        T_o.append(Qm[:, :r])
+        T_uo.append(Qm[:, r:])
+    dims = [t.shape[1] for t in T_o]
+    slices, off = [], 0
+    for d in dims:
+        slices.append(slice(off, off + d))
+        off += d
+    M = rng.standard_normal((off, off))
+    P = M @ M.T + 0.3 * np.eye(off)
+    zetas = [rng.standard_normal(d) for d in dims]
+    eps = 1e-3
+    x_paper, cov_paper = fuse_paper(T_o, T_uo, zetas, P, slices, eps=eps)
+    gls = fuse_gls(T_o, zetas, P, eps=eps)
+    np.testing.assert_allclose(x_paper, gls.x, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(cov_paper, gls.P, rtol=1e-6, atol=1e-9)
+
+
+def test_quarantine_events_and_restored_masks_carry_the_right_values():
+    """Operator readmission records the step, NaN statistic and threshold, and clears the clean count
+    (a later operator quarantine waits the full readmit_after); a restored mask of 0/1 integers is a
+    mask; the sensor count is kept."""
+    import math
+    from mtd.fusion import Quarantine
+    q = Quarantine(3, readmit_after=2)
+    assert q.m == 3
+    q.quarantine(1, 0, "operator")
+    (ev,) = q.readmit(2, 0)
+    assert ev.step == 2 and math.isnan(ev.statistic) and math.isnan(ev.threshold)
+    q.quarantine(3, 0, "operator")
+    quiet = np.zeros(3, dtype=bool)
+    assert q.update(4, quiet, np.zeros(3), np.ones(3)) == []                   # one clean step of two
+    assert [(e.sensor, e.action) for e in q.update(5, quiet, np.zeros(3), np.ones(3))] == [(0, "readmit")]
+    r = Quarantine(3)
+    r.restore({"quarantined": [0, 1, 0], "run": [0, 0, 0], "clean": [0, 0, 0]})
+    assert list(r.active) == [0, 2]
