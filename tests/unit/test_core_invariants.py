@@ -68,7 +68,8 @@ def test_holdoff_counts_down_one_step_per_identify(small_model):
     bank.restart(np.zeros(small_model.n), np.eye(small_model.n), holdoff=3)
     accepted = np.array([[K == (1,) for K in bank.candidates]])
     for _ in range(3):
-        assert not bank.identify(accepted).any()
+        held = bank.identify(accepted)
+        assert held.shape == (1, small_model.m) and held.dtype == bool and not held.any()
     assert list(np.flatnonzero(bank.identify(accepted)[0])) == [1]
 
 
@@ -164,6 +165,7 @@ def test_glr_statistic_and_threshold_equal_brute_force(small_model):
         start = k - (max(0, k + 1 - W) + g.argmax(axis=0))
         assert np.array_equal(bank.last_glr_start[0], start)
         assert np.array_equal(accepted[0], g.max(axis=0) <= gamma)
+        np.testing.assert_allclose(bank.last_ratio[0], g.max(axis=0) / gamma, rtol=1e-9)   # GLR alone
     assert not accepted[0].all()
 
 
@@ -1153,3 +1155,20 @@ def test_quarantine_events_and_restored_masks_carry_the_right_values():
     r = Quarantine(3)
     r.restore({"quarantined": [0, 1, 0], "run": [0, 0, 0], "clean": [0, 0, 0]})
     assert list(r.active) == [0, 2]
+
+
+def test_prior_weight_scales_the_prior_mean_per_stream(small_model):
+    """prior_weight (B,) scales x0 at the first step, stream by stream (0: the attack signal alone,
+    from a zero prior), through step() as through update_means(): each stream equals a bank of the
+    model whose x0 is w x0."""
+    cfg = ExclusionConfig(q=1, windows=(1,), glr_window=0)
+    y = np.stack([np.linspace(-1, 1, small_model.m)] * 2)
+    w = np.array([0.0, 0.5])
+    bank = ExclusionBank(small_model, cfg, batch=2)
+    bank.step(0, None, y, None, prior_weight=w)
+    kw = {f: getattr(small_model, f) for f in ("A", "C", "Q", "R", "P0", "epoch_length", "B")}
+    for b in range(2):
+        ref = ExclusionBank(Model(**kw, x0=w[b] * small_model.x0), cfg, batch=1)
+        ref.step(0, None, y[b][None], None)
+        np.testing.assert_allclose(bank.last_sq[b], ref.last_sq[0], rtol=1e-12)
+        np.testing.assert_allclose(bank.x[:, :, b], ref.x[:, :, 0], rtol=1e-12, atol=1e-15)
