@@ -103,12 +103,12 @@ def _run_bank(model, config, steps, seed, scale=1.0):
     return bank, out
 
 
-@pytest.mark.parametrize("windows,glr", [((1, 3, 7), 0), ((2, 5), 4)])
-def test_window_sums_thresholds_and_alpha_split_equal_brute_force(small_model, windows, glr):
+@pytest.mark.parametrize("windows,glr,q", [((1, 3, 7), 0, 1), ((2, 5), 4, 1), ((4,), 0, 3)])
+def test_window_sums_thresholds_and_alpha_split_equal_brute_force(small_model, windows, glr, q):
     """Each window's statistic is the sum of the candidate's last min(w, k) values of r^T S^-1 r; it is
     compared with chi2.isf(alpha_chi2 / len(windows), dof * j) (scipy), alpha_chi2 being alpha less
     the GLR's share; accepted is every test passing, and last_ratio the largest statistic/threshold."""
-    cfg = ExclusionConfig(q=1, windows=windows, alpha=1e-2, glr_window=glr)
+    cfg = ExclusionConfig(q=q, windows=windows, alpha=1e-2, glr_window=glr)
     bank, out = _run_bank(small_model, cfg, 25, seed=1, scale=3.0)
     dof = np.array([small_model.m - len(K) for K in bank.candidates])
     a_chi2 = cfg.alpha * (1 - cfg.glr_share) if glr else cfg.alpha
@@ -120,9 +120,10 @@ def test_window_sums_thresholds_and_alpha_split_equal_brute_force(small_model, w
             j = min(w, k + 1)
             expected = history[k + 1 - j:k + 1].sum(axis=0)
             np.testing.assert_allclose(stats[w][0], expected, rtol=1e-12, atol=0)
-            gamma = chi2.isf(a_chi2 / len(windows), dof * j)
+            # a candidate that retains no sensor has no statistic: threshold infinite
+            gamma = np.where(dof > 0, chi2.isf(a_chi2 / len(windows), np.maximum(dof, 1) * j), np.inf)
             ok &= expected <= gamma
-            worst = np.maximum(worst, expected / gamma)
+            worst = np.maximum(worst, np.where(dof > 0, expected / gamma, 0.0))
         if not glr:
             assert np.array_equal(accepted[0], ok)
             np.testing.assert_allclose(ratio[0], worst, rtol=1e-12)
@@ -198,6 +199,8 @@ def test_alpha_split_between_tests_is_exact():
     (dict(glr_share=0.0), "glr_share must be in"),
     (dict(matched=True, matched_share=1.0), "matched_share must be in"),
     (dict(matched=True, matched_share=0.0), "matched_share must be in"),
+    (dict(matched=True, windows=(), glr_window=5, matched_share=1.0), "matched_share must be in"),
+    (dict(matched=True, windows=(2,), glr_window=0, matched_share=1.0), "matched_share must be in"),
 ])
 def test_exclusion_config_refuses_each_bad_value(kwargs, match):
     """Each bad parameter is refused with a message naming it."""
@@ -1172,3 +1175,26 @@ def test_prior_weight_scales_the_prior_mean_per_stream(small_model):
         ref.step(0, None, y[b][None], None)
         np.testing.assert_allclose(bank.last_sq[b], ref.last_sq[0], rtol=1e-12)
         np.testing.assert_allclose(bank.x[:, :, b], ref.x[:, :, 0], rtol=1e-12, atol=1e-15)
+
+
+def test_banks_sharing_covariances_equal_unshared_banks(small_model):
+    """Banks of one model (the share's contract: variants of one run) with the same and with
+    different candidate lists, on one CovarianceShare, give exactly what each gives alone; the default
+    batch is one stream."""
+    from mtd.exclusion import CovarianceShare
+    from mtd.sim import simulate
+    modes = Schedule(b"\x0e" * 16, small_model.n_modes, small_model.epoch_length).modes(6)
+    rec = simulate(small_model, modes, seed=9, feedback=False)
+    share = CovarianceShare()
+    cfg = ExclusionConfig(q=1, windows=(1, 2), glr_window=2, alpha=1e-2)
+    setups = [(small_model, [(), (0,)]), (small_model, [(1,), (2,)]), (small_model, [(), (0,)])]
+    shared = [ExclusionBank(mdl, cfg, candidates=c, share=share) for mdl, c in setups]
+    alone = [ExclusionBank(mdl, cfg, candidates=c) for mdl, c in setups]
+    assert alone[0].batch == 1 and alone[0].identified.shape == (1, small_model.m)
+    for k in range(6):
+        prev = int(modes[k - 1]) if k else None
+        u = rec.u[k - 1][None] if k else None
+        for a, b in zip(shared, alone):
+            ra, rb = a.step(int(modes[k]), prev, rec.y[k][None], u), b.step(int(modes[k]), prev, rec.y[k][None], u)
+            np.testing.assert_array_equal(a.last_sq, b.last_sq)
+            np.testing.assert_array_equal(ra[0], rb[0])
