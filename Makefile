@@ -42,7 +42,8 @@ toxiproxy:
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
 
-# Mutation run over the core (docs/mutation.md), outside `make test`: about an hour on 2 free cores.
+# Mutation run over the core (docs/mutation.md), outside `make test`; long: its targets took about 75
+# minutes here, as four parallel runs on the loaded 2-core machine (docs/mutation.md).
 # One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
 # (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
 # MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
