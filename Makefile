@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo paper lint test faults toxiproxy bench clean
+.PHONY: setup demo paper lint test faults toxiproxy bench mutation clean
 
 setup: $(STAMP)
 
@@ -47,5 +47,40 @@ toxiproxy:
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
 
+# Mutation run over the core (docs/mutation.md), outside `make test`; long: its targets took about 75
+# minutes here, as four parallel runs on the loaded 2-core machine (docs/mutation.md).
+# One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
+# (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
+# MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
+# (module.x_function, module.xǁClassǁmethod); of mtd/model.py the validation and file functions.
+MUTATION_JOBS    ?= 2
+# Not in the default list yet (docs/mutation.md): exclusion's covariance recursion, projections and
+# matched test, the ledger of mtd/filters.py, mtd/defender.py.
+MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* \
+  mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
+  mtd.fusion.* \
+  mtd.exclusion.x?ExclusionConfig?*,mtd.exclusion.x_c*,mtd.exclusion.x?CovarianceShare?*,$\
+mtd.exclusion.x?ExclusionBank?__init__*,mtd.exclusion.x?ExclusionBank?_windows*,$\
+mtd.exclusion.x?ExclusionBank?_glr*,mtd.exclusion.x?ExclusionBank?identify*,$\
+mtd.exclusion.x?ExclusionBank?update_means*,mtd.exclusion.x?ExclusionBank?step*,$\
+mtd.exclusion.x?ExclusionBank?evidence*,mtd.exclusion.x?ExclusionBank?restart*,$\
+mtd.exclusion.x?ExclusionBank?skip_step*,mtd.exclusion.x?ExclusionBank?undo_covariance* \
+  mtd.filters.x_kf_*,mtd.filters.x_predict_*,mtd.filters.x__gain_and_factor*,mtd.filters.x_joseph*,$\
+mtd.filters.x?CentralKF?*,mtd.filters.x_central_gain*,mtd.filters.x_local_gain*,mtd.filters.x?ReducedFilter?*
+MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+$(MUTATION_STAMP): $(STAMP)
+	PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet -e '.[test,mutation]'
+	@touch $@
+
+mutation: $(MUTATION_STAMP)
+	rm -rf mutants
+	@set -f; for target in $(MUTATION_TARGETS); do \
+	  echo "== mutmut run $$target"; \
+	  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	    nice -n 10 $(BIN)/mutmut run --max-children $(MUTATION_JOBS) $$(echo "$$target" | tr , ' ') || exit 1; \
+	done
+	$(BIN)/python tools/mutation_score.py --quiet
+
 clean:
-	rm -rf runs .pytest_cache .hypothesis
+	rm -rf runs .pytest_cache .hypothesis mutants
