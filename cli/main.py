@@ -420,7 +420,7 @@ def cmd_keys_certs(args) -> int:
 def cmd_audit_verify(args) -> int:
     from services.recording import verify_audit
 
-    from .keys import load_node_keys, storage_key
+    from mtd.keys import load_node_keys, storage_key
 
     if not Path(args.log).exists():
         raise SystemExit(f"mtd audit verify: {args.log}: no such audit log")

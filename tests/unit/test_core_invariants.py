@@ -3,6 +3,7 @@ closed forms): the checks a mutation run of mtd/ found missing (docs/mutation.md
 
 from __future__ import annotations
 
+import itertools
 import hashlib
 import hmac
 from itertools import combinations
@@ -22,7 +23,7 @@ from mtd.schedule import Schedule, ScheduleError, uniform_float, uniform_index
 def _rule_brute_force(candidates, accepted, identified):
     """The rule of mtd/exclusion.py's docstring by sets: s is identified when every accepted K' that
     contains the already identified sensors also contains s; nothing when no such K' is accepted."""
-    explanations = [set(K) for K, ok in zip(candidates, accepted) if ok and identified <= set(K)]
+    explanations = [set(K) for K, ok in zip(candidates, accepted, strict=True) if ok and identified <= set(K)]
     if not explanations:
         return set()
     return set.intersection(*explanations) - identified
@@ -113,7 +114,7 @@ def test_window_sums_thresholds_and_alpha_split_equal_brute_force(small_model, w
     dof = np.array([small_model.m - len(K) for K in bank.candidates])
     a_chi2 = cfg.alpha * (1 - cfg.glr_share) if glr else cfg.alpha
     history = np.array([sq[0] for sq, *_ in out])               # (steps, N)
-    for k, (sq, accepted, ratio, stats, _) in enumerate(out):
+    for k, (_sq, accepted, ratio, stats, _) in enumerate(out):
         ok = np.ones(len(dof), dtype=bool)
         worst = np.zeros(len(dof))
         for w in windows:
@@ -473,7 +474,7 @@ def test_sensor_detector_checkpoint_resumes_identically():
     b.restore(a.state())
     for k in range(10):
         z, valid = rng.standard_normal(4) * 2, (None if k % 2 else rng.random(4) < 0.7)
-        for x, y in zip(a.update(z, valid), b.update(z, valid)):
+        for x, y in zip(a.update(z, valid), b.update(z, valid), strict=True):
             np.testing.assert_array_equal(x, y)
     one = SensorDetectors(2, 1, 1e-2)
     alarms, stats, thr = one.update(np.array([0.5, 4.0]))
@@ -531,7 +532,7 @@ def test_quarantine_equals_a_loop_reference(strikes, readmit_after):
     qb = Quarantine(m, strikes=strikes, readmit_after=readmit_after)
     stats = np.arange(m, dtype=float)
     thr = np.full(m, 2.5)
-    for step, ((alarms, valid), (ev_ref, q_ref)) in enumerate(zip(steps, ref)):
+    for step, ((alarms, valid), (ev_ref, q_ref)) in enumerate(zip(steps, ref, strict=True)):
         if step == 40:
             qb.restore(qa.state())
         ev = qa.update(step, alarms, stats, thr, None if valid.all() and step % 2 else valid)
@@ -734,7 +735,7 @@ def test_integer_inputs_and_plain_list_checkpoints_are_numbers():
     fresh.restore({"sq": [[0, 0], [0, 0], [0, 0]], "count": [0.0, 0.0], "pos": [0.0, 0.0]})
     ref = SensorDetectors(2, 3, 1e-2)
     for z in ([0.5, 1.5], [2.5, 0.25], [1.0, 7.0], [0.75, 0.5]):
-        for a, b in zip(fresh.update(np.array(z)), ref.update(np.array(z))):
+        for a, b in zip(fresh.update(np.array(z)), ref.update(np.array(z)), strict=True):
             np.testing.assert_array_equal(a, b)
 
 
@@ -747,7 +748,7 @@ def test_markov_draw_at_the_edges_of_the_cumulative_rows(monkeypatch):
     monkeypatch.setattr(sch, "uniform_float", lambda secret, epoch, label: 0.0)
     s = Schedule(b"e" * 16, 3, 4, transition=P)
     walk = [s.mode_of_epoch(e) for e in range(6)]
-    assert all(P[a, b] > 0 for a, b in zip(walk, walk[1:])), walk
+    assert all(P[a, b] > 0 for a, b in itertools.pairwise(walk)), walk
     P10 = np.full((10, 10), 0.1)
     assert np.cumsum(P10[0])[-1] < 1.0
     monkeypatch.setattr(sch, "uniform_float", lambda secret, epoch, label: 1.0 - 2.0 ** -53)
@@ -888,6 +889,7 @@ def test_central_step_with_input_equals_the_pure_functions(small_model):
     rng = np.random.default_rng(5)
     kf = CentralKF(small_model)
     x, P = small_model.x0, small_model.P0
+    u_prev = np.zeros(small_model.n)  # set at the end of each step; read from k = 1 on
     for k in range(5):
         y = rng.standard_normal(small_model.m)
         u = rng.standard_normal(small_model.n)
@@ -905,7 +907,7 @@ def test_kf_update_does_not_check_finiteness():
     """kf_update leaves finiteness to the boundaries (the wire refuses non-finite readings): a NaN
     reading gives NaN estimates and innovation instead of raising."""
     from mtd.filters import kf_update
-    x, P, _, z, _ = kf_update(np.zeros(2), np.eye(2), np.array([np.nan]), np.array([[1.0, 0.0]]), np.eye(1))
+    x, _P, _, z, _ = kf_update(np.zeros(2), np.eye(2), np.array([np.nan]), np.array([[1.0, 0.0]]), np.eye(1))
     assert np.isnan(x[0]) and np.isnan(z).all()
 
 
@@ -1058,7 +1060,7 @@ def test_restart_equals_a_fresh_bank_on_the_model_with_that_prior(small_model):
     cfg = ExclusionConfig(q=1, windows=(1, 4), glr_window=3, alpha=1e-2)
     bank = ExclusionBank(small_model, cfg, batch=1)
     for k in range(cut):
-        acc, _ = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, y[k][None],
+        _acc, _ = bank.step(int(modes[k]), int(modes[k - 1]) if k else None, y[k][None],
                            rec.u[k - 1][None] if k else None)
     x_prior = np.arange(small_model.n, dtype=float) * 0.1
     P_prior = 2.0 * np.eye(small_model.n) + 0.1
@@ -1194,7 +1196,7 @@ def test_banks_sharing_covariances_equal_unshared_banks(small_model):
     for k in range(6):
         prev = int(modes[k - 1]) if k else None
         u = rec.u[k - 1][None] if k else None
-        for a, b in zip(shared, alone):
+        for a, b in zip(shared, alone, strict=True):
             ra, rb = a.step(int(modes[k]), prev, rec.y[k][None], u), b.step(int(modes[k]), prev, rec.y[k][None], u)
             np.testing.assert_array_equal(a.last_sq, b.last_sq)
             np.testing.assert_array_equal(ra[0], rb[0])

@@ -393,7 +393,7 @@ def test_the_runtime_refuses_a_tampered_checkpoint_and_says_so(tmp_path, caplog)
 
 
 def test_mtd_audit_verify_names_the_row_changed_at_rest(tmp_path, capsys):
-    from mtd.cli import main
+    from cli.main import main
     from mtd.keys import init_keys, load_node_keys
 
     init_keys(tmp_path / "keys", default_nodes(3))
