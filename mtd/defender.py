@@ -21,7 +21,7 @@ from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel
 from .fusion import EPS_REL, FusedEstimate, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
 from .resilient import (DefenderEvent, ResilientConfig, enclosing_ball, lasso_decoder, median_decoder,
-                        precision_margin, safe_input)
+                        precision_margins, PrecisionGate, safe_input)
 
 
 @dataclass(frozen=True)
@@ -147,14 +147,14 @@ class Defender:
         self._res_alive = np.zeros(len(self._cand_index), dtype=bool)
         self._safe_active = False
         self._precision_lost = False
-        #: last step whose magnitudes float64 could not resolve against the noise (None: never)
-        self._lost_at: int | None = None
         # Steps a statistic remembers: the longest window of any test that decides (per-sensor chi-square,
         # the exclusion bank's windows, its GLR, and an epoch for tests that look back to the epoch start).
         horizons = [config.window]
         if config.exclusion is not None:
             horizons += [*config.exclusion.windows, config.exclusion.glr_window, model.epoch_length]
         self._taint_horizon = max(horizons)
+        #: the steps whose magnitudes float64 could not resolve against the noise, and what it allows
+        self._gate = PrecisionGate((model.m,), self._taint_horizon, config.window)
         self._noise_sd = np.sqrt(np.diag(model.R))
 
     def _layout(self, used: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -245,14 +245,15 @@ class Defender:
                 prediction = prediction + m.B[prev] @ u_prev
                 prediction_pub = prediction_pub + m.B[prev] @ u_prev
         notices: list[DefenderEvent] = []
-        margin, lost = self._precision(k, mode, readings, prediction, notices)
+        margin, lost, margins = self._precision(k, mode, readings, prediction, notices)
         alarms, stats, thr = self.detectors.update(np.nan_to_num(z), received)
-        # Past what float64 resolves against the noise the statistics say nothing: no quarantine on them,
-        # and none on a window that still holds a sample of such a step (the taint horizon after it).
-        if lost:
-            self._lost_at = k
-        blind = self._lost_at is not None and k - self._lost_at < self._taint_horizon
-        events = self.quarantine.update(k, alarms & ~blind, stats, thr, received)
+        # Past what float64 resolves against the noise the statistics say nothing: no decision on them,
+        # nor on a window that still holds a sample of such a step (the taint horizon after it), except
+        # a per-sensor alarm that the rounding of every sample its window may hold cannot have made
+        # (mtd.resilient.robust_alarms, with the sensor's largest margin since blind began: PrecisionGate).
+        obeyed, blind_arr = self._gate.obey(k, lost, margins, alarms, stats, thr)
+        blind = bool(blind_arr)
+        events = self.quarantine.update(k, obeyed, stats, thr, received)
         if self.exclusion is not None:
             events += self._exclusion_step(k, mode, prev_mode, u_prev, readings, received, decide=not blind)
             if self._bank_restarted is not None:
@@ -290,26 +291,30 @@ class Defender:
         return res
 
     def _precision(self, k: int, mode: int, readings: np.ndarray, prediction: np.ndarray | None,
-                   notices: list[DefenderEvent]) -> tuple[float, bool]:
-        """Is float64 still resolving the noise at these magnitudes? Event on each change."""
+                   notices: list[DefenderEvent]) -> tuple[float, bool, np.ndarray]:
+        """Is float64 still resolving the noise at these magnitudes? Event on each change. Returns the
+        largest margin of the active sensors, whether it is past the tolerance, and each sensor's margin
+        (0 for a quarantined one)."""
         tol = self.config.precision_tol
+        margins = np.zeros(self.model.m)
         if tol is None:
-            return 0.0, False
+            return 0.0, False, margins
         x_ref = prediction if prediction is not None else self.model.x0
         # Only readings that still enter a decision: a quarantined sensor's (an attacker's, growing
         # without bound) is zeroed in every candidate the rule looks at and in the per-sensor windows.
         active = ~self.quarantine.quarantined
         if not active.any():
-            return 0.0, self._precision_lost
-        margin = precision_margin(np.asarray(readings, float)[active], self.model.C[mode][active], x_ref,
-                                  self._noise_sd[active])
+            return 0.0, self._precision_lost, margins
+        margins[active] = precision_margins(np.asarray(readings, float)[active], self.model.C[mode][active], x_ref,
+                                            self._noise_sd[active])
+        margin = float(margins.max())
         lost = bool(margin > tol)
         if lost != self._precision_lost:
             notices.append(DefenderEvent(k, "precision_lost" if lost else "precision_ok",
                                          {"margin": margin, "tolerance": tol,
                                           "max_abs_reading": float(np.nanmax(np.abs(readings)))}))
             self._precision_lost = lost
-        return margin, lost
+        return margin, lost, margins
 
     def _resilient(self, res: StepResult, fused: FusedEstimate, estimates: Mapping[int, tuple[np.ndarray, float]],
                    used: tuple[int, ...], prediction_pub: np.ndarray | None, lost: bool,
@@ -490,7 +495,9 @@ class Defender:
                 "central": self.central.state(), "central_detector": self.central_detector.state(),
                 "quarantine": self.quarantine.state(), "last": last,
                 "resilient": {"active": self._res_active, "clean": self._res_clean, "safe": self._safe_active,
-                              "precision_lost": self._precision_lost, "lost_at": self._lost_at}}
+                              "precision_lost": self._precision_lost,
+                              "lost_at": int(self._gate.lost_at) if self._gate.ever else None,
+                              "blind_margin": self._gate.margin.copy()}}
 
     def restore(self, state: dict[str, Any]) -> None:
         self.ledger.restore(state["ledger"])
@@ -513,7 +520,12 @@ class Defender:
         r = state.get("resilient") or {}
         self._res_active, self._res_clean = bool(r.get("active", False)), int(r.get("clean", 0))
         self._safe_active, self._precision_lost = bool(r.get("safe", False)), bool(r.get("precision_lost", False))
-        self._lost_at = None if r.get("lost_at") is None else int(r["lost_at"])
+        lost_at = r.get("lost_at")
+        self._gate.ever = np.asarray(lost_at is not None)
+        self._gate.lost_at = np.asarray(-1 if lost_at is None else int(lost_at), dtype=np.int64)
+        # A checkpoint from before the per-sensor margins: every sensor as blind as the worst can be.
+        self._gate.margin = (np.array(r["blind_margin"], dtype=float) if r.get("blind_margin") is not None
+                             else np.full(self.model.m, np.inf if lost_at is not None else 0.0))
         self._accepted = None
         self._res_alive = np.ones(len(self._cand_index), dtype=bool)
         if self.exclusion is not None:

@@ -202,13 +202,68 @@ def safe_input(policy: str, u: np.ndarray, L: np.ndarray, x_r: np.ndarray, sprea
 UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2
 
 
-def precision_margin(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> float:
-    """max_s u (|y_s| + |C^s| |x_hat|) / sigma_s: the rounding of one reading's innovation, in noise
-    standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of this size.
-
-    The defender's default tolerance 1e-7 leaves a factor 1e4 for the filters' accumulated rounding
-    (their error dynamics are stable) and keeps the rounding of z below 1e-3: a chi-square statistic
-    near its threshold then moves by less than 0.1. It is reached at readings of about 1e9 noise
-    standard deviations; the leaked-secret demo flagged an honest sensor at about 1e16."""
+def precision_margins(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> np.ndarray:
+    """u (|y_s| + |C^s| |x_hat|) / sigma_s for each sensor s: the rounding of its reading's innovation,
+    in noise standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of
+    this size."""
     scale = np.abs(np.nan_to_num(y)) + np.abs(C) @ np.abs(np.nan_to_num(x_hat))
-    return float(np.max(UNIT_ROUNDOFF * scale / noise_sd))
+    return np.asarray(UNIT_ROUNDOFF * scale / noise_sd, dtype=float)
+
+
+def precision_margin(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> float:
+    """max_s of :func:`precision_margins`.
+
+    The defender's default tolerance 1e-7 leaves a factor 1e4 (``Z_ROUNDING``) for the filters'
+    accumulated rounding (their error dynamics are stable) and keeps the rounding of z below 1e-3: a
+    chi-square statistic near its threshold then moves by less than 0.1. It is reached at readings of
+    about 1e9 noise standard deviations; the leaked-secret demo flagged an honest sensor at about 1e16."""
+    return float(np.max(precision_margins(y, C, x_hat, noise_sd)))
+
+
+#: The rounding of a normalized residue z, in noise standard deviations, is at most this many times
+#: its reading's :func:`precision_margins` (the filters' accumulated rounding; see precision_margin).
+Z_ROUNDING = 1e4
+
+
+def robust_alarms(stats: np.ndarray, thresholds: np.ndarray, window: int, margins: np.ndarray) -> np.ndarray:
+    """Alarms that rounding cannot have made, per sensor ("Robust Estimation and Identification", eq. chi).
+
+    g = ||z||^2 over a window of ``window`` residues, each rounded by at most e = Z_ROUNDING * margin
+    (``margins``: the largest margin of the sensor's readings that the window may hold). By the
+    triangle inequality the exact residues have ||z_exact|| >= sqrt(g) - sqrt(window) e, so an alarm
+    with sqrt(g) - sqrt(window) e > sqrt(gamma) holds for the exact numbers too. This is what keeps a
+    sensor whose own reading is enormous (an attacker's bias of 1e10 sigma, which takes float64's
+    resolution of the noise away) quarantinable, while an honest sensor's window of rounding noise
+    (the plant's state at 1e16 sigma) is not."""
+    err = np.sqrt(float(window)) * Z_ROUNDING * np.asarray(margins, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(np.sqrt(np.maximum(stats, 0.0)) - err > np.sqrt(thresholds))
+
+
+class PrecisionGate:
+    """Which per-sensor alarms a decision may obey, given the precision guard's history.
+
+    Not blind (no step within ``horizon`` lost precision): all of them. Blind: only those that
+    :func:`robust_alarms` keeps, with each sensor's largest margin since blind began. ``shape``: (m,)
+    for one defender, (S, m) for a batch of scenarios (``lost`` then (S,))."""
+
+    def __init__(self, shape: tuple[int, ...], horizon: int, window: int) -> None:
+        self.horizon, self.window = horizon, window
+        self.lost_at: np.ndarray = np.full(shape[:-1], -1, dtype=np.int64)
+        self.ever = np.zeros(shape[:-1], dtype=bool)
+        self.margin = np.zeros(shape)
+
+    def obey(self, k: int, lost: np.ndarray | bool, margins: np.ndarray, alarms: np.ndarray,
+             stats: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(alarms to obey, blind) after step ``k``'s guard said ``lost`` with these ``margins``."""
+        lost = np.asarray(lost, dtype=bool)
+        self.lost_at = np.where(lost, k, self.lost_at)
+        self.ever |= lost
+        blind = self.ever & (k - self.lost_at < self.horizon)
+        self.margin = np.where(blind[..., None], np.maximum(self.margin, margins), 0.0)
+        if not blind.any():
+            return alarms, blind
+        shape = self.margin.shape
+        robust = robust_alarms(np.reshape(stats, shape), np.reshape(thresholds, shape), self.window, self.margin)
+        keep = robust | ~blind[..., None]
+        return alarms & keep.reshape(np.shape(alarms)), blind

@@ -46,7 +46,7 @@ from .fusion import GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspac
 from .linalg import solve_lower
 from .model import Model
 from .plant import _sqrt_psd
-from .resilient import UNIT_ROUNDOFF, DefenderEvent
+from .resilient import UNIT_ROUNDOFF, DefenderEvent, PrecisionGate
 from .sim import AttackSpec, Recording, error_form, simulate
 
 
@@ -195,6 +195,7 @@ class _Batch:
         U: np.ndarray | None = None                        # inputs of the last step
         P_central: list[np.ndarray | None] = [None] * S
         lost_prev = np.zeros(S, bool)
+        gate = PrecisionGate((S, m), cfg.window, cfg.window)   # no exclusion: the taint horizon is the window
 
         for k in range(T):
             mode = int(modes[k])
@@ -219,10 +220,11 @@ class _Batch:
                 if U is not None and model.B is not None:
                     pred = pred + _mv(model.B[a], U)
             active_before = ~quarantine.quarantined.reshape(S, m)
-            lost = self._precision(k, mode, Y, pred, active_before, noise_sd, lost_prev, notices)
+            lost, margins = self._precision(k, mode, Y, pred, active_before, noise_sd, lost_prev, notices)
             lost_prev = lost
             alarms, stats, thr = detectors.update((Z if np.isfinite(Z).all() else np.nan_to_num(Z)).ravel())
-            for ev in quarantine.update(k, alarms & ~np.repeat(lost, m), stats, thr):
+            obeyed, _ = gate.obey(k, lost, margins, alarms, stats, thr)   # Defender.step's precision rule
+            for ev in quarantine.update(k, obeyed, stats, thr):
                 events[ev.sensor // m].append(QuarantineEvent(ev.step, ev.sensor % m, ev.action, ev.reason,
                                                               ev.statistic, ev.threshold, ev.evidence))
             qmask = quarantine.quarantined.reshape(S, m).copy()
@@ -321,18 +323,20 @@ class _Batch:
             r_calarm[k, i], r_cstat[k, i], r_cthr[k, i] = bool(alarm), stat, thr
 
     def _precision(self, k: int, mode: int, Y: np.ndarray, pred: np.ndarray | None, active: np.ndarray,
-                   noise_sd: np.ndarray, lost_prev: np.ndarray, notices: list[list[Any]]) -> np.ndarray:
+                   noise_sd: np.ndarray, lost_prev: np.ndarray,
+                   notices: list[list[Any]]) -> tuple[np.ndarray, np.ndarray]:
         """``Defender._precision`` for every scenario: max_s u (|y_s| + |C^s| |x_ref|) / sigma_s over the
-        active sensors against the tolerance (see :func:`mtd.resilient.precision_margin`)."""
+        active sensors against the tolerance (see :func:`mtd.resilient.precision_margin`). Returns
+        whether it is lost (S,) and each sensor's margin (S, m; 0 for a quarantined one)."""
         tol = self.cfg.precision_tol
         S = Y.shape[0]
         if tol is None:
-            return np.zeros(S, bool)
+            return np.zeros(S, bool), np.zeros(Y.shape)
         x_ref = pred if pred is not None else np.repeat(self.model.x0[None], S, axis=0)
         finite = np.isfinite(Y).all() and np.isfinite(x_ref).all()
         scale = (np.abs(Y if finite else np.nan_to_num(Y))
                  + _mv(self._absC[mode], np.abs(x_ref if finite else np.nan_to_num(x_ref))))
-        ratio = np.where(active, UNIT_ROUNDOFF * scale / noise_sd, -np.inf)
+        ratio = np.where(active, UNIT_ROUNDOFF * scale / noise_sd, 0.0)
         margin = ratio.max(axis=1)
         any_active = active.any(axis=1)
         lost = np.where(any_active, margin > tol, lost_prev)
@@ -340,4 +344,4 @@ class _Batch:
             notices[i].append(DefenderEvent(k, "precision_lost" if lost[i] else "precision_ok",
                                             {"margin": float(margin[i]), "tolerance": tol,
                                              "max_abs_reading": float(np.nanmax(np.abs(Y[i])))}))
-        return lost
+        return lost, ratio

@@ -1,5 +1,6 @@
 """Resilient estimate, safe control, precision guard and the sequential (GLR) test (issue 10)."""
 
+import dataclasses
 from itertools import combinations
 
 import numpy as np
@@ -12,7 +13,7 @@ from mtd.exclusion import CovarianceShare, ExclusionBank, ExclusionConfig
 from mtd.filters import ReducedFilter, reduce_all
 from mtd.plant import Plant
 from mtd.resilient import (UNIT_ROUNDOFF, ResilientConfig, enclosing_ball, lasso_decoder, precision_margin,
-                           safe_input, weighted_median)
+                           robust_alarms, safe_input, weighted_median)
 from mtd.schedule import Schedule
 from mtd.sim import AttackSpec, Simulation, simulate
 
@@ -242,20 +243,22 @@ def test_switches_off_after_identification(paper):
     assert not rec.resilient[off[0].step:].any()
 
 
-def _huge_reading_steps(model, tol):
-    """Normal steps, then one honest sensor's reading at 1e14 (beyond what float64 resolves against
-    noise of order 1): returns the defender's results."""
-    reduced = reduce_all(model)
-    d = Defender(model, DefenderConfig(precision_tol=tol), reduced)
+def _far_state_steps(model, tol, *, scale=1e17, bias=None, steps=12):
+    """The plant's state and every filter's prior at ``scale`` times x0 (so the exact innovations are
+    of the size of the noise, and float64 rounds them by about 1e-16 scale): the defender's results.
+    ``bias``: (sensor, value) added to that sensor's reading from step 0 (an attack)."""
+    far = dataclasses.replace(model, x0=scale * np.ones(model.n), P0=np.eye(model.n))
+    reduced = reduce_all(far)
+    d = Defender(far, DefenderConfig(precision_tol=tol), reduced)
     filters = [ReducedFilter(rm) for rm in reduced]
-    plant = Plant(model, np.random.default_rng(0))
-    modes = _modes(model, 12, 0)
+    plant = Plant(far, np.random.default_rng(0))
+    modes = _modes(far, steps, 0)
     out = []
-    for k in range(12):
+    for k in range(steps):
         mode, prev = int(modes[k]), int(modes[k - 1]) if k else None
         y = plant.read(mode)
-        if k >= 8:
-            y = y + 1e14
+        if bias is not None:
+            y[bias[0]] += bias[1]
         est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(y[s], mode, prev)]}
         out.append(d.step(k, mode, prev, None, est, y))
         plant.advance(mode, None)
@@ -263,14 +266,41 @@ def _huge_reading_steps(model, tol):
 
 
 def test_no_decision_past_float64_precision(small_model):
-    """Readings of 1e14 with unit noise: precision is flagged with a notice and nobody is quarantined;
-    without the guard the same data quarantine sensors (so the check is what prevents it)."""
-    guarded = _huge_reading_steps(small_model, 1e-7)
-    assert [r.precision_lost for r in guarded] == [False] * 8 + [True] * 4
+    """The state at 1e17 noise deviations: residues are rounding, not data. Precision is flagged with
+    a notice and nobody is quarantined; without the guard the same rounding quarantines sensors (so the
+    guard is what prevents it)."""
+    guarded = _far_state_steps(small_model, 1e-7)
+    assert all(r.precision_lost for r in guarded)
     assert [n.kind for r in guarded for n in r.notices] == ["precision_lost"]
     assert all(not r.events for r in guarded) and guarded[-1].quarantined == ()
-    unguarded = _huge_reading_steps(small_model, None)
+    unguarded = _far_state_steps(small_model, None)
     assert unguarded[-1].quarantined != ()
+
+
+@pytest.mark.parametrize("bias", [1e10, 1e14, 1e30])
+def test_an_enormous_bias_is_still_quarantined(small_model, bias):
+    """An attacker that adds a bias beyond float64's resolution of the noise (the precision guard's
+    tolerance is reached at about 1e9 sigma) once took every decision away, itself included: it was
+    never quarantined and drove the plant (found after a fusion restart, docs/identification.md). Its
+    alarm is far beyond what rounding can make, so it stands; the honest sensors, whose readings
+    float64 still resolves, are not flagged."""
+    res = _far_state_steps(small_model, 1e-7, scale=1.0, bias=(2, bias), steps=6)
+    assert res[0].precision_lost
+    assert res[0].quarantined == (2,)
+    assert all(r.quarantined == (2,) for r in res)
+    # once it is out, the others' readings are resolved again: precision is back
+    assert not res[-1].precision_lost
+
+
+def test_robust_alarms_closed_form():
+    """sqrt(g) - sqrt(T) Z_ROUNDING margin > sqrt(gamma), elementwise, against hand-computed cases."""
+    stats = np.array([100.0, 100.0, 100.0, 1e30, 1e30, 4.0])
+    thr = np.full(6, 25.0)
+    margins = np.array([0.0, 2e-4, 3e-4, 1e5, 1e11, 0.0])   # err = sqrt(4) 1e4 margin: 0, 4, 6, 2e9, 2e15
+    # sqrt(100) = 10, sqrt(25) = 5: robust while sqrt(4) * 1e4 * margin < 5
+    got = robust_alarms(stats, thr, 4, margins)
+    assert got.tolist() == [True, True, False, True, False, False]
+    assert not robust_alarms(np.array([1e3]), np.array([1.0]), 5, np.array([np.inf]))[0]
 
 
 def test_quarantined_readings_do_not_stop_decisions(small_model):
@@ -302,9 +332,10 @@ def test_no_decision_on_a_window_that_holds_a_lost_precision_step(small_model):
 
     def run(guard_windows: bool):
         d = Defender(small_model, DefenderConfig(), reduced)
-        d._precision = lambda k, *a: (0.0, k in lost_steps)
+        # on a lost step every reading is rounded by far more than the residue of 1e8 below
+        d._precision = lambda k, *a: (0.0, k in lost_steps, np.full(small_model.m, 1e5 if k in lost_steps else 0.0))
         if not guard_windows:
-            d._taint_horizon = 1          # only the lost steps themselves are blind
+            d._gate.horizon = 1           # only the lost steps themselves are blind
         fs = [ReducedFilter(rm) for rm in reduced]
         p = Plant(small_model, np.random.default_rng(0))
         out = []

@@ -113,3 +113,19 @@ def test_identify_experiment_reference_path_same_summary(paper):
     new = run_identify(paper, st)
     _assert_same_summary(ref, new)
     assert new["time"]["simulation_s"] > 0 and new["time"]["exclusion_s"] > 0
+
+
+def test_batch_equals_runs_past_float64_precision(paper):
+    """Attacks beyond float64's resolution of the noise (the precision guard is on, only alarms that
+    rounding cannot have made are obeyed): the batch takes the same decisions as each simulate()."""
+    modes, plant_seed = run_modes(paper, 0, 3, 60)
+    attacks = [AttackSpec("bias", (5, 6, 7, 8, 9), 1e11, 0), AttackSpec("guess", (5, 6, 7, 8, 9), 1e10, 10),
+               AttackSpec("ramp", (5, 6), 1e9, 0), None]
+    reduced = reduce_all(paper)
+    ref = [simulate(paper, modes, seed=plant_seed, attack=a, reduced=reduced) for a in attacks]
+    new = simulate_batch(paper, modes, seed=plant_seed, attacks=attacks, reduced=reduced,
+                         feedback_gains=lqr_gains(paper))
+    assert ref[0].precision_lost.any() and ref[1].precision_lost.any()
+    assert ref[0].quarantined[0, 5:].all() and ref[1].quarantined[10, 5:].all()
+    for r, b in zip(ref, new, strict=True):
+        assert_same_recording(r, b, paper)
