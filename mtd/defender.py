@@ -555,5 +555,20 @@ class Defender:
         self._prepared = None
         self._bank_restarted = why
 
+    def rejoin(self) -> None:
+        """Fusion joins a run under way without a checkpoint (the caller has rebuilt the ledger, which
+        is data independent, by its recursion over the steps before): what depends on data cannot be
+        known, so it starts afresh as at step 0. No previous fused estimate (the first one is fused from
+        the local estimates alone); the centralized baseline and the candidate filters from the prior
+        mean with 100 P0 (their innovations stay small while they forget it), the candidate filters
+        identifying nothing for two epochs; empty detector windows and no quarantine (the node is new)."""
+        self.last = None
+        self._prepared = None
+        self._next = None
+        self.central = CentralKF(self.model)
+        self.central.x, self.central.P = self.model.x0.copy(), 100.0 * self.model.P0
+        if self.exclusion is not None:
+            self.exclusion.restart(self.model.x0, 100.0 * self.model.P0, 2 * self.model.epoch_length)
+
     def readmit(self, k: int, sensor: int) -> list[QuarantineEvent]:
         return self.quarantine.readmit(k, sensor)

@@ -357,6 +357,23 @@ class ReducedFilter:
         self.P = None if state["P"] is None else np.array(state["P"], dtype=float)
 
 
+def warmup_spread(model: Model, reduced: list[ReducedModel], steps: list[tuple[int, int | None]],
+                  P: np.ndarray) -> float:
+    """How far a ledger warmed up over ``steps`` (mode, prev_mode; every sensor updated) from the prior
+    can still be from the exact one: the recursion run again from the prior over the second half of
+    the steps only, max |P_half - P| / max |P|. The recursion forgets its start geometrically (the
+    filters' error dynamics are stable), so when the shorter run agrees with ``P`` the longer one
+    agrees with a run from step 0 at least as well."""
+    half = steps[len(steps) // 2:]
+    if not half:
+        return float("inf")
+    led = CrossCovarianceLedger(model, reduced)
+    for mode, prev in half:
+        led.step(mode, prev)
+    assert led.P is not None
+    return float(np.abs(led.P - P).max() / max(np.abs(P).max(), np.finfo(float).tiny))
+
+
 class CrossCovarianceLedger:
     """Joint covariance of all local filters' errors, stacked: one Joseph recursion on sum(r_s).
 

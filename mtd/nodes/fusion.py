@@ -31,7 +31,7 @@ import numpy as np
 
 from mtd import wire
 from mtd.defender import Defender, DefenderConfig, StepResult
-from mtd.filters import ReducedModel
+from mtd.filters import ReducedModel, warmup_spread
 from mtd.journal import LedgerJournal
 from mtd.model import Model
 from mtd.seal import seal
@@ -49,6 +49,15 @@ NODE = "fusion"
 ACCEPTED_SENT = 16
 #: Realtime: how long a step waits for the reply to its query of a lost input.
 INPUT_WAIT_S = 0.2
+#: A fusion without a checkpoint whose first plant input is at this step or later joined a run under
+#: way: it fuses from there on (:meth:`FusionNode._join`) instead of fusing every step it missed with no
+#: data (the sensors' rule, mtd.nodes.sensor.RESYNC_AFTER).
+RESYNC_AFTER = 50
+#: ... rebuilding the ledger by its recursion over at most this many steps before (it forgets its start
+#: geometrically: about 1e-13 after 100 steps of the paper model).
+RESYNC_WARMUP = 256
+#: A rebuilt ledger farther than this from a shorter rebuild (mtd.filters.warmup_spread) is said to be so.
+RESYNC_SPREAD = 1e-9
 
 
 class NodeConfigError(ValueError):
@@ -69,6 +78,9 @@ class FusionSettings:
     #: the exclusion bank's candidate attacked sets (None: every set of <= q sensors; grid models: unions
     #: of <= q trust units, mtd.grid.unit_candidates)
     candidates: tuple[tuple[int, ...], ...] | None = None
+    #: without a checkpoint, join a run whose plant is at this step or later (RESYNC_AFTER)
+    resync_after: int = RESYNC_AFTER
+    resync_warmup: int = RESYNC_WARMUP
 
 
 def _num(x: float | None) -> float | None:
@@ -173,6 +185,11 @@ class FusionNode(Node):
         self.corrections: list[list[int]] = []      # (step, sensor) whose mask was corrected to "skipped"
         self.pending_events: list[dict[str, Any]] = []   # rows of the step being checkpointed
         self.resumed = False
+        # Joining a run under way (no checkpoint): the first plant input's step, the step joined at.
+        self.restored = False
+        self.fused_any = False
+        self.first_input: int | None = None
+        self.joining: int | None = None
 
     # ------------------------------------------------------------------ queries
     def _query_payload(self, step: int) -> bytes:
@@ -204,7 +221,7 @@ class FusionNode(Node):
         self.future_skips = [{int(j) for j in js} for js in state["future_skips"]]
         self.unsynced = {int(x) for x in state["unsynced"]}
         self.late, self.deadline_misses = int(state["late"]), int(state["deadline_misses"])
-        self.resumed = True
+        self.resumed = self.restored = True
         self._emit(*(Audit(ev) for ev in state["pending_events"]))
         quarantined = self.defender.quarantine.state()["quarantined"].nonzero()[0].tolist()
         self._log("fusion.resumed", next_step=self.next_k, quarantined=list(quarantined),
@@ -259,6 +276,8 @@ class FusionNode(Node):
             return
         self.book.advance(env.step)
         self.newest_input = max(self.newest_input, env.step)
+        if self.first_input is None:
+            self.first_input = env.step
         if self._seen(env.step, now):
             self.inputs[env.step] = u
 
@@ -406,6 +425,11 @@ class FusionNode(Node):
 
     def due(self, now: float) -> list[Action]:
         self._readmissions()
+        if (self.joining is None and not self.restored and not self.fused_any and self.first_input is not None
+                and self.first_input >= self.cfg.resync_after):
+            self.joining = self.first_input
+        if self.joining is not None and not self._join(self.joining, now):
+            return self._take()
         while not self.done and self._ready(self.next_k, now):
             k = self.next_k
             if not self._input_or_wait(k, now):
@@ -418,6 +442,47 @@ class FusionNode(Node):
         if self.done:
             self._emit(Stop(0))
         return self._take()
+
+    def _join(self, k0: int, now: float) -> bool:
+        """Join a run under way at step ``k0`` (the first plant input seen; the trusted plant, not a
+        sensor host, says where the run is), having no checkpoint. The ledger depends only on the modes
+        (and update masks): it is rebuilt by its recursion from the prior over the ``resync_warmup``
+        steps before k0, every sensor taken as updated, and recorded in the journal, so skips the
+        sensors report for those steps are replayed as usual. Everything that depends on data starts
+        afresh (:meth:`Defender.rejoin`); skips reported before the warm-up are ignored (the recursion
+        forgot them). Waits for the modes of those epochs (queries); False until it has joined. Said
+        in the log, the audit log and a ``fusion/event`` (action ``resync``, reason ``no_checkpoint``)."""
+        N, m = self.model.epoch_length, self.model.m
+        first = max(0, k0 - self.cfg.resync_warmup)
+        missing = [e for e in range(first // N, k0 // N + 1) if e not in self.book.modes]
+        if missing:
+            for e in missing:
+                self._emit(*self.book.ask(e, now))
+            return False
+        modes = {j: self.book.mode(j) for j in range(first, k0)}
+        steps = [(int(modes[j]), int(modes[j - 1]) if j > first else None) for j in range(first, k0)]  # type: ignore[arg-type]
+        ones = np.ones(m, dtype=bool)
+        for j, (mode, prev) in zip(range(first, k0), steps, strict=True):
+            self.journal.record(j, mode, prev, ones)
+            self.defender.ledger.step(mode, prev, ones)
+        # From step 0 the rebuild is the exact recursion; later, its distance from a shorter rebuild.
+        P = self.defender.ledger.P
+        spread = 0.0 if first == 0 or P is None else warmup_spread(self.model, self.reduced, steps, P)
+        self.defender.rejoin()
+        self.next_k, self.joining, self.fused_any = k0, None, True
+        self.applied_through = [first - 1] * m
+        for table in (self.estimates, self.inputs, self.first_seen):
+            for j in [j for j in table if j < k0]:
+                del table[j]
+        converged = spread <= RESYNC_SPREAD
+        self._log("fusion.joined", logging.WARNING if converged else logging.ERROR, step=k0, warmup=k0 - first,
+                  spread=spread, why="no checkpoint: joined the run under way; quarantine and detector windows "
+                  "start empty" + ("" if converged else "; the rebuilt ledger may not have converged"))
+        body = {"step": k0, "sensor": None, "action": "resync", "reason": "no_checkpoint", "statistic": _num(spread),
+                "threshold": RESYNC_SPREAD, "evidence": {"warmup": k0 - first, "spread": _num(spread)}}
+        self._emit(Audit(audit_row(k0, body)))
+        self._publish_event(k0, body)
+        return True
 
     def _readmissions(self) -> None:
         k = self.next_k
@@ -487,6 +552,7 @@ class FusionNode(Node):
         self.late_from.clear()
         self.corrections.clear()
         self.resumed = False
+        self.fused_any = True
 
     def _events(self, k: int, res: StepResult) -> list[dict[str, Any]]:
         names = self.model.sensor_names

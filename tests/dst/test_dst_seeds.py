@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from mtd.defender import DefenderConfig
 from mtd.dst import deployment
 from mtd.dst.bus import Bus
 from mtd.dst.check import check
@@ -174,3 +175,79 @@ def test_seeds_give_the_same_outcomes_in_worker_processes(monkeypatch):
         assert out.faults == here.faults
         assert dataclasses.asdict(out.verdict) == dataclasses.asdict(here.verdict)
         assert out.virtual_s == here.virtual_s
+
+
+def _joined_run(faults, *, steps=260, seed=4, start=0):
+    """Open loop (the plant's path does not depend on fusion, so a run without fusion's faults is the
+    reference), realtime, sensor 2 attacked by a schedule-guessing attacker (kappa 8) from step 0, no
+    checkpoints at all."""
+    model = small_model()
+    world = World(model=model, root=ROOT, seed=seed, steps=steps, attack=AttackSpec("guess", (2,), 8.0, start),
+                  lockstep=False, defender=DefenderConfig(feedback=False), hosts=(("sensors_a", (0, 1)),
+                  ("sensors_b", (2,))), checkpoint_sensors=False, checkpoint_fusion=False)
+    bus = Bus(FaultyLinks(faults=faults, seed=seed))
+    build(bus, world, _reduced(model))
+    install(bus, faults)
+    bus.run(world.steps / world.rate + 5, stop=lambda: bus.hosts[FUSION].finished is not None
+            and bus.hosts[PLANT].finished is not None)
+    return bus, world
+
+
+def test_fusion_restarted_without_checkpoint_joins_at_the_current_step_and_identifies_again():
+    """Fusion loses its disk at about step 100. It used to start again at step 0, fuse a hundred steps
+    with no data and publish their inputs late (in deploy/paper.toml it then never quarantined the
+    attackers again). Now it joins at the plant's step: the ledger rebuilt from the modes (data
+    independent), the attacked sensor quarantined again, no honest one; once the same sensors are
+    fused, the estimates equal the run whose fusion never failed to 1e-9."""
+    faults = (Crash(FUSION, 5.0, 5.3, wipe=True),)
+    bus, world = _joined_run(faults)
+    ref_bus, _ = _joined_run(())
+    recs, ref = _records(bus), {r["k"]: r for r in _records(ref_bus)}
+    ks = [r["k"] for r in recs]
+    gap = next(i for i in range(1, len(ks)) if ks[i] != ks[i - 1] + 1)      # the second incarnation's first step
+    join = ks[gap]
+    assert 100 <= join <= 112 and ks[gap - 1] < join, ks[gap - 3:gap + 3]
+    assert ks == sorted(set(ks)) and ks[-1] == world.steps - 1               # never from step 0 again
+    [(_, log)] = bus.hosts[FUSION].events("fusion.joined")
+    assert log.fields["step"] == join and log.fields["warmup"] == min(join, 256)
+    assert log.fields["spread"] <= 1e-9
+    after = recs[gap:]
+    requarantined = next(r["k"] for r in after if r["quarantined"] == [2])
+    assert requarantined - join <= 4 * world.model.epoch_length, (join, requarantined)
+    assert all(r["quarantined"] in ([], [2]) for r in after)
+    same = [r for r in after if r["quarantined"] == [2] and ref[r["k"]]["quarantined"] == [2]
+            and r["used"] == ref[r["k"]]["used"]]
+    assert len(same) >= 100
+    for r in same:
+        a, b = np.asarray(r["x_fused"]), np.asarray(ref[r["k"]]["x_fused"])
+        assert np.abs(a - b).max() <= 1e-9 * max(1.0, np.abs(b).max()), r["k"]
+
+
+def test_after_a_join_the_estimates_equal_the_run_without_the_crash_from_the_first_step():
+    """The attack starts after the join: from the join step itself (where a ledger started from the
+    prior instead of rebuilt would be far off) every fused estimate equals the reference's to 1e-9
+    until the attack, and the attacked sensor is then identified as in the reference."""
+    faults = (Crash(FUSION, 5.0, 5.3, wipe=True),)
+    bus, world = _joined_run(faults, start=160)
+    ref_bus, _ = _joined_run((), start=160)
+    recs, ref = _records(bus), {r["k"]: r for r in _records(ref_bus)}
+    ks = [r["k"] for r in recs]
+    gap = next(i for i in range(1, len(ks)) if ks[i] != ks[i - 1] + 1)
+    before_attack = [r for r in recs[gap:] if r["k"] < 160]
+    assert len(before_attack) >= 40 and before_attack[0]["k"] == ks[gap]
+    for r in before_attack:
+        assert r["used"] == ref[r["k"]]["used"] == [0, 1, 2]
+        a, b = np.asarray(r["x_fused"]), np.asarray(ref[r["k"]]["x_fused"])
+        assert np.abs(a - b).max() <= 1e-9 * max(1.0, np.abs(b).max()), r["k"]
+    first = {name: next(r["k"] for r in rs if 2 in r["quarantined"]) for name, rs in (("joined", recs[gap:]),
+                                                                                       ("ref", list(ref.values())))}
+    assert 160 <= first["joined"] <= first["ref"] + world.model.epoch_length, first
+
+
+def test_fusion_restarted_without_checkpoint_early_in_the_run_starts_from_step_0():
+    """Before RESYNC_AFTER (the plant's first input fusion sees is below 50) fusion replays the few
+    missed steps from step 0 as before (with no data for them, as deadline misses): no join."""
+    bus, _ = _joined_run((Crash(FUSION, 1.0, 1.2, wipe=True),), steps=120)
+    assert not bus.hosts[FUSION].events("fusion.joined")
+    ks = [r["k"] for r in _records(bus)]
+    assert ks.count(0) == 2 and ks[-1] == 119

@@ -10,7 +10,7 @@ diagonal blocks and gains equal to those of the independent ``ReducedFilter`` of
 import numpy as np
 import pytest
 
-from mtd.filters import CrossCovarianceLedger, ReducedFilter, reduce_all
+from mtd.filters import CrossCovarianceLedger, ReducedFilter, reduce_all, warmup_spread
 from mtd.model import Model, paper_model
 
 RTOL = 1e-12
@@ -366,3 +366,28 @@ def test_sys432_models_match_reference(make_structured_model, seed, form):
     for mode, prev, mask in _schedule(model, 100, seed=seed):
         _assert_close(led.step(mode, prev, mask), ref.step(mode, prev, mask))
         assert np.array_equal(led.P, led.P.T)
+
+
+def test_a_ledger_warmed_up_from_the_prior_forgets_its_start_and_says_how_far_it_may_be(paper):
+    """A fusion joining a run at step k0 rebuilds the ledger over the steps before it from the prior
+    (mtd.nodes.fusion._join). Against the exact recursion from step 0: after 256 steps it agrees to
+    1e-12 and warmup_spread says so; after 10 it is far off, and warmup_spread is large too (it is
+    the distance to a run of half the length, so it does not understate an unconverged one here)."""
+    reduced = reduce_all(paper)
+    rng = np.random.default_rng(5)
+    N, k0 = paper.epoch_length, 600
+    modes = rng.integers(0, paper.n_modes, k0 // N + 1).repeat(N)[:k0]
+    exact = CrossCovarianceLedger(paper, reduced)
+    for k in range(k0):
+        exact.step(int(modes[k]), int(modes[k - 1]) if k else None)
+    for warm, close in ((256, True), (10, False)):
+        steps = [(int(modes[j]), int(modes[j - 1]) if j > k0 - warm else None) for j in range(k0 - warm, k0)]
+        led = CrossCovarianceLedger(paper, reduced)
+        for mode, prev in steps:
+            led.step(mode, prev)
+        err = np.abs(led.P - exact.P).max() / np.abs(exact.P).max()
+        spread = warmup_spread(paper, reduced, steps, led.P)
+        if close:
+            assert err < 1e-12 and spread < 1e-9
+        else:
+            assert err > 1e-3 and spread > 1e-3
