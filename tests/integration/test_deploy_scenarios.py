@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sqlite3
 import time
 
 import pytest
@@ -59,3 +60,43 @@ def test_killed_service_is_restarted_by_the_launcher(tmp_path, router_endpoint):
     finally:
         dep.down()
     assert all(not r.status.startswith("alive") for r in dep.ps())
+
+
+@pytest.mark.time_limit(240)
+def test_fusion_restarted_without_checkpoint_in_the_paper_deployment_identifies_again(tmp_path, router_endpoint):
+    """deploy/paper.toml as users run it (no checkpoint), fusion restarted after sensors 5-9 were
+    quarantined (`mtd deploy restart deploy/paper.toml fusion`). It used to start again at step 0, fuse
+    every missed step with no data and never quarantine the attackers again (their readings had grown
+    past the precision guard). Now it joins at the plant's step, says so (log, audit row, event), and
+    quarantines 5-9 again; no honest sensor is quarantined after the restart."""
+    run_dir = tmp_path / "run"
+    attacked = [5, 6, 7, 8, 9]
+    prepare(run_dir, tuple(attacked), 0)
+    dep = Launcher.from_file(REPO_ROOT / "deploy" / "paper.toml", run_dir=run_dir,
+                             overrides={"deployment": {"router": router_endpoint}})
+    rec = run_dir / "fusion.jsonl"
+
+    def rows() -> list[dict]:
+        return [r for r in read_jsonl(rec) if "k" in r] if rec.exists() else []
+
+    try:
+        dep.up()
+        wait_for(lambda: any(r["quarantined"] == attacked for r in rows()), 90, what="5-9 quarantined")
+        dep.restart("fusion")
+        wait_for(lambda: "fusion.joined" in (run_dir / "fusion.log").read_text(), 30, what="fusion.joined")
+        before = len(rows())
+        wait_for(lambda: any(r["quarantined"] == attacked for r in rows()[before:]), 60,
+                 what="5-9 quarantined again after the restart")
+        after = rows()
+    finally:
+        dep.down()
+    ks = [r["k"] for r in after]
+    restart = next(i for i in range(1, len(ks)) if ks[i] != ks[i - 1] + 1)
+    assert ks[restart] >= 50 and 0 not in ks[restart:], ks[restart - 2:restart + 2]
+    assert all(set(r["quarantined"]) <= set(attacked) for r in after[restart:])
+    db = sqlite3.connect(run_dir / "audit.sqlite")
+    try:
+        resync = db.execute("SELECT step FROM audit WHERE action = 'resync' AND reason = 'no_checkpoint'").fetchall()
+    finally:
+        db.close()
+    assert resync == [(ks[restart],)]
