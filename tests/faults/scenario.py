@@ -111,13 +111,16 @@ def ready_time(history: F.History, instance: str, after: float) -> float | None:
     return min(times) if times else None
 
 
-def report(fault_results: list, fault: str, checks: list[F.Check], figures: dict[str, Any]) -> None:
-    """Add the row to the results table and fail the test if a check failed."""
+def report(fault_results: list, fault: str, checks: list[F.Check], figures: dict[str, Any], *,
+           fail: bool = True) -> list[str]:
+    """Add the row to the results table and fail the test if a check failed (``fail=False``: return
+    the failed checks instead, so that a test judging several faults reports every row first)."""
     figs = dict(figures)
     for c in checks:
         figs.update({k: v for k, v in c.figures.items() if k not in figs or figs[k] is None})
     row = {"fault": fault, "ok": all(c.ok for c in checks), "figures": figs,
            "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in checks], "time": time.time()}
     fault_results.append(row)
-    failed = [f"{c.name}: {c.detail}" for c in checks if not c.ok]
-    assert not failed, f"{fault}: " + "; ".join(failed)
+    failed = [f"{fault}: {c.name}: {c.detail}" for c in checks if not c.ok]
+    assert not (fail and failed), "; ".join(failed)
+    return failed

@@ -132,64 +132,48 @@ def _mesh_injector(sc: MeshScenario) -> F.ProcessInjector:
     return inj
 
 
-@pytest.mark.time_limit(120)
-def test_partition_between_two_hosts_is_routed_around(need_netns, tmp_path, reaper, fault_results):
-    """The veth pair between the sensors host and the fusion host goes down for 4 s (four leases), then
-    up. The estimates' direct path is gone; the routers find the path through the plant host's router.
-    Fusion must be at full strength again before the heal and stay so; no honest quarantine."""
-    sc = MeshScenario("mesh_partition", tmp_path / "mesh", reaper)
+@pytest.mark.time_limit(150)
+def test_partition_router_kill_and_cut_off_host_one_after_the_other(need_netns, tmp_path, reaper, fault_results):
+    """Three faults on one mesh deployment, each healed and settled (4 s, more than three epochs) before
+    the next, each judged on its own window (the checks look at the first steps after its heal), and
+    reported as its own row of the fault table. One deployment instead of three saves two start-ups
+    and identifications (about 25 s of the default run).
+
+    1. The veth pair between the sensors host and the fusion host goes down for 4 s (four leases), then
+       up. The estimates' direct path is gone; the routers find the path through the plant host's
+       router. Fusion must be at full strength again before the heal and stay so.
+    2. The sensors host's router gets SIGKILL and is started again 2 s later by its host's launcher.
+       Its sensors lose their only router; the other routers lose a peer. Once it is back, the sensors
+       reconnect by themselves, the other hosts' routers join it again, and fusion fuses within one epoch.
+    3. Both links of the sensors host go down for 3 s (no path is left, unlike one link), then up. The
+       routers drop each other after the lease; after the heal the routers that connect to the sensors
+       host's router (plant's) and that it connects to (fusion's) reconnect by themselves, the sensors
+       skip what they missed, and fusion fuses within one epoch.
+    No honest quarantine, every audit row once and the modes agreeing over the whole run."""
+    sc = MeshScenario("mesh_faults", tmp_path / "mesh", reaper)
     sc.up()
     sc.wait_identified()
     sc.wait_steps(30)
     sc.require_keeping_up()
-    fault = F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=4.0)
-    F.run_timeline([fault], {"mesh": F.MeshInjector(sc.mesh)}, sc.history, settle_s=4.0)
+    mesh = {"mesh": F.MeshInjector(sc.mesh)}
+    F.run_timeline([F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=4.0)], mesh, sc.history, settle_s=4.0)
+    F.run_timeline([F.Fault("kill", "router_sensors", at_s=0.5, duration_s=2.0)], {"kill": _mesh_injector(sc)},
+                   sc.history, settle_s=4.0)
+    F.run_timeline([F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=3.0),
+                    F.Fault("mesh", "plant:sensors", at_s=0.5, duration_s=3.0)], mesh, sc.history, settle_s=4.0)
     h = sc.finish()
-    f = h.faults[0]
-    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_rerouted(h, f["injected"], f["healed"]),
-              F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
-              F.check_recovery(h, f["healed_done"], plant_time=True)]
-    report(fault_results, "mesh: partition sensors|fusion 4 s", checks, _figures(h))
-
-
-@pytest.mark.time_limit(120)
-def test_router_of_one_host_killed_and_restarted(need_netns, tmp_path, reaper, fault_results):
-    """The sensors host's router gets SIGKILL and is started again 2 s later by its host's launcher.
-    Its sensors lose their only router; the other routers lose a peer. Once it is back, the sensors
-    reconnect by themselves, the plant and fusion hosts' routers join it again, and fusion fuses within
-    one epoch; no honest quarantine."""
-    sc = MeshScenario("mesh_router_kill", tmp_path / "mesh", reaper)
-    sc.up()
-    sc.wait_identified()
-    sc.wait_steps(30)
-    sc.require_keeping_up()
-    fault = F.Fault("kill", "router_sensors", at_s=0.5, duration_s=2.0)
-    F.run_timeline([fault], {"kill": _mesh_injector(sc)}, sc.history, settle_s=4.0)
-    h = sc.finish()
-    f = h.faults[0]
-    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_fused_again(h, f["healed_done"], within_s=EPOCH_S),
-              F.check_recovery(h, f["healed_done"], plant_time=True)]
-    report(fault_results, "mesh: kill router of host sensors 2 s", checks, _figures(h))
-
-
-@pytest.mark.time_limit(120)
-def test_host_cut_off_from_both_others_and_healed(need_netns, tmp_path, reaper, fault_results):
-    """Both links of the sensors host go down for 3 s (no path is left, unlike one link), then up. The
-    routers drop each other after the lease; after the heal the routers that connect to the sensors
-    host's router (plant's) and that it connects to (fusion's) reconnect by themselves, the sensors skip
-    what they missed, and fusion fuses within one epoch; no honest quarantine."""
-    sc = MeshScenario("mesh_isolate", tmp_path / "mesh", reaper)
-    sc.up()
-    sc.wait_identified()
-    sc.wait_steps(30)
-    sc.require_keeping_up()
-    faults = [F.Fault("mesh", "sensors:fusion", at_s=0.5, duration_s=3.0),
-              F.Fault("mesh", "plant:sensors", at_s=0.5, duration_s=3.0)]
-    F.run_timeline(faults, {"mesh": F.MeshInjector(sc.mesh)}, sc.history, settle_s=4.0)
-    h = sc.finish()
-    t_back = max(f["healed_done"] for f in h.faults)
-    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_fused_again(h, t_back, within_s=EPOCH_S), F.check_recovery(h, t_back, plant_time=True)]
-    report(fault_results, "mesh: host sensors cut off 3 s", checks, _figures(h))
+    part, kill, cut = h.faults[0], h.faults[1], h.faults[2:]
+    whole = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h)]
+    figs = _figures(h)
+    failed = report(fault_results, "mesh: partition sensors|fusion 4 s", whole + [
+        F.check_rerouted(h, part["injected"], part["healed"]),
+        F.check_fused_again(h, part["healed_done"], within_s=EPOCH_S),
+        F.check_recovery(h, part["healed_done"], plant_time=True)], figs, fail=False)
+    failed += report(fault_results, "mesh: kill router of host sensors 2 s", whole + [
+        F.check_fused_again(h, kill["healed_done"], within_s=EPOCH_S),
+        F.check_recovery(h, kill["healed_done"], plant_time=True)], figs, fail=False)
+    t_back = max(f["healed_done"] for f in cut)
+    failed += report(fault_results, "mesh: host sensors cut off 3 s", whole + [
+        F.check_fused_again(h, t_back, within_s=EPOCH_S), F.check_recovery(h, t_back, plant_time=True)], figs,
+        fail=False)
+    assert not failed, "; ".join(failed)
