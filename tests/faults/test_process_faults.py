@@ -21,55 +21,62 @@ def _common(h: F.History) -> list[F.Check]:
     return [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h)]
 
 
-@pytest.mark.time_limit(120)
-def test_sensor_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
-    """SIGKILL the honest victim sensor for 3 s, restart it: it resumes from its checkpoint, skips the
-    steps it missed, and fusion uses it again within one epoch; nothing else is disturbed."""
-    sc = Scenario("sensor_kill", tmp_path / "run", router_endpoint, reaper)
+def _attacker_stays_out(h: F.History, f: dict, until: float) -> F.Check:
+    """After the attacker's kill: 5-9 stay quarantined, and their sensors skipped steps for want of a
+    transducer reading (learnt at the step, or as corrections when the skip came after the deadline)."""
+    after = [r for r in h.fusion if f["injected"] <= r["t"] < until]
+    kept = all({5, 6, 7, 8, 9} <= set(r["quarantined"]) for r in after)
+    skipped = sum(1 for r in after for s in r["skipped"] if s in (5, 6, 7, 8, 9))
+    skipped += sum(1 for r in after for _, s in r["corrections"] if s in (5, 6, 7, 8, 9))
+    return F.Check("identified stay quarantined", kept and skipped > 0,
+                   f"5-9 quarantined in all {len(after)} records after the kill; {skipped} sensor-steps "
+                   "of 5-9 skipped for want of a transducer reading", {})
+
+
+@pytest.mark.time_limit(240)
+def test_crashes_and_freezes_one_after_the_other(tmp_path, router_endpoint, reaper, fault_results):
+    """Five process faults on one deployment, each healed and settled (3-4 s: two epochs or more)
+    before the next, each judged on its own window and reported as its own row of the fault table
+    (one deployment instead of five saves four start-ups and identifications):
+
+    1-2. SIGSTOP the victim sensor for less (0.5 s) and for more (3 s) than the 1 s lease, then SIGCONT:
+         the estimate goes on, the victim is fused again within one epoch.
+    3. SIGKILL the honest victim sensor for 3 s, restart it: it resumes from its checkpoint, skips the
+       steps it missed, and fusion uses it again within one epoch.
+    4. SIGKILL the attacker for 3 s: the compromised sensors' transducer streams go silent, so they skip
+       those steps after the grace period (the input of a later step is there, the reading never
+       comes); the identified sensors stay quarantined.
+    5. SIGKILL fusion for 2 s and start it again: it resumes from its checkpoint (not a join) with the
+       quarantine set intact, full strength within an epoch.
+    Over the whole run: no honest quarantine, every alarm and quarantine in the audit log exactly once,
+    fusion and plant agreeing on every mode."""
+    sc = Scenario("process_faults", tmp_path / "run", router_endpoint, reaper)
     sc.up()
     sc.wait_identified()
-    fault = F.Fault("kill", "victim", at_s=0.5, duration_s=3.0)
-    h = sc.run([fault], {"kill": sc.injector()}, settle_s=4.0)
+    inj = {"stop": sc.injector(), "kill": sc.injector()}
+    faults = [F.Fault("stop", "victim", at_s=0.5, duration_s=0.5), F.Fault("stop", "victim", at_s=0.5, duration_s=3.0),
+              F.Fault("kill", "victim", at_s=0.5, duration_s=3.0), F.Fault("kill", "attacker", at_s=0.5, duration_s=3.0),
+              F.Fault("kill", "fusion", at_s=0.5, duration_s=2.0)]
+    for fault in faults:
+        sc.run([fault], inj, settle_s=4.0)
     h = sc.finish()
-    f = h.faults[0]
-    back = ready_time(h, "victim", f["healed"]) or f["healed_done"]
-    checks = _common(h) + [F.check_estimates_continue(h, f["injected"], back),
-                           F.check_recovery(h, back)]
-    report(fault_results, fault.label, checks, F.figures(h))
-
-
-@pytest.mark.time_limit(120)
-@pytest.mark.parametrize("seconds", [0.5, 3.0], ids=["shorter_than_lease", "longer_than_lease"])
-def test_sensor_frozen(seconds, tmp_path, router_endpoint, reaper, fault_results):
-    """SIGSTOP the victim sensor for less and for more than the 1 s lease, then SIGCONT: no honest
-    quarantine, the estimate goes on, the victim is fused again within one epoch."""
-    sc = Scenario(f"sensor_stop_{seconds:g}s", tmp_path / "run", router_endpoint, reaper)
-    sc.up()
-    sc.wait_identified()
-    fault = F.Fault("stop", "victim", at_s=0.5, duration_s=seconds)
-    sc.run([fault], {"stop": sc.injector()}, settle_s=4.0)
-    h = sc.finish()
-    f = h.faults[0]
-    checks = _common(h) + [F.check_estimates_continue(h, f["injected"], f["healed_done"]),
-                           F.check_recovery(h, f["healed_done"])]
-    report(fault_results, fault.label, checks, F.figures(h))
-
-
-@pytest.mark.time_limit(120)
-def test_fusion_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
-    """SIGKILL fusion for 2 s and start it again: it resumes from its checkpoint with the quarantine set
-    intact, every alarm and quarantine is in the audit log exactly once, full strength within an epoch."""
-    sc = Scenario("fusion_kill", tmp_path / "run", router_endpoint, reaper)
-    sc.up()
-    sc.wait_identified()
-    fault = F.Fault("kill", "fusion", at_s=0.5, duration_s=2.0)
-    sc.run([fault], {"kill": sc.injector()}, settle_s=4.0)
-    h = sc.finish()
-    f = h.faults[0]
-    back = ready_time(h, "fusion", f["healed"]) or f["healed_done"]
-    checks = _common(h) + [F.check_quarantine_intact(h, f["healed"]), F.check_recovery(h, back)]
-    report(fault_results, fault.label, checks, F.figures(h))
-    assert "fusion.resumed" in sc.logs("fusion")
+    whole, figs = _common(h), F.figures(h)
+    ends = [f["injected"] for f in h.faults[1:]] + [float("inf")]
+    failed: list[str] = []
+    for fault, f, end in zip(faults, h.faults, ends, strict=True):
+        if fault.target == "victim" and fault.kind == "stop":
+            own = [F.check_estimates_continue(h, f["injected"], f["healed_done"]), F.check_recovery(h, f["healed_done"])]
+        elif fault.target == "victim":
+            back = ready_time(h, "victim", f["healed"]) or f["healed_done"]
+            own = [F.check_estimates_continue(h, f["injected"], back), F.check_recovery(h, back)]
+        elif fault.target == "attacker":
+            own = [F.check_estimates_continue(h, f["injected"], f["healed_done"]), _attacker_stays_out(h, f, end)]
+        else:
+            back = ready_time(h, "fusion", f["healed"]) or f["healed_done"]
+            own = [F.check_quarantine_intact(h, f["healed"]), F.check_recovery(h, back)]
+        failed += report(fault_results, fault.label, whole + own, figs, fail=False)
+    assert "fusion.resumed" in sc.logs("fusion") and "fusion.joined" not in sc.logs("fusion")
+    assert not failed, "; ".join(failed)
 
 
 @pytest.mark.time_limit(150)
@@ -139,28 +146,3 @@ def test_slow_fusion_consumer(tmp_path, router_endpoint, reaper, fault_results):
     report(fault_results, fault.label + " (slow consumer)", checks, F.figures(h))
 
 
-@pytest.mark.time_limit(120)
-def test_attacker_killed_and_restarted(tmp_path, router_endpoint, reaper, fault_results):
-    """SIGKILL the attacker for 3 s: the compromised sensors' transducer streams go silent, so they skip
-    those steps after the grace period (the input of a later step is there, the reading never comes);
-    the run goes on, no honest sensor is quarantined and the identified ones stay quarantined."""
-    sc = Scenario("attacker_kill", tmp_path / "run", router_endpoint, reaper)
-    sc.up()
-    sc.wait_identified()
-    fault = F.Fault("kill", "attacker", at_s=0.5, duration_s=3.0)
-    sc.run([fault], {"kill": sc.injector()}, settle_s=3.0)
-    h = sc.finish()
-    f = h.faults[0]
-    figs = F.figures(h)
-    after = [r for r in h.fusion if r["t"] >= f["injected"]]
-    kept = all({5, 6, 7, 8, 9} <= set(r["quarantined"]) for r in after)
-    # Skips are learnt at the step (mask) or, when the skip estimate came after the deadline, as corrections.
-    skipped_attacked = sum(1 for r in after for s in r["skipped"] if s in (5, 6, 7, 8, 9))
-    skipped_attacked += sum(1 for r in after for _, s in r["corrections"] if s in (5, 6, 7, 8, 9))
-    checks = _common(h) + [
-        F.check_estimates_continue(h, f["injected"], f["healed_done"]),
-        F.Check("identified stay quarantined", kept and skipped_attacked > 0,
-                f"5-9 quarantined in all {len(after)} records after the kill; {skipped_attacked} sensor-steps "
-                "of 5-9 skipped for want of a transducer reading", {}),
-    ]
-    report(fault_results, fault.label, checks, figs)
