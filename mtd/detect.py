@@ -17,7 +17,19 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammainccinv, gammaincinv
+
+
+# The chi-square quantiles through the regularized incomplete gamma function, as scipy.stats.chi2 computes
+# them (equal to it, tested): importing scipy.stats takes about 1 s, a service starts in half that.
+def chi2_isf(alpha: float, dof: float) -> float:
+    """x with P(chi2_dof > x) = alpha: x = 2 Q^-1(dof / 2, alpha) (Q the upper regularized gamma)."""
+    return float(2.0 * gammainccinv(0.5 * dof, alpha))
+
+
+def chi2_ppf(p: float, dof: float) -> float:
+    """x with P(chi2_dof <= x) = p: x = 2 P^-1(dof / 2, p) (P the lower regularized gamma)."""
+    return float(2.0 * gammaincinv(0.5 * dof, p))
 
 
 @lru_cache(maxsize=4096)
@@ -27,7 +39,7 @@ def chi2_threshold(alpha: float, dof: int) -> float:
         raise ValueError(f"alpha must be a probability in (0, 1), found {alpha}")
     if dof < 1:
         raise ValueError(f"dof must be >= 1, found {dof}")
-    return float(chi2.isf(alpha, dof))
+    return chi2_isf(alpha, dof)
 
 
 class SensorDetectors:

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
+from .detect import chi2_isf
 from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_secret
 from .fdi import attack_table, exact_explanations, identifiable_units
@@ -154,7 +154,7 @@ def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
         empty_rej = np.full(len(recs), -1)
         t_bank = 0.0
         bdd = np.zeros((len(recs), T), dtype=bool)
-        gamma = chi2.isf(st.bdd_alpha, model.m - model.n)
+        gamma = chi2_isf(st.bdd_alpha, model.m - model.n)
         Rinv = np.linalg.inv(model.R)
         for k in range(T):
             y = np.stack([recorded(r.y)[k] for r in recs])

@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
+from .detect import chi2_isf
 from .exclusion import ExclusionBank, ExclusionConfig
 from .experiment import _pctl, run_jobs, run_modes
 from .model import Model
@@ -130,7 +130,7 @@ def _one_run(args: tuple[Any, ...]) -> dict[str, Any]:
     competitor = ~np.all(bank.member[:, list(st.attacked)], axis=1)          # K' not containing all of K
     energy = np.zeros((len(attacked_idx), bank.n_candidates))
     reached = np.full((len(attacked_idx), bank.n_candidates), -1)
-    gamma_star = float(chi2.isf(2 * st.alpha, 1))
+    gamma_star = chi2_isf(2 * st.alpha, 1)
     T, m = st.horizon, model.m
     ident_time = np.full((B, m), -1)
     empty_rejected = np.full(B, -1)

@@ -46,7 +46,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
+
+from .detect import chi2_ppf
 
 METHODS = ("centre", "likely", "lasso", "median")
 SAFE_POLICIES = ("none", "limit", "zero", "agreed")
@@ -156,7 +157,7 @@ def lasso_decoder(T_blocks: list[np.ndarray], zetas: list[np.ndarray], covs: lis
     lambda_s^2 = chi2.ppf(level, r_s): an honest sensor is in the quadratic part with that probability.
     """
     Winv = [np.linalg.inv(P) for P in covs]
-    lam = np.array([np.sqrt(chi2.ppf(level, T.shape[1])) for T in T_blocks])
+    lam = np.array([np.sqrt(chi2_ppf(level, T.shape[1])) for T in T_blocks])
     x = np.array(x_start, float)
     n = x.shape[0]
     for _ in range(iterations):

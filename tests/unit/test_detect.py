@@ -1,8 +1,11 @@
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from mtd.detect import CentralDetector, SensorDetectors, chi2_threshold
+from mtd.detect import CentralDetector, SensorDetectors, chi2_isf, chi2_ppf, chi2_threshold
 
 
 def test_threshold_is_the_chi2_quantile():
@@ -68,3 +71,24 @@ def test_windows_equal_brute_force_with_and_without_missing_messages():
             assert stats[s] == pytest.approx(sum(v * v for v in last), rel=1e-12, abs=0)
             assert thr[s] == (pytest.approx(chi2.isf(alpha, len(last)), rel=1e-12) if last else np.inf)
             assert alarms[s] == (bool(valid[s]) and stats[s] > thr[s])
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 5, 10, 30, 100, 720, 3000])
+def test_chi2_quantiles_equal_scipy_stats(dof):
+    """The quantiles computed through the incomplete gamma function equal scipy.stats.chi2's."""
+    for alpha in (0.5, 0.05, 1e-3, 6.9e-8, 1e-12):
+        assert chi2_isf(alpha, dof) == pytest.approx(chi2.isf(alpha, dof), rel=1e-13)
+    for p in (0.5, 0.9, 0.99, 0.999):
+        assert chi2_ppf(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-13)
+
+
+def test_the_services_do_not_import_scipy_stats():
+    """Importing scipy.stats takes about 1 s, twice what a service needs to start: the core gets its
+    chi-square quantiles from scipy.special (fusion started in 2.0 s before, 0.6 s after)."""
+    code = ("import sys, importlib\n"
+            "for m in ('services.fusion.__main__', 'services.sensor.__main__', 'services.attacker.__main__',"
+            " 'services.plant.__main__', 'services.scheduler.__main__'):\n"
+            "    importlib.import_module(m)\n"
+            "print('scipy.stats' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "False", out.stderr
