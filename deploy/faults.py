@@ -519,24 +519,26 @@ def check_fused_again(history: History, t_back: float, *, within_s: float) -> Ch
                  {"fused_again_s": round(secs, 3), "fused_again_steps": steps, "fusion_lag_s": round(lag, 3)})
 
 
-def figures(history: History, t_from: float | None = None) -> dict[str, Any]:
-    """Figures of the run after ``t_from`` (default: the first fault): steps without a fused estimate
-    (plant steps with no fresh fusion record, or none using any sensor), messages lost (estimates that
-    never reached fusion, plus readings a sensor never got and skipped), honest quarantines."""
+def figures(history: History, t_from: float | None = None, t_to: float | None = None) -> dict[str, Any]:
+    """Figures of the run after ``t_from`` (default: the first fault) and before ``t_to`` (default: the
+    end): steps without a fused estimate (plant steps with no fresh fusion record, or none using any
+    sensor), messages lost (estimates that never reached fusion, plus readings a sensor never got and
+    skipped), honest quarantines."""
     if t_from is None:
         t_from = min((f["injected"] for f in history.faults if f["injected"]), default=0.0)
     fresh = {r["k"]: r for r in _fresh(history)}
-    plant_steps = [r["k"] for r in history.plant if r.get("t", 0) >= t_from]
-    if plant_steps:
+    plant_steps = [r["k"] for r in history.plant if r.get("t", 0) >= t_from and (t_to is None or r.get("t", 0) < t_to)]
+    if plant_steps and t_to is None:
         plant_steps = plant_steps[:-5]  # the last steps may still be in flight when the run stopped
     without = sum(1 for k in plant_steps if k not in fresh or not fresh[k]["used"])
     first_k = plant_steps[0] if plant_steps else None
-    window = [r for r in history.fusion if first_k is not None and r["k"] >= first_k]
+    last_k = plant_steps[-1] if plant_steps else None
+    window = [r for r in history.fusion if first_k is not None and first_k <= r["k"] <= last_k]
     late = {(k, s) for r in history.fusion for k, s in r.get("late_from", [])}
     missing = {(r["k"], s) for r in window for s in r["missing"]}
     lost_est = len(missing - late)
     skipped = sum(len(r.get("skipped", [])) for r in window)
-    corrected = sum(len(r.get("corrections", [])) for r in history.fusion)
+    corrected = sum(len(r.get("corrections", [])) for r in (history.fusion if t_to is None else window))
     honest_q = check_no_honest_quarantine(history).figures["honest_quarantines"]
     return {"steps_without_fused_estimate": without, "estimates_lost": lost_est,
             "readings_skipped": skipped + corrected, "honest_quarantines": honest_q,

@@ -43,44 +43,41 @@ def _scenario_through_proxy(name, tmp_path, router_endpoint, reaper, toxiproxy):
     return Scenario(name, tmp_path / "run", router_endpoint, reaper, overrides=overrides), client
 
 
-@pytest.mark.time_limit(120)
-def test_latency_and_jitter_on_one_sensor_link(tmp_path, router_endpoint, reaper, toxiproxy, fault_results):
-    """15 +- 5 ms each way on the victim's link for 5 s: nothing is lost (TCP turns it into delay), no
-    honest sensor is quarantined, the estimate goes on, full strength within an epoch after the heal."""
-    sc, client = _scenario_through_proxy("link_latency", tmp_path, router_endpoint, reaper, toxiproxy)
+@pytest.mark.time_limit(180)
+def test_latency_then_a_partition_on_one_sensor_link(tmp_path, router_endpoint, reaper, toxiproxy, fault_results):
+    """Two faults on the victim's link through one deployment, each judged on its own window and
+    reported as its own row (one start-up instead of two):
+
+    1. 15 +- 5 ms each way for 5 s: nothing is lost (TCP turns it into delay), the estimate goes on,
+       full strength within an epoch after the heal.
+    2. Blackhole (timeout toxic, 0 = hold everything) for 3 s, three leases, then heal: the router drops
+       the victim, the victim reconnects after the heal, skips what it missed and is fused again within
+       an epoch.
+    No honest quarantine, every audit row once, the modes agreeing over the whole run."""
+    sc, client = _scenario_through_proxy("link_faults", tmp_path, router_endpoint, reaper, toxiproxy)
     sc.up()
     sc.wait_identified()
-    fault = F.Fault("latency", "victim", at_s=0.5, duration_s=5.0, params={"latency_ms": 15, "jitter_ms": 5})
-    sc.run([fault], {"latency": F.LinkInjector(client)}, settle_s=3.0)
+    link = F.LinkInjector(client)
+    latency = F.Fault("latency", "victim", at_s=0.5, duration_s=5.0, params={"latency_ms": 15, "jitter_ms": 5})
+    partition = F.Fault("partition", "victim", at_s=0.5, duration_s=3.0)
+    sc.run([latency], {"latency": link}, settle_s=3.0)
+    sc.run([partition], {"partition": link}, settle_s=4.0)
     h = sc.finish()
-    f = h.faults[0]
-    figs = F.figures(h)
+    f, g = h.faults
+    whole = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h)]
+    figs = F.figures(h, f["injected"], g["injected"])
     during = [r for r in h.fusion if f["injected"] + 0.2 <= r["t"] <= f["healed"]]
     used = sum(1 for r in during if 0 in r["used"])
     figs["victim_used_during_fault"] = f"{used}/{len(during)}"
     lost = figs["estimates_lost"]
-    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_estimates_continue(h, f["injected"], f["healed"]), F.check_recovery(h, f["healed_done"]),
-              F.Check("nothing lost", lost == 0, f"{lost} estimates never reached fusion; victim fused in "
-                      f"{used} of {len(during)} steps during the fault", {})]
-    report(fault_results, fault.label, checks, figs)
-
-
-@pytest.mark.time_limit(120)
-def test_partition_longer_than_the_lease_and_heal(tmp_path, router_endpoint, reaper, toxiproxy, fault_results):
-    """Blackhole the victim's link (timeout toxic, 0 = hold everything) for 3 s, three leases, then heal:
-    the router drops the victim, the victim reconnects after the heal, skips what it missed and is fused
-    again within an epoch; no honest quarantine."""
-    sc, client = _scenario_through_proxy("link_partition", tmp_path, router_endpoint, reaper, toxiproxy)
-    sc.up()
-    sc.wait_identified()
-    fault = F.Fault("partition", "victim", at_s=0.5, duration_s=3.0)
-    sc.run([fault], {"partition": F.LinkInjector(client)}, settle_s=4.0)
-    h = sc.finish()
-    f = h.faults[0]
-    checks = [F.check_no_honest_quarantine(h), F.check_audit_exactly_once(h), F.check_modes_agree(h),
-              F.check_estimates_continue(h, f["injected"], f["healed"]), F.check_recovery(h, f["healed_done"])]
-    report(fault_results, fault.label, checks, F.figures(h))
+    failed = report(fault_results, latency.label, whole + [
+        F.check_estimates_continue(h, f["injected"], f["healed"]), F.check_recovery(h, f["healed_done"]),
+        F.Check("nothing lost", lost == 0, f"{lost} estimates never reached fusion; victim fused in "
+                f"{used} of {len(during)} steps during the fault", {})], figs, fail=False)
+    failed += report(fault_results, partition.label, whole + [
+        F.check_estimates_continue(h, g["injected"], g["healed"]), F.check_recovery(h, g["healed_done"])],
+        F.figures(h, g["injected"]), fail=False)
+    assert not failed, "; ".join(failed)
 
 
 @pytest.mark.time_limit(120)
