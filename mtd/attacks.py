@@ -115,7 +115,8 @@ class ModeSequenceAttack:
                 self._mode = self._mode_source(epoch)
                 self.guesses[epoch] = self._mode
         # d_k = C^K(l_k) x*_k
-        return self.pub.C[self._mode][list(self.sensors)] @ self.x_star
+        result: np.ndarray = self.pub.C[self._mode][list(self.sensors)] @ self.x_star
+        return result
 
 
 def guess_attack(pub: PublicKnowledge, sensors: Sequence[int], *, kappa: float = 2.0, start: int = 0,
@@ -135,7 +136,8 @@ def oracle_attack(pub: PublicKnowledge, sensors: Sequence[int], leaked_schedule:
 
 def _sigma0(pub: PublicKnowledge, sensors: tuple[int, ...], mode: int = 0) -> np.ndarray:
     C = pub.C[mode][list(sensors)]
-    return np.sqrt(np.einsum("si,ij,sj->s", C, pub.P0, C) + np.diag(pub.R)[list(sensors)])
+    result: np.ndarray = np.sqrt(np.einsum("si,ij,sj->s", C, pub.P0, C) + np.diag(pub.R)[list(sensors)])
+    return result
 
 
 class BiasAttack:
@@ -190,7 +192,8 @@ def _steady_state_posterior_cov(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: 
     Pm = sla.solve_discrete_are(A.T, C.T, Q, R)
     S = C @ Pm @ C.T + R
     P = Pm - Pm @ C.T @ np.linalg.solve(S, C @ Pm)
-    return 0.5 * (P + P.T)
+    result: np.ndarray = 0.5 * (P + P.T)
+    return result
 
 
 class ModeBank:
@@ -266,7 +269,8 @@ class ModeBank:
     def posterior(self) -> np.ndarray:
         """p(j | own readings of the current epoch), shape (l,)."""
         w = np.exp(self.log_post - self.log_post.max())
-        return w / w.sum()
+        result: np.ndarray = w / w.sum()
+        return result
 
     def _time_update(self) -> None:
         """Predict every filter from step _next - 1 to _next; mix and reset at an epoch start."""
@@ -389,7 +393,8 @@ class AdaptiveAttack:
         if self._armed_epoch != epoch:
             return np.zeros(len(self.sensors))
         # d_k = C^K(ĵ_k) x*_k
-        return self.pub.C[mode][list(self.sensors)] @ self.x_star
+        result: np.ndarray = self.pub.C[mode][list(self.sensors)] @ self.x_star
+        return result
 
 
 class Attacker:
@@ -413,8 +418,10 @@ class Attacker:
         if isinstance(self.policy, ReplayAttack):
             return self.policy.replace(k, readings)
         if isinstance(self.policy, AdaptiveAttack):
-            return readings + self.policy.inject(k, readings.copy())
-        return readings + self.policy.injection(k)
+            adapted: np.ndarray = readings + self.policy.inject(k, readings.copy())
+            return adapted
+        tampered: np.ndarray = readings + self.policy.injection(k)
+        return tampered
 
 
 POLICIES = ("guess", "oracle", "bias", "ramp", "replay", "adaptive", "fdi")

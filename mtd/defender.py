@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -398,7 +398,7 @@ class Defender:
         if X.shape[0]:
             spread = X - res.x_resilient
             res.resilient_radius = float(np.sqrt((spread ** 2).sum(axis=1).max()))
-            return spread
+            return cast("np.ndarray | None", spread)
         return None
 
     def _safe_control(self, res: StepResult, mode: int, spread: np.ndarray | None,

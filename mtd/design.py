@@ -117,7 +117,8 @@ def check_sensor_subspaces(model: Model, rtol: float = PBH_RTOL) -> tuple[Check,
 def _generalized_eigenspace(A: np.ndarray, lam: complex, rtol: float) -> np.ndarray:
     n = A.shape[0]
     M = np.linalg.matrix_power(A - lam * np.eye(n), n)
-    return sla.null_space(M, rcond=rtol ** 0.5)
+    result: np.ndarray = sla.null_space(M, rcond=rtol ** 0.5)
+    return result
 
 
 def stealthy_guess(model: Model, sensor: int, true_mode: int, guessed_mode: int,

@@ -56,7 +56,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from itertools import combinations
 from math import comb
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -415,7 +415,8 @@ class ExclusionBank:
         worst = ratio.max(axis=(1, 2)).T                                # (B, N)
         self.last_matched = worst
         self.last_ratio = np.maximum(self.last_ratio, worst)
-        return worst <= 1.0
+        result: np.ndarray = worst <= 1.0
+        return result
 
     def _glr(self, eps: np.ndarray) -> np.ndarray:
         """Window-limited GLR for a bias of unknown direction theta in the whitened innovations
@@ -444,7 +445,8 @@ class ExclusionBank:
         # change time of the maximizing slot, as steps back from k
         self.last_glr, self.last_glr_start = stat, n_terms[live][j] - 1
         self.last_ratio = np.maximum(self.last_ratio, stat / gamma[None, :])
-        return stat <= gamma[None, :]
+        result: np.ndarray = stat <= gamma[None, :]
+        return result
 
     def _windows(self, sq: np.ndarray) -> np.ndarray:
         W = self._sq.shape[0]
@@ -475,7 +477,7 @@ class ExclusionBank:
         inter = np.all(np.where(A[:, :, None], self.member[None], True), axis=1)  # (B, m)
         new = inter & ~I & A.any(axis=1)[:, None]
         self.identified = I | new
-        return new
+        return cast("np.ndarray", new)
 
     def step(self, mode: int, prev_mode: int | None, y: np.ndarray, u_prev: np.ndarray | None = None,
              prior_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from itertools import combinations
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -49,7 +49,7 @@ def stealthy_direction(H: np.ndarray, sensors: Sequence[int], reference: np.ndar
     c = N @ (N.T @ reference)
     if np.linalg.norm(c) < 1e-12 * max(1.0, float(np.linalg.norm(reference))):
         c = N[:, 0]
-    return c
+    return cast("np.ndarray", c)
 
 
 class FdiAttack:
@@ -105,7 +105,8 @@ class FdiAttack:
         if isinstance(which, str):
             assert self._static is not None  # "static" comes from _belief_of only with a matrix
             return self._static
-        return self.pub.C[which]
+        result: np.ndarray = self.pub.C[which]
+        return result
 
     def _injection_for(self, which: int | str) -> np.ndarray:
         if which not in self._cache:
@@ -135,7 +136,8 @@ def is_static(model: Model) -> bool:
 def _whitened(model: Model) -> np.ndarray:
     # W = R^-1/2 (R may be full)
     w, V = np.linalg.eigh(model.R)
-    return (V / np.sqrt(w)) @ V.T
+    result: np.ndarray = (V / np.sqrt(w)) @ V.T
+    return result
 
 
 def _residual_fraction(M: np.ndarray, a: np.ndarray) -> float:

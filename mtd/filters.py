@@ -29,13 +29,15 @@ def kf_predict(x: np.ndarray, P: np.ndarray, A: np.ndarray, Q: np.ndarray,
 
 def predict_mean(x: np.ndarray, A: np.ndarray, Bu: np.ndarray | None = None) -> np.ndarray:
     """Mean half of the time update: x^- = A x + B u (``Bu`` precomputed, or None without input)."""
-    return A @ x if Bu is None else A @ x + Bu
+    result: np.ndarray = A @ x if Bu is None else A @ x + Bu
+    return result
 
 
 def predict_cov(P: np.ndarray, A: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Covariance half of the time update: P^- = A P A^T + Q, symmetrized."""
     P_pred = A @ P @ A.T + Q
-    return 0.5 * (P_pred + P_pred.T)
+    result: np.ndarray = 0.5 * (P_pred + P_pred.T)
+    return result
 
 
 def kf_gain(P_pred: np.ndarray, C: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +60,8 @@ def joseph(P_pred: np.ndarray, K: np.ndarray, C: np.ndarray, R: np.ndarray) -> n
     """Joseph form P = (I - K C) P^- (I - K C)^T + K R K^T (symmetric and PSD under rounding)."""
     IKC = np.eye(P_pred.shape[0]) - K @ C
     P = IKC @ P_pred @ IKC.T + K @ R @ K.T
-    return 0.5 * (P + P.T)
+    result: np.ndarray = 0.5 * (P + P.T)
+    return result
 
 
 def kf_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray, C: np.ndarray,
@@ -418,7 +421,8 @@ class CrossCovarianceLedger:
         return int(self.T.shape[1])
 
     def prior(self) -> np.ndarray:
-        return self.T.T @ self.model.P0 @ self.T
+        result: np.ndarray = self.T.T @ self.model.P0 @ self.T
+        return result
 
     def step(self, mode: int, prev_mode: int | None = None, updated: np.ndarray | None = None) -> np.ndarray:
         """Advance to the posterior of step k. Returns the stacked posterior covariance."""

@@ -9,6 +9,8 @@ nothing; positive definiteness is still checked (LAPACK's ``info``).
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from scipy.linalg import lapack
 
@@ -28,7 +30,7 @@ def cho(A: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(
             f"matrix is not positive definite (LAPACK potrf info {info})" if info > 0 else f"potrf argument {-info}")
-    return c
+    return cast("np.ndarray", c)
 
 
 def cho_solve(c: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -36,7 +38,7 @@ def cho_solve(c: np.ndarray, B: np.ndarray) -> np.ndarray:
     x, info = lapack.dpotrs(c, B, lower=1)
     if info != 0:
         raise ValueError(f"potrs argument {-info}")
-    return x
+    return cast("np.ndarray", x)
 
 
 def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -46,4 +48,4 @@ def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(f"singular triangular factor (LAPACK trtrs info {info})" if info > 0
                                     else f"trtrs argument {-info}")
-    return x
+    return cast("np.ndarray", x)

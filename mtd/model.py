@@ -231,7 +231,8 @@ PAPER_BLOCKS = ((1, 1), (1, 2), (2, 2), (2, 4), (3, 3), (3, 5), (4, 4), (4, 5), 
 
 def _scaled_block(rng: np.random.Generator, radius: float, size: int) -> np.ndarray:
     M = rng.uniform(0.0, 1.0, (size, size))
-    return M * (radius / np.max(np.abs(np.linalg.eigvals(M))))
+    result: np.ndarray = M * (radius / np.max(np.abs(np.linalg.eigvals(M))))
+    return result
 
 
 def paper_model(seed: int, *, n_modes: int = 7, n_blocks: int = 5, block: int = 3,

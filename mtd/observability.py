@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from typing import cast
+
 import numpy as np
 import scipy.linalg as sla
 
@@ -61,7 +63,7 @@ def reachable_coordinates(A: np.ndarray, c: np.ndarray) -> np.ndarray:
         new = np.any(adj[frontier, :], axis=0) & ~seen
         seen |= new
         frontier = new
-    return seen
+    return cast("np.ndarray", seen)
 
 
 def pbh_margin(A: np.ndarray, c: np.ndarray) -> float:

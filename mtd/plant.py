@@ -14,7 +14,8 @@ from .model import Model
 
 def _sqrt_psd(M: np.ndarray) -> np.ndarray:
     w, V = np.linalg.eigh(M)
-    return V * np.sqrt(np.clip(w, 0.0, None))
+    result: np.ndarray = V * np.sqrt(np.clip(w, 0.0, None))
+    return result
 
 
 class Plant:
@@ -28,7 +29,8 @@ class Plant:
     def read(self, mode: int) -> np.ndarray:
         """Transducer readings of all sensors at this step (before any attack)."""
         v = self._sq_R @ self.rng.standard_normal(self.model.m)
-        return self.model.C[mode] @ self.x + v
+        result: np.ndarray = self.model.C[mode] @ self.x + v
+        return result
 
     def advance(self, mode: int, u: np.ndarray | None) -> None:
         m = self.model

@@ -195,7 +195,8 @@ def safe_input(policy: str, u: np.ndarray, L: np.ndarray, x_r: np.ndarray, sprea
         _, _, Vt = np.linalg.svd(spread, full_matrices=False)
         extent = np.abs(spread @ Vt.T).max(axis=0)
         Vd = Vt[extent > radius].T
-        return -L @ (x_r - Vd @ (Vd.T @ x_r))
+        result: np.ndarray = -L @ (x_r - Vd @ (Vd.T @ x_r))
+        return result
     raise ValueError(f"unknown safe policy {policy!r}")
 
 

@@ -97,12 +97,14 @@ class SealKey:
         h = self._nonce_mac.copy()
         h.update(ad)
         h.update(plaintext)
-        return h.digest()[:NONCE_SIZE]
+        result: bytes = h.digest()[:NONCE_SIZE]
+        return result
 
 
 def associated_data(version: int, msg_type: str, source: str, seq: int, step: int, epoch: int) -> bytes:
     """The header bytes a body's ciphertext is bound to: msgpack ``[v, t, src, seq, k, e]``."""
-    return msgpack.packb([version, msg_type, source, seq, step, epoch], use_bin_type=True)
+    result: bytes = msgpack.packb([version, msg_type, source, seq, step, epoch], use_bin_type=True)
+    return result
 
 
 def padded_size(n: int) -> int:

@@ -107,15 +107,18 @@ class Recording:
     @property
     def err_published(self) -> np.ndarray:
         """Error of the estimate the defender publishes (and feeds back)."""
-        return self.x - (self.x_resilient if self.x_resilient is not None else self.x_fused)
+        result: np.ndarray = self.x - (self.x_resilient if self.x_resilient is not None else self.x_fused)
+        return result
 
     @property
     def err_fused(self) -> np.ndarray:
-        return self.x - self.x_fused
+        result: np.ndarray = self.x - self.x_fused
+        return result
 
     @property
     def err_kf(self) -> np.ndarray:
-        return self.x - self.x_kf
+        result: np.ndarray = self.x - self.x_kf
+        return result
 
     def first_alarm(self) -> int | None:
         any_alarm = self.alarms.any(axis=1) | self.central_alarm

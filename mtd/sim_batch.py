@@ -89,12 +89,14 @@ def _column(arr: np.ndarray, i: int) -> np.ndarray:
 
 def _mv(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Row i is ``M @ X[i]`` (numpy runs a stacked matmul on a column per row: gemv, as ``M @ x``)."""
-    return np.matmul(M, X[..., None])[..., 0]
+    result: np.ndarray = np.matmul(M, X[..., None])[..., 0]
+    return result
 
 
 def _dot(X: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Entry i is ``c @ X[i]`` (ddot per row, as ``c @ x``)."""
-    return np.matmul(X[:, None, :], c[:, None])[:, 0, 0]
+    result: np.ndarray = np.matmul(X[:, None, :], c[:, None])[:, 0, 0]
+    return result
 
 
 def simulate_batch(model: Model, modes: np.ndarray, *, seed: int, attacks: Sequence[AttackSpec | None],

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import numpy as np
@@ -59,7 +59,8 @@ def pack(obj: Any) -> bytes:
     """Msgpack with the options the canonical encoding uses (maps keep the order they are given)."""
     # A Packer per call, not a shared one: a Packer has a buffer and is not thread-safe, and building
     # one is cheaper than msgpack.packb's keyword handling.
-    return _Packer(use_bin_type=True).pack(obj)
+    result: bytes = _Packer(use_bin_type=True).pack(obj)
+    return result
 
 
 # The map header of the 8-entry message and of the 7-entry map the tag covers, and the bytes of the
@@ -156,7 +157,8 @@ def _is_plain_leaf(value: Any, t: type) -> bool:
     if t is float:
         return _isfinite(value)
     if t is int:
-        return INT64_MIN <= value <= UINT64_MAX
+        result: bool = INT64_MIN <= value <= UINT64_MAX
+        return result
     return t is bool
 
 
@@ -389,7 +391,7 @@ def _as_bytes(payload: Any, max_size: int) -> bytes:
         payload = bytes(payload)
     if len(payload) > max_size:
         raise WireError("oversize", f"{len(payload)} bytes > max_size {max_size}")
-    return payload
+    return cast("bytes", payload)
 
 
 def _parse_map(payload: bytes) -> dict[str, Any]:
