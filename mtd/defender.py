@@ -21,7 +21,7 @@ from .filters import CentralGain, CentralKF, CrossCovarianceLedger, ReducedModel
 from .fusion import EPS_REL, FusedEstimate, GlsGain, Quarantine, QuarantineEvent, gls_gain, lost_subspace
 from .model import Model
 from .resilient import (DefenderEvent, ResilientConfig, enclosing_ball, lasso_decoder, median_decoder,
-                        precision_margins, PrecisionGate, safe_input)
+                        precision_margins, PrecisionGate, finite_or_zero, safe_input)
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,7 @@ class Defender:
                 prediction_pub = prediction_pub + m.B[prev] @ u_prev
         notices: list[DefenderEvent] = []
         margin, lost, margins = self._precision(k, mode, readings, prediction, notices)
-        alarms, stats, thr = self.detectors.update(np.nan_to_num(z), received)
+        alarms, stats, thr = self.detectors.update(finite_or_zero(z), received)
         # Past what float64 resolves against the noise the statistics say nothing: no decision on them,
         # nor on a window that still holds a sample of such a step (the taint horizon after it), except
         # a per-sensor alarm that the rounding of every sample its window may hold cannot have made
@@ -274,7 +274,7 @@ class Defender:
         self.ledger.P, self.ledger.gains = plan.P, plan.gains
         # With nothing fused the gain is empty and the estimate is the prediction (0 at k = 0), degraded.
         fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
-        kf = self.central.apply(plan.central, np.nan_to_num(readings), u_prev)
+        kf = self.central.apply(plan.central, finite_or_zero(readings), u_prev)
         c_alarm, c_stat, c_thr = self.central_detector.update(kf.z)
         quarantined = tuple(int(s) for s in np.flatnonzero(self.quarantine.quarantined))
         res = StepResult(k, fused.x, fused.P, kf.x, kf.P, z, stats, thr, alarms, c_stat, c_thr, bool(c_alarm),
@@ -296,17 +296,21 @@ class Defender:
         largest margin of the active sensors, whether it is past the tolerance, and each sensor's margin
         (0 for a quarantined one)."""
         tol = self.config.precision_tol
-        margins = np.zeros(self.model.m)
         if tol is None:
-            return 0.0, False, margins
+            return 0.0, False, np.zeros(self.model.m)
         x_ref = prediction if prediction is not None else self.model.x0
         # Only readings that still enter a decision: a quarantined sensor's (an attacker's, growing
         # without bound) is zeroed in every candidate the rule looks at and in the per-sensor windows.
-        active = ~self.quarantine.quarantined
-        if not active.any():
-            return 0.0, self._precision_lost, margins
-        margins[active] = precision_margins(np.asarray(readings, float)[active], self.model.C[mode][active], x_ref,
-                                            self._noise_sd[active])
+        quarantined = self.quarantine.quarantined
+        if not quarantined.any():     # the usual step: no selection
+            margins = precision_margins(readings, self.model.C[mode], x_ref, self._noise_sd)
+        else:
+            margins = np.zeros(self.model.m)
+            active = ~quarantined
+            if not active.any():
+                return 0.0, self._precision_lost, margins
+            margins[active] = precision_margins(np.asarray(readings, float)[active], self.model.C[mode][active],
+                                                x_ref, self._noise_sd[active])
         margin = float(margins.max())
         lost = bool(margin > tol)
         if lost != self._precision_lost:

@@ -204,11 +204,18 @@ def safe_input(policy: str, u: np.ndarray, L: np.ndarray, x_r: np.ndarray, sprea
 UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2
 
 
+def finite_or_zero(a: np.ndarray) -> np.ndarray:
+    """``np.nan_to_num(a)`` (NaN to 0, +-inf to the largest finite float), without its cost (about
+    40 us on ten numbers) when every number is finite already, the usual case on the critical path."""
+    a = np.asarray(a, dtype=float)
+    return a if np.isfinite(a).all() else np.nan_to_num(a)
+
+
 def precision_margins(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> np.ndarray:
     """u (|y_s| + |C^s| |x_hat|) / sigma_s for each sensor s: the rounding of its reading's innovation,
     in noise standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of
     this size."""
-    scale = np.abs(np.nan_to_num(y)) + np.abs(C) @ np.abs(np.nan_to_num(x_hat))
+    scale = np.abs(finite_or_zero(y)) + np.abs(C) @ np.abs(finite_or_zero(x_hat))
     return np.asarray(UNIT_ROUNDOFF * scale / noise_sd, dtype=float)
 
 
@@ -254,11 +261,14 @@ class PrecisionGate:
         self.lost_at: np.ndarray = np.full(shape[:-1], -1, dtype=np.int64)
         self.ever = np.zeros(shape[:-1], dtype=bool)
         self.margin = np.zeros(shape)
+        self._never = np.zeros(shape[:-1], dtype=bool)
 
     def obey(self, k: int, lost: np.ndarray | bool, margins: np.ndarray, alarms: np.ndarray,
              stats: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(alarms to obey, blind) after step ``k``'s guard said ``lost`` with these ``margins``."""
         lost = np.asarray(lost, dtype=bool)
+        if not lost.any() and not self.ever.any():
+            return alarms, self._never.copy()      # precision never lost: every alarm (the usual step)
         self.lost_at = np.where(lost, k, self.lost_at)
         self.ever |= lost
         blind = self.ever & (k - self.lost_at < self.horizon)
