@@ -574,5 +574,14 @@ class Defender:
         if self.exclusion is not None:
             self.exclusion.restart(self.model.x0, 100.0 * self.model.P0, 2 * self.model.epoch_length)
 
+    def reset_sensor(self, sensor: int) -> None:
+        """Sensor ``sensor``'s filter restarted from the prior (or its ledger blocks can no longer be
+        corrected): its ledger blocks start again (:meth:`CrossCovarianceLedger.reset_blocks`) and its
+        detector window empties. The caller does not fuse it until the blocks have forgotten the reset."""
+        self.ledger.reset_blocks([sensor])
+        self.detectors.clear(sensor)
+        self._prepared = None
+        self._next = None
+
     def readmit(self, k: int, sensor: int) -> list[QuarantineEvent]:
         return self.quarantine.readmit(k, sensor)

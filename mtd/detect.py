@@ -82,6 +82,12 @@ class SensorDetectors:
             thresholds = np.where(self._count > 0, self._gammas[np.maximum(self._count, 1) - 1], np.inf)
         return (stats > thresholds) & valid, stats, thresholds
 
+    def clear(self, s: int) -> None:
+        """Sensor s's window starts empty again (its filter restarted: older residues are another filter's)."""
+        self._sq[:, s] = 0.0
+        self._count[s] = 0
+        self._pos[s] = 0
+
     def describe(self) -> str:
         return (f"per-sensor chi-square: statistic = sum of squared normalized residues z^2 over the last "
                 f"{self.window} steps; alpha = {self.alpha:.3g} -> gamma = chi2.isf(alpha, {self.window}) "

@@ -566,6 +566,22 @@ class CrossCovarianceLedger:
         self._recent = (P, *self._recent[:1])
         return P, g
 
+    def reset_blocks(self, sensors: tuple[int, ...] | list[int]) -> None:
+        """These sensors' filters restarted from the prior: their own blocks start again at the prior's,
+        their cross blocks at 0 (a new array, so plans prepared for the old one do not fit). The true
+        cross-covariances of a restarted filter with the others are unknown; the recursion forgets
+        whatever it starts from (geometrically, as the filters' error dynamics are stable), so after a
+        hold-out the blocks are right again (mtd.nodes.fusion: the sensor is not fused meanwhile)."""
+        if self.P is None or not len(sensors):
+            return
+        P, prior = self.P.copy(), self.prior()
+        for s in sensors:
+            sl = self.slices[s]
+            P[sl, :] = 0.0
+            P[:, sl] = 0.0
+            P[sl, sl] = prior[sl, sl]
+        self.P = P
+
     def state(self) -> dict[str, Any]:
         return {"P": None if self.P is None else self.P.copy()}
 

@@ -42,6 +42,8 @@ class LedgerJournal:
         self.horizon = horizon
         self.snapshot_every = snapshot_every
         self.entries: deque[tuple[int, int, int | None, np.ndarray]] = deque()
+        #: step -> sensors whose ledger blocks were reset just before that step (replayed with it)
+        self.resets: dict[int, tuple[int, ...]] = {}
         self.snapshots: dict[int, dict[str, Any]] = {}
         self.dirty_from: int | None = None
         self.replays = 0
@@ -51,12 +53,17 @@ class LedgerJournal:
         """Oldest step whose mask can still be corrected."""
         return self.entries[0][0] if self.entries else None
 
-    def record(self, k: int, mode: int, prev_mode: int | None, mask: np.ndarray) -> None:
+    def record(self, k: int, mode: int, prev_mode: int | None, mask: np.ndarray,
+               resets: tuple[int, ...] = ()) -> None:
+        """``resets``: sensors whose blocks the caller resets after this call, before the ledger steps
+        (the snapshot is the state before them; a replay resets them again at k)."""
         if self.entries and k != self.entries[-1][0] + 1:
             raise ValueError(f"journal steps must be consecutive: {self.entries[-1][0]} then {k}")
         if not self.snapshots or k % self.snapshot_every == 0:
             self.snapshots[k] = self.ledger.state()
         self.entries.append((k, mode, prev_mode, np.array(mask, dtype=bool)))
+        if resets:
+            self.resets[k] = tuple(int(s) for s in resets)
         # Keep at least `horizon` steps, starting at a snapshot (a replay starts from one).
         base = max((s for s in self.snapshots if s <= k - self.horizon + 1), default=None)
         if base is not None:
@@ -64,6 +71,8 @@ class LedgerJournal:
                 del self.snapshots[s]
             while self.entries[0][0] < base:
                 self.entries.popleft()
+            for j in [j for j in self.resets if j < base]:
+                del self.resets[j]
 
     def mask(self, j: int) -> np.ndarray | None:
         oldest = self.oldest
@@ -97,6 +106,8 @@ class LedgerJournal:
                 continue
             if k > start and k % self.snapshot_every == 0:
                 self.snapshots[k] = self.ledger.state()
+            if k in self.resets:
+                self.ledger.reset_blocks(self.resets[k])
             self.ledger.step(mode, prev, mask)
             count += 1
         self.dirty_from = None
@@ -115,7 +126,8 @@ class LedgerJournal:
         prevs = np.array([-1 if e[2] is None else e[2] for e in self.entries], dtype=np.int64)
         masks = np.array([e[3] for e in self.entries], dtype=bool).reshape(len(self.entries), self.m)
         return {"k": ks, "mode": modes, "prev": prevs, "mask": masks, "base": self.snapshots[base_k],
-                "base_k": base_k, "dirty_from": self.dirty_from}
+                "base_k": base_k, "dirty_from": self.dirty_from,
+                "resets": [[int(j), *map(int, ss)] for j, ss in sorted(self.resets.items())]}
 
     def restore(self, state: dict[str, Any], ledger_now: dict[str, Any]) -> None:
         """Restore from ``state()``; ``ledger_now`` is the ledger state of the same checkpoint. The
@@ -123,6 +135,7 @@ class LedgerJournal:
         ``ledger_now`` again."""
         self.entries.clear()
         self.snapshots.clear()
+        self.resets = {int(r[0]): tuple(int(x) for x in r[1:]) for r in state.get("resets", [])}
         self.dirty_from = None
         if state.get("base_k") is None:
             self.ledger.restore(ledger_now)

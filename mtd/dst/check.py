@@ -316,6 +316,8 @@ def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarr
             est[s] = (np.asarray(body["zeta"]), body["z"])
             y[s] = body["y"]
         u = last_u if r["input_missing"] else u_prev[k]
+        for s in r.get("resets", []):      # fusion reset a re-synchronizing sensor's ledger blocks here
+            ref.reset_sensor(int(s))
         res = ref.step(k, mode, prev, u, est, y, updated=updated[k])
         last_u = res.u
         err = float(np.max(np.abs(np.asarray(r["x_fused"]) - res.x_fused)) / (1.0 + np.max(np.abs(res.x_fused))))

@@ -21,7 +21,7 @@ from mtd.filters import ReducedModel, reduce_all
 from mtd.keys import NodeKeys, default_nodes, node_keys, schedule_secret
 from mtd.model import Model
 from mtd.nodes.attacker import AttackerNode, AttackerSettings
-from mtd.nodes.fusion import FusionNode, FusionSettings
+from mtd.nodes.fusion import RESYNC_WARMUP, FusionNode, FusionSettings
 from mtd.nodes.plant import PlantNode, PlantSettings
 from mtd.nodes.protocol import Keychain, Topics
 from mtd.nodes.scheduler import SchedulerNode, SchedulerSettings
@@ -56,6 +56,8 @@ class World:
     checkpoint_sensors: bool = True
     checkpoint_fusion: bool = True
     lead: int = 2
+    #: fusion's hold-out of a re-synchronizing sensor and its join warm-up (FusionSettings.resync_warmup)
+    resync_warmup: int = RESYNC_WARMUP
 
     def sensor_hosts(self) -> tuple[tuple[str, tuple[int, ...]], ...]:
         if self.hosts:
@@ -104,7 +106,8 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
     bus.add(SCHEDULER, lambda seq: SchedulerNode(schedule.mode_of_epoch, N, Keychain(keys["scheduler"]), topics,
                                                  SchedulerSettings(lead=world.lead), seq))
     fusion_settings = FusionSettings(defender=world.defender, lockstep=world.lockstep, deadline_s=world.deadline_s,
-                                     steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion)
+                                     steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion,
+                                     resync_warmup=world.resync_warmup)
     bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
     for name, ids in world.sensor_hosts():
         settings = SensorSettings(ids=ids, host=host_name(name), tampered=tuple(i for i in ids if i in attacked),

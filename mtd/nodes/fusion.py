@@ -180,7 +180,15 @@ class FusionNode(Node):
         self.journal = LedgerJournal(self.defender.ledger, m, horizon=settings.journal_horizon)
         self.applied_through = [-1] * m             # skip ranges of sensor s applied up to this step
         self.future_skips: list[set[int]] = [set() for _ in range(m)]   # steps >= next_k s reported skipped
-        self.unsynced: set[int] = set()             # sensors fusion no longer fuses
+        # Sensors whose ledger blocks are reset (a filter restarted from its prior, or a correction too
+        # old for the journal) and not fused until the blocks forgot it: sensor -> first step fused
+        # again (None: the reset is still to be applied at the next step). ``since_seen``: the restart
+        # step each sensor last reported, so that a report is acted on once.
+        self.held_out: dict[int, int | None] = {}
+        self.since_seen: dict[int, int] = {}
+        self._hold_reasons: dict[int, tuple[str, dict[str, Any]]] = {}
+        self.last_reset: dict[int, int] = {}
+        self._resync_bodies: list[dict[str, Any]] = []
         self.late_from: list[list[int]] = []        # (step, sensor) of estimates after their step was done
         self.corrections: list[list[int]] = []      # (step, sensor) whose mask was corrected to "skipped"
         self.pending_events: list[dict[str, Any]] = []   # rows of the step being checkpointed
@@ -203,7 +211,10 @@ class FusionNode(Node):
         return {"version": 1, "next_k": self.next_k, "last_u": self.last_u, "defender": self.defender.checkpoint(),
                 "journal": self.journal.state(), "applied_through": list(self.applied_through),
                 "future_skips": [sorted(j for j in js if j >= self.next_k) for js in self.future_skips],
-                "unsynced": sorted(self.unsynced), "late": self.late, "deadline_misses": self.deadline_misses,
+                "held_out": [[s, -1 if j is None else j] for s, j in sorted(self.held_out.items())],
+                "since_seen": sorted(self.since_seen.items()), "last_reset": sorted(self.last_reset.items()),
+                "late": self.late,
+                "deadline_misses": self.deadline_misses,
                 "pending_events": [dict(r) for r in self.pending_events]}
 
     def _checkpoint(self) -> None:
@@ -219,7 +230,11 @@ class FusionNode(Node):
         self.last_u = state["last_u"]
         self.applied_through = [int(x) for x in state["applied_through"]]
         self.future_skips = [{int(j) for j in js} for js in state["future_skips"]]
-        self.unsynced = {int(x) for x in state["unsynced"]}
+        # (a checkpoint from before the hold-out kept sensors "unsynced" for good: reset them now)
+        held = state.get("held_out", [[x, -1] for x in state.get("unsynced", [])])
+        self.held_out = {int(s): None if int(j) < 0 else int(j) for s, j in held}
+        self.since_seen = {int(s): int(j) for s, j in state.get("since_seen", [])}
+        self.last_reset = {int(s): int(j) for s, j in state.get("last_reset", [])}
         self.late, self.deadline_misses = int(state["late"]), int(state["deadline_misses"])
         self.resumed = self.restored = True
         self._emit(*(Audit(ev) for ev in state["pending_events"]))
@@ -317,12 +332,11 @@ class FusionNode(Node):
         seen = bool(entries) and self._seen(env.step, now)
         for e in entries:
             s = e.sensor
-            if e.since > 0 and s not in self.unsynced:
+            if e.since > 0 and self.since_seen.get(s) != e.since:
                 # The sensor's filter restarted from the prior (a restart without checkpoint, or it
-                # diverged): its cross-covariances with the others are unknown, so it is not fused again.
-                self.unsynced.add(s)
-                self._log("fusion.unsynced", logging.ERROR, sensor=s, step=env.step, since=e.since,
-                          why="the sensor restarted from its prior")
+                # diverged): its cross-covariances with the others are unknown until the ledger forgets.
+                self.since_seen[s] = e.since
+                self._hold_out(s, env.step, "sensor_restarted", since=e.since)
             self._learn_skips(s, env.step, e.updated, e.skipped)
             if seen:
                 self.estimates.setdefault(env.step, {})[s] = (np.array(e.zeta), e.z, e.y, e.updated)
@@ -354,9 +368,39 @@ class FusionNode(Node):
             result = self.journal.correct(j, s, upd)
             if result == "changed" and not upd:
                 self.corrections.append([j, s])
-            elif result == "too_old" and s not in self.unsynced:
-                self.unsynced.add(s)
-                self._log("fusion.unsynced", logging.ERROR, sensor=s, step=j, journal_from=self.journal.oldest)
+            elif result == "too_old" and s not in self.held_out and j >= self.last_reset.get(s, -1):
+                # (a correction for a step before the sensor's last reset changes nothing: the reset wiped it)
+                self._hold_out(s, j, "journal_too_old", journal_from=self.journal.oldest)
+
+    def _hold_out(self, s: int, k: int, why: str, **detail: Any) -> None:
+        """Reset sensor s's ledger blocks at the next step fused and fuse it again ``resync_warmup``
+        steps later (the recursion forgets where the blocks restarted; about 1e-13 after 100 steps of
+        the paper model): the sensor's re-synchronization. Said when asked and when applied."""
+        self.held_out[s] = None
+        self._log("fusion.sensor_held_out", logging.WARNING, sensor=s, step=k, why=why, **detail)
+        self._hold_reasons[s] = (why, {str(key): _plain(v) for key, v in detail.items()})
+
+    def _apply_resets(self, k: int) -> tuple[int, ...]:
+        """The resets asked for since the last step, applied before step k: the blocks, the audit row
+        and the event (action ``resync``), and the step from which each sensor is fused again."""
+        resets = tuple(sorted(s for s, j in self.held_out.items() if j is None))
+        for s in resets:
+            self.defender.reset_sensor(s)
+            self.held_out[s] = k + self.cfg.resync_warmup
+            self.last_reset[s] = k
+            why, detail = self._hold_reasons.pop(s, ("sensor_restarted", {}))
+            body = {"step": k, "sensor": s, "sensor_name": self.model.sensor_names[s], "action": "resync",
+                    "reason": why, "statistic": None, "threshold": None,
+                    "evidence": {**detail, "fused_again_at": k + self.cfg.resync_warmup}}
+            self._resync_bodies.append(body)
+        return resets
+
+    def _held(self, k: int) -> set[int]:
+        """Sensors not fused at step k (held out; released from the step they may be fused again)."""
+        for s in [s for s, j in self.held_out.items() if j is not None and k >= j]:
+            del self.held_out[s]
+            self._log("fusion.sensor_fused_again", sensor=s, step=k)
+        return set(self.held_out)
 
     def _on_admin(self, key: str, payload: bytes) -> None:
         if key != self.topics.readmit:
@@ -523,14 +567,18 @@ class FusionNode(Node):
         u_prev = self.inputs.pop(k) if not input_missing else self.last_u
         mask = self._mask(k, got)
         replayed = self.journal.replay()
-        self.journal.record(k, mode, prev, mask)
-        use = {s: v for s, v in got.items() if v[3] and s not in self.unsynced}
+        self._resync_bodies = []
+        resets = tuple(sorted(s for s, j in self.held_out.items() if j is None))
+        self.journal.record(k, mode, prev, mask, resets=resets)
+        self._apply_resets(k)
+        held = self._held(k)
+        use = {s: v for s, v in got.items() if v[3] and s not in held}
         est = {s: (use[s][0], use[s][1]) for s in sorted(use)}
         y = np.full(m, np.nan)
         for s in use:
             y[s] = use[s][2]
         res = self.defender.step(k, mode, prev, u_prev, est, y, updated=mask)
-        events = self._events(k, res)
+        events = self._resync_bodies + self._events(k, res)
         self.last_u = res.u
         self.first_seen.pop(k, None)
         self.input_asked = {j: t for j, t in self.input_asked.items() if j > k}
@@ -547,7 +595,7 @@ class FusionNode(Node):
             self.defender.prepare(next_mode, mode)
         extra = {"deadline_miss": not complete, "missing": sorted(set(range(m)) - set(got)),
                  "input_missing": input_missing, "skipped": [int(s) for s in np.flatnonzero(~mask)],
-                 "replayed": replayed}
+                 "replayed": replayed, "held": sorted(held), "resets": list(resets)}
         self._emit(Record(self._record(k, mode, res, extra), at=now))
         self.late_from.clear()
         self.corrections.clear()
@@ -623,7 +671,7 @@ class FusionNode(Node):
             "n_accepted": int(res.n_accepted), "safe": res.safe, "precision_lost": bool(res.precision_lost),
             "notices": [[nt.step, nt.kind] for nt in res.notices],
             "missing": extra["missing"], "input_missing": extra["input_missing"], "skipped": extra["skipped"],
-            "unsynced": sorted(self.unsynced), "late_from": list(self.late_from),
+            "unsynced": extra["held"], "resets": extra["resets"], "late_from": list(self.late_from),
             "corrections": list(self.corrections), "replayed": extra["replayed"], "resumed": self.resumed,
             "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
             "rejected": self.receiver.rejects.as_dict(), "late": self.late,

@@ -46,7 +46,7 @@ from mtd.filters import reduce_all
 from mtd.keys import load_node_keys, storage_key
 from mtd.grid import unit_candidates, units_of
 from mtd.model import load_metadata, load_model
-from mtd.nodes.fusion import FusionNode, FusionSettings, NodeConfigError
+from mtd.nodes.fusion import RESYNC_WARMUP, FusionNode, FusionSettings, NodeConfigError
 from mtd.resilient import ResilientConfig
 from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
 from services.protocol import SWITCH_INTERVAL_S, Keychain, SeqSource, Topics
@@ -68,6 +68,7 @@ class FusionConfig:
     lead: int
     checkpoint: Path | None
     journal_horizon: int
+    resync_warmup: int
     exclusion_units: bool
     node_id: str
     deployment: str
@@ -77,6 +78,8 @@ class FusionConfig:
     def from_args(cls, a: argparse.Namespace) -> FusionConfig:
         if a.deadline_ms <= 0:
             raise SystemExit("--deadline-ms must be > 0")
+        if a.resync_warmup < 1:
+            raise SystemExit("--resync-warmup must be >= 1")
         try:
             excl = (ExclusionConfig(q=a.exclusion_q, alpha=a.exclusion_alpha, glr_window=a.glr_window)
                     if a.exclusion else None)
@@ -90,7 +93,7 @@ class FusionConfig:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
                    Path(a.record) if a.record else None, Path(a.audit) if a.audit else None, a.steps, a.lead,
-                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.exclusion_units, a.id,
+                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.resync_warmup, a.exclusion_units, a.id,
                    a.deployment, a.log_level)
 
 
@@ -108,7 +111,7 @@ def build_node(cfg: FusionConfig) -> FusionNode:
     settings = FusionSettings(defender=cfg.defender, lockstep=cfg.mode == "lockstep",
                               deadline_s=cfg.deadline_ms / 1000.0, steps=cfg.steps, lead=cfg.lead,
                               journal_horizon=cfg.journal_horizon, checkpoint=cfg.checkpoint is not None,
-                              candidates=candidates)
+                              candidates=candidates, resync_warmup=cfg.resync_warmup)
     try:
         return FusionNode(model, reduce_all(model), keys, Topics(cfg.deployment), settings, SeqSource().next)
     except NodeConfigError as exc:
@@ -178,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "at start if its MAC verifies (else refused: a fresh start, logged)")
     p.add_argument("--journal-horizon", type=int, default=1024,
                    help="steps of update masks kept to replay the ledger when a sensor reports a skip (default 1024)")
+    p.add_argument("--resync-warmup", type=int, default=RESYNC_WARMUP,
+                   help="a sensor that restarted from its prior is fused again this many steps after fusion reset "
+                        "its ledger blocks; fusion started without a checkpoint in a run under way rebuilds its "
+                        f"ledger over this many steps (default {RESYNC_WARMUP})")
     p.add_argument("--id", default="fusion", help="liveliness id (default fusion)")
     add_common_args(p)
     return p

@@ -134,10 +134,12 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_fusion_stops_fusing_i
 
 def test_nothing_left_to_fuse_does_not_end_fusion():
     """The paper-deploy kill, small: sensor 2 attacked and quarantined, the host of 0 and 1 restarted
-    without checkpoint (resync: unsynced). Fusion must keep running with nothing to fuse."""
+    without checkpoint (resync) and held out longer than the run (it used to be for good). Fusion must
+    keep running with nothing to fuse."""
     model = small_model()
     world = World(model=model, root=ROOT, seed=1, steps=420, attack=AttackSpec("bias", (2,), 8.0, 0),
-                  lockstep=False, hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))), checkpoint_sensors=False)
+                  lockstep=False, hosts=(("sensors_a", (0, 1)), ("sensors_b", (2,))), checkpoint_sensors=False,
+                  resync_warmup=10_000)
     faults = (Crash("sensors_a", 3.0, 3.5, wipe=True),)
     bus = Bus(FaultyLinks(faults=faults, seed=1))
     build(bus, world, _reduced(model))
@@ -251,3 +253,26 @@ def test_fusion_restarted_without_checkpoint_early_in_the_run_starts_from_step_0
     assert not bus.hosts[FUSION].events("fusion.joined")
     ks = [r["k"] for r in _records(bus)]
     assert ks.count(0) == 2 and ks[-1] == 119
+
+
+@pytest.mark.parametrize("warmup", [64, 3])
+def test_a_resynchronized_sensor_is_fused_again_after_its_hold_out(warmup):
+    """A sensor host loses its disk after step 50: its filter restarts from the prior (since > 0),
+    fusion resets its ledger blocks at the next step (audited: action resync), holds it out for the
+    warm-up and then fuses it again; every fused estimate equals the reference that applies the same
+    resets, before, during and after the hold-out. (With the default hold-out the blocks forget the
+    reset long before the sensor is fused again; a hold-out of 3 steps shows that fusion resets them.)"""
+    world = dataclasses.replace(base_world(12, steps=260), checkpoint_sensors=True, resync_warmup=warmup)
+    assert world.attack is None
+    faults = (Crash("sensors_b", 3.0, 3.2, wipe=True),)
+    bus, verdict = run_world(world, faults, 12)
+    assert verdict.ok, verdict.violations
+    assert verdict.compared_steps == world.steps
+    recs = _records(bus)
+    [reset_at] = [r["k"] for r in recs if r["resets"]]
+    assert [r["resets"] for r in recs if r["resets"]] == [[2]]
+    held = [r["k"] for r in recs if r["unsynced"] == [2]]
+    assert held == list(range(reset_at, reset_at + warmup))
+    assert all(2 in r["used"] for r in recs if r["k"] >= reset_at + warmup)
+    resyncs = [key for key in bus.hosts[FUSION].audit if key[2] == "resync"]
+    assert resyncs == [(reset_at, 2, "resync", "sensor_restarted")]

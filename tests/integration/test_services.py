@@ -380,17 +380,18 @@ def test_sigusr1_dumps_stacks_and_the_service_goes_on(reaper, world, router_endp
 
 
 @pytest.mark.time_limit(120)
-def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_not_fused_again(reaper, world, router_endpoint):
+def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_fused_again(reaper, world, router_endpoint):
     """A sensor process killed mid-run and started again without a checkpoint starts from the prior at the
     step it joins (it used to predict through every step it missed until its numbers overflowed and it
-    crash-looped); fusion stops fusing those sensors and goes on."""
+    crash-looped); fusion resets those sensors' ledger blocks, holds them out for --resync-warmup steps
+    (they used to be held out for good) and fuses them again."""
     dep = Deployment(reaper, world, router_endpoint)
     m, k = str(world["model"]), str(world["keys"])
     record = world["dir"] / "fused.jsonl"
     dep.start("router", "router")
     dep.start("scheduler", "scheduler", "--model", m, "--keys", k)
     dep.start("fusion", "fusion", "--model", m, "--keys", k, "--mode", "realtime", "--deadline-ms", "40",
-              "--record", str(record))
+              "--record", str(record), "--resync-warmup", "40")
     dep.start("sensors-a", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4", "--realtime")
     dep.start("sensors-b", "sensor", "--model", m, "--keys", k, "--host", "b", "--ids", "5-9", "--realtime")
     dep.start("plant", "plant", "--model", m, "--keys", k, "--seed", str(SEED), "--steps", "400",
@@ -405,11 +406,16 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_not_fused_again(re
     del dep.procs["sensors-a"]
     dep.start("sensors-a2", "sensor", "--model", m, "--keys", k, "--host", "a", "--ids", "0-4", "--realtime")
     joined = steps()
-    wait_for(lambda: steps() > joined + 60, 40, interval=0.2, what="60 more steps after the restart")
+    wait_for(lambda: steps() > joined + 90, 40, interval=0.2, what="90 more steps after the restart")
     assert dep.procs["sensors-a2"].poll() is None and dep.procs["fusion"].poll() is None
     assert "msg=sensor.resync" in dep.log("sensors-a2") and "service crashed" not in dep.log("sensors-a2")
     codes = dep.stop_all()
     assert all(code == 0 for code in codes.values()), codes
     records = [r for r in read_jsonl(record) if "k" in r]
-    assert records[-1]["unsynced"] == [0, 1, 2, 3, 4]
-    assert set(records[-1]["used"]) == {5, 6, 7, 8, 9}
+    [reset_at] = [r["k"] for r in records if r["resets"]]
+    assert [r["resets"] for r in records if r["resets"]] == [[0, 1, 2, 3, 4]]
+    held = [r for r in records if r["unsynced"]]
+    assert [r["k"] for r in held] == list(range(reset_at, reset_at + 40))
+    assert all(r["unsynced"] == [0, 1, 2, 3, 4] and set(r["used"]) <= {5, 6, 7, 8, 9} for r in held)
+    again = [r for r in records if r["k"] >= reset_at + 40 and not r["deadline_miss"]]
+    assert len(again) >= 20 and all(set(r["used"]) == set(range(10)) and r["unsynced"] == [] for r in again)

@@ -391,3 +391,31 @@ def test_a_ledger_warmed_up_from_the_prior_forgets_its_start_and_says_how_far_it
             assert err < 1e-12 and spread < 1e-9
         else:
             assert err > 1e-3 and spread > 1e-3
+
+
+def test_reset_blocks_are_forgotten_within_the_hold_out(paper):
+    """A sensor's blocks reset at step 300 (its filter restarted: own block the prior's, cross blocks
+    0) and the ledger run on: after fusion's hold-out of 256 steps (mtd.nodes.fusion RESYNC_WARMUP) it
+    agrees with the ledger that was never reset to 1e-12 (measured: 1e-16 from 50 steps on), so
+    whatever the true cross-covariances were, the blocks are right again; 10 steps after the reset
+    they are still off (1.8e-4). The reset leaves the other sensors' blocks alone and the stacked
+    covariance positive semi-definite."""
+    reduced = reduce_all(paper)
+    rng = np.random.default_rng(9)
+    N = paper.epoch_length
+    modes = rng.integers(0, paper.n_modes, 600 // N + 1).repeat(N)[:600]
+    kept, reset = CrossCovarianceLedger(paper, reduced), CrossCovarianceLedger(paper, reduced)
+    s = 3
+    for k in range(600):
+        if k == 300:
+            before = reset.P.copy()
+            reset.reset_blocks([s])
+            others = [i for i in range(paper.m) if i != s]
+            idx = np.concatenate([np.arange(reset.offsets[i], reset.offsets[i + 1]) for i in others])
+            assert np.array_equal(reset.P[np.ix_(idx, idx)], before[np.ix_(idx, idx)])
+            assert np.linalg.eigvalsh(reset.P).min() >= -1e-9 * np.abs(reset.P).max()
+        for led in (kept, reset):
+            led.step(int(modes[k]), int(modes[k - 1]) if k else None)
+        if k == 309:
+            assert np.abs(reset.P - kept.P).max() / np.abs(kept.P).max() > 1e-6   # 1.8e-4 measured
+    assert np.abs(reset.P - kept.P).max() / np.abs(kept.P).max() < 1e-12
