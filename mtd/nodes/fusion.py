@@ -193,10 +193,9 @@ class FusionNode(Node):
         self.corrections: list[list[int]] = []      # (step, sensor) whose mask was corrected to "skipped"
         self.pending_events: list[dict[str, Any]] = []   # rows of the step being checkpointed
         self.resumed = False
-        # Joining a run under way (no checkpoint): the first plant input's step, the step joined at.
+        # Joining a run under way (no checkpoint): whether a step was fused with data yet, the step joined at.
         self.restored = False
-        self.fused_any = False
-        self.first_input: int | None = None
+        self.fused_data = False
         self.joining: int | None = None
 
     # ------------------------------------------------------------------ queries
@@ -291,8 +290,6 @@ class FusionNode(Node):
             return
         self.book.advance(env.step)
         self.newest_input = max(self.newest_input, env.step)
-        if self.first_input is None:
-            self.first_input = env.step
         if self._seen(env.step, now):
             self.inputs[env.step] = u
 
@@ -469,10 +466,10 @@ class FusionNode(Node):
 
     def due(self, now: float) -> list[Action]:
         self._readmissions()
-        if (self.joining is None and not self.restored and not self.fused_any and self.first_input is not None
-                and self.first_input >= self.cfg.resync_after):
-            self.joining = self.first_input
-        if self.joining is not None and not self._join(self.joining, now):
+        if (self.joining is None and not self.restored and not self.fused_data
+                and self.newest_input - self.next_k >= self.cfg.resync_after):
+            self.joining = self.newest_input
+        if self.joining is not None and not self._join(max(self.joining, self.newest_input), now):
             return self._take()
         while not self.done and self._ready(self.next_k, now):
             k = self.next_k
@@ -488,8 +485,9 @@ class FusionNode(Node):
         return self._take()
 
     def _join(self, k0: int, now: float) -> bool:
-        """Join a run under way at step ``k0`` (the first plant input seen; the trusted plant, not a
-        sensor host, says where the run is), having no checkpoint. The ledger depends only on the modes
+        """Join a run under way at step ``k0`` (the newest plant input seen when the modes it needs are
+        in: the trusted plant, not a sensor host, says where the run is, and a replayed old input
+        cannot hold fusion back, since the live plant's newer ones move k0 on), having no checkpoint. The ledger depends only on the modes
         (and update masks): it is rebuilt by its recursion from the prior over the ``resync_warmup``
         steps before k0, every sensor taken as updated, and recorded in the journal, so skips the
         sensors report for those steps are replayed as usual. Everything that depends on data starts
@@ -506,6 +504,9 @@ class FusionNode(Node):
         modes = {j: self.book.mode(j) for j in range(first, k0)}
         steps = [(int(modes[j]), int(modes[j - 1]) if j > first else None) for j in range(first, k0)]  # type: ignore[arg-type]
         ones = np.ones(m, dtype=bool)
+        # (a fusion that already fused steps with no data, from step 0, starts its ledger and journal again)
+        self.defender.ledger.P = self.defender.ledger.gains = None
+        self.journal = LedgerJournal(self.defender.ledger, m, horizon=self.cfg.journal_horizon)
         for j, (mode, prev) in zip(range(first, k0), steps, strict=True):
             self.journal.record(j, mode, prev, ones)
             self.defender.ledger.step(mode, prev, ones)
@@ -513,7 +514,7 @@ class FusionNode(Node):
         P = self.defender.ledger.P
         spread = 0.0 if first == 0 or P is None else warmup_spread(self.model, self.reduced, steps, P)
         self.defender.rejoin()
-        self.next_k, self.joining, self.fused_any = k0, None, True
+        self.next_k, self.joining, self.fused_data = k0, None, True
         self.applied_through = [first - 1] * m
         for table in (self.estimates, self.inputs, self.first_seen):
             for j in [j for j in table if j < k0]:
@@ -600,7 +601,7 @@ class FusionNode(Node):
         self.late_from.clear()
         self.corrections.clear()
         self.resumed = False
-        self.fused_any = True
+        self.fused_data = self.fused_data or bool(use)
 
     def _events(self, k: int, res: StepResult) -> list[dict[str, Any]]:
         names = self.model.sensor_names

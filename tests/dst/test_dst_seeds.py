@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -276,3 +277,41 @@ def test_a_resynchronized_sensor_is_fused_again_after_its_hold_out(warmup):
     assert all(2 in r["used"] for r in recs if r["k"] >= reset_at + warmup)
     resyncs = [key for key in bus.hosts[FUSION].audit if key[2] == "resync"]
     assert resyncs == [(reset_at, 2, "resync", "sensor_restarted")]
+
+
+def test_a_replayed_old_input_does_not_make_a_fresh_fusion_start_in_the_past():
+    """Replay windows start empty after a restart, so a network attacker can hand a fusion that has
+    just lost its disk a genuine plant input of an old step (here step 2, below RESYNC_AFTER). Fusion
+    comes back just after the plant published (at 5.302 s), so the replayed input is alone for almost a
+    period: fusion starts from step 0 and fuses steps 0-2 with no data. It used to go on from there
+    (fusing every missed step with no data); now, as soon as the live plant's next input shows it is
+    RESYNC_AFTER steps or more behind with nothing fused from data, it joins at the plant's step."""
+    faults = (Crash(FUSION, 5.0, 5.304, wipe=True),)
+    model = small_model()
+    world = World(model=model, root=ROOT, seed=4, steps=260, attack=AttackSpec("guess", (2,), 8.0, 0),
+                  lockstep=False, defender=DefenderConfig(feedback=False), hosts=(("sensors_a", (0, 1)),
+                  ("sensors_b", (2,))), checkpoint_sensors=False, checkpoint_fusion=False)
+    bus = Bus(FaultyLinks(faults=faults, seed=4))
+    build(bus, world, _reduced(model))
+    install(bus, faults)
+    inputs: list[tuple[float, Any]] = []
+    deliver = bus._deliver
+
+    def spy(dst, msg, delay):   # records what fusion is sent, as a sniffer would
+        if dst.name == FUSION and msg.tag == "input":
+            inputs.append((bus.now, msg))
+        deliver(dst, msg, delay)
+
+    bus._deliver = spy
+    # Just after the restart (the live plant's next input is 49 ms away), the input of step 2.
+    bus.at(5.304 + 1e-4, lambda: deliver(bus.hosts[FUSION], inputs[2][1], 0.0))
+    bus.run(world.steps / world.rate + 5, stop=lambda: bus.hosts[FUSION].finished is not None
+            and bus.hosts[PLANT].finished is not None)
+    recs = _records(bus)
+    ks = [r["k"] for r in recs]
+    restart = next(i for i in range(1, len(ks)) if ks[i] != ks[i - 1] + 1)
+    [(t_join, log)] = bus.hosts[FUSION].events("fusion.joined")
+    joined = ks.index(log.fields["step"], restart)
+    assert ks[restart:joined] == list(range(joined - restart)) and joined - restart <= 3, ks[restart:joined + 1]
+    assert log.fields["step"] >= 100 and t_join < 5.304 + 1.0 / world.rate + 0.01
+    assert ks[joined:] == list(range(ks[joined], world.steps))

@@ -417,5 +417,10 @@ def test_a_sensor_restarted_without_checkpoint_resyncs_and_is_fused_again(reaper
     held = [r for r in records if r["unsynced"]]
     assert [r["k"] for r in held] == list(range(reset_at, reset_at + 40))
     assert all(r["unsynced"] == [0, 1, 2, 3, 4] and set(r["used"]) <= {5, 6, 7, 8, 9} for r in held)
-    again = [r for r in records if r["k"] >= reset_at + 40 and not r["deadline_miss"]]
-    assert len(again) >= 20 and all(set(r["used"]) == set(range(10)) and r["unsynced"] == [] for r in again)
+    after = [r for r in records if r["k"] >= reset_at + 40]
+    assert after and all(r["unsynced"] == [] for r in after)
+    # fused again: every complete step uses every sensor that updated (a reading skipped on the loaded
+    # machine leaves its sensor out of that one step, as anywhere in a realtime run)
+    again = [r for r in after if not r["deadline_miss"]]
+    assert len(again) >= 20 and all(set(r["used"]) == set(range(10)) - set(r["skipped"]) for r in again), [
+        (r["k"], r["used"], r["skipped"]) for r in again if set(r["used"]) != set(range(10)) - set(r["skipped"])][:5]
