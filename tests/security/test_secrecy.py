@@ -114,6 +114,38 @@ def _float_patterns(values: np.ndarray) -> set[bytes]:
     return {struct.pack(">d", v) for v in flat} | {struct.pack("<d", v) for v in flat}
 
 
+def _occurring(blob: bytes, patterns: set[bytes]) -> list[bytes]:
+    """The 8-byte patterns that occur anywhere in ``blob`` (what ``p in blob`` says for each, without a
+    scan of the capture per pattern: 31 s for 1,200 patterns on a 34 MB capture). At each of the eight
+    byte offsets the blob is read as little-endian 64-bit words, which are looked up among the sorted
+    patterns."""
+    keys = np.sort(np.frombuffer(b"".join(sorted(patterns)), dtype="<u8"))
+    hits: set[int] = set()
+    for off in range(8):
+        count = (len(blob) - off) // 8
+        if count <= 0 or not keys.size:
+            continue
+        words = np.frombuffer(blob, dtype="<u8", count=count, offset=off)
+        idx = np.minimum(np.searchsorted(keys, words), keys.size - 1)
+        hits.update(words[keys[idx] == words].tolist())
+    return sorted(p for p in patterns if int.from_bytes(p, "little") in hits)
+
+
+def test_the_capture_search_finds_what_a_substring_search_finds():
+    """_occurring against ``p in blob``, on random bytes with planted patterns at every offset."""
+    rng = np.random.default_rng(3)
+    blob = bytearray(rng.integers(0, 256, 20_011, dtype=np.uint8).tobytes())
+    planted = [struct.pack("<d", v) for v in rng.standard_normal(9)]
+    for i, pat in enumerate(planted):
+        at = 1000 * i + i % 8
+        blob[at:at + 8] = pat
+    blob[-8:] = planted[0][::-1]                 # at the very end, and a pattern of its own
+    patterns = set(planted) | {planted[0][::-1]} | {struct.pack(">d", v) for v in rng.standard_normal(50)}
+    blob = bytes(blob)
+    assert _occurring(blob, patterns) == sorted(p for p in patterns if p in blob)
+    assert len(_occurring(blob, patterns)) >= 10
+
+
 def _judge_capture(path, records: list[dict], truth: list[dict]) -> dict:
     """What the third-party client saw: every body sealed, and no number of the run in any payload."""
     lines = [line.split(b" ", 1) for line in path.read_bytes().splitlines() if b" " in line]
@@ -126,7 +158,7 @@ def _judge_capture(path, records: list[dict], truth: list[dict]) -> dict:
     numbers = numbers[np.linspace(0, len(numbers) - 1, min(600, len(numbers))).astype(int)]
     patterns = _float_patterns(numbers)
     blob = b"\n".join(payloads)
-    found = sorted(p.hex() for p in patterns if p in blob)
+    found = [p.hex() for p in _occurring(blob, patterns)]
     return {"messages": len(payloads), "sealed": sealed, "numbers_checked": len(patterns) // 2,
             "plaintext_numbers_found": found[:10]}
 
