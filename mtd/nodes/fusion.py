@@ -13,6 +13,12 @@ Missing things become queries and the node waits in state: the mode of a step (`
 retried every 0.5 s) and, in realtime, a lost input (``plant/history/input``, waited for at most
 ``INPUT_WAIT_S``; without it the step uses fusion's own last u, as a deadline miss).
 
+Without a checkpoint, a fusion that finds the plant ``resync_after`` steps or more ahead of it (and has
+fused nothing from data) joins the run at the plant's step (:meth:`FusionNode._join`: the ledger
+rebuilt from the modes, the rest afresh). A sensor whose filter restarted from its prior (``since``)
+has its ledger blocks reset and is held out for ``resync_warmup`` steps, then fused again
+(:meth:`FusionNode._hold_out`). docs/services.md "Known gaps" says why and what was measured.
+
 A host message authenticates all its entries with the host's one key; fusion's key file says which
 sensors each host owns (:meth:`Keychain.hosts`). An entry for a sensor the host does not own (or one
 named twice) is refused: counted as ``unknown_source``, logged, and audited (action ``refused``,
