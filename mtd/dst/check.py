@@ -16,7 +16,7 @@ forged copy cannot enter it. Invariants:
 - ``no_honest_quarantine``: nobody outside the attacked set is ever quarantined;
 - ``audit_once``: each decision (quarantine, readmission, centralized alarm: step, sensor, action,
   reason) is made once and is in the audit log;
-- ``finished``: fusion processed every step;
+- ``finished``: fusion processed every step (from the step it joined, for a fusion that lost its disk);
 - ``recovered``: from ``RECOVERY_S`` after the last fault healed, every step is complete (every
   sensor not resynced delivered in time, the input there; a crash loop heals when its host runs
   again, and the sensors of a host the supervisor gave up on are not expected);
@@ -201,7 +201,10 @@ def check(bus: Bus, world: World, faults: tuple[Fault, ...], reduced: list[Reduc
     attacked = tuple(world.attack.sensors) if world.attack is not None else ()
     recs = _records(bus, v)
     torn = any(isinstance(f, Crash) and f.host == FUSION and f.torn is not None for f in faults)
-    if bus.hosts[FUSION].finished is None or (len(recs) < world.steps and not torn):
+    # A fusion that lost its disk and joined the run under way fuses every step from the one it joined.
+    joins = [k for k, r in recs.items() if r.get("joined")]
+    first = max(joins, default=0)
+    if bus.hosts[FUSION].finished is None or (not torn and any(k not in recs for k in range(first, world.steps))):
         v.fail(f"finished: fusion recorded {len(recs)} of {world.steps} steps")
     _check_decisions(bus, recs, attacked, v)
     truth = {r["k"]: r for r in bus.hosts[PLANT].records if "k" in r and "x" in r}
@@ -303,10 +306,21 @@ def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarr
     m = world.model.m
     ref = Defender(world.model, world.defender, reduced)
     last_u = None
+    joins = sorted(k for k, r in recs.items() if r.get("joined"))
+    lost = False
     for k in range(world.steps):
         r = recs.get(k)
-        if r is None:
-            return   # a record lost with a torn crash: what fusion had at k is unknown from here on
+        if r is None or (lost and not r.get("joined")):
+            # A record lost (a torn crash, or fusion down): what fusion had from here on is unknown until
+            # it joins the run again (a fusion that lost its disk), if it does; judged again from there.
+            if not any(j > k for j in joins):
+                return
+            lost = True
+            continue
+        lost = False
+        if r.get("joined"):
+            # fusion joined at k without a checkpoint: a new defender, its ledger rebuilt over the warm-up
+            ref, last_u = _joined_reference(world, reduced, modes, updated, *r["joined"]), None
         mode, prev = int(modes[k]), (int(modes[k - 1]) if k else None)
         est, y = {}, np.full(m, np.nan)
         for s in range(m):
@@ -326,6 +340,18 @@ def _reference_fusion(world: World, reduced: list[ReducedModel], modes: np.ndarr
         if not err <= TOLERANCE:
             v.fail(f"fused_equals_reference: step {k} off by {err:.3g} (used {r['used']}, missing {r['missing']})")
             return
+
+
+def _joined_reference(world: World, reduced: list[ReducedModel], modes: np.ndarray, updated: np.ndarray,
+                      first: int, k0: int) -> Defender:
+    """The reference defender of a fusion that joined at ``k0``: fresh, its ledger run from the prior
+    over steps ``first .. k0 - 1`` with the sensors' actual update masks (the skips they report, which
+    fusion replays), the rest as at step 0 (Defender.rejoin)."""
+    ref = Defender(world.model, world.defender, reduced)
+    for j in range(first, k0):
+        ref.ledger.step(int(modes[j]), int(modes[j - 1]) if j > first else None, updated[j])
+    ref.rejoin()
+    return ref
 
 
 def _healed_at(f: Fault, bus: Bus) -> float:

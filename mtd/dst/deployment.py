@@ -21,7 +21,7 @@ from mtd.filters import ReducedModel, reduce_all
 from mtd.keys import NodeKeys, default_nodes, node_keys, schedule_secret
 from mtd.model import Model
 from mtd.nodes.attacker import AttackerNode, AttackerSettings
-from mtd.nodes.fusion import RESYNC_WARMUP, FusionNode, FusionSettings
+from mtd.nodes.fusion import RESYNC_AFTER, RESYNC_WARMUP, FusionNode, FusionSettings
 from mtd.nodes.plant import PlantNode, PlantSettings
 from mtd.nodes.protocol import Keychain, Topics
 from mtd.nodes.scheduler import SchedulerNode, SchedulerSettings
@@ -58,6 +58,8 @@ class World:
     lead: int = 2
     #: fusion's hold-out of a re-synchronizing sensor and its join warm-up (FusionSettings.resync_warmup)
     resync_warmup: int = RESYNC_WARMUP
+    #: how far behind the plant a fusion without checkpoint joins the run (FusionSettings.resync_after)
+    resync_after: int = RESYNC_AFTER
 
     def sensor_hosts(self) -> tuple[tuple[str, tuple[int, ...]], ...]:
         if self.hosts:
@@ -107,7 +109,7 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
                                                  SchedulerSettings(lead=world.lead), seq))
     fusion_settings = FusionSettings(defender=world.defender, lockstep=world.lockstep, deadline_s=world.deadline_s,
                                      steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion,
-                                     resync_warmup=world.resync_warmup)
+                                     resync_warmup=world.resync_warmup, resync_after=world.resync_after)
     bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
     for name, ids in world.sensor_hosts():
         settings = SensorSettings(ids=ids, host=host_name(name), tampered=tuple(i for i in ids if i in attacked),

@@ -203,6 +203,7 @@ class FusionNode(Node):
         self.restored = False
         self.fused_data = False
         self.joining: int | None = None
+        self._joined: list[int] | None = None      # [first warm-up step, step joined], for the next record
 
     # ------------------------------------------------------------------ queries
     def _query_payload(self, step: int) -> bytes:
@@ -521,7 +522,15 @@ class FusionNode(Node):
         spread = 0.0 if first == 0 or P is None else warmup_spread(self.model, self.reduced, steps, P)
         self.defender.rejoin()
         self.next_k, self.joining, self.fused_data = k0, None, True
-        self.applied_through = [first - 1] * m
+        self.last_u = None              # (a fusion that fused steps with no data: their inputs mean nothing)
+        self._joined = [first, k0]
+        # Skips the sensors reported before the join, for warm-up steps: corrections (replayed at the next
+        # step); older ones are forgotten with the recursion's start.
+        for s in range(m):
+            for j in sorted(x for x in self.future_skips[s] if first <= x < k0):
+                self.journal.correct(j, s, False)
+            self.future_skips[s] = {x for x in self.future_skips[s] if x >= k0}
+        self.applied_through = [max(a, first - 1) for a in self.applied_through]
         for table in (self.estimates, self.inputs, self.first_seen):
             for j in [j for j in table if j < k0]:
                 del table[j]
@@ -607,6 +616,7 @@ class FusionNode(Node):
         self.late_from.clear()
         self.corrections.clear()
         self.resumed = False
+        self._joined = None
         self.fused_data = self.fused_data or bool(use)
 
     def _events(self, k: int, res: StepResult) -> list[dict[str, Any]]:
@@ -681,6 +691,7 @@ class FusionNode(Node):
             "unsynced": extra["held"], "resets": extra["resets"], "late_from": list(self.late_from),
             "corrections": list(self.corrections), "replayed": extra["replayed"], "resumed": self.resumed,
             "events": [[ev.step, ev.sensor, ev.action, ev.reason] for ev in res.events],
+            "joined": self._joined,
             "rejected": self.receiver.rejects.as_dict(), "late": self.late,
         }
 

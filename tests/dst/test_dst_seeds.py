@@ -315,3 +315,27 @@ def test_a_replayed_old_input_does_not_make_a_fresh_fusion_start_in_the_past():
     assert ks[restart:joined] == list(range(joined - restart)) and joined - restart <= 3, ks[restart:joined + 1]
     assert log.fields["step"] >= 100 and t_join < 5.304 + 1.0 / world.rate + 0.01
     assert ks[joined:] == list(range(ks[joined], world.steps))
+
+
+FUSION_WIPE_SEEDS = int(os.environ.get("MTD_DST_FUSION_WIPE_SEEDS", "30"))
+
+
+def test_seeds_where_fusion_loses_its_disk_keep_every_invariant():
+    """The fault a hand-run found (fusion restarted without its checkpoint), over seeds: each default
+    seed's faults plus a crash of fusion that loses its disk between 30 % and 50 % of the run, with
+    fusion joining when 8 or more steps behind. The checker follows the join (a fresh reference
+    defender with the ledger rebuilt the same way) and judges every other invariant as ever."""
+    failed = []
+    joined = 0
+    for seed in range(FUSION_WIPE_SEEDS):
+        world = dataclasses.replace(base_world(seed, steps=60), resync_after=8)
+        rng = np.random.default_rng([seed, 11])
+        horizon = world.steps / world.rate
+        start = float(rng.uniform(0.3, 0.5) * horizon)
+        faults = faults_of(seed, world) + (Crash(FUSION, start, start + float(rng.uniform(0.4, 0.8)), wipe=True),)
+        bus, verdict = run_world(world, faults, seed)
+        joined += len(bus.hosts[FUSION].events("fusion.joined"))
+        if not verdict.ok:
+            failed.append((seed, verdict.violations[:3]))
+    assert not failed, failed
+    assert joined >= FUSION_WIPE_SEEDS // 2, joined      # most seeds join (a wipe may come before step 8)
