@@ -176,11 +176,16 @@ def _reference_sensors(world: World, reduced: list[ReducedModel], modes: np.ndar
 
 
 def _records(bus: Bus, verdict: Verdict) -> dict[int, dict[str, Any]]:
+    """Fusion's record of each step. A step recorded twice is a violation, except one that a fusion which
+    lost its disk fused again with no data and decided nothing on, before it found the run under way
+    and joined it (the first record stands)."""
+    steps = [r for r in bus.hosts[FUSION].records if "k" in r]
+    last_join = max((r["k"] for r in steps if r.get("joined")), default=-1)
     recs: dict[int, dict[str, Any]] = {}
-    for r in bus.hosts[FUSION].records:
-        if "k" not in r:
-            continue
+    for r in steps:
         if r["k"] in recs:
+            if r["k"] < last_join and not r["used"] and not r["events"] and not r["central_alarm"]:
+                continue
             verdict.fail(f"audit_once: step {r['k']} fused twice")
         recs[r["k"]] = r
     return recs

@@ -64,6 +64,9 @@ RESYNC_AFTER = 50
 RESYNC_WARMUP = 256
 #: A rebuilt ledger farther than this from a shorter rebuild (mtd.filters.warmup_spread) is said to be so.
 RESYNC_SPREAD = 1e-9
+#: A fresh fusion whose sensors are far ahead waits this long at most for a plant input to say where the
+#: run is, before it fuses the steps it missed with no data.
+JOIN_WAIT_S = 2.0
 
 
 class NodeConfigError(ValueError):
@@ -204,6 +207,7 @@ class FusionNode(Node):
         self.fused_data = False
         self.joining: int | None = None
         self._joined: list[int] | None = None      # [first warm-up step, step joined], for the next record
+        self._join_wait_from: float | None = None   # when a fresh fusion began to wait for the plant's step
 
     # ------------------------------------------------------------------ queries
     def _query_payload(self, step: int) -> bytes:
@@ -445,6 +449,8 @@ class FusionNode(Node):
         the next poll), the end of a wait for a lost input; else 50 ms (a message wakes the runtime
         anyway; the mode book's 0.5 s retries need no finer clock)."""
         timers = [0.05]
+        if self._join_wait_from is not None and not self.fused_data:
+            timers.append(self._join_wait_from + JOIN_WAIT_S - now)
         if not self.cfg.lockstep:
             started = [t for j, t in self.first_seen.items() if j >= self.next_k]
             if started:
@@ -476,6 +482,8 @@ class FusionNode(Node):
         if (self.joining is None and not self.restored and not self.fused_data
                 and self.newest_input - self.next_k >= self.cfg.resync_after):
             self.joining = self.newest_input
+        if self.joining is None and self._waiting_for_the_plant(now):
+            return self._take()
         if self.joining is not None and not self._join(max(self.joining, self.newest_input), now):
             return self._take()
         while not self.done and self._ready(self.next_k, now):
@@ -490,6 +498,21 @@ class FusionNode(Node):
         if self.done:
             self._emit(Stop(0))
         return self._take()
+
+    def _waiting_for_the_plant(self, now: float) -> bool:
+        """A fresh fusion (no checkpoint, nothing fused from data) holding estimates ``resync_after``
+        steps or more ahead of its next step, but no plant input that far: the run is under way and the
+        plant's inputs are late or lost. It waits (at most JOIN_WAIT_S) for one to join at, instead of
+        fusing every step it missed with no data. The sensors' steps only make it wait: a sensor host
+        must not choose where fusion joins."""
+        if (self.restored or self.fused_data or not self.estimates
+                or max(self.estimates) - self.next_k < self.cfg.resync_after):
+            return False
+        if self._join_wait_from is None:
+            self._join_wait_from = now
+            self._log("fusion.waiting_for_plant", logging.WARNING, next_step=self.next_k,
+                      sensors_at=max(self.estimates), newest_input=self.newest_input)
+        return now - self._join_wait_from < JOIN_WAIT_S
 
     def _join(self, k0: int, now: float) -> bool:
         """Join a run under way at step ``k0`` (the newest plant input seen when the modes it needs are
