@@ -17,6 +17,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .linalg import cho, cho_solve, solve_lower
+from .memo import active, array_key
 from .model import Model
 from .observability import SensorSubspace, subspaces
 
@@ -163,8 +164,26 @@ def central_gain(model: Model, P: np.ndarray | None, mode: int, prev_mode: int |
     The formulas of :func:`kf_gain` and :func:`joseph`, with fewer numpy calls (at n = 15 a call costs
     more than its arithmetic): C P^- is formed once for S and K, all sensors need no fancy indexing,
     and S is factored as computed (Cholesky reads its lower triangle; no symmetrization).
+    Inside a :class:`mtd.memo.GainMemo` block it is looked up by (model, modes, ``used``, P's bytes).
     """
     prev = prev_mode if prev_mode is not None else mode
+    memo = active()
+    if memo is None:
+        return _central_gain(model, P, mode, prev, used, eye)
+    idx_key = None if used is None else array_key(np.asarray(used, dtype=int))
+    g = memo.get(("central", model, mode, prev, idx_key, array_key(P)),
+                 lambda: _without_base(_central_gain(model, P, mode, prev,
+                                                     None if used is None else np.array(used, dtype=int), eye)))
+    return CentralGain(g.mode, g.prev_mode, g.idx, g.C, g.K, g.P_pred, g.P, g.L, P, g.full)
+
+
+def _without_base(g: CentralGain) -> CentralGain:
+    """The gain to share: ``base`` (the caller's covariance, an identity) is set per caller."""
+    return CentralGain(g.mode, g.prev_mode, g.idx, g.C, g.K, g.P_pred, g.P, g.L, None, g.full)
+
+
+def _central_gain(model: Model, P: np.ndarray | None, mode: int, prev: int, used: np.ndarray | None,
+                  eye: np.ndarray | None) -> CentralGain:
     # P_{k|k-1} = A P A^T + Q (P0 before the first step; not symmetrized: S is factored from its lower
     # triangle and the Joseph update below is)
     if P is None:
@@ -270,8 +289,19 @@ class LocalGain:
 def local_gain(rm: ReducedModel, P: np.ndarray | None, mode: int, prev_mode: int | None = None,
                eye: np.ndarray | None = None) -> LocalGain:
     """:meth:`ReducedFilter.gain` as a function of the filter's covariance ``P`` (None: before the
-    first step), so runs on the same modes share it. ``eye``: the r x r identity (saves building it)."""
+    first step), so runs on the same modes share it. ``eye``: the r x r identity (saves building it).
+    Inside a :class:`mtd.memo.GainMemo` block it is looked up by (reduced model, modes, P's bytes)."""
     prev = prev_mode if prev_mode is not None else mode
+    memo = active()
+    if memo is None:
+        return _local_gain(rm, P, mode, prev, eye)
+    g = memo.get(("local", rm, mode, prev, array_key(P)), lambda: _local_gain(rm, P, mode, prev, eye, shared=True))
+    return LocalGain(g.mode, g.prev_mode, g.c, g.K, g.S, g.P, g.P_pred, P)
+
+
+def _local_gain(rm: ReducedModel, P: np.ndarray | None, mode: int, prev: int, eye: np.ndarray | None,
+                shared: bool = False) -> LocalGain:
+    """:func:`local_gain` computed; ``shared``: without ``base`` (set per caller)."""
     # P^{s,s}_{k|k-1} = A P A^T + Q_{s,s} (P0 before the first step)
     P_pred = rm.P0.copy() if P is None else predict_cov(P, rm.A[prev], rm.Q)
     c = rm.c[mode]
@@ -282,7 +312,7 @@ def local_gain(rm: ReducedModel, P: np.ndarray | None, mode: int, prev_mode: int
     # Joseph form P = (I - K c) P^- (I - K c)^T + R_ss K K^T (K[:, None] * c is np.outer(K, c))
     IKC = (np.eye(rm.dim) if eye is None else eye) - K[:, None] * c
     P_post = IKC @ P_pred @ IKC.T + rm.R * (K[:, None] * K)
-    return LocalGain(mode, prev, c, K, S, 0.5 * (P_post + P_post.T), P_pred, P)
+    return LocalGain(mode, prev, c, K, S, 0.5 * (P_post + P_post.T), P_pred, None if shared else P)
 
 
 class ReducedFilter:
@@ -395,6 +425,7 @@ class CrossCovarianceLedger:
         self._cflat = self.Cbar.sum(axis=1)                            # (l, sum r): C_{k,s} on block s
         self._blocks: dict[str, Any] | None = None                               # constants of the block form
         self._recent: tuple[Any, ...] = ()                                       # last 2 (exactly symmetric) P_k out
+        self._memo_key = ("ledger", model, *reduced)                             # constants, by identity
 
     @property
     def size(self) -> int:
@@ -404,12 +435,23 @@ class CrossCovarianceLedger:
         return self.T.T @ self.model.P0 @ self.T
 
     def step(self, mode: int, prev_mode: int | None = None, updated: np.ndarray | None = None) -> np.ndarray:
-        """Advance to the posterior of step k. Returns the stacked posterior covariance."""
+        """Advance to the posterior of step k. Returns the stacked posterior covariance.
+
+        Inside a :class:`mtd.memo.GainMemo` block the step is looked up by (model, reduced models,
+        form, modes, mask, P's bytes): the same numbers, shared and read-only."""
         m = len(self.reduced)
         upd = np.ones(m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
         a = prev_mode if prev_mode is not None else mode
-        step = self._step_blocks if self.size > self.DENSE_MAX else self._step_dense
-        self.P, self.gains = step(mode, a, upd)
+        blocks = self.size > self.DENSE_MAX
+        step = self._step_blocks if blocks else self._step_dense
+        memo = active()
+        if memo is None:
+            self.P, self.gains = step(mode, a, upd)
+            return self.P
+        key = (self._memo_key, blocks, mode, a, upd.tobytes(), array_key(self.P))
+        self.P, self.gains = memo.get(key, lambda: step(mode, a, upd))
+        if blocks:
+            self._recent = (self.P, *self._recent[:1])   # exactly symmetric, as if computed here
         return self.P
 
     def _step_dense(self, mode: int, a: int, upd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

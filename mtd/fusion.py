@@ -26,6 +26,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .linalg import cho, cho_solve
+from .memo import active, array_key
 
 #: Default eps of P~ = P + eps I, relative to the mean diagonal of the fused block of P.
 EPS_REL = 1e-9
@@ -80,12 +81,26 @@ def gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, *, n: int | None = None,
     """GLS fusion weights of the given sensors (see :func:`fuse_gls` for the parameters).
 
     ``n`` (state dimension) is needed only when ``T_blocks`` is empty; ``stacked`` is
-    ``np.hstack(T_blocks)`` if the caller keeps it (fused sets change rarely).
+    ``np.hstack(T_blocks)`` if the caller keeps it (fused sets change rarely). Inside a
+    :class:`mtd.memo.GainMemo` block the gain is looked up by the bytes of ``T_blocks``, ``P`` and
+    ``lost`` and the other arguments (the same numbers, shared and read-only).
     """
     if not T_blocks:
         if n is None:
             raise ValueError("gls_gain: n is required when no sensor is fused")
         return GlsGain(np.zeros((n, 0)), np.eye(n), np.full((n, n), np.nan), used, True, np.eye(n))
+    memo = active()
+    if memo is None:
+        return _gls_gain(T_blocks, P, eps, eps_rel, used, lost, rank_rtol, stacked)
+    key = ("gls", tuple(array_key(np.asarray(t)) for t in T_blocks), array_key(np.asarray(P)), eps, eps_rel,
+           tuple(used), array_key(None if lost is None else np.asarray(lost)), rank_rtol)
+    # (lost copied: the shared result holds it read-only, the caller's array stays as it was)
+    return memo.get(key, lambda: _gls_gain(T_blocks, P, eps, eps_rel, used, None if lost is None else np.array(lost),
+                                           rank_rtol, stacked))
+
+
+def _gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, eps: float | None, eps_rel: float, used: tuple[int, ...],
+              lost: np.ndarray | None, rank_rtol: float, stacked: np.ndarray | None) -> GlsGain:
     n = T_blocks[0].shape[0]
     T = np.hstack(T_blocks) if stacked is None else stacked
     # P~ = P + eps I (added to the diagonal only: the same numbers as adding eps * I)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtd.filters import ReducedModel, reduce_all
+from mtd.memo import GainMemo
 from mtd.model import Model
 from mtd.sim import AttackSpec
 
@@ -40,7 +41,7 @@ from .faults import Crash, CrashLoop, Fault, FaultyLinks, describe, draw, draw_c
 from .supervisor import BACKOFF_S, Policy, RestartPolicy, VirtualSupervisor
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "outcomes", "soak",
-           "default_jobs", "main"]
+           "default_jobs", "shared_gains", "main"]
 
 ROOT = bytes(range(32))
 
@@ -105,15 +106,30 @@ class Outcome:
     virtual_s: float
 
 
+@functools.lru_cache(maxsize=1)
+def shared_gains() -> GainMemo:
+    """This process's memo of the data-independent parts of every filter step (:mod:`mtd.memo`):
+    every seed runs one model on one mode schedule, so fusion, the sensors and the checker's
+    reference of every seed share their ledger steps and gains until a seed's faults change a mask."""
+    return GainMemo()
+
+
 def run_world(world: World, faults: tuple[Fault, ...], seed: int,
-              policies: Mapping[str, Policy] | None = None) -> tuple[Bus, Verdict]:
+              policies: Mapping[str, Policy] | None = None, gains: GainMemo | None = None) -> tuple[Bus, Verdict]:
     """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
 
     ``policies``: each supervised host's restart policy (default: every host "on-failure" with the
     launcher's defaults); the run goes on until fusion and the plant are done and the supervisor has
     decided on every exit. Of the processes the world checkpoints, only those the schedule crashes
     write checkpoints (the others never read one back, and copying the defender's state every step
-    is most of a short run's cost)."""
+    is most of a short run's cost). ``gains``: the memo the run's filters share (default
+    :func:`shared_gains`); it changes no number, only how often one is computed."""
+    with gains if gains is not None else shared_gains():
+        return _run_world(world, faults, seed, policies)
+
+
+def _run_world(world: World, faults: tuple[Fault, ...], seed: int,
+               policies: Mapping[str, Policy] | None) -> tuple[Bus, Verdict]:
     reduced = _reduced(world.model)
     crashed = {f.host for f in faults if isinstance(f, (Crash, CrashLoop))}
     world = dataclasses.replace(world, checkpoint_fusion=world.checkpoint_fusion and FUSION in crashed,

@@ -22,8 +22,9 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import (ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_seed, run_world, shrink,
-                         small_model)
+from mtd.dst.run import (ROOT, _reduced, _run_world, base_world, default_jobs, faults_of, outcomes, run_seed, run_world,
+                         shared_gains, shrink, small_model)
+from mtd.memo import GainMemo
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
@@ -58,6 +59,28 @@ def test_every_seed_of_the_default_run_passes_the_checker():
 
 def _records(bus: Bus) -> list[dict]:
     return [r for r in bus.hosts[FUSION].records if "k" in r]
+
+
+@pytest.mark.parametrize("seed", [0, 17, 35])
+def test_the_shared_gains_change_no_number(seed):
+    """A seed's history with the process's warm memo of gains (mtd.memo), with a fresh one and with
+    none at all is the same: every publication's bytes, every record and the verdict. (Seed 0: a
+    torn fusion crash and its restore; 17: forged copies; 35: a torn sensor crash, a crash loop and
+    an attack.)"""
+    world = base_world(seed)
+    faults = faults_of(seed, world)
+    warm = shared_gains()
+    with warm:
+        for other in range(3):
+            _run_world(base_world(other), faults_of(other, base_world(other)), other, None)
+    runs = [run_world(world, faults, seed), run_world(world, faults, seed, gains=GainMemo()),
+            _run_world(world, faults, seed, None)]
+    assert warm.hits > 0
+    (bus, verdict), others = runs[0], runs[1:]
+    for b, v in others:
+        assert b.trace == bus.trace
+        assert repr(_records(b)) == repr(_records(bus))
+        assert dataclasses.asdict(v) == dataclasses.asdict(verdict)
 
 
 def test_a_seed_reproduces_bit_for_bit():
