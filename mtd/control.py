@@ -13,11 +13,21 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
+from .memo import active
 from .model import Model
 
 
 def lqr_gains(model: Model, state_weight: float = 1.0, input_weight: float = 1.0) -> np.ndarray:
-    """L(j) for every mode, shape (l, p, n): P = DARE(A, B, qI, rI), L = (B^T P B + rI)^-1 B^T P A."""
+    """L(j) for every mode, shape (l, p, n): P = DARE(A, B, qI, rI), L = (B^T P B + rI)^-1 B^T P A.
+    Inside a :class:`mtd.memo.GainMemo` block, once per model and weights (read-only)."""
+    memo = active()
+    if memo is not None:
+        return memo.get(("lqr", model, state_weight, input_weight),
+                        lambda: _lqr_gains(model, state_weight, input_weight))
+    return _lqr_gains(model, state_weight, input_weight)
+
+
+def _lqr_gains(model: Model, state_weight: float, input_weight: float) -> np.ndarray:
     if model.B is None:
         raise ValueError("the model has no input matrix B: feedback needs one")
     gains = []
