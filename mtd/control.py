@@ -19,7 +19,7 @@ from .model import Model
 
 def lqr_gains(model: Model, state_weight: float = 1.0, input_weight: float = 1.0) -> np.ndarray:
     """L(j) for every mode, shape (l, p, n): P = DARE(A, B, qI, rI), L = (B^T P B + rI)^-1 B^T P A.
-    Inside a :class:`mtd.memo.GainMemo` block, once per model and weights (read-only)."""
+    Inside a :class:`mtd.memo.Memo` block, once per model and weights (read-only)."""
     memo = active()
     if memo is not None:
         return memo.get(("lqr", model, state_weight, input_weight),

@@ -164,7 +164,7 @@ def central_gain(model: Model, P: np.ndarray | None, mode: int, prev_mode: int |
     The formulas of :func:`kf_gain` and :func:`joseph`, with fewer numpy calls (at n = 15 a call costs
     more than its arithmetic): C P^- is formed once for S and K, all sensors need no fancy indexing,
     and S is factored as computed (Cholesky reads its lower triangle; no symmetrization).
-    Inside a :class:`mtd.memo.GainMemo` block it is looked up by (model, modes, ``used``, P's bytes).
+    Inside a :class:`mtd.memo.Memo` block it is looked up by (model, modes, ``used``, P's bytes).
     """
     prev = prev_mode if prev_mode is not None else mode
     memo = active()
@@ -290,7 +290,7 @@ def local_gain(rm: ReducedModel, P: np.ndarray | None, mode: int, prev_mode: int
                eye: np.ndarray | None = None) -> LocalGain:
     """:meth:`ReducedFilter.gain` as a function of the filter's covariance ``P`` (None: before the
     first step), so runs on the same modes share it. ``eye``: the r x r identity (saves building it).
-    Inside a :class:`mtd.memo.GainMemo` block it is looked up by (reduced model, modes, P's bytes)."""
+    Inside a :class:`mtd.memo.Memo` block it is looked up by (reduced model, modes, P's bytes)."""
     prev = prev_mode if prev_mode is not None else mode
     memo = active()
     if memo is None:
@@ -437,7 +437,7 @@ class CrossCovarianceLedger:
     def step(self, mode: int, prev_mode: int | None = None, updated: np.ndarray | None = None) -> np.ndarray:
         """Advance to the posterior of step k. Returns the stacked posterior covariance.
 
-        Inside a :class:`mtd.memo.GainMemo` block the step is looked up by (model, reduced models,
+        Inside a :class:`mtd.memo.Memo` block the step is looked up by (model, reduced models,
         form, modes, mask, P's bytes): the same numbers, shared and read-only."""
         m = len(self.reduced)
         upd = np.ones(m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)

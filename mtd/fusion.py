@@ -82,7 +82,7 @@ def gls_gain(T_blocks: list[np.ndarray], P: np.ndarray, *, n: int | None = None,
 
     ``n`` (state dimension) is needed only when ``T_blocks`` is empty; ``stacked`` is
     ``np.hstack(T_blocks)`` if the caller keeps it (fused sets change rarely). Inside a
-    :class:`mtd.memo.GainMemo` block the gain is looked up by the bytes of ``T_blocks``, ``P`` and
+    :class:`mtd.memo.Memo` block the gain is looked up by the bytes of ``T_blocks``, ``P`` and
     ``lost`` and the other arguments (the same numbers, shared and read-only).
     """
     if not T_blocks:

@@ -40,6 +40,7 @@ from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 from . import wire
+from .memo import active
 from .wire import Envelope, MacKey, WireError
 from .wire import codec as _codec
 from .wire.envelope import trusted_envelope
@@ -213,7 +214,21 @@ def open_sealed(
         ``decrypt``, and the body checks on the plaintext.
     TypeError
         If the key of the source cannot open (a ``verify`` key: a caller's bug).
+
+    Inside a :class:`mtd.memo.Memo` block (the deterministic simulator), a message opened before
+    with the same key bytes, type, shapes and size limit is not opened again (``keys`` a mapping).
     """
+    memo = active()
+    if memo is not None and isinstance(keys, Mapping) and type(payload) is bytes:
+        held = tuple((src, k.mac, k.aead, k.plaintext) for src, k in keys.items())
+        key = ("open", payload, held, expect_type, None if shapes is None else tuple(shapes.items()), max_size)
+        # (decode makes the body's arrays read-only already)
+        return memo.get(key, lambda: _open_sealed(payload, keys, expect_type, shapes, max_size), freeze=False)
+    return _open_sealed(payload, keys, expect_type, shapes, max_size)
+
+
+def _open_sealed(payload: bytes, keys: Mapping[str, SealKey] | Callable[[str], SealKey | None],
+                 expect_type: str | None, shapes: Mapping[str, tuple[int, ...]] | None, max_size: int) -> Envelope:
     get = keys.get if isinstance(keys, Mapping) else keys
     env = wire.decode(payload, _mac_lookup(keys), expect_type=expect_type, max_size=max_size)
     key = get(env.source)

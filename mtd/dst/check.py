@@ -109,6 +109,7 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...],
     tampered = {f"dst/tampered/{name}": s for s, name in enumerate(model.sensor_names)}
     est_hosts = {f"dst/sensor/{h}/estimates": h for h in hosts}
     layouts = {h: HostLayout(ids, tuple(reduced[i].dim for i in ids)) for h, ids in hosts.items()}
+    shapes = {h: layout.shapes() for h, layout in layouts.items()}     # fusion's checks, as fusion opens them
     readings: dict[tuple[int, int], float] = {}
     estimates: _Estimates = {}
     rewritten: set[int] = set()
@@ -124,7 +125,8 @@ def _open_all(bus: Bus, world: World, attacked: tuple[int, ...],
             readings[(s, env.step)] = env.body["y"]
         elif short in est_hosts:
             h = est_hosts[short]
-            env = open_sealed(payload, fusion_keys.ring(f"estimates/{h}", f"sensor-{h}"), expect_type="estimate")
+            env = open_sealed(payload, fusion_keys.ring(f"estimates/{h}", f"sensor-{h}"), expect_type="estimate",
+                              shapes=shapes[h])
             entries, _ = parse_estimates(env.body, env.step, layouts[h])
             for e in entries:
                 body = {"zeta": e.zeta, "z": e.z, "y": e.y, "updated": e.updated, "since": e.since,

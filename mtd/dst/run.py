@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtd.filters import ReducedModel, reduce_all
-from mtd.memo import GainMemo
+from mtd.memo import Memo
 from mtd.model import Model
 from mtd.sim import AttackSpec
 
@@ -41,7 +41,7 @@ from .faults import Crash, CrashLoop, Fault, FaultyLinks, describe, draw, draw_c
 from .supervisor import BACKOFF_S, Policy, RestartPolicy, VirtualSupervisor
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "outcomes", "soak",
-           "default_jobs", "shared_gains", "main"]
+           "default_jobs", "shared_memo", "main"]
 
 ROOT = bytes(range(32))
 
@@ -107,24 +107,25 @@ class Outcome:
 
 
 @functools.lru_cache(maxsize=1)
-def shared_gains() -> GainMemo:
-    """This process's memo of the data-independent parts of every filter step (:mod:`mtd.memo`):
-    every seed runs one model on one mode schedule, so fusion, the sensors and the checker's
-    reference of every seed share their ledger steps and gains until a seed's faults change a mask."""
-    return GainMemo()
+def shared_memo() -> Memo:
+    """This process's :class:`mtd.memo.Memo`: every seed runs one model on one mode schedule, so
+    fusion, the sensors and the checker's reference of every seed share their ledger steps and gains
+    until a seed's faults change a mask; and a message several receivers (and the checker) open with
+    the same key is opened once."""
+    return Memo()
 
 
 def run_world(world: World, faults: tuple[Fault, ...], seed: int,
-              policies: Mapping[str, Policy] | None = None, gains: GainMemo | None = None) -> tuple[Bus, Verdict]:
+              policies: Mapping[str, Policy] | None = None, memo: Memo | None = None) -> tuple[Bus, Verdict]:
     """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
 
     ``policies``: each supervised host's restart policy (default: every host "on-failure" with the
     launcher's defaults); the run goes on until fusion and the plant are done and the supervisor has
     decided on every exit. Of the processes the world checkpoints, only those the schedule crashes
     write checkpoints (the others never read one back, and copying the defender's state every step
-    is most of a short run's cost). ``gains``: the memo the run's filters share (default
-    :func:`shared_gains`); it changes no number, only how often one is computed."""
-    with gains if gains is not None else shared_gains():
+    is most of a short run's cost). ``memo``: the :class:`mtd.memo.Memo` the run computes in
+    (default :func:`shared_memo`); it changes no number and no byte, only how often one is computed."""
+    with memo if memo is not None else shared_memo():
         return _run_world(world, faults, seed, policies)
 
 

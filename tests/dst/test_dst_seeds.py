@@ -23,8 +23,8 @@ from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
 from mtd.dst.run import (ROOT, _reduced, _run_world, base_world, default_jobs, faults_of, outcomes, run_seed, run_world,
-                         shared_gains, shrink, small_model)
-from mtd.memo import GainMemo
+                         shared_memo, shrink, small_model)
+from mtd.memo import Memo
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
@@ -62,18 +62,18 @@ def _records(bus: Bus) -> list[dict]:
 
 
 @pytest.mark.parametrize("seed", [0, 17, 35])
-def test_the_shared_gains_change_no_number(seed):
-    """A seed's history with the process's warm memo of gains (mtd.memo), with a fresh one and with
-    none at all is the same: every publication's bytes, every record and the verdict. (Seed 0: a
+def test_the_shared_memo_changes_no_number(seed):
+    """A seed's history with the process's warm memo (mtd.memo: gains and opened messages), with a
+    fresh one and with none at all is the same: every publication's bytes, every record and the verdict. (Seed 0: a
     torn fusion crash and its restore; 17: forged copies; 35: a torn sensor crash, a crash loop and
     an attack.)"""
     world = base_world(seed)
     faults = faults_of(seed, world)
-    warm = shared_gains()
+    warm = shared_memo()
     with warm:
         for other in range(3):
             _run_world(base_world(other), faults_of(other, base_world(other)), other, None)
-    runs = [run_world(world, faults, seed), run_world(world, faults, seed, gains=GainMemo()),
+    runs = [run_world(world, faults, seed), run_world(world, faults, seed, memo=Memo()),
             _run_world(world, faults, seed, None)]
     assert warm.hits > 0
     (bus, verdict), others = runs[0], runs[1:]

@@ -1,5 +1,6 @@
-"""mtd.memo.GainMemo: inside ``with memo:`` the filters' data-independent parts are looked up, and
-every number must be what the computation gives outside it, bit for bit."""
+"""mtd.memo.Memo: inside ``with memo:`` the filters' data-independent parts and opened messages are
+looked up, and every number must be what the computation gives outside it, bit for bit; a message
+that does not open under the receiver's keys is refused as ever."""
 
 import numpy as np
 import pytest
@@ -9,9 +10,12 @@ from mtd.control import lqr_gains
 from mtd.defender import Defender, DefenderConfig
 from mtd.filters import CrossCovarianceLedger, ReducedFilter, central_gain, local_gain, reduce_all
 from mtd.fusion import gls_gain, lost_subspace
-from mtd.memo import GainMemo, active, array_key
+from mtd.memo import Memo, active, array_key
+from mtd import seal
 from mtd.plant import Plant
 from mtd.schedule import Schedule
+from mtd.seal import SealKey
+from mtd.wire import Envelope, WireError
 
 
 def _fields(res):
@@ -71,7 +75,7 @@ def test_a_run_inside_the_memo_equals_the_run_outside_bit_for_bit(paper):
     and without the memo; a second identical run inside it computes (almost) nothing again."""
     reduced = reduce_all(paper)
     plain = _run(paper, reduced, 0)
-    memo = GainMemo()
+    memo = Memo()
     with memo:
         first = _run(paper, reduced, 0)
         misses = memo.misses
@@ -86,7 +90,7 @@ def test_a_run_inside_the_memo_equals_the_run_outside_bit_for_bit(paper):
 def test_a_different_run_shares_only_what_is_equal(paper):
     """Another seed (other losses, so other masks) inside a warm memo still equals its run outside."""
     reduced = reduce_all(paper)
-    memo = GainMemo()
+    memo = Memo()
     with memo:
         _run(paper, reduced, 0)
         before = memo.misses
@@ -108,7 +112,7 @@ def test_the_ledger_in_both_forms_equals_its_run_outside(paper):
         led.DENSE_MAX = np.inf if form == "dense" else -1
         return [(led.step(mode, prev, mask).copy(), led.gains.copy()) for mode, prev, mask in steps]
 
-    with GainMemo() as memo:
+    with Memo() as memo:
         inside = {form: run(form) for form in ("dense", "blocks")}
     assert memo.hits == 0      # the forms never share an entry
     for form in ("dense", "blocks"):
@@ -120,7 +124,7 @@ def test_a_restored_copy_of_a_covariance_hits_and_results_are_read_only(paper):
     """Keys are covariance bytes, not identities: a checkpoint's copy finds the entry. The shared
     arrays are read-only, the caller's own arrays (covariance, sensor set, lost subspace) are not."""
     reduced = reduce_all(paper)
-    with GainMemo() as memo:
+    with Memo() as memo:
         a = CrossCovarianceLedger(paper, reduced)
         a.step(0)
         b = CrossCovarianceLedger(paper, reduced)
@@ -178,7 +182,7 @@ def test_gains_inside_equal_gains_outside_for_every_function(paper):
         return out
 
     outside = compute()
-    with GainMemo() as memo:
+    with Memo() as memo:
         inside = compute()
         again = compute()
     assert memo.misses > 0 and memo.hits >= memo.misses
@@ -189,7 +193,7 @@ def test_gains_inside_equal_gains_outside_for_every_function(paper):
 def test_outside_a_block_nothing_is_looked_up_and_blocks_nest():
     """The default is no memo; ``with`` sets it for its block only, and blocks nest."""
     assert active() is None
-    outer, inner = GainMemo(), GainMemo()
+    outer, inner = Memo(), Memo()
     with outer:
         assert active() is outer
         with inner:
@@ -200,7 +204,7 @@ def test_outside_a_block_nothing_is_looked_up_and_blocks_nest():
 
 def test_least_recently_used_entries_go_first():
     """Past max_entries the entry used longest ago is dropped; a hit makes an entry recent."""
-    memo = GainMemo(max_entries=2)
+    memo = Memo(max_entries=2)
     calls = []
 
     def make(v):
@@ -221,7 +225,7 @@ def test_least_recently_used_entries_go_first():
 
 
 def test_a_failing_computation_is_not_stored():
-    memo = GainMemo()
+    memo = Memo()
 
     def fails():
         raise np.linalg.LinAlgError("not positive definite")
@@ -242,7 +246,7 @@ def test_array_keys_tell_shape_dtype_and_bytes_apart():
 
 def test_bad_size_is_refused():
     with pytest.raises(ValueError, match="max_entries"):
-        GainMemo(max_entries=0)
+        Memo(max_entries=0)
 
 
 def test_fusion_gains_of_other_bases_on_one_covariance_are_not_confused(paper):
@@ -255,8 +259,61 @@ def test_fusion_gains_of_other_bases_on_one_covariance_are_not_confused(paper):
     blocks = [reduced[s].T_o for s in (0, 1, 2)]
     bases = [blocks, [-T for T in blocks]]
     outside = [gls_gain(b, P[np.ix_(idx, idx)], used=(0, 1, 2)).G for b in bases]
-    with GainMemo():
+    with Memo():
         inside = [gls_gain(b, P[np.ix_(idx, idx)], used=(0, 1, 2)).G for b in bases]
     assert not np.array_equal(outside[0], outside[1])
     for a, b in zip(outside, inside, strict=True):
         assert a.tobytes() == b.tobytes()
+
+
+KEY = SealKey(bytes(range(32)), b"\xa5" * 32)
+OTHER = SealKey(bytes(range(32)), b"\x5a" * 32)   # same MAC key, another AEAD key
+
+
+def _payload(step=40):
+    return seal.seal(Envelope("input", "plant", 7, step, 4, {"has_u": True, "u": np.arange(3.0)}), KEY)
+
+
+def test_a_message_opened_again_with_the_same_key_bytes_is_looked_up():
+    """Another receiver's key object with the same bytes finds the message opened before; the body is
+    the one opening it outside the memo gives."""
+    payload = _payload()
+    outside = seal.open_sealed(payload, {"plant": KEY}, expect_type="input", shapes={"u": (3,)})
+    with Memo() as memo:
+        a = seal.open_sealed(payload, {"plant": KEY}, expect_type="input", shapes={"u": (3,)})
+        b = seal.open_sealed(payload, {"plant": SealKey(KEY.mac, KEY.aead)}, expect_type="input", shapes={"u": (3,)})
+    assert (memo.hits, memo.misses) == (1, 1) and a is b
+    assert (a.type, a.source, a.seq, a.step, a.epoch) == (outside.type, outside.source, outside.seq, outside.step,
+                                                         outside.epoch)
+    assert a.body["has_u"] is outside.body["has_u"] and a.body["u"].tobytes() == outside.body["u"].tobytes()
+    assert not a.body["u"].flags.writeable
+
+
+def test_forged_bytes_and_other_keys_are_refused_inside_the_memo_too():
+    """A copy with one flipped byte, a receiver holding another AEAD key, a wrong expected type and a
+    wrong shape all raise, every time, after the genuine message was opened; nothing is stored."""
+    payload = _payload()
+    forged = bytearray(payload)
+    forged[-40] ^= 1
+    with Memo() as memo:
+        seal.open_sealed(payload, {"plant": KEY}, expect_type="input")
+        for _ in range(2):
+            with pytest.raises(WireError, match="tag|decrypt"):
+                seal.open_sealed(bytes(forged), {"plant": KEY}, expect_type="input")
+            with pytest.raises(WireError, match="does not open"):
+                seal.open_sealed(payload, {"plant": OTHER}, expect_type="input")
+            with pytest.raises(WireError, match="expected type"):
+                seal.open_sealed(payload, {"plant": KEY}, expect_type="reading")
+            with pytest.raises(WireError) as info:
+                seal.open_sealed(payload, {"plant": KEY}, expect_type="input", shapes={"u": (4,)})
+            assert info.value.reason == "shape"
+    assert len(memo) == 1 and memo.hits == 0
+
+
+def test_keys_given_as_a_function_are_not_looked_up():
+    """A callable keyring cannot be named by value: such opens are computed every time."""
+    payload = _payload()
+    with Memo() as memo:
+        for _ in range(2):
+            assert seal.open_sealed(payload, {"plant": KEY}.get, expect_type="input").step == 40
+    assert len(memo) == 0 and memo.hits == 0
