@@ -41,7 +41,7 @@ from .faults import Crash, CrashLoop, Fault, FaultyLinks, describe, draw, draw_c
 from .supervisor import BACKOFF_S, Policy, RestartPolicy, VirtualSupervisor
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "outcomes", "soak",
-           "default_jobs", "shared_memo", "main"]
+           "default_jobs", "chunks", "shared_memo", "main"]
 
 ROOT = bytes(range(32))
 
@@ -176,7 +176,7 @@ def shrink(world: World, faults: tuple[Fault, ...], seed: int,
     return world, faults
 
 
-#: Seeds per task sent to a worker (amortises the round trip; small enough to balance two workers).
+#: Most seeds per task sent to a worker (amortises the round trip); see :func:`chunks`.
 CHUNK = 20
 
 
@@ -188,6 +188,18 @@ def default_jobs() -> int:
             raise ValueError(f"MTD_DST_JOBS must be an integer >= 1, got {env!r}")
         return int(env)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def chunks(seeds: range, jobs: int) -> list[list[int]]:
+    """``seeds`` in consecutive tasks for ``jobs`` workers, guided: each task is a quarter of the
+    seeds left per worker, at most ``CHUNK`` and at least one, so the tasks shrink towards the end
+    and no worker idles for a whole chunk while the other finishes the last one."""
+    out, i = [], 0
+    while i < len(seeds):
+        size = max(1, min(CHUNK, -(-(len(seeds) - i) // (4 * jobs))))
+        out.append(list(seeds[i:i + size]))
+        i += size
+    return out
 
 
 def _run_chunk(seeds: list[int], steps: int) -> list[Outcome]:
@@ -206,9 +218,8 @@ def outcomes(seeds: range, *, steps: int = 40, jobs: int = 1) -> Iterator[Outcom
         return
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")      # read by the workers' numpy when they import it
-    chunks = [list(seeds[i:i + CHUNK]) for i in range(0, len(seeds), CHUNK)]
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for chunk in pool.map(_run_chunk, chunks, itertools.repeat(steps)):
+        for chunk in pool.map(_run_chunk, chunks(seeds, jobs), itertools.repeat(steps)):
             yield from chunk
 
 

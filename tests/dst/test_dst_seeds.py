@@ -22,8 +22,8 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import (ROOT, _reduced, _run_world, base_world, default_jobs, faults_of, outcomes, run_seed, run_world,
-                         shared_memo, shrink, small_model)
+from mtd.dst.run import (CHUNK, ROOT, _reduced, _run_world, base_world, chunks, default_jobs, faults_of, outcomes,
+                         run_seed, run_world, shared_memo, shrink, small_model)
 from mtd.memo import Memo
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
@@ -185,8 +185,19 @@ def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
     assert verdict.ok, verdict.violations
 
 
+def test_seeds_are_cut_into_shrinking_chunks_that_cover_them_in_order():
+    """Every seed once, in order; chunks of at most CHUNK, shrinking at the end (the last ones are
+    single seeds, so neither worker waits long for the other)."""
+    for n, jobs in [(1000, 2), (801, 2), (37, 3), (5, 2), (1, 4)]:
+        cut = chunks(range(10, 10 + n), jobs)
+        assert [s for c in cut for s in c] == list(range(10, 10 + n))
+        sizes = [len(c) for c in cut]
+        assert max(sizes) <= CHUNK and sizes == sorted(sizes, reverse=True) and sizes[-1] == 1
+    assert len(chunks(range(1000), 2)) < 1000 // CHUNK + 40      # few round trips all the same
+
+
 def test_seeds_give_the_same_outcomes_in_worker_processes(monkeypatch):
-    """A seed's outcome does not depend on the process it ran in: two workers, three chunks, equal
+    """A seed's outcome does not depend on the process it ran in: two workers, several chunks, equal
     verdicts and schedules to running each seed here."""
     monkeypatch.setattr("mtd.dst.run.CHUNK", 2)
     seeds = range(20, 26)
