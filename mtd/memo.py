@@ -36,7 +36,6 @@ it: one fusion process never sees the same covariance twice, nor opens one messa
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Hashable
 from contextvars import ContextVar, Token
 from typing import Any, Self, TypeVar
@@ -48,6 +47,7 @@ __all__ = ["Memo", "active", "array_key"]
 T = TypeVar("T")
 
 _ACTIVE: ContextVar[Memo | None] = ContextVar("mtd_memo", default=None)
+_MISSING: Any = object()
 
 
 def active() -> Memo | None:
@@ -69,9 +69,10 @@ def _freeze(value: Any) -> None:
     elif isinstance(value, tuple):
         for v in value:
             _freeze(v)
-    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
-        for f in dataclasses.fields(value):
-            _freeze(getattr(value, f.name))
+    else:
+        names = getattr(type(value), "__dataclass_fields__", None)     # a dataclass instance's fields
+        for name in names or ():
+            _freeze(getattr(value, name, None))
 
 
 class Memo:
@@ -113,9 +114,9 @@ class Memo:
         ``compute`` must be a pure function of what ``key`` names; an exception it raises is passed
         on and nothing is stored."""
         entries = self._entries
-        if key in entries:
+        value: T = entries.pop(key, _MISSING)
+        if value is not _MISSING:
             self.hits += 1
-            value: T = entries.pop(key)
             entries[key] = value          # now the most recently used
             return value
         self.misses += 1
