@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from ..memo import active
 from .envelope import WireError
 
 __all__ = ["SKIP_HORIZON", "SKIP_BITS", "SKIP_BYTES", "HostLayout", "Entry", "estimates_body", "parse_estimates"]
@@ -194,7 +195,23 @@ def parse_estimates(body: Mapping[str, Any], k: int, layout: HostLayout) -> tupl
     WireError
         ``field`` or ``shape`` for a missing, extra, mistyped or misshapen field, a non-zero pad of
         ``zeta``, a negative ``since``, or an inconsistent skip report.
+
+    Inside a :class:`mtd.memo.Memo` block (the deterministic simulator, where one opened message is
+    one object for fusion and the checker) a body parsed before for the same step and layout is not
+    parsed again: the entry holds the body, so the body's id cannot name another object meanwhile.
     """
+    memo = active()
+    if memo is None:
+        return _parse_estimates(body, k, layout)
+    held, (entries, refused) = memo.get(("estimates", id(body), k, layout),
+                                        lambda: (body, _parse_estimates(body, k, layout)), freeze=False)
+    if held is not body:       # cannot happen while the entry holds it; computed, to be certain
+        return _parse_estimates(body, k, layout)
+    return list(entries), list(refused)
+
+
+def _parse_estimates(body: Mapping[str, Any], k: int,
+                     layout: HostLayout) -> tuple[list[Entry], list[tuple[int, str]]]:
     shapes = layout.shapes()
     if set(body) != set(shapes):
         raise WireError("field", f"estimates body fields {sorted(body)}, expected {sorted(shapes)}")

@@ -317,3 +317,32 @@ def test_keys_given_as_a_function_are_not_looked_up():
         for _ in range(2):
             assert seal.open_sealed(payload, {"plant": KEY}.get, expect_type="input").step == 40
     assert len(memo) == 0 and memo.hits == 0
+
+
+def test_an_estimates_body_is_parsed_once_per_object_step_and_layout():
+    """The same body object (one opened message, shared) is parsed once; another object with equal
+    content, another step and a body that fails are computed (the failure every time), and each
+    caller gets its own lists with the entries parsing outside the memo gives."""
+    from mtd.wire.estimates import HostLayout, estimates_body, parse_estimates
+    layout = HostLayout((0, 1), (2, 3))
+    est = {0: {"zeta": np.array([1.0, 2.0]), "z": 0.5, "y": 1.5, "updated": True, "since": 0, "skipped": []},
+           1: {"zeta": np.array([3.0, 4.0, 5.0]), "z": -0.5, "y": 2.5, "updated": False, "since": 0, "skipped": []}}
+    body = estimates_body(layout, 9, est)
+    bad = {**body, "z": body["z"][:1]}
+    outside = parse_estimates(body, 9, layout)
+    with Memo() as memo:
+        a = parse_estimates(body, 9, layout)
+        b = parse_estimates(body, 9, layout)
+        parse_estimates(dict(body), 9, layout)
+        parse_estimates(body, 10, layout)
+        for _ in range(2):
+            with pytest.raises(WireError):
+                parse_estimates(bad, 9, layout)
+    assert (memo.hits, memo.misses) == (1, 5)
+
+    def plain(parsed):
+        entries, refused = parsed
+        return [(e.sensor, e.zeta.tobytes(), e.z, e.y, e.updated, e.since, e.skipped) for e in entries], refused
+
+    assert plain(a) == plain(b) == plain(outside) and len(a[0]) == 2
+    assert a[0] is not b[0] and a[1] is not b[1]
