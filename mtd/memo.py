@@ -88,7 +88,7 @@ class Memo:
     entries kept. ``hits`` and ``misses`` count lookups.
     """
 
-    def __init__(self, max_entries: int = 20000) -> None:
+    def __init__(self, max_entries: int = 4096) -> None:
         if max_entries < 1:
             raise ValueError(f"max_entries must be >= 1, got {max_entries}")
         self.max_entries = max_entries

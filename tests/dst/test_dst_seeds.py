@@ -1,10 +1,8 @@
 """Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
 
-The default run covers ``MTD_DST_SEEDS`` seeds (800 unless set) over ``MTD_DST_JOBS`` worker
-processes (default: every CPU): what fits in 2 minutes on the idle 2-core machine by this branch's
-measurements, not the issue's 1,000 (docs/faults.md "Deterministic simulation" gives the numbers);
-``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
-``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
+The default run covers ``MTD_DST_SEEDS`` seeds (the issue's 1,000 unless set) over ``MTD_DST_JOBS``
+worker processes (default: every CPU); docs/faults.md "Deterministic simulation" gives what it costs
+(measured, against the issue's 2 minutes). A longer soak is ``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
 the protocol is wrong, and a failing seed shrinks to a short fault schedule.
 """
 
@@ -28,7 +26,7 @@ from mtd.memo import Memo
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
-SEEDS = int(os.environ.get("MTD_DST_SEEDS", "800"))
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "1000"))
 
 
 def test_every_seed_of_the_default_run_passes_the_checker():
