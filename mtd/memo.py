@@ -11,7 +11,8 @@ fusion), then again by the checker, each time with the same key bytes.
 Inside ``with Memo():`` these pure functions look their result up by everything it depends on and
 compute it only on a miss: :meth:`CrossCovarianceLedger.step <mtd.filters.CrossCovarianceLedger.step>`,
 :func:`mtd.filters.central_gain`, :func:`mtd.filters.local_gain`, :func:`mtd.fusion.gls_gain`,
-:func:`mtd.control.lqr_gains` and :func:`mtd.seal.open_sealed`. Keys hold
+:func:`mtd.control.lqr_gains`, :func:`mtd.seal.open_sealed` and
+:func:`mtd.wire.estimates.parse_estimates` (by the body object, which its entry holds). Keys hold
 
 - model constants (the :class:`mtd.model.Model` and :class:`mtd.filters.ReducedModel` objects) by
   identity: they are frozen, and a key holds them, so an id is never reused while its entry lives;
