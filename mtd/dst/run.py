@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtd.filters import ReducedModel, reduce_all
+from mtd.memo import Memo
 from mtd.model import Model
 from mtd.sim import AttackSpec
 
@@ -40,7 +41,7 @@ from .faults import Crash, CrashLoop, Fault, FaultyLinks, describe, draw, draw_c
 from .supervisor import BACKOFF_S, Policy, RestartPolicy, VirtualSupervisor
 
 __all__ = ["Outcome", "small_model", "base_world", "faults_of", "run_world", "run_seed", "shrink", "outcomes", "soak",
-           "default_jobs", "main"]
+           "default_jobs", "chunks", "shared_memo", "main"]
 
 ROOT = bytes(range(32))
 
@@ -105,15 +106,31 @@ class Outcome:
     virtual_s: float
 
 
+@functools.lru_cache(maxsize=1)
+def shared_memo() -> Memo:
+    """This process's :class:`mtd.memo.Memo`: every seed runs one model on one mode schedule, so
+    fusion, the sensors and the checker's reference of every seed share their ledger steps and gains
+    until a seed's faults change a mask; and a message several receivers (and the checker) open with
+    the same key is opened once."""
+    return Memo()
+
+
 def run_world(world: World, faults: tuple[Fault, ...], seed: int,
-              policies: Mapping[str, Policy] | None = None) -> tuple[Bus, Verdict]:
+              policies: Mapping[str, Policy] | None = None, memo: Memo | None = None) -> tuple[Bus, Verdict]:
     """One run of ``world`` under ``faults`` (links drawing from ``seed``), and its verdict.
 
     ``policies``: each supervised host's restart policy (default: every host "on-failure" with the
     launcher's defaults); the run goes on until fusion and the plant are done and the supervisor has
     decided on every exit. Of the processes the world checkpoints, only those the schedule crashes
     write checkpoints (the others never read one back, and copying the defender's state every step
-    is most of a short run's cost)."""
+    is most of a short run's cost). ``memo``: the :class:`mtd.memo.Memo` the run computes in
+    (default :func:`shared_memo`); it changes no number and no byte, only how often one is computed."""
+    with memo if memo is not None else shared_memo():
+        return _run_world(world, faults, seed, policies)
+
+
+def _run_world(world: World, faults: tuple[Fault, ...], seed: int,
+               policies: Mapping[str, Policy] | None) -> tuple[Bus, Verdict]:
     reduced = _reduced(world.model)
     crashed = {f.host for f in faults if isinstance(f, (Crash, CrashLoop))}
     world = dataclasses.replace(world, checkpoint_fusion=world.checkpoint_fusion and FUSION in crashed,
@@ -159,7 +176,7 @@ def shrink(world: World, faults: tuple[Fault, ...], seed: int,
     return world, faults
 
 
-#: Seeds per task sent to a worker (amortises the round trip; small enough to balance two workers).
+#: Most seeds per task sent to a worker (amortises the round trip); see :func:`chunks`.
 CHUNK = 20
 
 
@@ -171,6 +188,18 @@ def default_jobs() -> int:
             raise ValueError(f"MTD_DST_JOBS must be an integer >= 1, got {env!r}")
         return int(env)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def chunks(seeds: range, jobs: int) -> list[list[int]]:
+    """``seeds`` in consecutive tasks for ``jobs`` workers, guided: each task is a quarter of the
+    seeds left per worker, at most ``CHUNK`` and at least one, so the tasks shrink towards the end
+    and no worker idles for a whole chunk while the other finishes the last one."""
+    out, i = [], 0
+    while i < len(seeds):
+        size = max(1, min(CHUNK, -(-(len(seeds) - i) // (4 * jobs))))
+        out.append(list(seeds[i:i + size]))
+        i += size
+    return out
 
 
 def _run_chunk(seeds: list[int], steps: int) -> list[Outcome]:
@@ -189,9 +218,8 @@ def outcomes(seeds: range, *, steps: int = 40, jobs: int = 1) -> Iterator[Outcom
         return
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")      # read by the workers' numpy when they import it
-    chunks = [list(seeds[i:i + CHUNK]) for i in range(0, len(seeds), CHUNK)]
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for chunk in pool.map(_run_chunk, chunks, itertools.repeat(steps)):
+        for chunk in pool.map(_run_chunk, chunks(seeds, jobs), itertools.repeat(steps)):
             yield from chunk
 
 

@@ -1,10 +1,8 @@
 """Deterministic simulation testing: seeds of faults over the whole deployment, judged after the run.
 
-The default run covers ``MTD_DST_SEEDS`` seeds (800 unless set) over ``MTD_DST_JOBS`` worker
-processes (default: every CPU): what fits in 2 minutes on the idle 2-core machine by this branch's
-measurements, not the issue's 1,000 (docs/faults.md "Deterministic simulation" gives the numbers);
-``python -m mtd.dst --seeds 1000`` is the 1,000-seed run and a longer soak is
-``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
+The default run covers ``MTD_DST_SEEDS`` seeds (the issue's 1,000 unless set) over ``MTD_DST_JOBS``
+worker processes (default: every CPU); docs/faults.md "Deterministic simulation" gives what it costs
+(measured, against the issue's 2 minutes). A longer soak is ``python -m mtd.dst --seeds 20000``. Mutants of the fusion node show that the checker fails when
 the protocol is wrong, and a failing seed shrinks to a short fault schedule.
 """
 
@@ -24,12 +22,13 @@ from mtd.dst.bus import Bus
 from mtd.dst.check import check
 from mtd.dst.deployment import FUSION, PLANT, World, build
 from mtd.dst.faults import Crash, Delay, Duplicate, FaultyLinks, Loss, Partition, install
-from mtd.dst.run import (ROOT, _reduced, base_world, default_jobs, faults_of, outcomes, run_seed, run_world, shrink,
-                         small_model)
+from mtd.dst.run import (CHUNK, ROOT, _reduced, _run_world, base_world, chunks, default_jobs, faults_of, outcomes,
+                         run_seed, run_world, shared_memo, shrink, small_model)
+from mtd.memo import Memo
 from mtd.nodes.fusion import FusionNode
 from mtd.sim import AttackSpec
 
-SEEDS = int(os.environ.get("MTD_DST_SEEDS", "800"))
+SEEDS = int(os.environ.get("MTD_DST_SEEDS", "1000"))
 
 
 def test_every_seed_of_the_default_run_passes_the_checker():
@@ -60,6 +59,28 @@ def test_every_seed_of_the_default_run_passes_the_checker():
 
 def _records(bus: Bus) -> list[dict]:
     return [r for r in bus.hosts[FUSION].records if "k" in r]
+
+
+@pytest.mark.parametrize("seed", [0, 17, 35])
+def test_the_shared_memo_changes_no_number(seed):
+    """A seed's history with the process's warm memo (mtd.memo: gains and opened messages), with a
+    fresh one and with none at all is the same: every publication's bytes, every record and the verdict. (Seed 0: a
+    torn fusion crash and its restore; 17: forged copies; 35: a torn sensor crash, a crash loop and
+    an attack.)"""
+    world = base_world(seed)
+    faults = faults_of(seed, world)
+    warm = shared_memo()
+    with warm:
+        for other in range(3):
+            _run_world(base_world(other), faults_of(other, base_world(other)), other, None)
+    runs = [run_world(world, faults, seed), run_world(world, faults, seed, memo=Memo()),
+            _run_world(world, faults, seed, None)]
+    assert warm.hits > 0
+    (bus, verdict), others = runs[0], runs[1:]
+    for b, v in others:
+        assert b.trace == bus.trace
+        assert repr(_records(b)) == repr(_records(bus))
+        assert dataclasses.asdict(v) == dataclasses.asdict(verdict)
 
 
 def test_a_seed_reproduces_bit_for_bit():
@@ -166,8 +187,19 @@ def test_a_torn_crash_armed_while_nothing_happens_still_kills_and_restarts():
     assert verdict.ok, verdict.violations
 
 
+def test_seeds_are_cut_into_shrinking_chunks_that_cover_them_in_order():
+    """Every seed once, in order; chunks of at most CHUNK, shrinking at the end (the last ones are
+    single seeds, so neither worker waits long for the other)."""
+    for n, jobs in [(1000, 2), (801, 2), (37, 3), (5, 2), (1, 4)]:
+        cut = chunks(range(10, 10 + n), jobs)
+        assert [s for c in cut for s in c] == list(range(10, 10 + n))
+        sizes = [len(c) for c in cut]
+        assert max(sizes) <= CHUNK and sizes == sorted(sizes, reverse=True) and sizes[-1] == 1
+    assert len(chunks(range(1000), 2)) < 1000 // CHUNK + 40      # few round trips all the same
+
+
 def test_seeds_give_the_same_outcomes_in_worker_processes(monkeypatch):
-    """A seed's outcome does not depend on the process it ran in: two workers, three chunks, equal
+    """A seed's outcome does not depend on the process it ran in: two workers, several chunks, equal
     verdicts and schedules to running each seed here."""
     monkeypatch.setattr("mtd.dst.run.CHUNK", 2)
     seeds = range(20, 26)
