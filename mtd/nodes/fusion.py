@@ -515,15 +515,17 @@ class FusionNode(Node):
         return now - self._join_wait_from < JOIN_WAIT_S
 
     def _join(self, k0: int, now: float) -> bool:
-        """Join a run under way at step ``k0`` (the newest plant input seen when the modes it needs are
-        in: the trusted plant, not a sensor host, says where the run is, and a replayed old input
-        cannot hold fusion back, since the live plant's newer ones move k0 on), having no checkpoint. The ledger depends only on the modes
-        (and update masks): it is rebuilt by its recursion from the prior over the ``resync_warmup``
-        steps before k0, every sensor taken as updated, and recorded in the journal, so skips the
-        sensors report for those steps are replayed as usual. Everything that depends on data starts
-        afresh (:meth:`Defender.rejoin`); skips reported before the warm-up are ignored (the recursion
-        forgot them). Waits for the modes of those epochs (queries); False until it has joined. Said
-        in the log, the audit log and a ``fusion/event`` (action ``resync``, reason ``no_checkpoint``)."""
+        """Join a run under way at step ``k0``, having no checkpoint: the newest plant input seen when
+        the modes it needs are in (the trusted plant, not a sensor host, says where the run is, and a
+        replayed old input cannot hold fusion back: the live plant's newer ones move k0 on).
+
+        The ledger depends only on the modes (and update masks): it is rebuilt by its recursion from the
+        prior over the ``resync_warmup`` steps before k0, every sensor taken as updated, and recorded in
+        the journal, so skips the sensors report for those steps are replayed as usual (those reported
+        before the join too). Everything that depends on data starts afresh (:meth:`Defender.rejoin`);
+        skips before the warm-up are ignored (the recursion forgot them). Waits for the modes of those
+        epochs (queries); False until it has joined. Said in the log, the audit log and a
+        ``fusion/event`` (action ``resync``, reason ``no_checkpoint``)."""
         N, m = self.model.epoch_length, self.model.m
         first = max(0, k0 - self.cfg.resync_warmup)
         missing = [e for e in range(first // N, k0 // N + 1) if e not in self.book.modes]
