@@ -10,11 +10,12 @@ import pytest
 
 from mtd.control import lqr_gains
 from mtd.defender import Defender, DefenderConfig
+from mtd.exclusion import ExclusionConfig
 from mtd.detect import CentralDetector, SensorDetectors
 from mtd.filters import CentralKF, CrossCovarianceLedger, ReducedFilter, reduce_all
 from mtd.fusion import Quarantine, fuse_gls
 from mtd.plant import Plant
-from mtd.resilient import UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, precision_margin, precision_margins, robust_alarms
+from mtd.resilient import UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, ResilientConfig, precision_margin, precision_margins, robust_alarms
 from mtd.schedule import Schedule
 
 
@@ -127,10 +128,12 @@ def _modes(model, steps, seed):
 FORCED_LOSSES = {20: {0, 2}, 21: {2}, 30: {0, 1, 2}, 31: {0, 1, 2}}
 
 
-def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, skip=0.1):
+def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, skip=0.1, readings_at=None):
     """Per step: mode, prev, the local filters' messages (some lost, some skipped updates), readings
     (NaN where the message was lost), the update mask. An on-off bias on one sensor (quarantined, then
-    readmitted by the policy). Feedback is not applied to the plant: the inputs u are given per step."""
+    readmitted by the policy). Feedback is not applied to the plant: the inputs u are given per step.
+    ``readings_at``: {k: {sensor: value}} readings carried instead of the ones the filters used (to make
+    the precision guard trip on one sensor)."""
     rng = np.random.default_rng(seed)
     modes = _modes(model, steps, seed)
     plant = Plant(model, np.random.default_rng(seed + 100))
@@ -152,6 +155,8 @@ def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, sk
             else:
                 est[s] = (f.skip(mode, prev, u_prev), 0.0)
         readings = y.copy()
+        for s, value in (readings_at or {}).get(k, {}).items():   # a reading field unlike the filter's
+            readings[s] = value
         lost = set(np.flatnonzero(rng.random(model.m) < lose).tolist()) | FORCED_LOSSES.get(k, set())
         for s in lost:
             est.pop(int(s))
@@ -172,19 +177,33 @@ def _reference(model, cfg, inputs):
     kf = CentralKF(model)
     cdet = CentralDetector(cfg.central_window, cfg.central_alpha)
     L = lqr_gains(model) if cfg.feedback else None
+    gate = PrecisionGate((model.m,), cfg.window, cfg.window)
+    sd = np.sqrt(np.diag(model.R))
     x_last = None
+    was_lost = False
     rows = []
     for k, mode, prev, u_prev, est, readings, updated in inputs:
         received = np.array([s in est for s in range(model.m)])
         z = np.array([est[s][1] if s in est else 0.0 for s in range(model.m)])
-        alarms, stats, thr = det.update(z, received)
-        events = quar.update(k, alarms, stats, thr, received)
-        used = tuple(int(s) for s in range(model.m) if received[s] and not quar.quarantined[s])
-        P = ledger.step(mode, prev, updated)
         pred = None
         if x_last is not None:
             a = prev if prev is not None else mode
             pred = model.A[a] @ x_last + (model.B[a] @ u_prev if u_prev is not None else 0.0)
+        # precision margins of the sensors not quarantined before this step, by hand (0 for the others)
+        x_ref = model.x0 if pred is None else pred
+        margins = np.array([0.0 if quar.quarantined[s] else
+                            UNIT_ROUNDOFF * (abs(np.nan_to_num(readings[s])) + np.abs(model.C[mode][s]) @ np.abs(x_ref))
+                            / sd[s] for s in range(model.m)])
+        lost = cfg.precision_tol is not None and margins.max() > cfg.precision_tol
+        notices = []
+        if lost != was_lost:
+            notices.append(("precision_lost" if lost else "precision_ok", margins.max(), np.nanmax(np.abs(readings))))
+            was_lost = lost
+        alarms, stats, thr = det.update(z, received)
+        obeyed, blind = gate.obey(k, lost, margins, alarms, stats, thr)
+        events = quar.update(k, obeyed, stats, thr, received)
+        used = tuple(int(s) for s in range(model.m) if received[s] and not quar.quarantined[s])
+        P = ledger.step(mode, prev, updated)
         if used:
             idx = np.concatenate([np.arange(ledger.slices[s].start, ledger.slices[s].stop) for s in used])
             fused = fuse_gls([reduced[s].T_o for s in used], [est[s][0] for s in used], P[np.ix_(idx, idx)],
@@ -199,12 +218,13 @@ def _reference(model, cfg, inputs):
         rows.append(dict(x=x, P=Pf, degraded=degraded, x_kf=c.x, P_kf=c.P, stats=stats, thr=thr, alarms=alarms,
                          c=(bool(c_alarm), c_stat, c_thr), used=used, u=u,
                          quarantined=tuple(int(s) for s in np.flatnonzero(quar.quarantined)),
-                         events=[(e.sensor, e.action, e.reason) for e in events]))
+                         events=[(e.sensor, e.action, e.reason) for e in events], margin=margins.max(), lost=lost,
+                         notices=notices, dropped=int((alarms & ~obeyed).sum())))
         x_last = x
     return rows
 
 
-def _check_equal(res, want, k):
+def _check_equal(res, want, k, tol):
     np.testing.assert_allclose(res.x_fused, want["x"], rtol=1e-9, atol=1e-9, err_msg=f"x k={k}")
     np.testing.assert_allclose(res.P_fused, want["P"], rtol=1e-9, atol=1e-12, err_msg=f"P k={k}")
     np.testing.assert_allclose(res.x_kf, want["x_kf"], rtol=1e-9, atol=1e-9, err_msg=f"x_kf k={k}")
@@ -216,6 +236,13 @@ def _check_equal(res, want, k):
     assert res.used == want["used"] and res.quarantined == want["quarantined"], k
     assert res.degraded == want["degraded"], k
     assert [(e.sensor, e.action, e.reason) for e in res.events] == want["events"], k
+    assert res.precision_margin == pytest.approx(want["margin"], rel=1e-12, abs=1e-300), k
+    assert res.precision_lost == want["lost"], k
+    assert [n.kind for n in res.notices] == [n[0] for n in want["notices"]], k
+    for n, (_, margin, biggest) in zip(res.notices, want["notices"], strict=True):
+        assert n.step == k and n.detail["tolerance"] == tol
+        assert n.detail["margin"] == pytest.approx(margin, rel=1e-12)
+        assert n.detail["max_abs_reading"] == biggest
     if want["u"] is None:
         assert res.u is None
     else:
@@ -229,19 +256,26 @@ CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("cfg", CONFIGS, ids=["strikes-readmit-feedback", "window1"])
-def test_step_equals_the_pipeline_built_from_its_parts(small_model, cfg):
+#: the reading of sensor 2 (whose own filter saw an ordinary one) at 1e13 on two steps: precision lost
+#: there and for a window after, sensor 2's moderate alarms meanwhile not obeyed
+PRECISION_TRIP = {12: {2: 1e13}, 13: {2: -1e13}}
+
+
+@pytest.mark.parametrize("cfg, readings_at", [(CONFIGS[0], None), (CONFIGS[1], None), (CONFIGS[0], PRECISION_TRIP)],
+                         ids=["strikes-readmit-feedback", "window1", "precision-trip"])
+def test_step_equals_the_pipeline_built_from_its_parts(small_model, cfg, readings_at):
     """Over 40 steps with lost messages, skipped updates, known inputs and an on-off bias (quarantined
     after ``strikes`` alarms, readmitted by the policy), every field of every step equals the hand-built
     pipeline: fused and centralized estimates and covariances, statistics, thresholds, alarms, the
     central detector, the fused and quarantined sets, the events and the feedback input. The
     defaults are not used, so a setting that does not reach its part changes the numbers."""
-    inputs = _run_inputs(small_model, 40, 3)
+    inputs = (_run_inputs(small_model, 40, 3) if readings_at is None else
+              _run_inputs(small_model, 40, 3, bias_sensor=2, bias=(12, 16), readings_at=readings_at))
     want = _reference(small_model, cfg, inputs)
     d = Defender(small_model, cfg)
     results = [d.step(*row) for row in inputs]
     for k, (res, w) in enumerate(zip(results, want, strict=True)):
-        _check_equal(res, w, k)
+        _check_equal(res, w, k, cfg.precision_tol)
         assert res.k == k and res.x_resilient is res.x_fused or np.array_equal(res.x_resilient, res.x_fused)
         assert (res.resilient, res.resilient_source, res.safe) == (False, "fusion", None)
         assert np.isnan(res.z[[s not in inputs[k][4] for s in range(small_model.m)]]).all()
@@ -250,3 +284,173 @@ def test_step_equals_the_pipeline_built_from_its_parts(small_model, cfg):
     assert kinds == {"quarantine", "readmit"} or cfg.readmit_after is None
     assert any(w["degraded"] for w in want) and any(not w["degraded"] for w in want)
     assert any(len(w["used"]) < small_model.m for w in want) and want[30]["used"] == ()
+    if readings_at is not None:
+        assert [n[0] for w in want for n in w["notices"]] == ["precision_lost", "precision_ok"]
+        assert sum(w["dropped"] for w in want) > 0
+
+
+# --- configuration and construction -------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(alpha=0.0), "alpha must be a false-alarm probability"),
+    (dict(alpha=1.0), "alpha must be a false-alarm probability"),
+    (dict(central_alpha=0.0), "central_alpha must be a false-alarm probability"),
+    (dict(central_alpha=1.0), "central_alpha must be a false-alarm probability"),
+    (dict(window=0), "detector windows must be >= 1"),
+    (dict(central_window=0), "detector windows must be >= 1"),
+    (dict(precision_tol=0.0), "precision_tol must be in"),
+    (dict(precision_tol=1.0), "precision_tol must be in"),
+])
+def test_config_refuses_each_bad_setting(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DefenderConfig(**kwargs)
+
+
+def test_config_accepts_the_edges_inside_its_ranges():
+    """The open intervals' insides right next to the ends, windows of 1, no precision check."""
+    DefenderConfig(alpha=1e-300, central_alpha=1 - 1e-12, window=1, central_window=1, precision_tol=None)
+    DefenderConfig(precision_tol=1e-300)
+    DefenderConfig(precision_tol=1 - 1e-12)
+
+
+def test_construction_wires_each_setting_to_its_part(small_model):
+    """The detectors, the quarantine, the precision gate and the noise scale take the configured
+    values; feedback gains only with feedback; the resilient estimate only with exclusion."""
+    cfg = DefenderConfig(window=4, strikes=3, readmit_after=7, feedback=True)
+    d = Defender(small_model, cfg)
+    assert (d.quarantine.strikes, d.quarantine.readmit_after) == (3, 7)
+    np.testing.assert_array_equal(d.L, lqr_gains(small_model))
+    np.testing.assert_allclose(d._noise_sd, np.sqrt(np.diag(small_model.R)), rtol=1e-15)
+    assert (d._gate.horizon, d._gate.window) == (4, 4) and d._taint_horizon == 4
+    assert d.resilient_config is None and d.exclusion is None and d._cand_index == {}
+    assert d._res_alive.shape == (0,)
+    assert Defender(small_model, DefenderConfig()).L is None
+    # with exclusion: the longest memory of any deciding test is the taint horizon
+    for windows, glr, want in [((2, 3), 5, small_model.epoch_length), ((2, 20), 5, 20), ((2,), 30, 30)]:
+        ex = ExclusionConfig(q=1, windows=windows, glr_window=glr)
+        d = Defender(small_model, DefenderConfig(window=3, exclusion=ex))
+        assert d._taint_horizon == max(3, want) and d._gate.horizon == d._taint_horizon and d._gate.window == 3
+        assert d.resilient_config is DefenderConfig().resilient or d.resilient_config == ResilientConfig()
+        assert d._cand_index == {c: i for i, c in enumerate(d.exclusion.candidates)}
+        assert d._res_alive.shape == (d.exclusion.n_candidates,) and not d._res_alive.any()
+
+
+# --- checkpoint, restore, rejoin -------------------------------------------------------------------
+
+def _fields(res):
+    return [res.x_fused, res.P_fused, res.x_kf, res.P_kf, res.stats, res.thresholds, res.alarms,
+            np.array([res.central_stat, res.central_threshold, res.central_alarm]),
+            np.zeros(0) if res.u is None else res.u, np.array(res.used), np.array(res.quarantined)]
+
+
+def test_restore_of_a_checkpoint_continues_bit_for_bit(small_model):
+    """A defender restored from another's checkpoint (taken mid-run, with a sensor quarantined and
+    feedback on) gives the same results at every later step as the one that went on."""
+    cfg = DefenderConfig(window=3, alpha=1e-4, central_window=2, central_alpha=1e-2, strikes=2, readmit_after=3,
+                         feedback=True)
+    inputs = _run_inputs(small_model, 30, 5, bias=(3, 12))
+    a = Defender(small_model, cfg)
+    for row in inputs[:8]:
+        a.step(*row)
+    assert a.quarantine.quarantined.any()
+    state = a.checkpoint()
+    assert state["last"]["k"] == 7 and "x_resilient" in state["last"]
+    b = Defender(small_model, cfg)
+    b.restore(state)
+    assert b.last.k == 7 and np.array_equal(b.last.x_fused, a.last.x_fused)
+    assert b.last.x_fused is not a.last.x_fused
+    for row in inputs[8:]:
+        ra, rb = a.step(*row), b.step(*row)
+        for fa, fb in zip(_fields(ra), _fields(rb), strict=True):
+            assert np.array_equal(fa, fb, equal_nan=True), row[0]
+        assert [(e.sensor, e.action) for e in ra.events] == [(e.sensor, e.action) for e in rb.events]
+        assert rb.notices == [] and ra.notices == []
+
+
+def test_a_restored_prediction_uses_the_published_estimate(small_model):
+    """The checkpoint keeps the last published (resilient) estimate beside the fused one; a restored
+    defender predicts its published estimate from it, its fused one from x_fused."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    inputs = _run_inputs(small_model, 6, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    a = Defender(small_model, cfg)
+    for row in inputs[:3]:
+        a.step(*row)
+    state = a.checkpoint()
+    assert np.array_equal(state["last"]["x_resilient"], a.last.x_resilient)
+    state["last"]["x_resilient"] = state["last"]["x_resilient"] + 1.0   # a different published estimate
+    b = Defender(small_model, cfg)
+    b.restore(state)
+    np.testing.assert_array_equal(b.last.x_resilient, a.last.x_resilient + 1.0)
+    np.testing.assert_array_equal(b.last.x_fused, a.last.x_fused)
+    assert b.last.k == 2 and np.isnan(b.last.P_fused).all() and b.last.P_fused.shape == (small_model.n,) * 2
+    # the candidate filters restart from the last fused estimate with 100 P0 and hold off two epochs
+    bank = b.exclusion
+    assert bank.holdoff == 2 * small_model.epoch_length and bank.x is None and bank.P is None
+    np.testing.assert_allclose(bank.x0, bank._Pi @ a.last.x_fused, rtol=1e-12)
+    np.testing.assert_allclose(bank.P0, bank._Pi @ (100.0 * small_model.P0) @ bank._Pi, rtol=1e-12)
+    del state["last"]["x_resilient"]
+    c = Defender(small_model, cfg)
+    c.restore(state)
+    assert c.last.x_resilient is None
+
+
+def test_restore_of_the_precision_state(small_model):
+    """The gate's history comes back as it was checkpointed; a checkpoint without per-sensor margins
+    (older) makes every sensor as blind as the worst (inf) when precision had been lost, else 0."""
+    d = Defender(small_model, DefenderConfig())
+    d._res_active, d._res_clean, d._safe_active, d._precision_lost = True, 3, True, True
+    d._gate.ever, d._gate.lost_at = np.asarray(True), np.asarray(5, dtype=np.int64)
+    d._gate.margin = np.array([1e-3, 0.0, 2e-3])
+    state = d.checkpoint()
+    assert state["resilient"] == {**state["resilient"], "active": True, "clean": 3, "safe": True,
+                                  "precision_lost": True, "lost_at": 5}
+    e = Defender(small_model, DefenderConfig())
+    e.restore(state)
+    assert (e._res_active, e._res_clean, e._safe_active, e._precision_lost) == (True, 3, True, True)
+    assert bool(e._gate.ever) and int(e._gate.lost_at) == 5
+    np.testing.assert_array_equal(e._gate.margin, [1e-3, 0.0, 2e-3])
+    old = {**state, "resilient": {k: v for k, v in state["resilient"].items() if k != "blind_margin"}}
+    e.restore(old)
+    assert np.isinf(e._gate.margin).all() and e._gate.margin.shape == (small_model.m,)
+    never = Defender(small_model, DefenderConfig()).checkpoint()
+    assert never["resilient"]["lost_at"] is None and never["last"] is None
+    del never["resilient"]["blind_margin"]
+    e.restore(never)
+    assert not bool(e._gate.ever) and int(e._gate.lost_at) == -1 and not e._gate.margin.any()
+    assert e._gate.margin.shape == (small_model.m,) and e.last is None
+    assert (e._res_active, e._res_clean, e._safe_active, e._precision_lost) == (False, 0, False, False)
+    e.restore({k: v for k, v in never.items() if k != "resilient"})
+    assert (e._res_active, e._res_clean) == (False, 0)
+
+
+def test_rejoin_starts_what_depends_on_data_afresh(small_model):
+    """After rejoin: no previous estimate (the next is fused from the local estimates alone, as at
+    step 0), the centralized filter from x0 with 100 P0, the candidate filters restarted and held off
+    for two epochs; the ledger is kept (data independent)."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    inputs = _run_inputs(small_model, 12, 4, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, cfg)
+    for row in inputs[:6]:
+        d.step(*row)
+    d.prepare(inputs[6][1], inputs[5][1])
+    ledger_P = d.ledger.P
+    d.rejoin()
+    assert d.last is None and d._prepared is None and d._next is None and d.ledger.P is ledger_P
+    np.testing.assert_array_equal(d.central.x, small_model.x0)
+    assert d.central.x is not small_model.x0
+    np.testing.assert_array_equal(d.central.P, 100.0 * small_model.P0)
+    assert d.exclusion.holdoff == 2 * small_model.epoch_length and d.exclusion.x is None
+    np.testing.assert_allclose(d.exclusion.x0, d.exclusion._Pi @ small_model.x0, rtol=1e-12)
+    np.testing.assert_allclose(d.exclusion.P0, d.exclusion._Pi @ (100 * small_model.P0) @ d.exclusion._Pi)
+    # the next step: the centralized filter predicts from x0 / 100 P0; fusion has no prediction
+    k, mode, prev, u_prev, est, readings, updated = inputs[6]
+    kf = CentralKF(small_model)
+    kf.x, kf.P = small_model.x0.copy(), 100.0 * small_model.P0
+    want = kf.step(readings, mode, prev, u_prev)
+    res = d.step(k, mode, prev, u_prev, est, readings, updated)
+    np.testing.assert_allclose(res.x_kf, want.x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(res.P_kf, want.P, rtol=1e-9, atol=1e-12)
+    ref = Defender(small_model, cfg)
+    ref.ledger.P = ledger_P
+    np.testing.assert_allclose(res.x_fused, ref.step(k, mode, prev, u_prev, est, readings, updated).x_fused,
+                               rtol=1e-12, atol=1e-12)
