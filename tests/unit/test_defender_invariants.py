@@ -128,11 +128,12 @@ def _modes(model, steps, seed):
 FORCED_LOSSES = {20: {0, 2}, 21: {2}, 30: {0, 1, 2}, 31: {0, 1, 2}}
 
 
-def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, skip=0.1, readings_at=None):
+def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, skip=0.1, readings_at=None,
+                ramp=0.0):
     """Per step: mode, prev, the local filters' messages (some lost, some skipped updates), readings
     (NaN where the message was lost), the update mask. An on-off bias on one sensor (quarantined, then
     readmitted by the policy). Feedback is not applied to the plant: the inputs u are given per step.
-    ``readings_at``: {k: {sensor: value}} readings carried instead of the ones the filters used (to make
+    ``ramp``: the bias grows by this much per step instead of being 40. ``readings_at``: {k: {sensor: value}} readings carried instead of the ones the filters used (to make
     the precision guard trip on one sensor)."""
     rng = np.random.default_rng(seed)
     modes = _modes(model, steps, seed)
@@ -145,7 +146,7 @@ def _run_inputs(model, steps, seed, *, bias_sensor=1, bias=(6, 9), lose=0.15, sk
         u_prev = us[k - 1] if k else None
         y = plant.read(mode)
         if bias[0] <= k < bias[1]:
-            y[bias_sensor] += 40.0
+            y[bias_sensor] += 40.0 if not ramp else ramp * (k - bias[0] + 1)
         updated = rng.random(model.m) > skip
         est = {}
         for s, f in enumerate(filters):
@@ -454,3 +455,62 @@ def test_rejoin_starts_what_depends_on_data_afresh(small_model):
     ref.ledger.P = ledger_P
     np.testing.assert_allclose(res.x_fused, ref.step(k, mode, prev, u_prev, est, readings, updated).x_fused,
                                rtol=1e-12, atol=1e-12)
+
+
+# --- prepare, and the exclusion bank's steps inside the defender -------------------------------------
+
+def _same_resilient(ra, rb):
+    assert np.array_equal(ra.x_resilient, rb.x_resilient)
+    assert (ra.resilient, ra.resilient_source, ra.safe, ra.n_accepted, ra.accepted) == (
+        rb.resilient, rb.resilient_source, rb.safe, rb.n_accepted, rb.accepted)
+    assert np.array_equal(ra.resilient_radius, rb.resilient_radius, equal_nan=True)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_prepared_steps_with_exclusion_equal_unprepared_steps(small_model, seed):
+    """With identification by exclusion, a ramp attack (resilient estimate on, then identified), lost
+    messages (the bank skips those steps) and wrong guesses of the next mode, a defender that prepares
+    every step gives the same estimates, decisions and resilient estimate as one that never does; and
+    a prepared covariance step that fits is not computed again."""
+    rng = np.random.default_rng(seed)
+    inputs = _run_inputs(small_model, 36, 3, bias=(4, 36), ramp=0.5, lose=0.08, skip=0.0)
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=10), resilient=ResilientConfig(release=2))
+    prepared, plain = Defender(small_model, cfg), Defender(small_model, cfg)
+    calls = {"n": 0}
+    real = prepared.exclusion.advance_covariance
+
+    def counting(*a, **kw):
+        calls["n"] += 1
+        return real(*a, **kw)
+
+    prepared.exclusion.advance_covariance = counting
+    expected_calls, wrong, on = 0, False, 0
+    for i, row in enumerate(inputs):
+        complete = all(s in row[4] for s in range(small_model.m))
+        # the step advances the covariances itself only when nothing fitting was prepared
+        expected_calls += complete and (i == 0 or wrong)
+        ra, rb = prepared.step(*row), plain.step(*row)
+        for fa, fb in zip(_fields(ra), _fields(rb), strict=True):
+            assert np.array_equal(fa, fb, equal_nan=True), i
+        _same_resilient(ra, rb)
+        on += ra.resilient
+        assert [(e.sensor, e.reason) for e in ra.events] == [(e.sensor, e.reason) for e in rb.events]
+        assert [n.kind for n in ra.notices] == [n.kind for n in rb.notices]
+        if i + 1 < len(inputs):
+            nxt = inputs[i + 1][1]
+            wrong = bool(rng.random() < 0.2)
+            prepared.prepare((nxt + 1) % small_model.n_modes if wrong else nxt, row[1])
+            expected_calls += 1
+            assert prepared._prepared_k == i + 1 and prepared._prepared is not None
+    assert calls["n"] == expected_calls
+    assert plain.quarantine.quarantined[1] and on > 0
+    assert sum(all(s in row[4] for s in range(small_model.m)) for row in inputs) < len(inputs)
+
+
+def test_readmit_returns_the_sensor_to_fusion(small_model):
+    d = Defender(small_model, DefenderConfig())
+    assert d.readmit(0, 1) == []
+    d.quarantine.quarantine(0, 1, "operator")
+    ev = d.readmit(3, 1)
+    assert [(e.step, e.sensor, e.action, e.reason) for e in ev] == [(3, 1, "readmit", "operator")]
+    assert not d.quarantine.quarantined.any()
