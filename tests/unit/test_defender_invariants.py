@@ -13,7 +13,7 @@ from mtd.defender import Defender, DefenderConfig
 from mtd.exclusion import ExclusionConfig
 from mtd.detect import CentralDetector, SensorDetectors
 from mtd.filters import CentralKF, CrossCovarianceLedger, ReducedFilter, reduce_all
-from mtd.fusion import Quarantine, fuse_gls
+from mtd.fusion import Quarantine, fuse_gls, gls_gain
 from mtd.plant import Plant
 from mtd.resilient import UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, ResilientConfig, precision_margin, precision_margins, robust_alarms
 from mtd.schedule import Schedule
@@ -514,3 +514,117 @@ def test_readmit_returns_the_sensor_to_fusion(small_model):
     ev = d.readmit(3, 1)
     assert [(e.step, e.sensor, e.action, e.reason) for e in ev] == [(3, 1, "readmit", "operator")]
     assert not d.quarantine.quarantined.any()
+
+
+# --- what the defender does when its numbers fail -----------------------------------------------
+
+def _indefinite(P, negative):
+    """P with its smallest eigenvalue replaced by ``negative`` times its largest."""
+    w, V = np.linalg.eigh(P)
+    return V @ np.diag(np.r_[negative * w.max(), w[1:]]) @ V.T
+
+
+def test_fusion_gain_widens_eps_step_by_step_then_predicts(small_model):
+    """A positive definite block: the plain GLS gain (eps_rel of the config), nothing said. Indefinite
+    by 1e-8 of its scale: eps x 1e3 is the first that works; by 1e-5: eps x 1e6; by 1: no eps tried
+    works and the gain is the prediction's (nothing fused)."""
+    cfg = DefenderConfig(eps_rel=1e-10)
+    d = Defender(small_model, cfg)
+    used = (0, 1, 2)
+    idx, T_blocks, lost = d._layout(used)
+    rng = np.random.default_rng(1)
+    F = rng.standard_normal((len(idx), len(idx)))
+    P = F @ F.T + np.eye(len(idx))
+    g = d._fusion_gain(P, used)
+    want = gls_gain(T_blocks, P, eps_rel=1e-10, used=used)
+    np.testing.assert_allclose(g.G, want.G, rtol=1e-12, atol=1e-14)
+    assert d._gain_trouble is None and g.used == used
+    for negative, said in [(-1e-8 * 1.0, "eps scaled by 1000"), (-1e-5, "eps scaled by 1e+06")]:
+        g = d._fusion_gain(_indefinite(P, negative), used)
+        assert d._gain_trouble == f"the ledger's block is not positive definite: {said}"
+        assert g.used == used and g.G.shape == (small_model.n, len(idx))
+        d._gain_trouble = None
+    g = d._fusion_gain(_indefinite(P, -1.0), used)
+    assert d._gain_trouble == "the ledger's block is not positive definite at any eps tried: prediction only"
+    assert g.used == () and g.G.shape == (small_model.n, 0) and g.degraded
+    # no sensor: the prediction's gain, nothing said
+    d._gain_trouble = None
+    g = d._fusion_gain(P, ())
+    assert g.G.shape == (small_model.n, 0) and d._gain_trouble is None
+
+
+def test_a_regularised_gain_is_said_once_in_the_steps_notices(small_model):
+    """The step whose ledger block needed a larger eps carries one gain_regularised notice with the
+    reason; the next step none."""
+    inputs = _run_inputs(small_model, 4, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig())
+    d.step(*inputs[0])
+    real = d._ledger_next
+
+    def indefinite_once(mode, prev, updated):
+        P, gains = real(mode, prev, updated)
+        return _indefinite(P, -1e-5), gains
+
+    d._ledger_next = indefinite_once
+    res = d.step(*inputs[1])
+    assert [(n.step, n.kind, n.detail) for n in res.notices] == [
+        (1, "gain_regularised", {"why": "the ledger's block is not positive definite: eps scaled by 1e+06"})]
+    d._ledger_next = real
+    assert d.step(*inputs[2]).notices == [] and d._gain_trouble is None
+
+
+def test_a_failing_central_gain_restarts_the_baseline_from_the_prior(small_model):
+    """A LinAlgError in the centralized filter's gain: that step's baseline is a fresh filter's first
+    step (x0, P0), the notice central_restart comes with it, once."""
+    inputs = _run_inputs(small_model, 6, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig())
+    for row in inputs[:3]:
+        d.step(*row)
+    old = d.central
+
+    def failing(*a, **kw):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    old.gain = failing
+    k, mode, prev, u_prev, est, readings, updated = inputs[3]
+    res = d.step(k, mode, prev, u_prev, est, readings, updated)
+    assert d.central is not old
+    fresh = CentralKF(small_model).step(readings, mode, prev, u_prev, used=np.arange(small_model.m))
+    np.testing.assert_allclose(res.x_kf, fresh.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(res.P_kf, fresh.P, rtol=1e-12, atol=1e-12)
+    assert [(n.kind, n.detail) for n in res.notices] == [
+        ("central_restart", {"why": "the centralized baseline's covariance stopped being positive definite"})]
+    assert d.step(*inputs[4]).notices == [] and not d._central_restarted
+
+
+@pytest.mark.parametrize("where", ["prepare", "step"])
+def test_a_failing_candidate_covariance_restarts_the_bank_from_the_last_fused_estimate(small_model, where):
+    """advance_covariance raising (in prepare or in the step): the bank restarts from the last fused
+    estimate with 100 P0, holds off two epochs, nothing is prepared; the step says why, once."""
+    inputs = _run_inputs(small_model, 8, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig(exclusion=ExclusionConfig(q=1)))
+    for row in inputs[:3]:
+        d.step(*row)
+    bank = d.exclusion
+
+    def failing(*a, **kw):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    real = bank.advance_covariance
+    bank.advance_covariance = failing
+    x_last = d.last.x_fused.copy()
+    if where == "prepare":
+        d.prepare(inputs[3][1], inputs[2][1])
+        assert d._prepared is None and d._next is not None
+        bank.advance_covariance = real
+    res = d.step(*inputs[3])
+    if where == "step":
+        bank.advance_covariance = real
+    assert bank.holdoff in (2 * small_model.epoch_length, 2 * small_model.epoch_length - 1)
+    np.testing.assert_allclose(bank.x0, bank._Pi @ x_last, rtol=1e-12)
+    np.testing.assert_allclose(bank.P0, bank._Pi @ (100.0 * small_model.P0) @ bank._Pi, rtol=1e-12)
+    notices = res.notices
+    why = {"why": "a candidate covariance stopped being positive definite"}
+    assert [(n.kind, n.detail) for n in notices] == [("exclusion_restart", why)]
+    assert d._bank_restarted is None
+    assert all(n.kind != "exclusion_restart" for row in inputs[5:] for n in d.step(*row).notices)
