@@ -15,7 +15,8 @@ from mtd.detect import CentralDetector, SensorDetectors
 from mtd.filters import CentralKF, CrossCovarianceLedger, ReducedFilter, reduce_all
 from mtd.fusion import Quarantine, fuse_gls, gls_gain
 from mtd.plant import Plant
-from mtd.resilient import UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, ResilientConfig, precision_margin, precision_margins, robust_alarms
+from mtd.resilient import (UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, ResilientConfig, enclosing_ball,
+                           lasso_decoder, median_decoder, precision_margin, precision_margins, robust_alarms)
 from mtd.schedule import Schedule
 
 
@@ -628,3 +629,100 @@ def test_a_failing_candidate_covariance_restarts_the_bank_from_the_last_fused_es
     assert [(n.kind, n.detail) for n in notices] == [("exclusion_restart", why)]
     assert d._bank_restarted is None
     assert all(n.kind != "exclusion_restart" for row in inputs[5:] for n in d.step(*row).notices)
+
+
+# --- the resilient estimate and safe control, step by step against their definition -------------------
+
+def _resilient_reference(d, res, alive, was_on, fresh, est, prediction_pub):
+    """The published estimate of mtd/resilient.py's docstring from the bank's state after the step:
+    A = accepted explanations that contain the quarantined set; of them those accepted at every step
+    since the estimate went on and observing the whole state (else those of A observing it); the
+    estimate by the configured method; rho the largest distance to their estimates."""
+    cfg, bank = d.resilient_config, d.exclusion
+    acc = d._accepted
+    q = np.zeros(bank.member.shape[1], bool)
+    q[list(res.quarantined)] = True
+    contains = np.array([q[~bank.member[c]].sum() == 0 for c in range(bank.n_candidates)])
+    A = np.flatnonzero(acc & contains)
+    if not was_on:
+        alive = acc.copy()
+    elif fresh:
+        alive = alive & acc
+    pick = np.flatnonzero(alive & acc & contains & bank.full)
+    if not pick.size:
+        pick = np.array([c for c in A if bank.full[c]], dtype=int)
+    X = bank.x[pick, :, 0]
+    source = cfg.method
+    if cfg.method in ("likely", "centre") and not len(pick) or cfg.method in ("median", "lasso") and not [
+            s for s in res.used if s in est]:
+        x, source = prediction_pub, "prediction"
+    elif cfg.method == "likely":
+        x = X[int(np.argmin(bank.last_ratio[0, pick]))]
+    elif cfg.method == "centre":
+        x = enclosing_ball(X, cfg.ball_iterations)[0]
+    else:
+        active = [s for s in res.used if s in est]
+        args = ([d.reduced[s].T_o for s in active], [est[s][0] for s in active],
+                [d.ledger.block(s, s) for s in active])
+        x = median_decoder(*args, prediction_pub)
+        if cfg.method == "lasso":
+            x = lasso_decoder(*args, x, cfg.lasso_level)
+    rho = float(np.max(np.linalg.norm(X - x, axis=1))) if len(pick) else np.nan
+    return x, rho, A, alive, source
+
+
+def _pub_prediction(model, last, prev, u_prev):
+    if last is None:
+        return model.x0
+    x = model.A[prev] @ (last.x_resilient if last.x_resilient is not None else last.x_fused)
+    return x + model.B[prev] @ u_prev if u_prev is not None else x
+
+
+@pytest.mark.parametrize("method, sensor, release", [("likely", 1, 2), ("likely", 0, 3), ("centre", 0, 3),
+                                                     ("median", 1, 2), ("lasso", 2, 4)])
+def test_resilient_estimate_equals_its_definition_at_every_step(small_model, method, sensor, release):
+    """A ramp attack on one sensor: the estimate goes on when the quarantined set's explanation is
+    rejected (resilient_on, with the accepted explanations), is the configured method's estimate over
+    the accepted explanations with rho their largest distance to it, and goes off after ``release``
+    steps in a row with the explanation accepted (resilient_off). Off, the fusion is published."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=10),
+                         resilient=ResilientConfig(method=method, release=release))
+    inputs = _run_inputs(small_model, 34, 3, bias_sensor=sensor, bias=(4, 34), ramp=0.5, lose=0.0, skip=0.0)
+    d = Defender(small_model, cfg)
+    on, clean, alive, steps_on, kinds = False, 0, None, 0, []
+    for k, mode, prev, u_prev, est, readings, updated in inputs:
+        pub = _pub_prediction(small_model, d.last, prev, u_prev)
+        res = d.step(k, mode, prev, u_prev, est, readings, updated)
+        bank = d.exclusion
+        idx = bank.candidates.index(res.quarantined) if res.quarantined in bank.candidates else None
+        current_ok = idx is not None and bool(d._accepted[idx])
+        was_on = on
+        # decisions only on a complete step (the bank's accepted set is this step's)
+        fresh = len(est) == small_model.m
+        if fresh and not on and not current_ok:
+            on, clean = True, 0
+        elif fresh and on:
+            clean = clean + 1 if current_ok else 0
+            on = clean < release
+        x, rho, A, alive_next, source = _resilient_reference(d, res, alive, was_on, fresh, est, pub)
+        alive = alive_next if (on or was_on) else None
+        assert res.n_accepted == len(A) and res.accepted == tuple(bank.candidates[c] for c in A), k
+        assert res.resilient == on, k
+        expect = [n for n in (["resilient_on"] if on and not was_on else ["resilient_off"] if was_on and not on
+                              else [])]
+        assert [n.kind for n in res.notices] == expect, k
+        for n in res.notices:
+            assert n.detail["accepted"] == [list(c) for c in res.accepted]
+            assert n.detail["n_accepted"] == res.n_accepted and n.detail["quarantined"] == list(res.quarantined)
+            assert n.kind == "resilient_off" or n.detail["method"] == method
+        kinds += [n.kind for n in res.notices]
+        if on:
+            steps_on += 1
+            np.testing.assert_allclose(res.x_resilient, x, rtol=1e-10, atol=1e-10, err_msg=f"k={k}")
+            assert res.resilient_source == source, k
+            assert res.resilient_radius == pytest.approx(rho, rel=1e-9, abs=1e-12), k
+        else:
+            assert res.resilient_source == "fusion" and np.isnan(res.resilient_radius)
+            np.testing.assert_array_equal(res.x_resilient, res.x_fused)
+    assert steps_on >= 2 and kinds[:1] == ["resilient_on"], kinds
+    assert ("resilient_off" in kinds) == (sensor != 2)      # the ramp on sensor 2 is not explained away
