@@ -16,7 +16,8 @@ from mtd.filters import CentralKF, CrossCovarianceLedger, ReducedFilter, reduce_
 from mtd.fusion import Quarantine, fuse_gls, gls_gain
 from mtd.plant import Plant
 from mtd.resilient import (UNIT_ROUNDOFF, Z_ROUNDING, PrecisionGate, ResilientConfig, enclosing_ball,
-                           lasso_decoder, median_decoder, precision_margin, precision_margins, robust_alarms)
+                           lasso_decoder, median_decoder, precision_margin, precision_margins, robust_alarms,
+                           safe_input)
 from mtd.schedule import Schedule
 
 
@@ -668,7 +669,7 @@ def _resilient_reference(d, res, alive, was_on, fresh, est, prediction_pub):
         if cfg.method == "lasso":
             x = lasso_decoder(*args, x, cfg.lasso_level)
     rho = float(np.max(np.linalg.norm(X - x, axis=1))) if len(pick) else np.nan
-    return x, rho, A, alive, source
+    return x, rho, A, alive, source, X
 
 
 def _pub_prediction(model, last, prev, u_prev):
@@ -704,7 +705,7 @@ def test_resilient_estimate_equals_its_definition_at_every_step(small_model, met
         elif fresh and on:
             clean = clean + 1 if current_ok else 0
             on = clean < release
-        x, rho, A, alive_next, source = _resilient_reference(d, res, alive, was_on, fresh, est, pub)
+        x, rho, A, alive_next, source, _ = _resilient_reference(d, res, alive, was_on, fresh, est, pub)
         alive = alive_next if (on or was_on) else None
         assert res.n_accepted == len(A) and res.accepted == tuple(bank.candidates[c] for c in A), k
         assert res.resilient == on, k
@@ -726,3 +727,47 @@ def test_resilient_estimate_equals_its_definition_at_every_step(small_model, met
             np.testing.assert_array_equal(res.x_resilient, res.x_fused)
     assert steps_on >= 2 and kinds[:1] == ["resilient_on"], kinds
     assert ("resilient_off" in kinds) == (sensor != 2)      # the ramp on sensor 2 is not explained away
+
+
+@pytest.mark.parametrize("policy, radius", [("zero", 1e-3), ("limit", None), ("agreed", 0.5), ("none", 1e-3)])
+def test_safe_control_equals_its_definition_at_every_step(small_model, policy, radius):
+    """With feedback: u = -L(mode) x_pub; while resilient and rho above the radius (configured, or
+    3 sqrt(tr P_fused)), the policy's input (safe_input) and safe = policy; safe_on / safe_off each
+    time that changes, with the policy and rho."""
+    cfg = DefenderConfig(feedback=True, exclusion=ExclusionConfig(q=1, glr_window=10),
+                         resilient=ResilientConfig(method="likely", release=3, safe_policy=policy, safe_radius=radius))
+    inputs = _run_inputs(small_model, 34, 3, bias_sensor=0, bias=(4, 34), ramp=0.5, lose=0.0, skip=0.0)
+    d = Defender(small_model, cfg)
+    L = lqr_gains(small_model)
+    alive, on, engaged_steps, was_safe, kinds = None, False, 0, False, []
+    for k, mode, prev, u_prev, est, readings, updated in inputs:
+        pub = _pub_prediction(small_model, d.last, prev, u_prev)
+        was_on = on
+        res = d.step(k, mode, prev, u_prev, est, readings, updated)
+        on = res.resilient
+        fresh = len(est) == small_model.m
+        _, _, _, alive_next, _, X = _resilient_reference(d, res, alive, was_on, fresh, est, pub)
+        alive = alive_next if (on or was_on) else None
+        u = -L[mode] @ res.x_resilient
+        r = radius
+        if r is None:
+            tr = np.trace(res.P_fused)
+            r = 3 * np.sqrt(tr) if np.isfinite(tr) else np.inf
+        engaged = on and policy != "none" and len(X) > 0 and res.resilient_radius > r
+        if engaged:
+            u = safe_input(policy, u, L[mode], res.x_resilient, X - res.x_resilient, res.resilient_radius, r)
+            engaged_steps += 1
+        np.testing.assert_allclose(res.u, u, rtol=1e-9, atol=1e-12, err_msg=f"k={k}")
+        assert res.safe == (policy if engaged else None), k
+        safe_notices = [n for n in res.notices if n.kind.startswith("safe")]
+        if engaged != was_safe:
+            assert [(n.kind, n.detail["policy"]) for n in safe_notices] == [("safe_on" if engaged else "safe_off", policy)]
+            assert safe_notices[0].detail["rho"] == res.resilient_radius or np.isnan(res.resilient_radius)
+        else:
+            assert safe_notices == [], k
+        was_safe = engaged
+        kinds += [n.kind for n in safe_notices]
+    if policy == "none":
+        assert engaged_steps == 0
+    else:
+        assert engaged_steps > 0 and kinds[0] == "safe_on"
