@@ -1,0 +1,101 @@
+"""Defender paths the mutation run found unchecked after tests/unit/test_defender_invariants.py: what a
+restored defender knows of the last step, which prepared parts a step reuses, and identification by
+exclusion inside a step (docs/mutation.md). Small model, a few steps each."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mtd.defender import Defender, DefenderConfig
+from mtd.exclusion import ExclusionConfig
+from mtd.resilient import ResilientConfig
+from test_defender_invariants import _run_inputs
+
+
+def test_a_restored_last_step_knows_only_the_checkpointed_estimates(small_model):
+    """After restore, ``last`` carries the step number and the fused (and published) estimate; every
+    other number of that step is unknown (NaN, of its shape), no alarm, nothing used or quarantined."""
+    inputs = _run_inputs(small_model, 5, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    a = Defender(small_model, DefenderConfig())
+    for row in inputs:
+        a.step(*row)
+    b = Defender(small_model, DefenderConfig())
+    b.restore(a.checkpoint())
+    last, n, m = b.last, small_model.n, small_model.m
+    assert last.k == 4 and last.x_fused.dtype == float
+    np.testing.assert_array_equal(last.x_fused, a.last.x_fused)
+    for name, shape in [("P_fused", (n, n)), ("x_kf", (n,)), ("P_kf", (n, n)), ("z", (m,)), ("stats", (m,)),
+                        ("thresholds", (m,))]:
+        value = getattr(last, name)
+        assert value.shape == shape and np.isnan(value).all(), name
+    assert last.alarms.shape == (m,) and last.alarms.dtype == bool and not last.alarms.any()
+    assert np.isnan(last.central_stat) and np.isnan(last.central_threshold) and last.central_alarm is False
+    assert (last.used, last.quarantined, last.degraded) == ((), (), False)
+    np.testing.assert_array_equal(last.x_resilient, a.last.x_resilient)
+    assert last.x_resilient.dtype == float
+    assert b._prepared is None and b._next is None and b._accepted is None
+
+
+def test_restore_forgets_what_was_prepared_and_accepted(small_model):
+    """A defender that had prepared its next step and accepted explanations, restored from an older
+    checkpoint: nothing prepared is used, the accepted set is unknown, every explanation alive."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    inputs = _run_inputs(small_model, 8, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, cfg)
+    for row in inputs[:3]:
+        d.step(*row)
+    state = d.checkpoint()
+    d.step(*inputs[3])
+    d.prepare(inputs[4][1], inputs[3][1])
+    d._res_alive[:] = False
+    d.restore(state)
+    assert d._prepared is None and d._next is None and d._accepted is None
+    assert d._res_alive.shape == (d.exclusion.n_candidates,) and d._res_alive.all()
+    assert d.last.k == 2
+
+
+@pytest.mark.parametrize("change", ["none", "lost message", "other mode", "readmitted", "skipped update"])
+def test_a_step_reuses_exactly_the_prepared_parts_that_fit(small_model, change):
+    """prepare() then a step that fits: the prepared ledger posterior and centralized gain are the ones
+    committed (the same objects). A lost message (another fused set): the ledger posterior is still the
+    prepared one, the gains are recomputed for the sensors that delivered. Another mode: nothing is
+    reused; nor when a sensor skipped its update (the ledger's mask differs). A readmitted sensor
+    (another fused set at the same modes): as for a lost message."""
+    inputs = _run_inputs(small_model, 6, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig())
+    for row in inputs[:3]:
+        d.step(*row)
+    if change == "readmitted":
+        d.quarantine.quarantine(2, 1, "operator")
+    k, mode, prev, u_prev, est, readings, updated = inputs[3]
+    guess = (mode + 1) % small_model.n_modes if change == "other mode" else mode
+    d.prepare(guess, prev)
+    plan = d._next
+    if change == "lost message":
+        est = {s: v for s, v in est.items() if s != 0}
+        readings = readings.copy()
+        readings[0] = np.nan
+    if change == "readmitted":
+        d.readmit(3, 1)
+    if change == "skipped update":
+        updated = np.array([True, False, True])
+    res = d.step(k, mode, prev, u_prev, est, readings, updated)
+    assert d._next is None
+    if change == "none":
+        assert d.ledger.P is plan.P and d.central.P is plan.central.P and res.used == plan.used
+    elif change in ("lost message", "readmitted"):
+        assert d.ledger.P is plan.P and d.central.P is not plan.central.P and res.used != plan.used
+    else:
+        assert d.ledger.P is not plan.P and d.central.P is not plan.central.P and res.used == plan.used
+    # whatever was reused, the numbers are those of a defender that never prepared
+    fresh = Defender(small_model, DefenderConfig())
+    for row in inputs[:3]:
+        fresh.step(*row)
+    if change == "readmitted":
+        fresh.quarantine.quarantine(2, 1, "operator")
+        fresh.readmit(3, 1)
+    ref = fresh.step(k, mode, prev, u_prev, est, readings, updated)
+    np.testing.assert_array_equal(res.x_fused, ref.x_fused)
+    np.testing.assert_array_equal(res.P_kf, ref.P_kf)
+    np.testing.assert_array_equal(d.ledger.P, fresh.ledger.P)
