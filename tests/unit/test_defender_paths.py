@@ -99,3 +99,68 @@ def test_a_step_reuses_exactly_the_prepared_parts_that_fit(small_model, change):
     np.testing.assert_array_equal(res.x_fused, ref.x_fused)
     np.testing.assert_array_equal(res.P_kf, ref.P_kf)
     np.testing.assert_array_equal(d.ledger.P, fresh.ledger.P)
+
+
+def _twin_bank_events(model, ex_cfg, inputs, blind_steps=()):
+    """Identification by exclusion run by hand on a bank of its own: a complete step advances the
+    covariances, updates the means and (unless blind) applies the rule; an incomplete one is skipped.
+    Returns {step: [(sensor, n_rejected, n_candidates, evidence)]}."""
+    from mtd.exclusion import ExclusionBank
+
+    bank = ExclusionBank(model, ex_cfg)
+    out = {}
+    for k, mode, prev, u_prev, est, readings, _ in inputs:
+        u = None if u_prev is None else np.asarray(u_prev, float)[None]
+        if len(est) < model.m:
+            bank.skip_step(mode, prev, u, k)
+            continue
+        bank.advance_covariance(mode, prev, k)
+        acc = bank.update_means(np.asarray(readings, float)[None], u)
+        if k in blind_steps:
+            continue
+        new = bank.identify(acc)
+        if new.any():
+            ev = bank.evidence(acc)
+            out[k] = [(int(s), float(ev["n_rejected"]), float(bank.n_candidates), ev) for s in np.flatnonzero(new[0])]
+    return out
+
+
+@pytest.mark.parametrize("sensor", [0, 1, 2])
+def test_identification_by_exclusion_equals_a_bank_run_by_hand(small_model, sensor):
+    """A ramp on one sensor, some steps with a lost message: the defender's exclusion quarantines are
+    the events of a bank run by hand on the same readings (step, sensor, n_rejected as statistic, the
+    number of candidates as threshold, the bank's evidence)."""
+    ex = ExclusionConfig(q=1, glr_window=10)
+    inputs = _run_inputs(small_model, 34, 3, bias_sensor=sensor, bias=(4, 34), ramp=1.0, lose=0.05, skip=0.0)
+    d = Defender(small_model, DefenderConfig(exclusion=ex, resilient=None))
+    got = {}
+    for row in inputs:
+        res = d.step(*row)
+        ev = [(e.sensor, e.statistic, e.threshold, e.evidence) for e in res.events if e.reason == "exclusion"]
+        if ev:
+            got[row[0]] = ev
+        assert all(e.reason == "exclusion" for e in res.events)
+    want = _twin_bank_events(small_model, ex, inputs)
+    assert got.keys() == want.keys() and len(want) == 1
+    for k in want:
+        assert [g[:3] for g in got[k]] == [w[:3] for w in want[k]] and got[k][0][0] == sensor
+        assert got[k][0][3] == want[k][0][3]
+
+
+def test_no_identification_by_exclusion_while_blind(small_model):
+    """While the precision guard is blind the bank still filters (its means stay current) but the
+    rule is not applied: the identification a bank run by hand makes inside the blind steps does not
+    happen there; it happens at the first step after them, when the rejection still stands."""
+    ex = ExclusionConfig(q=1, glr_window=10)
+    inputs = _run_inputs(small_model, 30, 3, bias_sensor=1, bias=(4, 30), ramp=1.0, lose=0.0, skip=0.0)
+    free = _twin_bank_events(small_model, ex, inputs)
+    t = min(free)
+    blind_steps = set(range(t - 1, t + 3))
+    d = Defender(small_model, DefenderConfig(exclusion=ex, resilient=None))
+    d._gate.horizon = 1          # blind exactly on the steps said lost
+    d._precision = lambda k, *a: (0.0, k in blind_steps, np.zeros(small_model.m))
+    got = []
+    for row in inputs:
+        got += [(row[0], e.sensor) for e in d.step(*row).events if e.reason == "exclusion"]
+    assert got and got[0][0] not in blind_steps and got[0][0] > t
+    assert got[0] == (min(_twin_bank_events(small_model, ex, inputs, blind_steps)), 1)
