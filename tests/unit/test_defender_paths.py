@@ -164,3 +164,41 @@ def test_no_identification_by_exclusion_while_blind(small_model):
         got += [(row[0], e.sensor) for e in d.step(*row).events if e.reason == "exclusion"]
     assert got and got[0][0] not in blind_steps and got[0][0] > t
     assert got[0] == (min(_twin_bank_events(small_model, ex, inputs, blind_steps)), 1)
+
+
+def test_a_restored_active_resilient_estimate_coasts_on_the_prediction(small_model):
+    """Restored while the resilient estimate was on, before the bank has a complete step: the
+    published estimate is the prediction of the last published one (A x + B u), source prediction;
+    restored while off, the fusion is published."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=10), resilient=ResilientConfig(release=3))
+    inputs = _run_inputs(small_model, 34, 3, bias_sensor=0, bias=(4, 34), ramp=0.5, lose=0.0, skip=0.0)
+    a = Defender(small_model, cfg)
+    for row in inputs[:14]:
+        res = a.step(*row)
+    assert res.resilient and not np.array_equal(res.x_resilient, res.x_fused)
+    state = a.checkpoint()
+    for active in (True, False):
+        state["resilient"]["active"] = active
+        b = Defender(small_model, cfg)
+        b.restore(state)
+        k, mode, prev, u_prev, est, readings, updated = inputs[14]
+        # the first step after a restore has no complete bank step yet only if the readings are missing
+        est = {s: v for s, v in est.items() if s != 2}
+        readings = readings.copy()
+        readings[2] = np.nan
+        got = b.step(k, mode, prev, u_prev, est, readings, updated)
+        if active:
+            want = small_model.A[prev] @ a.last.x_resilient + small_model.B[prev] @ u_prev
+            assert got.resilient and got.resilient_source == "prediction"
+            np.testing.assert_allclose(got.x_resilient, want, rtol=1e-12, atol=1e-12)
+        else:
+            assert not got.resilient and got.resilient_source == "fusion"
+            np.testing.assert_array_equal(got.x_resilient, got.x_fused)
+    # no last estimate at all: the prior mean
+    state["resilient"]["active"] = True
+    state["last"] = None
+    c = Defender(small_model, cfg)
+    c.restore(state)
+    got = c.step(0, inputs[0][1], None, None, est, readings, None)
+    assert got.resilient and got.resilient_source == "prediction"
+    np.testing.assert_array_equal(got.x_resilient, small_model.x0)
