@@ -202,3 +202,33 @@ def test_a_restored_active_resilient_estimate_coasts_on_the_prediction(small_mod
     got = c.step(0, inputs[0][1], None, None, est, readings, None)
     assert got.resilient and got.resilient_source == "prediction"
     np.testing.assert_array_equal(got.x_resilient, small_model.x0)
+
+
+def test_a_bank_failing_before_any_step_restarts_from_the_prior_mean(small_model):
+    """The candidate covariances failing at the very first step (no fused estimate yet): the bank
+    restarts from x0, not from a last estimate that does not exist."""
+    inputs = _run_inputs(small_model, 3, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig(exclusion=ExclusionConfig(q=1)))
+
+    def failing(*a, **kw):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    d.exclusion.advance_covariance = failing
+    res = d.step(*inputs[0])
+    assert [n.kind for n in res.notices] == ["exclusion_restart"]
+    bank = d.exclusion
+    np.testing.assert_allclose(bank.x0, bank._Pi @ small_model.x0, rtol=1e-12)
+    assert bank.holdoff == 2 * small_model.epoch_length
+
+
+def test_robust_alarms_say_nothing_on_infinite_margins():
+    """An infinite statistic against an infinite margin (inf - inf) is no alarm, and no numpy warning
+    reaches the service's log."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        from mtd.resilient import robust_alarms
+
+        out = robust_alarms(np.array([np.inf, 4.0]), np.array([1.0, 1.0]), 5, np.array([np.inf, 0.0]))
+    assert out.tolist() == [False, True]
