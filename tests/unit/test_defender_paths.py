@@ -232,3 +232,140 @@ def test_robust_alarms_say_nothing_on_infinite_margins():
 
         out = robust_alarms(np.array([np.inf, 4.0]), np.array([1.0, 1.0]), 5, np.array([np.inf, 0.0]))
     assert out.tolist() == [False, True]
+
+
+def _six_sensor_model():
+    """n = 2, m = 6 sensors each seeing the whole state: 22 candidate sets of at most 2 sensors."""
+    from mtd.model import Model
+
+    rng = np.random.default_rng(11)
+    A = np.array([[[0.9, 0.2], [0.0, 0.8]], [[0.7, -0.1], [0.3, 0.9]]])
+    C = rng.uniform(0.5, 1.5, (2, 6, 2))
+    return Model(A=A, C=C, Q=0.1 * np.eye(2), R=np.eye(6), x0=np.zeros(2), P0=np.eye(2), epoch_length=4,
+                 B=np.eye(2))
+
+
+def test_the_accepted_explanations_listed_are_the_first_sixteen():
+    """22 explanations accepted in a clean run: n_accepted counts all, ``accepted`` lists the first
+    16 in candidate order."""
+    from mtd.filters import ReducedFilter, reduce_all
+    from mtd.plant import Plant
+
+    model = _six_sensor_model()
+    d = Defender(model, DefenderConfig(exclusion=ExclusionConfig(q=2, glr_window=5)))
+    filters = [ReducedFilter(rm) for rm in reduce_all(model)]
+    plant = Plant(model, np.random.default_rng(0))
+    for k in range(3):
+        mode, prev = k % 2, (k - 1) % 2 if k else None
+        y = plant.read(mode)
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
+        res = d.step(k, mode, prev, None, est, y)
+        plant.advance(mode, None)
+    bank = d.exclusion
+    A = np.flatnonzero(d._accepted)
+    assert bank.n_candidates == 22 and res.n_accepted == len(A) > 16
+    assert res.accepted == tuple(bank.candidates[c] for c in A[:16])
+
+
+def test_a_checkpoint_of_plain_integer_lists_restores_float_estimates(small_model):
+    """A checkpoint read back from JSON may hold integers: the restored estimates are float arrays
+    and the next step predicts from them as from floats."""
+    inputs = _run_inputs(small_model, 6, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    a = Defender(small_model, cfg)
+    for row in inputs[:3]:
+        a.step(*row)
+    state = a.checkpoint()
+    state["last"]["x_fused"] = [1, -2, 3, 0]
+    state["last"]["x_resilient"] = [2, 0, -1, 1]
+    b, c = Defender(small_model, cfg), Defender(small_model, cfg)
+    b.restore(state)
+    c.restore({**state, "last": {**state["last"], "x_fused": np.array([1.0, -2.0, 3.0, 0.0]),
+                                 "x_resilient": np.array([2.0, 0.0, -1.0, 1.0])}})
+    assert b.last.x_fused.dtype == float and b.last.x_resilient.dtype == float
+    for row in inputs[3:]:
+        rb, rc = b.step(*row), c.step(*row)
+        np.testing.assert_array_equal(rb.x_fused, rc.x_fused)
+        np.testing.assert_array_equal(rb.x_resilient, rc.x_resilient)
+
+
+def test_prepare_before_the_first_step_changes_nothing(small_model):
+    """prepare() called before any step (a service that starts by preparing step 0) gives step 0
+    exactly as without it, the candidate filters included."""
+    inputs = _run_inputs(small_model, 3, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    a, b = Defender(small_model, cfg), Defender(small_model, cfg)
+    a.prepare(inputs[0][1], inputs[0][1])
+    assert a._prepared_k is None and a._prepared == (inputs[0][1], inputs[0][1])
+    for row in inputs[:2]:
+        ra, rb = a.step(*row), b.step(*row)
+        np.testing.assert_array_equal(ra.x_fused, rb.x_fused)
+        np.testing.assert_array_equal(a.exclusion.x, b.exclusion.x)
+        np.testing.assert_array_equal(a.exclusion.P, b.exclusion.P)
+
+
+def test_prepared_steps_after_a_restore_keep_the_matched_tests_epoch_position(small_model):
+    """Restored mid-epoch (the bank's own step count starts again) and prepared at once, a prepared
+    step tells the bank which step it is for: with the matched test (anchored at the epoch start) the statistics of a
+    defender that prepares equal those of one that does not, and its ledger gains too."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, matched=True, glr_window=5))
+    inputs = _run_inputs(small_model, 22, 4, bias=(0, 0), lose=0.0, skip=0.0)
+    src = Defender(small_model, cfg)
+    for row in inputs[:11]:
+        src.step(*row)
+    state = src.checkpoint()
+    a, b = Defender(small_model, cfg), Defender(small_model, cfg)
+    a.restore(state)
+    b.restore(state)
+    a.prepare(inputs[11][1], inputs[10][1])          # before the first step after the restore
+    for i, row in enumerate(inputs[11:], start=11):
+        ra, rb = a.step(*row), b.step(*row)
+        np.testing.assert_array_equal(ra.x_fused, rb.x_fused)
+        np.testing.assert_array_equal(a.exclusion.last_ratio, b.exclusion.last_ratio)
+        np.testing.assert_array_equal(a.exclusion.last_matched, b.exclusion.last_matched)
+        np.testing.assert_array_equal(a.ledger.gains, b.ledger.gains)
+        if i + 1 < len(inputs):
+            a.prepare(inputs[i + 1][1], row[1])
+
+
+
+def test_safe_control_engages_strictly_above_the_radius(small_model):
+    """With the radius set to exactly the rho of a resilient step, that step keeps the nominal input
+    (rho > radius is required); with a radius just below, the policy acts. Each safe notice carries
+    its step."""
+    from mtd.control import lqr_gains
+
+    inputs = _run_inputs(small_model, 20, 3, bias_sensor=0, bias=(4, 20), ramp=0.5, lose=0.0, skip=0.0)
+
+    def run(radius):
+        cfg = DefenderConfig(feedback=True, exclusion=ExclusionConfig(q=1, glr_window=10),
+                             resilient=ResilientConfig(release=3, safe_policy="zero", safe_radius=radius))
+        d = Defender(small_model, cfg)
+        return [d.step(*row) for row in inputs]
+
+    first = run(1e-9)
+    k0 = next(r.k for r in first if r.safe == "zero")
+    rho = first[k0].resilient_radius
+    at = run(rho)[k0]
+    L = lqr_gains(small_model)
+    assert at.safe is None and at.resilient_radius == rho
+    np.testing.assert_allclose(at.u, -L[inputs[k0][1]] @ at.x_resilient, rtol=1e-12)
+    below = run(np.nextafter(rho, 0.0))[k0]
+    assert below.safe == "zero" and not below.u.any()
+    assert [(n.step, n.kind) for n in below.notices if n.kind.startswith("safe")] == [(k0, "safe_on")]
+
+
+def test_a_restored_safe_policy_without_a_resilient_configuration_is_released(small_model):
+    """A checkpoint that says the safe policy was acting, restored into a defender with feedback but no
+    resilient estimate: the next step releases it (safe_off, policy None), once."""
+    inputs = _run_inputs(small_model, 4, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig(feedback=True))
+    d.step(*inputs[0])
+    state = d.checkpoint()
+    state["resilient"]["safe"] = True
+    e = Defender(small_model, DefenderConfig(feedback=True))
+    e.restore(state)
+    res = e.step(*inputs[1])
+    assert [(n.step, n.kind, n.detail["policy"]) for n in res.notices] == [(1, "safe_off", None)]
+    assert np.isnan(res.notices[0].detail["rho"]) and res.safe is None
+    assert e.step(*inputs[2]).notices == []
