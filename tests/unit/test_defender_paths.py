@@ -369,3 +369,59 @@ def test_a_restored_safe_policy_without_a_resilient_configuration_is_released(sm
     assert [(n.step, n.kind, n.detail["policy"]) for n in res.notices] == [(1, "safe_off", None)]
     assert np.isnan(res.notices[0].detail["rho"]) and res.safe is None
     assert e.step(*inputs[2]).notices == []
+
+
+@pytest.mark.parametrize("restored_at", [19, 20])
+def test_a_restored_bank_counts_steps_from_the_run_not_from_its_restart(small_model, restored_at):
+    """Restored mid-run (the first step after it complete, or incomplete: steps 20 and 21 lose a
+    message): the bank is told each step's index
+    (the matched test's epoch position), so its statistics equal a bank restarted by hand with the
+    same prior and stepped with the run's step indices."""
+    from mtd.exclusion import ExclusionBank
+
+    ex = ExclusionConfig(q=1, matched=True, glr_window=5)
+    cfg = DefenderConfig(exclusion=ex, resilient=None)
+    inputs = _run_inputs(small_model, 30, 6, bias=(0, 0), lose=0.0, skip=0.0)
+    src = Defender(small_model, cfg)
+    for row in inputs[:restored_at]:
+        src.step(*row)
+    d = Defender(small_model, cfg)
+    d.restore(src.checkpoint())
+    twin = ExclusionBank(small_model, ex)
+    twin.restart(src.last.x_fused, 100.0 * small_model.P0, 2 * small_model.epoch_length)
+    compared = 0
+    for k, mode, prev, u_prev, est, readings, updated in inputs[restored_at:]:
+        d.step(k, mode, prev, u_prev, est, readings, updated)
+        u = None if u_prev is None else np.asarray(u_prev, float)[None]
+        if len(est) < small_model.m:
+            twin.skip_step(mode, prev, u, k)
+            continue
+        twin.advance_covariance(mode, prev, k)
+        twin.update_means(np.asarray(readings, float)[None], u)
+        np.testing.assert_allclose(d.exclusion.last_matched, twin.last_matched, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(d.exclusion.x, twin.x, rtol=1e-12, atol=1e-12)
+        compared += 1
+    assert compared >= 6 and len(inputs[20][4]) < small_model.m and len(inputs[19][4]) == small_model.m
+
+
+def test_two_sensors_identified_at_one_step_are_both_quarantined():
+    """A ramp on sensors 1 and 4 of six (q = 2): the rule identifies both at the same step, and that
+    step's events quarantine both, each with the bank's evidence."""
+    from mtd.filters import ReducedFilter, reduce_all
+    from mtd.plant import Plant
+
+    model = _six_sensor_model()
+    d = Defender(model, DefenderConfig(exclusion=ExclusionConfig(q=2, glr_window=5), resilient=None))
+    filters = [ReducedFilter(rm) for rm in reduce_all(model)]
+    plant = Plant(model, np.random.default_rng(0))
+    events = []
+    for k in range(14):
+        mode, prev = (k // 4) % 2, ((k - 1) // 4) % 2 if k else None
+        y = plant.read(mode)
+        if k >= 3:
+            y[[1, 4]] += 0.5 * (k - 2)
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
+        events += [(k, e.sensor, e.reason, e.threshold) for e in d.step(k, mode, prev, None, est, y).events]
+        plant.advance(mode, None)
+    assert [e[1:] for e in events] == [(1, "exclusion", 22.0), (4, "exclusion", 22.0)]
+    assert events[0][0] == events[1][0] and d.quarantine.quarantined.tolist() == [False, True, False, False, True, False]
