@@ -425,3 +425,87 @@ def test_two_sensors_identified_at_one_step_are_both_quarantined():
         plant.advance(mode, None)
     assert [e[1:] for e in events] == [(1, "exclusion", 22.0), (4, "exclusion", 22.0)]
     assert events[0][0] == events[1][0] and d.quarantine.quarantined.tolist() == [False, True, False, False, True, False]
+
+
+@pytest.mark.parametrize("method, extra", [("centre", {"ball_iterations": 3}), ("likely", {}),
+                                           ("lasso", {"lasso_level": 0.5}), ("median", {})])
+def test_an_explanation_rejected_once_stays_out_while_the_estimate_is_on(method, extra):
+    """Six sensors, q = 2, a ramp on sensor 1 and one outlier on sensor 5 (its reading only) while
+    the resilient estimate is on: explanations rejected at the outlier's step are accepted again
+    later, and stay out of the estimate until it goes off. At every step the published estimate and
+    rho equal their definition (test_defender_invariants._resilient_reference), with the configured
+    iterations of the ball and level of the lasso; each notice carries its step."""
+    from mtd.filters import ReducedFilter, reduce_all
+    from mtd.plant import Plant
+    from test_defender_invariants import _resilient_reference
+
+    model = _six_sensor_model()
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=2, glr_window=5),
+                         resilient=ResilientConfig(method=method, release=3, **extra))
+    d = Defender(model, cfg)
+    filters = [ReducedFilter(rm) for rm in reduce_all(model)]
+    plant = Plant(model, np.random.default_rng(0))
+    alive, on, narrower = None, False, 0
+    for k in range(16):
+        mode, prev = (k // 4) % 2, ((k - 1) // 4) % 2 if k else None
+        y = plant.read(mode)
+        if k >= 3:
+            y[1] += 0.4 * (k - 2)
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
+        readings = y.copy()
+        if k == 9:
+            readings[5] += 4.0
+        pub = model.x0 if d.last is None else model.A[prev] @ d.last.x_resilient
+        was_on = on
+        res = d.step(k, mode, prev, None, est, readings)
+        plant.advance(mode, None)
+        on = res.resilient
+        x, rho, _, alive_next, source, X = _resilient_reference(d, res, alive, was_on, True, est, pub)
+        alive = alive_next if (on or was_on) else None
+        assert all(n.step == k for n in res.notices)
+        if on:
+            np.testing.assert_allclose(res.x_resilient, x, rtol=1e-10, atol=1e-10, err_msg=f"k={k}")
+            assert res.resilient_radius == pytest.approx(rho, rel=1e-9) and res.resilient_source == source
+            live = alive & d._accepted
+            narrower += bool(live.any() and (live != d._accepted).any())
+    assert narrower > 0
+
+
+@pytest.mark.parametrize("method", ["centre", "likely"])
+def test_no_explanation_left_publishes_the_prediction(small_model, method):
+    """Two sensors quarantined at step 0 with q = 1: no candidate contains the quarantined set, the
+    estimate is on from the first step and, with no explanation to build on, is the prediction of the
+    last published estimate (x0 at step 0), with rho unknown."""
+    from mtd.filters import ReducedFilter, reduce_all
+    from mtd.plant import Plant
+
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=5), resilient=ResilientConfig(method=method))
+    d = Defender(small_model, cfg)
+    filters = [ReducedFilter(rm) for rm in reduce_all(small_model)]
+    plant = Plant(small_model, np.random.default_rng(0))
+    modes = [0, 0, 1, 1]
+    x_pub = None
+    for k, mode in enumerate(modes):
+        prev = modes[k - 1] if k else None
+        y = plant.read(mode)
+        y[[1, 2]] += 1e3
+        est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
+        res = d.step(k, mode, prev, None, est, y)
+        plant.advance(mode, None)
+        assert res.quarantined == (1, 2) and res.n_accepted == 0 and res.resilient
+        assert res.resilient_source == "prediction" and np.isnan(res.resilient_radius)
+        want = small_model.x0 if x_pub is None else small_model.A[prev] @ x_pub
+        np.testing.assert_allclose(res.x_resilient, want, rtol=1e-12, atol=1e-12)
+        assert res.x_resilient.dtype == float
+        x_pub = res.x_resilient
+    assert [n.kind for n in d.last.notices] == []
+
+
+def test_without_a_precision_tolerance_nothing_is_measured_or_withheld(small_model):
+    """precision_tol None: margin 0 and precision never lost at every step, so the biased sensor is
+    quarantined as without the guard."""
+    inputs = _run_inputs(small_model, 12, 3)
+    d = Defender(small_model, DefenderConfig(precision_tol=None))
+    results = [d.step(*row) for row in inputs]
+    assert all(r.precision_margin == 0.0 and r.precision_lost is False and r.notices == [] for r in results)
+    assert d.quarantine.quarantined[1]
