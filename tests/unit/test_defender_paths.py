@@ -509,3 +509,41 @@ def test_without_a_precision_tolerance_nothing_is_measured_or_withheld(small_mod
     results = [d.step(*row) for row in inputs]
     assert all(r.precision_margin == 0.0 and r.precision_lost is False and r.notices == [] for r in results)
     assert d.quarantine.quarantined[1]
+
+
+def test_no_previous_mode_means_the_current_one_at_any_step(small_model):
+    """prev_mode None is read as "the same mode" (as the ledger and the centralized filter read it),
+    also after step 0: the step equals the one given prev_mode = mode."""
+    inputs = _run_inputs(small_model, 5, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    a, b = Defender(small_model, DefenderConfig()), Defender(small_model, DefenderConfig())
+    for row in inputs[:3]:
+        a.step(*row)
+        b.step(*row)
+    k, mode, _, u_prev, est, readings, updated = inputs[3]
+    ra = a.step(k, mode, None, u_prev, est, readings, updated)
+    rb = b.step(k, mode, mode, u_prev, est, readings, updated)
+    np.testing.assert_array_equal(ra.x_fused, rb.x_fused)
+    np.testing.assert_array_equal(ra.x_kf, rb.x_kf)
+
+
+def test_an_old_checkpoint_without_the_published_estimate_predicts_from_the_fused_one(small_model):
+    """A checkpoint from before the published estimate was kept: the published prediction (coasted
+    on while the restored resilient estimate waits for the bank) is A x_fused + B u."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    inputs = _run_inputs(small_model, 6, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    a = Defender(small_model, cfg)
+    for row in inputs[:3]:
+        a.step(*row)
+    state = a.checkpoint()
+    del state["last"]["x_resilient"]
+    state["resilient"]["active"] = True
+    b = Defender(small_model, cfg)
+    b.restore(state)
+    k, mode, prev, u_prev, est, readings, updated = inputs[3]
+    est = {s: v for s, v in est.items() if s != 0}
+    readings = readings.copy()
+    readings[0] = np.nan
+    res = b.step(k, mode, prev, u_prev, est, readings, updated)
+    want = small_model.A[prev] @ a.last.x_fused + small_model.B[prev] @ u_prev
+    assert res.resilient_source == "prediction"
+    np.testing.assert_allclose(res.x_resilient, want, rtol=1e-12, atol=1e-12)
