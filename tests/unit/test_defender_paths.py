@@ -547,3 +547,31 @@ def test_an_old_checkpoint_without_the_published_estimate_predicts_from_the_fuse
     want = small_model.A[prev] @ a.last.x_fused + small_model.B[prev] @ u_prev
     assert res.resilient_source == "prediction"
     np.testing.assert_allclose(res.x_resilient, want, rtol=1e-12, atol=1e-12)
+
+
+def test_precision_is_lost_strictly_above_the_tolerance(small_model):
+    """A tolerance equal to a step's margin keeps precision at that step (margin > tol is lost); one
+    just below loses it there, with a notice."""
+    inputs = _run_inputs(small_model, 6, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    first = [Defender(small_model, DefenderConfig()).step(*inputs[0])][0]
+    tol = first.precision_margin
+    assert 0.0 < tol < 1e-10
+    at = Defender(small_model, DefenderConfig(precision_tol=tol)).step(*inputs[0])
+    assert at.precision_margin == tol and not at.precision_lost and at.notices == []
+    below = Defender(small_model, DefenderConfig(precision_tol=float(np.nextafter(tol, 0.0)))).step(*inputs[0])
+    assert below.precision_lost and [n.kind for n in below.notices] == ["precision_lost"]
+
+
+def test_with_every_sensor_quarantined_no_margin_is_measured(small_model):
+    """Every sensor quarantined: no reading enters a decision, the margin is 0 and the precision flag
+    keeps its last value."""
+    inputs = _run_inputs(small_model, 4, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig())
+    d.step(*inputs[0])
+    for s in range(small_model.m):
+        d.quarantine.quarantine(0, s, "operator")
+    res = d.step(*inputs[1])
+    assert res.precision_margin == 0.0 and res.precision_lost is False and res.used == ()
+    d._precision_lost = True
+    res = d.step(*inputs[2])
+    assert res.precision_margin == 0.0 and res.precision_lost is True and res.notices == []
