@@ -575,3 +575,52 @@ def test_with_every_sensor_quarantined_no_margin_is_measured(small_model):
     d._precision_lost = True
     res = d.step(*inputs[2])
     assert res.precision_margin == 0.0 and res.precision_lost is True and res.notices == []
+
+
+def test_chi2_quarantines_are_kept_beside_identification_by_exclusion(small_model):
+    """With exclusion on, a step whose per-sensor detector quarantines has that event (reason chi2,
+    the step's k, its statistic and threshold) in its events."""
+    inputs = _run_inputs(small_model, 12, 3, bias=(6, 12), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig(exclusion=ExclusionConfig(q=1), resilient=None))
+    found = []
+    for row in inputs:
+        res = d.step(*row)
+        for e in res.events:
+            found.append((e.step, e.sensor, e.reason))
+            if e.reason == "chi2":
+                assert e.step == row[0] and e.statistic == res.stats[e.sensor] > e.threshold == res.thresholds[e.sensor]
+    assert (6, 1, "chi2") in found
+
+
+def test_restart_notices_carry_their_step(small_model):
+    """exclusion_restart and central_restart notices are stamped with the step that says them."""
+    inputs = _run_inputs(small_model, 5, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    d = Defender(small_model, DefenderConfig(exclusion=ExclusionConfig(q=1)))
+    d.step(*inputs[0])
+    d.step(*inputs[1])
+
+    def failing(*a, **kw):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    d.exclusion.advance_covariance = failing
+    d.central.gain = failing
+    res = d.step(*inputs[2])
+    assert sorted((n.step, n.kind) for n in res.notices) == [(2, "central_restart"), (2, "exclusion_restart")]
+
+
+def test_the_resilient_estimate_waits_while_precision_is_lost(small_model):
+    """The step at which the estimate would go on (the true explanation's rejection is seen) has
+    precision lost: it does not go on there, nor while precision stays lost; it goes on at the first
+    step after, and the published estimate meanwhile is the fusion."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=10), resilient=ResilientConfig(release=3))
+    inputs = _run_inputs(small_model, 20, 3, bias_sensor=0, bias=(4, 20), ramp=0.5, lose=0.0, skip=0.0)
+    free = Defender(small_model, cfg)
+    t = next(r.k for r in (free.step(*row) for row in inputs) if r.resilient)
+    lost_steps = {t, t + 1}
+    d = Defender(small_model, cfg)
+    d._gate.horizon = 1
+    d._precision = lambda k, *a: (0.0, k in lost_steps, np.zeros(small_model.m))
+    res = [d.step(*row) for row in inputs]
+    assert not any(r.resilient for r in res[:t + 2])
+    assert all(np.array_equal(r.x_resilient, r.x_fused) for r in res[:t + 2])
+    assert res[t + 2].resilient and [n.kind for n in res[t + 2].notices] == ["resilient_on"]
