@@ -624,3 +624,22 @@ def test_the_resilient_estimate_waits_while_precision_is_lost(small_model):
     assert not any(r.resilient for r in res[:t + 2])
     assert all(np.array_equal(r.x_resilient, r.x_fused) for r in res[:t + 2])
     assert res[t + 2].resilient and [n.kind for n in res[t + 2].notices] == ["resilient_on"]
+
+
+def test_a_widened_fusion_gain_is_the_gls_gain_at_exactly_that_eps(small_model):
+    """The gain taken after widening eps is gls_gain at eps_rel x 1e3 or x 1e6 exactly (its
+    weights depend on eps near the indefinite direction, to 1e-9 relative per 1e-6 of eps)."""
+    from mtd.fusion import gls_gain
+
+    d = Defender(small_model, DefenderConfig(eps_rel=1e-10))
+    used = (0, 1, 2)
+    idx, T_blocks, lost = d._layout(used)
+    F = np.random.default_rng(1).standard_normal((len(idx), len(idx)))
+    P = F @ F.T + np.eye(len(idx))
+    w, V = np.linalg.eigh(P)
+    for negative, scale in [(-1e-8, 1e3), (-1e-5, 1e6)]:
+        Pi = V @ np.diag(np.r_[negative * w.max(), w[1:]]) @ V.T
+        got = d._fusion_gain(Pi, used)
+        want = gls_gain(T_blocks, Pi, eps_rel=1e-10 * scale, used=used, lost=lost)
+        np.testing.assert_allclose(got.G, want.G, rtol=1e-13, atol=1e-13 * np.abs(want.G).max())
+        np.testing.assert_allclose(got.P, want.P, rtol=1e-13, atol=1e-13 * np.abs(want.P).max())
