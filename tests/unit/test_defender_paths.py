@@ -643,3 +643,72 @@ def test_a_widened_fusion_gain_is_the_gls_gain_at_exactly_that_eps(small_model):
         want = gls_gain(T_blocks, Pi, eps_rel=1e-10 * scale, used=used, lost=lost)
         np.testing.assert_allclose(got.G, want.G, rtol=1e-13, atol=1e-13 * np.abs(want.G).max())
         np.testing.assert_allclose(got.P, want.P, rtol=1e-13, atol=1e-13 * np.abs(want.P).max())
+
+
+def test_the_defender_fuses_in_the_coordinates_of_the_reduced_models_it_is_given(small_model):
+    """Local filters on reduced models in rotated coordinates (T_o Q, Q orthogonal, the same observed
+    subspaces): a defender given those reduced models fuses the same state estimate as one on the
+    default coordinates with the default filters."""
+    import dataclasses
+
+    from mtd.filters import ReducedFilter, reduce_all, reduce_model
+    from mtd.observability import subspaces
+    from mtd.plant import Plant
+
+    rng = np.random.default_rng(5)
+    subs = subspaces(small_model.A, small_model.C)
+    rotated = []
+    for s, sub in enumerate(subs):
+        Q, _ = np.linalg.qr(rng.standard_normal((sub.T_o.shape[1],) * 2))
+        rotated.append(reduce_model(small_model, s, dataclasses.replace(sub, T_o=sub.T_o @ Q)))
+    default = reduce_all(small_model)
+    assert any(not np.allclose(a.T_o, b.T_o) for a, b in zip(rotated, default, strict=True))
+    runs = []
+    for reduced in (default, rotated):
+        d = Defender(small_model, DefenderConfig(), reduced)
+        filters = [ReducedFilter(rm) for rm in reduced]
+        plant = Plant(small_model, np.random.default_rng(0))
+        xs = []
+        for k in range(6):
+            mode, prev = k % 2, (k - 1) % 2 if k else None
+            y = plant.read(mode)
+            est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
+            xs.append(d.step(k, mode, prev, None, est, y).x_fused)
+            plant.advance(mode, None)
+        runs.append(np.array(xs))
+    np.testing.assert_allclose(runs[1], runs[0], rtol=1e-8, atol=1e-8)
+
+
+def test_the_candidates_and_the_share_given_are_the_banks(small_model):
+    """Candidate sets given (grid models: unions of trust units) are the bank's, in that order; two
+    defenders given one share compute each step's candidate covariances once (the same object)."""
+    from mtd.exclusion import CovarianceShare
+
+    cands = [(), (2,), (0, 1)]
+    d = Defender(small_model, DefenderConfig(exclusion=ExclusionConfig(q=2)), candidates=cands)
+    assert d.exclusion.candidates == cands and d._cand_index == {(): 0, (2,): 1, (0, 1): 2}
+    share = CovarianceShare()
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    a, b = Defender(small_model, cfg, share=share), Defender(small_model, cfg, share=share)
+    inputs = _run_inputs(small_model, 3, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    for row in inputs:
+        a.step(*row)
+        b.step(*row)
+        assert a.exclusion.P is b.exclusion.P
+
+
+def test_a_batch_gate_reads_flat_statistics_in_its_own_shape():
+    """A (S, m) gate given flat (S m,) statistics, thresholds and alarms: the obeyed alarms come back
+    flat, equal to the (S, m) call's row by row."""
+    from mtd.resilient import PrecisionGate
+
+    rng = np.random.default_rng(2)
+    stats, thr = rng.uniform(0, 100, (2, 3)), np.full((2, 3), 25.0)
+    alarms = stats > thr
+    margins = np.array([[1e-4, 0.0, 3e-4], [0.0, 0.0, 0.0]])
+    lost = np.array([True, False])
+    flat_gate, gate = PrecisionGate((2, 3), 3, 4), PrecisionGate((2, 3), 3, 4)
+    got, blind_flat = flat_gate.obey(0, lost, margins, alarms.ravel(), stats.ravel(), thr.ravel())
+    want, blind = gate.obey(0, lost, margins, alarms, stats, thr)
+    assert got.shape == (6,) and got.tolist() == want.ravel().tolist() and blind_flat.tolist() == blind.tolist()
+    assert (alarms & ~want).any()
