@@ -712,3 +712,18 @@ def test_a_batch_gate_reads_flat_statistics_in_its_own_shape():
     want, blind = gate.obey(0, lost, margins, alarms, stats, thr)
     assert got.shape == (6,) and got.tolist() == want.ravel().tolist() and blind_flat.tolist() == blind.tolist()
     assert (alarms & ~want).any()
+
+
+def test_a_checkpoint_without_resilient_state_restores_every_flag_off(small_model):
+    """A checkpoint from before the resilient estimate (no "resilient" entry): estimate, safe policy
+    and precision flags all off, every explanation alive (a boolean mask)."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1))
+    d = Defender(small_model, cfg)
+    state = d.checkpoint()
+    del state["resilient"]
+    e = Defender(small_model, cfg)
+    e._res_active = e._safe_active = e._precision_lost = True
+    e.restore(state)
+    assert (e._res_active, e._res_clean, e._safe_active, e._precision_lost) == (False, 0, False, False)
+    assert e._res_alive.dtype == bool and e._res_alive.all() and e._res_alive.shape == (e.exclusion.n_candidates,)
+    assert e._gate.lost_at.dtype == np.int64 and int(e._gate.lost_at) == -1
