@@ -727,3 +727,23 @@ def test_a_checkpoint_without_resilient_state_restores_every_flag_off(small_mode
     assert (e._res_active, e._res_clean, e._safe_active, e._precision_lost) == (False, 0, False, False)
     assert e._res_alive.dtype == bool and e._res_alive.all() and e._res_alive.shape == (e.exclusion.n_candidates,)
     assert e._gate.lost_at.dtype == np.int64 and int(e._gate.lost_at) == -1
+
+
+def test_when_every_explanation_was_rejected_once_those_accepted_now_are_used(small_model):
+    """A ramp on sensor 0 and one outlier in sensor 1's reading while the estimate is on: every
+    explanation is rejected at some step, so none is accepted throughout; the estimate is then built
+    on the explanations accepted at this step (here one), not left to the prediction."""
+    cfg = DefenderConfig(exclusion=ExclusionConfig(q=1, glr_window=10), resilient=ResilientConfig(release=3))
+    inputs = _run_inputs(small_model, 30, 3, bias_sensor=0, bias=(4, 30), ramp=0.5, lose=0.0, skip=0.0)
+    inputs[14][5][1] += 8.0
+    d = Defender(small_model, cfg)
+    used_now = 0
+    for row in inputs:
+        res = d.step(*row)
+        if res.resilient and d._accepted_fresh and not d._res_alive.any() and d._accepted.any():
+            bank = d.exclusion
+            c = int(np.flatnonzero(d._accepted & bank.full)[np.argmin(bank.last_ratio[0, d._accepted & bank.full])])
+            np.testing.assert_array_equal(res.x_resilient, bank.x[c, :, 0])
+            assert res.resilient_source == "likely"
+            used_now += 1
+    assert used_now >= 2
