@@ -406,7 +406,7 @@ def test_a_restored_bank_counts_steps_from_the_run_not_from_its_restart(small_mo
 
 def test_two_sensors_identified_at_one_step_are_both_quarantined():
     """A ramp on sensors 1 and 4 of six (q = 2): the rule identifies both at the same step, and that
-    step's events quarantine both, each with the bank's evidence."""
+    step's events quarantine both, each stamped with that step."""
     from mtd.filters import ReducedFilter, reduce_all
     from mtd.plant import Plant
 
@@ -421,7 +421,9 @@ def test_two_sensors_identified_at_one_step_are_both_quarantined():
         if k >= 3:
             y[[1, 4]] += 0.5 * (k - 2)
         est = {s: (e.zeta, e.z) for s, f in enumerate(filters) for e in [f.step(float(y[s]), mode, prev)]}
-        events += [(k, e.sensor, e.reason, e.threshold) for e in d.step(k, mode, prev, None, est, y).events]
+        res = d.step(k, mode, prev, None, est, y)
+        assert all(e.step == k for e in res.events)
+        events += [(k, e.sensor, e.reason, e.threshold) for e in res.events]
         plant.advance(mode, None)
     assert [e[1:] for e in events] == [(1, "exclusion", 22.0), (4, "exclusion", 22.0)]
     assert events[0][0] == events[1][0] and d.quarantine.quarantined.tolist() == [False, True, False, False, True, False]
