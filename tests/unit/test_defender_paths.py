@@ -9,6 +9,7 @@ import pytest
 
 from mtd.defender import Defender, DefenderConfig
 from mtd.exclusion import ExclusionConfig
+from mtd.filters import CentralKF
 from mtd.resilient import ResilientConfig
 from test_defender_invariants import _run_inputs
 
@@ -749,3 +750,27 @@ def test_when_every_explanation_was_rejected_once_those_accepted_now_are_used(sm
             assert res.resilient_source == "likely"
             used_now += 1
     assert used_now >= 2
+
+
+def test_a_restarted_centralized_baseline_uses_the_steps_mode_and_sensors(small_model):
+    """The baseline restarted at a step where the mode changes and a message is lost: its first
+    step is a fresh filter's on that step's mode and on the sensors that delivered."""
+    inputs = _run_inputs(small_model, 24, 2, bias=(0, 0), lose=0.0, skip=0.0)
+    t = next(k for k in range(1, 24) if inputs[k][1] != inputs[k][2])
+    d = Defender(small_model, DefenderConfig())
+    for row in inputs[:t]:
+        d.step(*row)
+
+    def failing(*a, **kw):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    d.central.gain = failing
+    k, mode, prev, u_prev, est, readings, updated = inputs[t]
+    est = {s: v for s, v in est.items() if s != 1}
+    readings = readings.copy()
+    readings[1] = np.nan
+    res = d.step(k, mode, prev, u_prev, est, readings, updated)
+    fresh = CentralKF(small_model).step(np.nan_to_num(readings), mode, prev, u_prev, used=np.array([0, 2]))
+    np.testing.assert_allclose(res.x_kf, fresh.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(res.P_kf, fresh.P, rtol=1e-12, atol=1e-12)
+    assert [n.kind for n in res.notices] == ["central_restart"] and res.used == (0, 2)
