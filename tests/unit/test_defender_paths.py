@@ -755,8 +755,8 @@ def test_when_every_explanation_was_rejected_once_those_accepted_now_are_used(sm
 def test_a_restarted_centralized_baseline_uses_the_steps_mode_and_sensors(small_model):
     """The baseline restarted at a step where the mode changes and a message is lost: its first
     step is a fresh filter's on that step's mode and on the sensors that delivered."""
-    inputs = _run_inputs(small_model, 24, 2, bias=(0, 0), lose=0.0, skip=0.0)
-    t = next(k for k in range(1, 24) if inputs[k][1] != inputs[k][2])
+    inputs = _run_inputs(small_model, 12, 1, bias=(0, 0), lose=0.0, skip=0.0)
+    t = next(k for k in range(1, 12) if inputs[k][1] != inputs[k][2])      # step 8 on this schedule
     d = Defender(small_model, DefenderConfig())
     for row in inputs[:t]:
         d.step(*row)
