@@ -774,3 +774,11 @@ def test_a_restarted_centralized_baseline_uses_the_steps_mode_and_sensors(small_
     np.testing.assert_allclose(res.x_kf, fresh.x, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(res.P_kf, fresh.P, rtol=1e-12, atol=1e-12)
     assert [n.kind for n in res.notices] == ["central_restart"] and res.used == (0, 2)
+
+
+def test_the_per_sensor_window_counts_in_the_taint_horizon_with_exclusion_on(small_model):
+    """With exclusion on, a per-sensor window longer than every exclusion window, the GLR window and
+    the epoch is the horizon: its statistics remember a lost-precision step longest."""
+    ex = ExclusionConfig(q=1, windows=(2,), glr_window=5)
+    d = Defender(small_model, DefenderConfig(window=40, exclusion=ex))
+    assert d._taint_horizon == 40 == d._gate.horizon
