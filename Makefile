@@ -47,8 +47,10 @@ toxiproxy:
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
 
-# Mutation run over the core (docs/mutation.md), outside `make test`; long: its targets took about 75
-# minutes here, as four parallel runs on the loaded 2-core machine (docs/mutation.md).
+# Mutation run over the core (docs/mutation.md), outside `make test`; long: the seven modules took about
+# 75 minutes here, as four parallel runs on the loaded 2-core machine, and the last target (mtd/defender.py
+# and the precision guard of mtd/resilient.py, 1,281 mutants) 26.5 minutes as one run with 2 children at
+# load average 4 to 6.6 (docs/mutation.md).
 # One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
 # (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
 # MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
