@@ -57,7 +57,8 @@ bench: $(STAMP)
 # (module.x_function, module.xǁClassǁmethod); of mtd/model.py the validation and file functions.
 MUTATION_JOBS    ?= 2
 # Not in the default list yet (docs/mutation.md): exclusion's covariance recursion, projections and
-# matched test, the ledger of mtd/filters.py; of mtd/resilient.py the decoders and the ball.
+# matched test; of mtd/resilient.py the decoders and the ball. The ledger of mtd/filters.py (602
+# mutants) took 4 minutes as one run.
 MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* \
   mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
   mtd.fusion.* \
@@ -69,6 +70,7 @@ mtd.exclusion.x?ExclusionBank?evidence*,mtd.exclusion.x?ExclusionBank?restart*,$
 mtd.exclusion.x?ExclusionBank?skip_step*,mtd.exclusion.x?ExclusionBank?undo_covariance* \
   mtd.filters.x_kf_*,mtd.filters.x_predict_*,mtd.filters.x__gain_and_factor*,mtd.filters.x_joseph*,$\
 mtd.filters.x?CentralKF?*,mtd.filters.x_central_gain*,mtd.filters.x_local_gain*,mtd.filters.x?ReducedFilter?* \
+  mtd.filters.x?CrossCovarianceLedger?*,mtd.filters.x_reduce_*,mtd.filters.x_with_input*,mtd.filters.x_warmup_spread* \
   mtd.defender.*,mtd.resilient.x?PrecisionGate?*,mtd.resilient.x_robust_alarms*,mtd.resilient.x_precision_margin*
 MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
