@@ -203,7 +203,7 @@ def _reference(model, cfg, inputs):
             notices.append(("precision_lost" if lost else "precision_ok", margins.max(), np.nanmax(np.abs(readings))))
             was_lost = lost
         alarms, stats, thr = det.update(z, received)
-        obeyed, blind = gate.obey(k, lost, margins, alarms, stats, thr)
+        obeyed, _blind = gate.obey(k, lost, margins, alarms, stats, thr)
         events = quar.update(k, obeyed, stats, thr, received)
         used = tuple(int(s) for s in range(model.m) if received[s] and not quar.quarantined[s])
         P = ledger.step(mode, prev, updated)
@@ -533,7 +533,7 @@ def test_fusion_gain_widens_eps_step_by_step_then_predicts(small_model):
     cfg = DefenderConfig(eps_rel=1e-10)
     d = Defender(small_model, cfg)
     used = (0, 1, 2)
-    idx, T_blocks, lost = d._layout(used)
+    idx, T_blocks, _lost = d._layout(used)
     rng = np.random.default_rng(1)
     F = rng.standard_normal((len(idx), len(idx)))
     P = F @ F.T + np.eye(len(idx))

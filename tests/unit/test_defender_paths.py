@@ -463,7 +463,7 @@ def test_an_explanation_rejected_once_stays_out_while_the_estimate_is_on(method,
         res = d.step(k, mode, prev, None, est, readings)
         plant.advance(mode, None)
         on = res.resilient
-        x, rho, _, alive_next, source, X = _resilient_reference(d, res, alive, was_on, True, est, pub)
+        x, rho, _, alive_next, source, _X = _resilient_reference(d, res, alive, was_on, True, est, pub)
         alive = alive_next if (on or was_on) else None
         assert all(n.step == k for n in res.notices)
         if on:
