@@ -47,15 +47,18 @@ toxiproxy:
 bench: $(STAMP)
 	$(BIN)/python -m bench.core
 
-# Mutation run over the core (docs/mutation.md), outside `make test`; long: its targets took about 75
-# minutes here, as four parallel runs on the loaded 2-core machine (docs/mutation.md).
+# Mutation run over the core (docs/mutation.md), outside `make test`; long: the seven modules took about
+# 75 minutes here, as four parallel runs on the loaded 2-core machine, and the last target (mtd/defender.py
+# and the precision guard of mtd/resilient.py, 1,281 mutants) 26.5 minutes as one run with 2 children at
+# load average 4 to 6.6 (docs/mutation.md).
 # One module at a time, niced, MUTATION_JOBS forked children, each mutant under a CPU-time limit
 # (pyproject [tool.mutmut]); then the score, killed / non-equivalent, from tools/mutation_score.py.
 # MUTATION_TARGETS: one mutmut run per word, each a comma-separated list of mutmut name patterns
 # (module.x_function, module.xǁClassǁmethod); of mtd/model.py the validation and file functions.
 MUTATION_JOBS    ?= 2
 # Not in the default list yet (docs/mutation.md): exclusion's covariance recursion, projections and
-# matched test, the ledger of mtd/filters.py, mtd/defender.py.
+# matched test; of mtd/resilient.py the decoders and the ball. The ledger of mtd/filters.py (602
+# mutants) took 4 minutes as one run.
 MUTATION_TARGETS ?= mtd.detect.* mtd.schedule.* mtd.linalg.* \
   mtd.model.x__*,mtd.model.x?Model?*,mtd.model.x_save_model*,mtd.model.x_load_* \
   mtd.fusion.* \
@@ -66,7 +69,9 @@ mtd.exclusion.x?ExclusionBank?update_means*,mtd.exclusion.x?ExclusionBank?step*,
 mtd.exclusion.x?ExclusionBank?evidence*,mtd.exclusion.x?ExclusionBank?restart*,$\
 mtd.exclusion.x?ExclusionBank?skip_step*,mtd.exclusion.x?ExclusionBank?undo_covariance* \
   mtd.filters.x_kf_*,mtd.filters.x_predict_*,mtd.filters.x__gain_and_factor*,mtd.filters.x_joseph*,$\
-mtd.filters.x?CentralKF?*,mtd.filters.x_central_gain*,mtd.filters.x_local_gain*,mtd.filters.x?ReducedFilter?*
+mtd.filters.x?CentralKF?*,mtd.filters.x_central_gain*,mtd.filters.x_local_gain*,mtd.filters.x?ReducedFilter?* \
+  mtd.filters.x?CrossCovarianceLedger?*,mtd.filters.x_reduce_*,mtd.filters.x_with_input*,mtd.filters.x_warmup_spread* \
+  mtd.defender.*,mtd.resilient.x?PrecisionGate?*,mtd.resilient.x_robust_alarms*,mtd.resilient.x_precision_margin*
 MUTATION_STAMP   := $(VENV)/.mutation-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
 $(MUTATION_STAMP): $(STAMP)
