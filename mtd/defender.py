@@ -565,10 +565,19 @@ class Defender:
         known, so it starts afresh as at step 0. No previous fused estimate (the first one is fused from
         the local estimates alone); the centralized baseline and the candidate filters from the prior
         mean with 100 P0 (their innovations stay small while they forget it), the candidate filters
-        identifying nothing for two epochs; empty detector windows and no quarantine (the node is new)."""
+        identifying nothing for two epochs; empty detector windows, no quarantine, no precision history,
+        the resilient estimate and safe control off (a fusion that fused steps with no data before it
+        found the run under way learnt nothing from them)."""
+        cfg, m = self.config, self.model.m
         self.last = None
         self._prepared = None
         self._next = None
+        self.detectors = SensorDetectors(m, cfg.window, cfg.alpha)
+        self.central_detector = CentralDetector(cfg.central_window, cfg.central_alpha)
+        self.quarantine = Quarantine(m, strikes=cfg.strikes, readmit_after=cfg.readmit_after)
+        self._gate = PrecisionGate((m,), self._taint_horizon, cfg.window)
+        self._precision_lost = self._res_active = self._safe_active = False
+        self._res_clean = 0
         self.central = CentralKF(self.model)
         self.central.x, self.central.P = self.model.x0.copy(), 100.0 * self.model.P0
         if self.exclusion is not None:

@@ -771,3 +771,20 @@ def test_safe_control_equals_its_definition_at_every_step(small_model, policy, r
         assert engaged_steps == 0
     else:
         assert engaged_steps > 0 and kinds[0] == "safe_on"
+
+
+def test_rejoin_forgets_quarantine_windows_and_precision(small_model):
+    """What a fusion learnt before it joined (fused steps with no data, or anything else) does not
+    survive rejoin: quarantine, detector and centralized windows, precision history, resilient/safe."""
+    d = Defender(small_model, DefenderConfig())
+    for row in _run_inputs(small_model, 10, 4, bias=(0, 0), lose=0.0, skip=0.0):
+        d.step(*row)
+    d.quarantine.quarantine(9, 1, "operator")
+    d._gate.obey(9, True, np.ones(small_model.m), np.ones(small_model.m, bool), np.ones(small_model.m),
+                 np.ones(small_model.m))
+    d._precision_lost = d._res_active = True
+    assert d.detectors.state()["count"].any() and d._gate.ever.any()
+    d.rejoin()
+    assert not d.quarantine.quarantined.any() and not d.detectors.state()["count"].any()
+    assert d.central_detector.state()["hist"] == [] and not d._gate.ever.any()
+    assert not (d._precision_lost or d._res_active or d._safe_active)
