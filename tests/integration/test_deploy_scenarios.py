@@ -81,7 +81,9 @@ def test_fusion_restarted_without_checkpoint_in_the_paper_deployment_identifies_
 
     try:
         dep.up()
-        wait_for(lambda: any(r["quarantined"] == attacked for r in rows()), 90, what="5-9 quarantined")
+        # quarantined, and far enough into the run that the new fusion must join (50 steps behind or more)
+        wait_for(lambda: any(r["quarantined"] == attacked for r in rows()) and rows()[-1]["k"] >= 100, 90,
+                 what="5-9 quarantined and 100 steps fused")
         dep.restart("fusion")
         wait_for(lambda: "fusion.joined" in (run_dir / "fusion.log").read_text(), 30, what="fusion.joined")
         before = len(rows())
