@@ -156,6 +156,11 @@ class Defender:
         #: the steps whose magnitudes float64 could not resolve against the noise, and what it allows
         self._gate = PrecisionGate((model.m,), self._taint_horizon, config.window)
         self._noise_sd = np.sqrt(np.diag(model.R))
+        self._abs_C = np.abs(model.C)                  # |C(j)| of every mode, for the precision margins
+        self._nan_m = np.full(model.m, np.nan)
+        # the update mask of a step where every sensor updated (read-only: plans compare it by identity)
+        self._all_updated = np.ones(model.m, dtype=bool)
+        self._all_updated.flags.writeable = False
 
     def _layout(self, used: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """Ledger rows, T_o blocks and lost subspace of a fused sensor set (cached: sets change rarely)."""
@@ -204,7 +209,7 @@ class Defender:
         the result does not depend on whether :meth:`prepare` ran."""
         plan, self._next = self._next, None
         fits = (plan is not None and plan.modes == (mode, prev_mode) and plan.ledger_base is self.ledger.P
-                and np.array_equal(plan.updated, updated))
+                and (plan.updated is updated or np.array_equal(plan.updated, updated)))
         if not fits:
             P, gains = self._ledger_next(mode, prev_mode, updated)
             return _Plan((mode, prev_mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
@@ -231,19 +236,26 @@ class Defender:
         """
         m = self.model
         received = np.zeros(m.m, dtype=bool)
-        z = np.full(m.m, np.nan)
+        z = self._nan_m.copy()
         for s, (_, zs) in estimates.items():
             received[s] = True
             z[s] = zs
         prediction = prediction_pub = None
         if self.last is not None:
             prev = prev_mode if prev_mode is not None else mode
+            # x^-_k = A x_{k-1} + B u_{k-1}, from the fused and from the published estimate (the same
+            # vector unless the resilient estimate was published: then computed once)
+            Bu = m.B[prev] @ u_prev if u_prev is not None and m.B is not None else None
             prediction = m.A[prev] @ self.last.x_fused
-            x_pub = self.last.x_resilient if self.last.x_resilient is not None else self.last.x_fused
-            prediction_pub = m.A[prev] @ x_pub
-            if u_prev is not None and m.B is not None:
-                prediction = prediction + m.B[prev] @ u_prev
-                prediction_pub = prediction_pub + m.B[prev] @ u_prev
+            if Bu is not None:
+                prediction = prediction + Bu
+            x_pub = self.last.x_resilient
+            if x_pub is None or x_pub is self.last.x_fused:
+                prediction_pub = prediction
+            else:
+                prediction_pub = m.A[prev] @ x_pub
+                if Bu is not None:
+                    prediction_pub = prediction_pub + Bu
         notices: list[DefenderEvent] = []
         margin, lost, margins = self._precision(k, mode, readings, prediction, notices)
         alarms, stats, thr = self.detectors.update(finite_or_zero(z), received)
@@ -259,9 +271,8 @@ class Defender:
             if self._bank_restarted is not None:
                 notices.append(DefenderEvent(k, "exclusion_restart", {"why": self._bank_restarted}))
                 self._bank_restarted = None
-        upd = np.ones(m.m, dtype=bool) if updated is None else np.asarray(updated, dtype=bool)
-        active = ~self.quarantine.quarantined
-        used = tuple(int(s) for s in np.flatnonzero(active & received))
+        upd = self._all_updated if updated is None else np.asarray(updated, dtype=bool)
+        used = tuple(np.flatnonzero(~self.quarantine.quarantined & received).tolist())
         plan = self._plan(mode, prev_mode, upd, used)
         if self._gain_trouble is not None:
             notices.append(DefenderEvent(k, "gain_regularised", {"why": self._gain_trouble}))
@@ -276,7 +287,8 @@ class Defender:
         fused = plan.fusion.apply([estimates[s][0] for s in used], prediction)
         kf = self.central.apply(plan.central, finite_or_zero(readings), u_prev)
         c_alarm, c_stat, c_thr = self.central_detector.update(kf.z)
-        quarantined = tuple(int(s) for s in np.flatnonzero(self.quarantine.quarantined))
+        q = self.quarantine.quarantined
+        quarantined = tuple(np.flatnonzero(q).tolist()) if np.count_nonzero(q) else ()
         res = StepResult(k, fused.x, fused.P, kf.x, kf.P, z, stats, thr, alarms, c_stat, c_thr, bool(c_alarm),
                          used, quarantined, fused.degraded, events, None, x_resilient=fused.x,
                          precision_margin=margin, precision_lost=lost, notices=notices)
@@ -302,8 +314,9 @@ class Defender:
         # Only readings that still enter a decision: a quarantined sensor's (an attacker's, growing
         # without bound) is zeroed in every candidate the rule looks at and in the per-sensor windows.
         quarantined = self.quarantine.quarantined
-        if not quarantined.any():     # the usual step: no selection
-            margins = precision_margins(readings, self.model.C[mode], x_ref, self._noise_sd)
+        if not np.count_nonzero(quarantined):     # the usual step: no selection
+            margins = precision_margins(readings, self.model.C[mode], x_ref, self._noise_sd,
+                                        abs_C=self._abs_C[mode])
         else:
             margins = np.zeros(self.model.m)
             active = ~quarantined
@@ -444,8 +457,8 @@ class Defender:
                 self._prepared, self._prepared_k = (next_mode, mode), k_next
             except np.linalg.LinAlgError:
                 self._restart_exclusion("a candidate covariance stopped being positive definite")
-        used = tuple(int(s) for s in np.flatnonzero(~self.quarantine.quarantined))
-        updated = np.ones(self.model.m, dtype=bool)
+        used = tuple(np.flatnonzero(~self.quarantine.quarantined).tolist())
+        updated = self._all_updated
         P, gains = self._ledger_next(next_mode, mode, updated)
         self._next = _Plan((next_mode, mode), updated, self.ledger.P, P, gains, used, self._fusion_gain(P, used),
                            self._central_gain(next_mode, mode, used))

@@ -56,6 +56,10 @@ class SensorDetectors:
         self._gammas = np.array([chi2_threshold(alpha, d) for d in range(1, window + 1)])
         self._all = np.ones(m, dtype=bool)
         self._cols = np.arange(m)
+        # every window full (the usual step after the first ``window``): the thresholds are constant
+        self._full = False
+        self._gamma_full = np.full(m, self._gammas[-1])
+        self._gamma_full.flags.writeable = False
 
     def update(self, z: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Add one step of normalized residues. Returns (alarms, statistics, thresholds), each (m,).
@@ -63,7 +67,8 @@ class SensorDetectors:
         Sensors with ``valid`` False (no message this step) keep their window unchanged.
         """
         valid = self._all if valid is None else np.asarray(valid, dtype=bool)
-        if valid.all():
+        # (np.count_nonzero: a fraction of ndarray.all()'s cost on a few sensors; this runs every step)
+        if np.count_nonzero(valid) == valid.size:
             # every sensor reported (the usual step): the same updates without selecting columns
             self._sq[self._pos, self._cols] = np.asarray(z, dtype=float) ** 2
             self._pos += 1
@@ -76,7 +81,11 @@ class SensorDetectors:
             self._pos[cols] = (self._pos[cols] + 1) % self.window
             self._count[cols] = np.minimum(self._count[cols] + 1, self.window)
         stats = self._sq.sum(axis=0)
-        if self._count.all():
+        if not self._full:
+            self._full = bool((self._count == self.window).all())
+        if self._full:
+            thresholds = self._gamma_full
+        elif self._count.all():
             thresholds = self._gammas[self._count - 1]
         else:
             thresholds = np.where(self._count > 0, self._gammas[np.maximum(self._count, 1) - 1], np.inf)
@@ -87,6 +96,7 @@ class SensorDetectors:
         self._sq[:, s] = 0.0
         self._count[s] = 0
         self._pos[s] = 0
+        self._full = False
 
     def describe(self) -> str:
         return (f"per-sensor chi-square: statistic = sum of squared normalized residues z^2 over the last "
@@ -100,6 +110,7 @@ class SensorDetectors:
         self._sq = np.array(state["sq"], dtype=float).reshape(self.window, self.m)
         self._count = np.array(state["count"], dtype=int)
         self._pos = np.array(state["pos"], dtype=int)
+        self._full = False
 
 
 class CentralDetector:

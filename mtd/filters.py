@@ -10,6 +10,7 @@ u_{k-1}) and then updates with y_k and C_k; at k = 0 it starts from the prior (x
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -196,7 +197,7 @@ def _central_gain(model: Model, P: np.ndarray | None, mode: int, prev: int, used
         P_pred = A @ P @ A.T + model.Q
     m = model.C.shape[1]
     if used is None:
-        idx = np.arange(m)
+        idx = _every_sensor(m)
     else:
         idx = np.asarray(used, dtype=int)
     if idx.size == 0:
@@ -213,7 +214,17 @@ def _central_gain(model: Model, P: np.ndarray | None, mode: int, prev: int, used
     # Joseph form P = (I - K C) P^- (I - K C)^T + K R K^T, symmetrized
     IKC = (np.eye(model.n) if eye is None else eye) - K @ C
     P_post = IKC @ P_pred @ IKC.T + K @ R @ K.T
-    return CentralGain(mode, prev, idx, C, K, P_pred, 0.5 * (P_post + P_post.T), L, P, full)
+    P_post += P_post.T          # in place: numpy buffers the overlapping operand (the same numbers)
+    P_post *= 0.5
+    return CentralGain(mode, prev, idx, C, K, P_pred, P_post, L, P, full)
+
+
+@functools.cache
+def _every_sensor(m: int) -> np.ndarray:
+    """``np.arange(m)``, read-only and built once (a gain with every sensor holds it)."""
+    idx = np.arange(m)
+    idx.flags.writeable = False
+    return idx
 
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------

@@ -231,7 +231,15 @@ class Quarantine:
     def update(self, step: int, alarms: np.ndarray, stats: np.ndarray, thresholds: np.ndarray,
                valid: np.ndarray | None = None) -> list[QuarantineEvent]:
         events: list[QuarantineEvent] = []
-        if valid is None or valid.all():      # every sensor reported: the same counts, fewer calls
+        # (np.count_nonzero: a fraction of ndarray.all()/any()'s cost on a few sensors, every step)
+        everyone = valid is None or np.count_nonzero(valid) == valid.size
+        alarmed = np.count_nonzero(alarms) > 0
+        if everyone and not alarmed:
+            # the usual step: everyone reported and nothing alarmed. The counts below without their
+            # selections, and no new quarantine (every run of alarms is 0 now).
+            self._run.fill(0)
+            self._clean += 1
+        elif everyone:      # every sensor reported: the same counts, fewer calls
             hit = alarms
             self._run = np.where(hit, self._run + 1, 0)
             self._clean = np.where(hit, 0, self._clean + 1)
@@ -239,8 +247,8 @@ class Quarantine:
             hit = alarms & valid
             self._run = np.where(hit, self._run + 1, np.where(valid, 0, self._run))
             self._clean = np.where(hit, 0, np.where(valid, self._clean + 1, self._clean))
-        new = (self._run >= self.strikes) & ~self.quarantined
-        for s in (np.flatnonzero(new) if new.any() else ()):
+        new = (self._run >= self.strikes) & ~self.quarantined if not everyone or alarmed else None
+        for s in (np.flatnonzero(new) if new is not None and new.any() else ()):
             self.quarantined[s] = True
             events.append(QuarantineEvent(step, int(s), "quarantine", "chi2", float(stats[s]),
                                           float(thresholds[s])))

@@ -42,6 +42,7 @@ accepted explanation lies within the radius of x_r).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -208,14 +209,18 @@ def finite_or_zero(a: np.ndarray) -> np.ndarray:
     """``np.nan_to_num(a)`` (NaN to 0, +-inf to the largest finite float), without its cost (about
     40 us on ten numbers) when every number is finite already, the usual case on the critical path."""
     a = np.asarray(a, dtype=float)
-    return a if np.isfinite(a).all() else np.nan_to_num(a)
+    # a NaN or an infinity makes the sum non-finite; so may an overflow of finite numbers, which then
+    # only takes the slower path (nan_to_num leaves finite numbers as they are)
+    return a if math.isfinite(np.add.reduce(a, axis=None)) else np.nan_to_num(a)
 
 
-def precision_margins(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray) -> np.ndarray:
+def precision_margins(y: np.ndarray, C: np.ndarray, x_hat: np.ndarray, noise_sd: np.ndarray, *,
+                      abs_C: np.ndarray | None = None) -> np.ndarray:
     """u (|y_s| + |C^s| |x_hat|) / sigma_s for each sensor s: the rounding of its reading's innovation,
     in noise standard deviations (u = 2^-53). Every statistic the detectors use subtracts numbers of
-    this size."""
-    scale = np.abs(finite_or_zero(y)) + np.abs(C) @ np.abs(finite_or_zero(x_hat))
+    this size. ``abs_C``: ``np.abs(C)`` if the caller keeps it."""
+    abs_C = np.abs(C) if abs_C is None else abs_C
+    scale = np.abs(finite_or_zero(y)) + abs_C @ np.abs(finite_or_zero(x_hat))
     return np.asarray(UNIT_ROUNDOFF * scale / noise_sd, dtype=float)
 
 
@@ -267,7 +272,8 @@ class PrecisionGate:
              stats: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(alarms to obey, blind) after step ``k``'s guard said ``lost`` with these ``margins``."""
         lost = np.asarray(lost, dtype=bool)
-        if not lost.any() and not self.ever.any():
+        # (np.count_nonzero: a fraction of ndarray.any()'s cost on a few numbers; this runs every step)
+        if not np.count_nonzero(lost) and not np.count_nonzero(self.ever):
             return alarms, self._never.copy()      # precision never lost: every alarm (the usual step)
         self.lost_at = np.where(lost, k, self.lost_at)
         self.ever |= lost

@@ -526,7 +526,8 @@ def test_quarantine_equals_a_loop_reference(strikes, readmit_after):
     steps = []
     for k in range(80):
         valid = np.ones(m, bool) if k % 3 else rng.random(m) < 0.6
-        steps.append((rng.random(m) < 0.35, valid))
+        # every fourth step nobody alarms (the usual step, which update takes a shorter way)
+        steps.append((rng.random(m) < (0.35 if k % 4 else 0.0), valid))
     ref = _quarantine_reference(m, strikes, readmit_after, steps)
     qa = Quarantine(m, strikes=strikes, readmit_after=readmit_after)
     qb = Quarantine(m, strikes=strikes, readmit_after=readmit_after)

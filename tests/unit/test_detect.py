@@ -55,12 +55,23 @@ def test_bad_alpha_is_refused():
 
 def test_windows_equal_brute_force_with_and_without_missing_messages():
     """Statistics and thresholds equal a brute-force window over each sensor's delivered residues,
-    on steps where every sensor reports (the fast path) and where some do not."""
+    on steps where every sensor reports (the fast path) and where some do not, also once every
+    window is full (constant thresholds) and after a sensor's window is cleared or a state restored
+    into a detector whose windows were full."""
     rng = np.random.default_rng(3)
     m, w, alpha = 6, 4, 1e-3
     det = SensorDetectors(m, w, alpha)
     seen: list[list[float]] = [[] for _ in range(m)]
     for k in range(60):
+        if k == 30:                       # sensor 2's filter restarted: its window starts empty
+            det.clear(2)
+            seen[2] = []
+        if k == 32:                       # resume sensor 2's partial window in a detector that was full
+            full = SensorDetectors(m, w, alpha)
+            for _ in range(w):
+                full.update(np.ones(m))
+            full.restore(det.state())
+            det = full
         z = rng.standard_normal(m) * 3
         valid = np.ones(m, bool) if k % 3 else rng.random(m) < 0.6
         for s in np.flatnonzero(valid):
