@@ -244,14 +244,16 @@ class Quarantine:
             self._run = np.where(hit, self._run + 1, 0)
             self._clean = np.where(hit, 0, self._clean + 1)
         else:
+            assert valid is not None  # everyone otherwise
             hit = alarms & valid
             self._run = np.where(hit, self._run + 1, np.where(valid, 0, self._run))
             self._clean = np.where(hit, 0, np.where(valid, self._clean + 1, self._clean))
-        new = (self._run >= self.strikes) & ~self.quarantined if not everyone or alarmed else None
-        for s in (np.flatnonzero(new) if new is not None and new.any() else ()):
-            self.quarantined[s] = True
-            events.append(QuarantineEvent(step, int(s), "quarantine", "chi2", float(stats[s]),
-                                          float(thresholds[s])))
+        newly: list[int] = []
+        if not everyone or alarmed:
+            newly = np.flatnonzero((self._run >= self.strikes) & ~self.quarantined).tolist()
+        for i in newly:
+            self.quarantined[i] = True
+            events.append(QuarantineEvent(step, i, "quarantine", "chi2", float(stats[i]), float(thresholds[i])))
         if self.readmit_after is not None:
             for s in np.flatnonzero(self.quarantined & (self._clean >= self.readmit_after)):
                 self.quarantined[s] = False
