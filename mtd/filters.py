@@ -229,6 +229,10 @@ def _every_sensor(m: int) -> np.ndarray:
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------
 
+#: a ledger block this many times its prior is reset (CrossCovarianceLedger.unbounded): far above any
+#: covariance a filter that updates reaches, and hundreds of steps of growth below float64's overflow
+UNBOUNDED = 1e100
+
 @dataclass(frozen=True, eq=False)
 class ReducedModel:
     """The model seen by sensor s in its reduced coordinates zeta = T_o^T x.
@@ -457,6 +461,7 @@ class CrossCovarianceLedger:
         self._blocks: dict[str, Any] | None = None                               # constants of the block form
         self._recent: tuple[Any, ...] = ()                                       # last 2 (exactly symmetric) P_k out
         self._memo_key = ("ledger", model, *reduced)                             # constants, by identity
+        self._prior_scale: np.ndarray | None = None                              # see unbounded
 
     @property
     def size(self) -> int:
@@ -618,6 +623,23 @@ class CrossCovarianceLedger:
             P[r0:r1, :r0] = P[:r0, r0:r1].T                              # lower triangle: mirror
         self._recent = (P, *self._recent[:1])
         return P, g
+
+    def unbounded(self, bound: float = UNBOUNDED) -> list[int]:
+        """Sensors whose own block is not finite or has grown past ``bound`` times its prior (a sensor
+        that has not updated for thousands of steps on unstable modes: its block grows like rho(A)^2k).
+
+        Such a block must be reset before it overflows: at infinity, the dense step's products of the
+        zero blocks of F with it (0 * inf) turn every block of the ledger into NaN, the fused sensors'
+        ones included, and fusion would fuse nothing again (found by the 30-minute soak)."""
+        if self.P is None or not self.size:
+            return []
+        if self._prior_scale is None:       # the largest prior variance of each sensor's block (constant)
+            self._prior_scale = np.maximum(np.maximum.reduceat(np.abs(np.diag(self.prior())), self.offsets[:-1]),
+                                           1e-300)
+        big = np.maximum.reduceat(np.abs(np.diag(self.P)), self.offsets[:-1])
+        with np.errstate(invalid="ignore"):
+            bad = ~(big <= bound * self._prior_scale)          # NaN and inf included
+        return np.flatnonzero(bad).tolist() if np.count_nonzero(bad) else []
 
     def reset_blocks(self, sensors: tuple[int, ...] | list[int]) -> None:
         """These sensors' filters restarted from the prior: their own blocks start again at the prior's,

@@ -630,6 +630,11 @@ class FusionNode(Node):
         self._checkpoint()
         self._emit(*(Audit(audit_row(k, ev)) for ev in events))
         self._publish_step(k, res, events)
+        for s in self.defender.ledger.unbounded():
+            # a sensor silent for thousands of steps: its blocks restart (at the next step) before they
+            # overflow and turn the whole ledger into NaN (CrossCovarianceLedger.unbounded)
+            if s not in self.held_out:
+                self._hold_out(s, k, "ledger_unbounded")
         # Off the critical path: the next step's data-independent part (ledger, fusion and centralized
         # gains, exclusion covariances), assuming every sensor delivers.
         if (next_mode := self.book.mode(k + 1)) is not None:

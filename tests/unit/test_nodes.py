@@ -44,9 +44,9 @@ def _input(keys, step: int, p: int) -> bytes:
     return seal(env, keys["plant"].key("input", "write"))
 
 
-def _estimate(keys, model, reduced, s: int, step: int) -> bytes:
+def _estimate(keys, model, reduced, s: int, step: int, *, updated: bool = True) -> bytes:
     """Host ``s`` (sensor s alone, the default layout) publishing its step's message."""
-    entry = {"zeta": np.zeros(reduced[s].dim), "z": 0.1, "y": 0.2, "updated": True, "skipped": [], "since": 0}
+    entry = {"zeta": np.zeros(reduced[s].dim), "z": 0.1, "y": 0.2, "updated": updated, "skipped": [], "since": 0}
     body = estimates_body(HostLayout((s,), (reduced[s].dim,)), step, {s: entry})
     env = wire.Envelope("estimate", f"sensor-{s}", 100 + step, step, 0, body)
     return seal(env, keys[f"sensor-{s}"].key(f"estimates/{s}", "write"))
@@ -350,3 +350,40 @@ def test_fusion_refuses_keys_that_do_not_give_every_sensor_one_host(setup):
     short = Keychain(node_keys(ROOT, "fusion", nodes))
     with pytest.raises(NodeConfigError, match=f"no host for \\[{model.m - 1}\\].*mtd keys init"):
         FusionNode(model, reduced, short, TOPICS, FusionSettings(defender=DefenderConfig(feedback=True)), _seq())
+
+
+def test_a_ledger_block_grown_past_its_bound_is_reset_before_it_can_overflow(setup):
+    """A sensor silent for thousands of steps on unstable modes grows its ledger block like rho^2k; at
+    infinity the dense step's 0 * inf would turn every block into NaN and fusion would fuse nothing
+    again (found by the 30-minute soak). Past CrossCovarianceLedger.unbounded's bound fusion holds the
+    sensor out (fusion.sensor_held_out, why ledger_unbounded) and resets its blocks at the next step:
+    the record says so, the block is its prior's again and the estimate stays finite."""
+    from mtd.filters import UNBOUNDED
+
+    model, reduced, keys = setup
+    node = _fusion(setup)
+    node.on_message(Message("switch", TOPICS.switch, _switch(keys, model, 0, 0)), 0.0)
+    _deliver_step0(node, setup)
+    node.due(0.1)
+    ledger = node.defender.ledger
+    sl = ledger.slices[1]
+    P = ledger.P.copy()
+    P[sl, sl] *= 10 * UNBOUNDED / np.abs(np.diag(P)[sl]).max() * np.abs(np.diag(ledger.prior())[sl]).max()
+    ledger.P = P
+    assert ledger.unbounded() == [1]
+    records, logs = [], []
+    for k in (1, 2):
+        node.on_message(Message("input", TOPICS.input, _input(keys, k, model.p)), 0.1 * k)
+        for s in range(model.m):
+            # sensor 1 has no reading (it predicts only), so its block keeps growing
+            node.on_message(Message("estimate", TOPICS.estimates_of(str(s)),
+                                    _estimate(keys, model, reduced, s, k, updated=s != 1)), 0.1 * k)
+        out = node.due(0.1 * k + 0.05)
+        records += [a.fields for a in out if isinstance(a, Record) and "k" in a.fields]
+        logs += [(a.event, a.fields.get("why")) for a in out if isinstance(a, Log)]
+    assert ("fusion.sensor_held_out", "ledger_unbounded") in logs
+    by_k = {r["k"]: r for r in records}
+    assert by_k[1]["resets"] == [] and by_k[2]["resets"] == [1], by_k
+    assert 1 in by_k[2]["unsynced"] and 1 not in by_k[2]["used"]
+    assert ledger.unbounded() == [] and np.isfinite(ledger.P).all()
+    assert np.isfinite(by_k[2]["x_fused"]).all()
