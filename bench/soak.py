@@ -364,9 +364,13 @@ def judge(samples: Samples, first: dict[int, int], run_dir: Path, probe_out: Pat
                     "bytes_per_min": (float(np.polyfit(t, series, 1)[0] * 60) if len(series) > 2 else None)}
              for name, series in samples.files.items()}
     plant_path = run_dir / "plant.jsonl"
-    ages = [r.get("u_age") for r in read_jsonl(plant_path) if "k" in r] if plant_path.exists() else []
+    truth = [r for r in read_jsonl(plant_path) if "k" in r] if plant_path.exists() else []
+    ages = [r.get("u_age") for r in truth]
     stale = [a for a in ages if a is not None and a > 1]
-    inputs = {"steps": len(ages), "older_than_one_step": len(stale), "max_age": max(stale, default=None)}
+    # where each applied input came from (mtd.nodes.plant: fused, plan, held, none)
+    sources = {src: sum(1 for r in truth if r.get("u_source") == src) for src in ("fused", "plan", "held", "none")}
+    inputs = {"steps": len(ages), "older_than_one_step": len(stale), "max_age": max(stale, default=None),
+              "sources": sources}
     return {"processes": procs, "fused_steps": len(records), "deadline_misses": len(miss_ks),
             "stale_inputs": inputs,
             "misses_explained": int(st["misses_with_stall"]),
@@ -423,6 +427,8 @@ def print_table(r: dict[str, Any]) -> None:
     if si.get("steps"):
         print(f"plant inputs older than one step: {si['older_than_one_step']} of {si['steps']} steps"
               + (f" (oldest {si['max_age']} steps)" if si["max_age"] is not None else ""))
+        src = si.get("sources", {})
+        print("applied inputs by source: " + ", ".join(f"{k} {v}" for k, v in src.items()))
     for name, f in r["files"].items():
         rate = f["bytes_per_min"]
         print(f"{name:<14} {f['bytes_last'] / 2**20:8.1f} MiB at the end, "

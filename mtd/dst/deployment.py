@@ -60,6 +60,8 @@ class World:
     resync_warmup: int = RESYNC_WARMUP
     #: how far behind the plant a fusion without checkpoint joins the run (FusionSettings.resync_after)
     resync_after: int = RESYNC_AFTER
+    #: realtime: planned inputs sent with each control (FusionSettings.plan_steps)
+    plan_steps: int = 10
 
     def sensor_hosts(self) -> tuple[tuple[str, tuple[int, ...]], ...]:
         if self.hosts:
@@ -109,7 +111,8 @@ def build(bus: Bus, world: World, reduced: list[ReducedModel] | None = None) -> 
                                                  SchedulerSettings(lead=world.lead), seq))
     fusion_settings = FusionSettings(defender=world.defender, lockstep=world.lockstep, deadline_s=world.deadline_s,
                                      steps=world.steps, lead=world.lead, checkpoint=world.checkpoint_fusion,
-                                     resync_warmup=world.resync_warmup, resync_after=world.resync_after)
+                                     resync_warmup=world.resync_warmup, resync_after=world.resync_after,
+                                     plan_steps=0 if world.lockstep else world.plan_steps)
     bus.add(FUSION, lambda seq: FusionNode(model, reduced, Keychain(keys["fusion"]), topics, fusion_settings, seq))
     for name, ids in world.sensor_hosts():
         settings = SensorSettings(ids=ids, host=host_name(name), tampered=tuple(i for i in ids if i in attacked),

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from mtd import wire
+from mtd.control import input_plan
 from mtd.defender import Defender, DefenderConfig, StepResult
 from mtd.filters import ReducedModel, warmup_spread
 from mtd.journal import LedgerJournal
@@ -45,7 +46,7 @@ from mtd.wire.estimates import HostLayout, parse_estimates
 
 from .actions import Action, Audit, Checkpoint, Message, Publish, Query, Record, Stop
 from .base import TIMER_ROUNDING_S, Node, SeqFn
-from .protocol import Keychain, ModeBook, Topics, finite_or_zero, input_body, ordinal, parse_input
+from .protocol import Keychain, ModeBook, Topics, control_body, finite_or_zero, ordinal, parse_input
 
 __all__ = ["FusionNode", "FusionSettings", "ACCEPTED_SENT", "NodeConfigError"]
 
@@ -90,6 +91,8 @@ class FusionSettings:
     #: without a checkpoint, join a run whose plant is at this step or later (RESYNC_AFTER)
     resync_after: int = RESYNC_AFTER
     resync_warmup: int = RESYNC_WARMUP
+    #: with feedback: steps of planned inputs sent with each control (mtd.control.input_plan; 0: none)
+    plan_steps: int = 0
 
 
 def _num(x: float | None) -> float | None:
@@ -665,6 +668,24 @@ class FusionNode(Node):
                    for nt in res.notices]
         return events
 
+    def _plan(self, k: int, res: StepResult) -> np.ndarray | None:
+        """The inputs planned for k+1.. (mtd.control.input_plan) as far as the schedule is known and at
+        most ``plan_steps``; None without feedback, while the safe policy acts (its inputs are not the
+        nominal law), or when the plan is not finite (the wire could not carry it)."""
+        H, L = self.cfg.plan_steps, self.defender.L
+        if H <= 0 or res.u is None or L is None or res.safe:
+            return None
+        modes = []
+        for j in range(k, k + H + 1):
+            mode = self.book.mode(j)
+            if mode is None:
+                break
+            modes.append(mode)
+        if len(modes) < 2:
+            return None
+        plan = input_plan(self.model, L, self._published(res), res.u, modes)
+        return plan if np.isfinite(plan).all() else None
+
     def _published(self, res: StepResult) -> np.ndarray:
         return res.x_resilient if res.x_resilient is not None else res.x_fused
 
@@ -700,7 +721,8 @@ class FusionNode(Node):
             self._log("fusion.finite_again", logging.WARNING, step=k, since=self.nonfinite_since)
             self.nonfinite_since = None
         # The plant's input first (lockstep waits on it), then the estimate for observers.
-        control = wire.Envelope("control", NODE, self.next_seq(), k, k // N, input_body(res.u, p))
+        control = wire.Envelope("control", NODE, self.next_seq(), k, k // N,
+                                control_body(res.u, p, self._plan(k, res), self.cfg.plan_steps))
         self._emit(Publish(self.topics.control, seal(control, self.control_key), block=block))
         fused = wire.Envelope("fused", NODE, self.next_seq(), k, k // N, body)
         self._emit(Publish(self.topics.fused, seal(fused, self.fused_key), block=block))

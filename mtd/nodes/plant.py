@@ -33,7 +33,7 @@ from mtd.seal import seal
 
 from .actions import Action, Done, Message, Publish, Record, Reply, Stop
 from .base import Node, SeqFn
-from .protocol import Keychain, ModeBook, Topics, input_body, parse_input
+from .protocol import Keychain, ModeBook, Topics, input_body, parse_control
 
 __all__ = ["PlantNode", "PlantSettings", "HISTORY", "STALL_S"]
 
@@ -72,6 +72,8 @@ class PlantNode(Node):
         self.input_key = keys.key("input", "write")
         self.reading_keys = [keys.key(f"transducer/{s}", "write") for s in range(model.m)]
         self.fused_u: dict[int, np.ndarray | None] = {}
+        self.plans: dict[int, np.ndarray] = {}          # step j -> planned inputs for j+1.. sent with j's control
+        self.plan: tuple[int, np.ndarray] | None = None  # (j, plan) of the newest control applied (realtime)
         self.history: dict[int, bytes] = {}
         self.k = 0
         self.mode_k: int | None = None
@@ -113,7 +115,9 @@ class PlantNode(Node):
                                        shapes={"u": (self.model.p,)}, source="fusion")
             if env is not None:
                 try:
-                    self.fused_u[env.step] = parse_input(env.body)
+                    self.fused_u[env.step], plan = parse_control(env.body, self.model.p)
+                    if plan is not None:
+                        self.plans[env.step] = plan
                 except wire.WireError as err:
                     self.receiver.reject("field", "fusion/control", str(err))
         elif msg.tag == "query:history" and msg.query_id is not None:
@@ -240,27 +244,52 @@ class PlantNode(Node):
                     self._stop(3)
                 return False
             u = self.fused_u.pop(k)
-            self.u_from = k
+            self.plans.pop(k, None)
+            self.u_from, source = k, "fused"
         else:
             assert self.next_tick is not None
             if now < self.next_tick:
                 return False
-            ready = [j for j in self.fused_u if j <= k]
-            if ready:
-                u, self.u_from = self.fused_u[max(ready)], max(ready)
-                for j in ready:
-                    del self.fused_u[j]
-            else:
-                u = self.u_prev  # nothing new from fusion: hold the previous input
-                self._log("plant.late_input", logging.DEBUG, step=k, applied_from="held")
+            u, source = self._realtime_input(k)
         assert self.mode_k is not None
         age = self._note_input_age(k)
         self.plant.advance(self.mode_k, u)
-        self.truth_pending.append(Record({"k": k, "mode": self.mode_k, "x": self.x_k, "u": u, "u_age": age}, at=now))
+        self.truth_pending.append(Record({"k": k, "mode": self.mode_k, "x": self.x_k, "u": u, "u_age": age,
+                                          "u_source": source}, at=now))
         self.u_prev = u
         self.k = k + 1
         self.phase = "emit"
         return True
+
+    def _realtime_input(self, k: int) -> tuple[np.ndarray | None, str]:
+        """The input applied at step k in real time, and where it came from:
+
+        - ``fused``: the control computed for k;
+        - ``plan``: the newest control is for a step j < k (late, or k's is missing) and planned
+          u_{k|j} (``mtd.control.input_plan``): that, not u_j, which was computed for x_j;
+        - ``held``: nothing planned that far (or no plan sent): the previous input, as before plans;
+        - ``none``: no control yet."""
+        ready = [j for j in self.fused_u if j <= k]
+        if ready:
+            j = max(ready)
+            u = self.fused_u[j]
+            plan = self.plans.get(j)
+            self.plan = (j, plan) if plan is not None else None
+            self.u_from = j
+            for i in ready:
+                del self.fused_u[i]
+                self.plans.pop(i, None)
+            if j == k:
+                return u, "fused"
+        if self.plan is not None and 1 <= k - self.plan[0] <= len(self.plan[1]):
+            j, plan = self.plan
+            self.u_from = j
+            self._log("plant.late_input", logging.DEBUG, step=k, applied_from="plan", planned_at=j)
+            return plan[k - j - 1].copy(), "plan"
+        if ready:      # a late control without a plan for k: its input, as before plans
+            return u, "fused"
+        self._log("plant.late_input", logging.DEBUG, step=k, applied_from="held")
+        return self.u_prev, "held" if self.u_prev is not None else "none"
 
     def _note_input_age(self, k: int) -> int | None:
         """Age of the input applied at step k (None before any came); says when it goes stale and back."""

@@ -33,6 +33,7 @@ from .actions import Log, Query
 
 __all__ = [
     "Topics", "Keychain", "Receiver", "ModeBook", "SkipRanges", "input_body", "parse_input", "finite_or_zero",
+    "control_body", "parse_control", "MAX_PLAN",
     "parse_skipped", "parse_ids", "transducer_id", "key_prefix", "QUERY_RETRY_S",
 ]
 
@@ -302,6 +303,48 @@ def parse_input(body: Mapping[str, Any]) -> np.ndarray | None:
     if "u" not in body:
         raise wire.WireError("field", "u is missing")
     return np.array(body["u"], dtype=float) if has_u else None
+
+
+#: planned steps one ``fusion/control`` may carry (a receiver refuses more)
+MAX_PLAN = 256
+
+
+def control_body(u: np.ndarray | None, p: int, plan: np.ndarray | None = None, horizon: int = 0) -> dict[str, Any]:
+    """Body of ``fusion/control`` for step k: the input u_k (as :func:`input_body`) and, with
+    ``horizon`` H > 0, the planned inputs u_{k+1|k}, ..., u_{k+H|k} (:func:`mtd.control.input_plan`)
+    that the plant applies while no newer control reaches it.
+
+    ``plan`` always has H rows, so every control message of a run has the same size (the size of a
+    sealed message is visible on the wire); ``plan_n`` says how many rows are planned: fewer when the
+    schedule is not known that far ahead, 0 when nothing is (no input, or the safe policy acts)."""
+    body = input_body(u, p)
+    if horizon > 0:
+        if horizon > MAX_PLAN:
+            raise ValueError(f"an input plan holds at most {MAX_PLAN} steps, not {horizon}")
+        rows = np.zeros((horizon, p))
+        n = 0 if plan is None or u is None else min(len(plan), horizon)
+        if n and plan is not None:
+            rows[:n] = plan[:n]
+        body["plan"], body["plan_n"] = rows, n
+    return body
+
+
+def parse_control(body: Mapping[str, Any], p: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(u_k, plan)`` of a ``fusion/control`` body: the input as :func:`parse_input`, and the
+    planned rows (None when there are none, or the sender plans nothing)."""
+    u = parse_input(body)
+    if "plan" not in body:
+        return u, None
+    n = body.get("plan_n")
+    if not isinstance(n, int) or isinstance(n, bool):
+        raise wire.WireError("field", "plan_n must be an int")
+    plan = np.asarray(body["plan"], dtype=float)
+    if plan.ndim != 2 or plan.shape[1] != p or plan.shape[0] > MAX_PLAN or not 0 <= n <= plan.shape[0]:
+        raise wire.WireError("field", f"plan must be (H <= {MAX_PLAN}, {p}) with 0 <= plan_n <= H, "
+                                      f"got {plan.shape} and {n}")
+    if u is None or n == 0:
+        return u, None
+    return u, plan[:n]
 
 
 def finite_or_zero(a: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -47,6 +47,7 @@ from mtd.keys import load_node_keys, storage_key
 from mtd.grid import unit_candidates, units_of
 from mtd.model import load_metadata, load_model
 from mtd.nodes.fusion import RESYNC_WARMUP, FusionNode, FusionSettings, NodeConfigError
+from mtd.nodes.protocol import MAX_PLAN
 from mtd.resilient import ResilientConfig
 from services.common import Shutdown, add_common_args, config_from_args, log_event, run_service, setup_logging
 from services.protocol import SWITCH_INTERVAL_S, Keychain, SeqSource, Topics
@@ -70,6 +71,7 @@ class FusionConfig:
     journal_horizon: int
     resync_warmup: int
     exclusion_units: bool
+    plan_steps: int
     node_id: str
     deployment: str
     log_level: str
@@ -80,6 +82,8 @@ class FusionConfig:
             raise SystemExit("--deadline-ms must be > 0")
         if a.resync_warmup < 1:
             raise SystemExit("--resync-warmup must be >= 1")
+        if not 0 <= a.input_plan <= MAX_PLAN:
+            raise SystemExit(f"--input-plan must be between 0 and {MAX_PLAN}")
         try:
             excl = (ExclusionConfig(q=a.exclusion_q, alpha=a.exclusion_alpha, glr_window=a.glr_window)
                     if a.exclusion else None)
@@ -93,7 +97,8 @@ class FusionConfig:
             raise SystemExit(f"detector options: {exc}") from exc
         return cls(Path(a.model), Path(a.keys), a.mode, a.deadline_ms, dcfg,
                    Path(a.record) if a.record else None, Path(a.audit) if a.audit else None, a.steps, a.lead,
-                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.resync_warmup, a.exclusion_units, a.id,
+                   Path(a.checkpoint) if a.checkpoint else None, a.journal_horizon, a.resync_warmup, a.exclusion_units,
+                   a.input_plan if a.mode == "realtime" and a.feedback else 0, a.id,
                    a.deployment, a.log_level)
 
 
@@ -111,7 +116,7 @@ def build_node(cfg: FusionConfig) -> FusionNode:
     settings = FusionSettings(defender=cfg.defender, lockstep=cfg.mode == "lockstep",
                               deadline_s=cfg.deadline_ms / 1000.0, steps=cfg.steps, lead=cfg.lead,
                               journal_horizon=cfg.journal_horizon, checkpoint=cfg.checkpoint is not None,
-                              candidates=candidates, resync_warmup=cfg.resync_warmup)
+                              candidates=candidates, resync_warmup=cfg.resync_warmup, plan_steps=cfg.plan_steps)
     try:
         return FusionNode(model, reduce_all(model), keys, Topics(cfg.deployment), settings, SeqSource().next)
     except NodeConfigError as exc:
@@ -145,6 +150,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime: how long after the first message of a step to wait for the rest (default 200)")
     p.add_argument("--feedback", action=argparse.BooleanOptionalAction, default=True,
                    help="compute the stabilizing input u_k = -L x_hat_k for the plant (default on)")
+    p.add_argument("--input-plan", type=int, default=20, metavar="H",
+                   help="realtime with feedback: send with each control the inputs planned for the next H steps "
+                        "(the nominal loop run on the prediction, as far as the schedule is known), which the plant "
+                        "applies while no newer control reaches it instead of holding the last input; 0: none "
+                        f"(default 20, at most {MAX_PLAN}; lockstep sends none: its plant waits for every control)")
     g = p.add_argument_group("detectors (thresholds are false-alarm probabilities)")
     g.add_argument("--window", type=int, default=5, help="per-sensor chi-square window T* (default 5)")
     g.add_argument("--alpha", type=float, default=6.9e-8, help="per-sensor false-alarm probability (default 6.9e-8)")
