@@ -229,10 +229,6 @@ def _every_sensor(m: int) -> np.ndarray:
 
 # --- reduced-order local filters ("Robust Estimation and Identification") ------------------------
 
-#: a ledger block this many times its prior is reset (CrossCovarianceLedger.unbounded): far above any
-#: covariance a filter that updates reaches, and hundreds of steps of growth below float64's overflow
-UNBOUNDED = 1e100
-
 @dataclass(frozen=True, eq=False)
 class ReducedModel:
     """The model seen by sensor s in its reduced coordinates zeta = T_o^T x.
@@ -420,6 +416,11 @@ def warmup_spread(model: Model, reduced: list[ReducedModel], steps: list[tuple[i
         led.step(mode, prev)
     assert led.P is not None
     return float(np.abs(led.P - P).max() / max(np.abs(P).max(), np.finfo(float).tiny))
+
+
+#: a ledger block this many times its prior is reset (CrossCovarianceLedger.unbounded): far above any
+#: covariance a filter that updates reaches, and hundreds of steps of growth below float64's overflow
+UNBOUNDED = 1e100
 
 
 class CrossCovarianceLedger:

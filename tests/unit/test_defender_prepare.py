@@ -9,11 +9,7 @@ from mtd.defender import Defender, DefenderConfig
 from mtd.filters import ReducedFilter, reduce_all
 from mtd.plant import Plant
 from mtd.schedule import Schedule
-
-
-def _fields(res):
-    return (res.x_fused, res.P_fused, res.x_kf, res.P_kf, res.stats, res.thresholds, res.alarms,
-            np.array([res.central_stat, res.central_threshold]), res.u if res.u is not None else np.zeros(0))
+from tests.unit.defender_run import local_estimates, step_fields
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -37,22 +33,14 @@ def test_prepared_steps_equal_unprepared_steps_exactly(paper, seed):
         prev = int(modes[k - 1]) if k else None
         y = plant.read(mode)
         y[5:] = att.tamper(k, y[5:])
-        updated = rng.random(paper.m) > 0.05          # a few sensors skip their update (lost reading)
-        est = {}
-        for s, f in enumerate(filters):
-            if updated[s]:
-                e = f.step(y[s], mode, prev, u)
-                est[s] = (e.zeta, e.z)
-            else:
-                est[s] = (f.skip(mode, prev, u), 0.0)
-        for s in np.flatnonzero(rng.random(paper.m) < 0.05):   # and a few messages are lost on the way
-            est.pop(int(s), None)
+        # a few sensors skip their update (lost reading), and a few messages are lost on the way
+        updated, est = local_estimates(filters, y, mode, prev, u, rng)
         if k == 100:
             for d in (prepared, plain):
                 d.readmit(k, 6)
         ra = prepared.step(k, mode, prev, u, est, y, updated=updated)
         rb = plain.step(k, mode, prev, u, est, y, updated=updated)
-        for a, b in zip(_fields(ra), _fields(rb), strict=True):
+        for a, b in zip(step_fields(ra), step_fields(rb), strict=True):
             assert np.array_equal(a, b, equal_nan=True), k
         assert (ra.used, ra.quarantined, ra.degraded, ra.central_alarm) == (
             rb.used, rb.quarantined, rb.degraded, rb.central_alarm)

@@ -16,11 +16,7 @@ from mtd.plant import Plant
 from mtd.schedule import Schedule
 from mtd.seal import SealKey
 from mtd.wire import Envelope, WireError
-
-
-def _fields(res):
-    return (res.x_fused, res.P_fused, res.x_kf, res.P_kf, res.stats, res.thresholds, res.alarms,
-            np.array([res.central_stat, res.central_threshold]), res.u if res.u is not None else np.zeros(0))
+from tests.unit.defender_run import local_estimates, step_fields
 
 
 def _run(model, reduced, seed, T=120):
@@ -37,20 +33,11 @@ def _run(model, reduced, seed, T=120):
         mode, prev = int(mode), (int(modes[k - 1]) if k else None)
         y = plant.read(mode)
         y[5:] = att.tamper(k, y[5:])
-        updated = rng.random(model.m) > 0.05
-        est = {}
-        for s, f in enumerate(filters):
-            if updated[s]:
-                e = f.step(y[s], mode, prev, u)
-                est[s] = (e.zeta, e.z)
-            else:
-                est[s] = (f.skip(mode, prev, u), 0.0)
-        for s in np.flatnonzero(rng.random(model.m) < 0.05):
-            est.pop(int(s), None)
+        updated, est = local_estimates(filters, y, mode, prev, u, rng)
         if k == 80:
             d.readmit(k, 6)
         res = d.step(k, mode, prev, u, est, y, updated=updated)
-        out.append((_fields(res), (res.used, res.quarantined, res.degraded, res.central_alarm),
+        out.append((step_fields(res), (res.used, res.quarantined, res.degraded, res.central_alarm),
                     [(e.sensor, e.action, e.reason) for e in res.events], [v[0] for v in est.values()]))
         if k + 1 < T:
             d.prepare(int(modes[k + 1]), mode)
